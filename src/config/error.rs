@@ -1,0 +1,64 @@
+//! Configuration errors that say which file, which key, and why.
+
+use std::fmt;
+use std::path::PathBuf;
+
+/// One bad value: the dotted key path and the reason.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Problem {
+    pub key: String,
+    pub reason: String,
+}
+
+impl Problem {
+    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self {
+            key: key.into(),
+            reason: reason.into(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{}: cannot read: {source}", file.display())]
+    Read {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: {message}", file.display())]
+    Parse { file: PathBuf, message: String },
+    #[error("{}", Invalid(file, problems))]
+    Invalid {
+        file: PathBuf,
+        problems: Vec<Problem>,
+    },
+}
+
+struct Invalid<'a>(&'a PathBuf, &'a [Problem]);
+
+impl fmt::Display for Invalid<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let n = self.1.len();
+        write!(
+            f,
+            "{}: {} invalid value{}",
+            self.0.display(),
+            n,
+            if n == 1 { "" } else { "s" }
+        )?;
+        for p in self.1 {
+            write!(f, "\n  {}: {}: {}", self.0.display(), p.key, p.reason)?;
+        }
+        Ok(())
+    }
+}
+
+impl ConfigError {
+    pub fn invalid(file: impl Into<PathBuf>, key: &str, reason: impl Into<String>) -> Self {
+        ConfigError::Invalid {
+            file: file.into(),
+            problems: vec![Problem::new(key, reason)],
+        }
+    }
+}

@@ -1,0 +1,675 @@
+//! The sensor configuration file: raw TOML structs, and the validated [`SensorConfig`] built from
+//! them. Validation collects every bad value with its key before giving up, so a user fixes a file
+//! in one pass.
+
+use super::error::{ConfigError, Problem};
+use super::import;
+use crate::geometry::camera::{Camera, Distortion, StereoRig};
+use crate::geometry::math::{Iso3, Mat3, Real, Rot3, Vec3};
+use crate::geometry::stereo::StereoModel;
+use crate::geometry::surface::Surface;
+use crate::sensor::design::{Design, DesignError, FrameKind, SurfaceSpec};
+use crate::sensor::markers::{Marker, MarkerSpec};
+use crate::sensor::params::{PaperDesign, Parameter, Parameterisation};
+use crate::sensor::shape::ShapeSpec;
+use crate::sensor::values::Values;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawFile {
+    sensor: RawSensor,
+    cameras: Option<RawCameras>,
+    refraction: RawRefraction,
+    contact: RawContact,
+    markers: MarkerSpec,
+    #[serde(default)]
+    calibration: RawCalibration,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSensor {
+    name: String,
+    #[serde(default)]
+    id: Option<String>,
+    #[serde(default)]
+    design: Option<String>,
+}
+
+/// A camera written inline in the TOML file.
+#[derive(Clone, Debug, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawCamera {
+    pub width: u32,
+    pub height: u32,
+    pub fx: Real,
+    pub fy: Real,
+    pub cx: Real,
+    pub cy: Real,
+    /// k1, k2, p1, p2, k3 (plumb_bob); shorter lists are padded with zeros.
+    #[serde(default)]
+    pub distortion: Vec<Real>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawExtrinsics {
+    /// Right-to-left rotation as roll, pitch, yaw in degrees (about x, y, z; R = Rz Ry Rx).
+    rotation_rpy_deg: Option<[Real; 3]>,
+    /// Right-to-left rotation as a Rodrigues vector (radians).
+    rodrigues: Option<[Real; 3]>,
+    /// Right-to-left rotation matrix, row-major.
+    rotation: Option<[[Real; 3]; 3]>,
+    /// Right camera centre in the left frame (mm).
+    translation: Option<[Real; 3]>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCameras {
+    left: Option<RawCamera>,
+    right: Option<RawCamera>,
+    extrinsics: Option<RawExtrinsics>,
+    /// Import instead of inline: "opencv", "ros" or "kalibr".
+    import: Option<String>,
+    /// The OpenCV or Kalibr file (relative to this configuration file).
+    file: Option<PathBuf>,
+    /// ROS camera_info files.
+    left_info: Option<PathBuf>,
+    right_info: Option<PathBuf>,
+    /// Optional extrinsics file for ROS imports (OpenCV-style R and T).
+    extrinsics_file: Option<PathBuf>,
+    /// Unit of translations in an OpenCV file: "mm" (default) or "m".
+    unit: Option<String>,
+    /// Image size for OpenCV files that do not store it.
+    width: Option<u32>,
+    height: Option<u32>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRefraction {
+    frame: FrameKind,
+    values: BTreeMap<String, Real>,
+    surfaces: Vec<SurfaceSpec>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawContact {
+    shape: ShapeSpec,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCalibration {
+    /// Free values and their bounds; defaults to the paper's Table 3 for a paper design.
+    bounds: Option<BTreeMap<String, [Real; 2]>>,
+    ummr_weights: Option<[Real; 2]>,
+    board: Option<BoardSpec>,
+}
+
+/// A checkerboard: `cols x rows` squares of `square` mm (so (cols-1) x (rows-1) inner corners).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BoardSpec {
+    pub cols: u32,
+    pub rows: u32,
+    pub square: Real,
+}
+
+/// A validated sensor configuration.
+#[derive(Clone, Debug)]
+pub struct SensorConfig {
+    /// Where it was read from (for messages, and to resolve relative paths).
+    pub path: PathBuf,
+    pub name: String,
+    pub id: String,
+    pub design_kind: Option<PaperDesign>,
+    pub rig: StereoRig,
+    pub design: Design,
+    /// Nominal geometry values.
+    pub values: Values,
+    pub markers: MarkerSpec,
+    /// The reference markers in {S} at the nominal values.
+    pub reference_markers: Vec<Marker>,
+    pub parameterisation: Parameterisation,
+    pub ummr_weights: (Real, Real),
+    pub board: Option<BoardSpec>,
+}
+
+/// Tolerance on the orthonormality of a rotation matrix given in a file.
+const ROTATION_TOL: Real = 1e-6;
+
+impl SensorConfig {
+    /// Reads and validates a configuration file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Parses and validates configuration text; `path` names it in messages and anchors relative
+    /// paths.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let raw: RawFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            file: path.to_path_buf(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        validate(raw, path)
+    }
+
+    /// One of the embedded default configurations by design name (`tip`, `palm2`, `palm1`,
+    /// `biotip`), so the binary runs without any file.
+    pub fn builtin(name: &str) -> Option<Self> {
+        let text = match name {
+            "tip" => include_str!("../../config/tip.toml"),
+            "palm2" => include_str!("../../config/palm2.toml"),
+            "palm1" => include_str!("../../config/palm1.toml"),
+            "biotip" => include_str!("../../config/biotip.toml"),
+            _ => return None,
+        };
+        let path = PathBuf::from(format!("<builtin config/{name}.toml>"));
+        Some(Self::from_toml(text, &path).expect("embedded configurations are valid (tested)"))
+    }
+
+    /// Loads a path, or a built-in name when no such file exists.
+    pub fn load_or_builtin(arg: &str) -> Result<Self, ConfigError> {
+        let p = Path::new(arg);
+        if !p.exists() {
+            if let Some(c) = Self::builtin(arg) {
+                return Ok(c);
+            }
+        }
+        Self::load(p)
+    }
+
+    /// The refractive stereo model at some geometry values.
+    pub fn model_at(&self, values: &Values) -> Result<StereoModel, DesignError> {
+        Ok(StereoModel::new(self.rig, self.design.stack(values)?))
+    }
+
+    /// The refractive stereo model at the nominal values.
+    pub fn model(&self) -> StereoModel {
+        self.model_at(&self.values)
+            .expect("nominal values were validated")
+    }
+
+    /// The contact surface at rest, in the camera frame, at some geometry values.
+    pub fn contact_at(&self, values: &Values) -> Result<Surface, DesignError> {
+        self.design.contact_surface(values)
+    }
+
+    /// Pose of {S} in the left camera frame at some geometry values.
+    pub fn s_pose_at(&self, values: &Values) -> Result<Iso3, DesignError> {
+        self.design.s_pose(values)
+    }
+
+    /// The reference markers in the left camera frame at some geometry values.
+    pub fn markers_at(&self, values: &Values) -> Result<Vec<Marker>, DesignError> {
+        let pose = self.design.s_pose(values)?;
+        Ok(self
+            .reference_markers
+            .iter()
+            .map(|m| Marker {
+                id: m.id,
+                position: pose.transform_point(&m.position.into()).coords,
+            })
+            .collect())
+    }
+}
+
+fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
+    let mut problems = Vec::new();
+    let base = path.parent().unwrap_or(Path::new("."));
+
+    let design_kind = match raw.sensor.design.as_deref() {
+        None | Some("custom") => None,
+        Some(d) => match PaperDesign::from_name(d) {
+            Some(k) => Some(k),
+            None => {
+                problems.push(Problem::new(
+                    "sensor.design",
+                    format!("unknown design `{d}` (expected tip, palm2, palm1, biotip or custom)"),
+                ));
+                None
+            }
+        },
+    };
+
+    let rig = match raw.cameras {
+        None => {
+            problems.push(Problem::new(
+                "cameras",
+                "missing: the stereo cameras are required",
+            ));
+            None
+        }
+        Some(c) => cameras(c, base, &mut problems),
+    };
+
+    let values = Values(raw.refraction.values);
+    for (k, v) in values.iter() {
+        if !v.is_finite() {
+            problems.push(Problem::new(
+                format!("refraction.values.{k}"),
+                "not a finite number",
+            ));
+        }
+    }
+    if raw.refraction.surfaces.is_empty() {
+        problems.push(Problem::new(
+            "refraction.surfaces",
+            "at least one refracting surface is required",
+        ));
+    }
+    let design = Design {
+        frame: raw.refraction.frame,
+        surfaces: raw.refraction.surfaces,
+        contact: raw.contact.shape,
+    };
+    let required: &[&str] = match design.frame {
+        FrameKind::Plane => &["d_xy", "z_x", "z_y"],
+        FrameKind::Origin => &["d_x", "d_y", "d_z"],
+    };
+    for name in required {
+        if !values.contains(name) {
+            problems.push(Problem::new(
+                format!("refraction.values.{name}"),
+                format!("missing: a `{:?}` frame needs it", design.frame).to_lowercase(),
+            ));
+        }
+    }
+    for (i, s) in design.surfaces.iter().enumerate() {
+        let key = format!("refraction.surfaces[{i}].medium");
+        match &s.medium {
+            crate::sensor::shape::Num::Name(n) => match values.get_or(n, Real::NAN) {
+                x if x.is_nan() => problems.push(Problem::new(
+                    key,
+                    format!("names `{n}`, which is not in [refraction.values]"),
+                )),
+                x if x < 1.0 => problems.push(Problem::new(
+                    format!("refraction.values.{n}"),
+                    format!("refractive index {x} is below 1"),
+                )),
+                _ => {}
+            },
+            crate::sensor::shape::Num::Lit(x) if *x < 1.0 => problems.push(Problem::new(
+                key,
+                format!("refractive index {x} is below 1"),
+            )),
+            _ => {}
+        }
+        check_clip_normals(
+            &s.shape,
+            &format!("refraction.surfaces[{i}].shape"),
+            &mut problems,
+        );
+    }
+    check_clip_normals(&design.contact, "contact.shape", &mut problems);
+    if problems.is_empty() {
+        if let Err(e) = design.stack(&values) {
+            problems.push(Problem::new("refraction", e.to_string()));
+        }
+        if let Err(e) = design.contact_surface(&values) {
+            problems.push(Problem::new("contact.shape", e.to_string()));
+        }
+    }
+
+    if raw.markers.dot_radius() <= 0.0 {
+        problems.push(Problem::new("markers.dot_radius", "must be positive"));
+    }
+    match &raw.markers {
+        MarkerSpec::Grid { pitch, .. } | MarkerSpec::Dome { pitch, .. } if *pitch <= 0.0 => {
+            problems.push(Problem::new("markers.pitch", "must be positive"))
+        }
+        _ => {}
+    }
+
+    // Calibration bounds: explicit, or the paper's for a paper design.
+    let parameterisation = match (&raw.calibration.bounds, design_kind) {
+        (Some(b), _) => Parameterisation {
+            params: b
+                .iter()
+                .map(|(k, &[lo, hi])| Parameter {
+                    name: k.clone(),
+                    lower: lo,
+                    upper: hi,
+                })
+                .collect(),
+        },
+        (None, Some(k)) => k.parameterisation(),
+        (None, None) => Parameterisation::default(),
+    };
+    // Keep a paper design's canonical order when the file lists the same names.
+    let parameterisation = match design_kind {
+        Some(k) => reorder_like(parameterisation, &k.parameterisation()),
+        None => parameterisation,
+    };
+    for p in &parameterisation.params {
+        let key = format!("calibration.bounds.{}", p.name);
+        if !(p.lower < p.upper) {
+            problems.push(Problem::new(
+                &key,
+                format!(
+                    "lower bound {} is not below upper bound {}",
+                    p.lower, p.upper
+                ),
+            ));
+        }
+        let needs_default = matches!(p.name.as_str(), "x_y" | "x_z");
+        match values.get_or(&p.name, if needs_default { 0.0 } else { Real::NAN }) {
+            v if v.is_nan() => problems.push(Problem::new(
+                &key,
+                format!(
+                    "`{}` is not a geometry value in [refraction.values]",
+                    p.name
+                ),
+            )),
+            v if v < p.lower || v > p.upper => problems.push(Problem::new(
+                &key,
+                format!(
+                    "bounds [{}, {}] exclude the nominal value {} = {v}",
+                    p.lower, p.upper, p.name
+                ),
+            )),
+            _ => {}
+        }
+    }
+    let ummr_weights = raw
+        .calibration
+        .ummr_weights
+        .map(|[a, b]| (a, b))
+        .or(design_kind.map(|k| k.ummr_weights()))
+        .unwrap_or((0.5, 0.5));
+    if let Some(b) = raw.calibration.board {
+        if b.cols < 3 || b.rows < 3 || b.square <= 0.0 {
+            problems.push(Problem::new(
+                "calibration.board",
+                "needs at least 3 x 3 squares and a positive square size",
+            ));
+        }
+    }
+
+    let reference_markers = if problems.is_empty() {
+        match raw.markers.generate(&design, &values) {
+            Ok(m) if m.is_empty() => {
+                problems.push(Problem::new(
+                    "markers",
+                    "the layout produces no marker on the contact surface",
+                ));
+                Vec::new()
+            }
+            Ok(m) => m,
+            Err(e) => {
+                problems.push(Problem::new("markers", e.to_string()));
+                Vec::new()
+            }
+        }
+    } else {
+        Vec::new()
+    };
+
+    if !problems.is_empty() {
+        return Err(ConfigError::Invalid {
+            file: path.to_path_buf(),
+            problems,
+        });
+    }
+    let name = raw.sensor.name;
+    Ok(SensorConfig {
+        path: path.to_path_buf(),
+        id: raw.sensor.id.unwrap_or_else(|| name.clone()),
+        name,
+        design_kind,
+        rig: rig.expect("no problems means the rig was built"),
+        design,
+        values,
+        markers: raw.markers,
+        reference_markers,
+        parameterisation,
+        ummr_weights,
+        board: raw.calibration.board,
+    })
+}
+
+fn reorder_like(p: Parameterisation, canonical: &Parameterisation) -> Parameterisation {
+    let mut params = p.params;
+    params.sort_by_key(|x| {
+        canonical
+            .params
+            .iter()
+            .position(|c| c.name == x.name)
+            .unwrap_or(usize::MAX)
+    });
+    Parameterisation { params }
+}
+
+fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>) {
+    let clips = match shape {
+        ShapeSpec::Sphere { clips, .. }
+        | ShapeSpec::Ellipsoid { clips, .. }
+        | ShapeSpec::Cylinder { clips, .. }
+        | ShapeSpec::Quadric { clips, .. } => clips.as_slice(),
+        ShapeSpec::Patches { patches } => {
+            for (i, p) in patches.iter().enumerate() {
+                check_clip_normals(p, &format!("{key}.patches[{i}]"), problems);
+            }
+            return;
+        }
+        ShapeSpec::Plane { .. } => return,
+    };
+    for (i, c) in clips.iter().enumerate() {
+        let n = Vec3::from(c.normal).norm();
+        if (n - 1.0).abs() > 1e-6 {
+            problems.push(Problem::new(
+                format!("{key}.clips[{i}].normal"),
+                format!("normal {:?} is not a unit vector (length {n})", c.normal),
+            ));
+        }
+    }
+}
+
+/// Validates one inline camera.
+pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) -> Option<Camera> {
+    let before = problems.len();
+    if c.width == 0 || c.height == 0 {
+        problems.push(Problem::new(
+            format!("{key}.width"),
+            "image size must be positive",
+        ));
+    }
+    for (name, v) in [("fx", c.fx), ("fy", c.fy)] {
+        if !(v > 0.0 && v.is_finite()) {
+            problems.push(Problem::new(
+                format!("{key}.{name}"),
+                format!("focal length {v} must be positive"),
+            ));
+        }
+    }
+    if !(c.cx >= 0.0 && c.cx <= c.width as Real) {
+        problems.push(Problem::new(
+            format!("{key}.cx"),
+            format!(
+                "principal point {} is outside the image width {}",
+                c.cx, c.width
+            ),
+        ));
+    }
+    if !(c.cy >= 0.0 && c.cy <= c.height as Real) {
+        problems.push(Problem::new(
+            format!("{key}.cy"),
+            format!(
+                "principal point {} is outside the image height {}",
+                c.cy, c.height
+            ),
+        ));
+    }
+    if c.distortion.len() > 5 || c.distortion.iter().any(|d| !d.is_finite()) {
+        problems.push(Problem::new(
+            format!("{key}.distortion"),
+            "expected up to five finite plumb_bob coefficients k1, k2, p1, p2, k3",
+        ));
+    }
+    (problems.len() == before).then(|| Camera {
+        width: c.width,
+        height: c.height,
+        fx: c.fx,
+        fy: c.fy,
+        cx: c.cx,
+        cy: c.cy,
+        distortion: Distortion::from_slice(&c.distortion),
+    })
+}
+
+/// Checks a rotation matrix is orthonormal with determinant +1.
+pub fn check_rotation(m: &Mat3) -> Result<(), String> {
+    let err = (m.transpose() * m - Mat3::identity()).amax();
+    if !(err < ROTATION_TOL) {
+        return Err(format!(
+            "rotation is not orthonormal (|R^T R - I| = {err:.2e})"
+        ));
+    }
+    if m.determinant() < 0.0 {
+        return Err("rotation has determinant -1 (a reflection)".into());
+    }
+    Ok(())
+}
+
+fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<StereoRig> {
+    if let Some(kind) = c.import.as_deref() {
+        let rel = |p: &Path| base.join(p);
+        let result = match kind {
+            "opencv" => match &c.file {
+                Some(f) => {
+                    let scale = match c.unit.as_deref() {
+                        None | Some("mm") => 1.0,
+                        Some("m") => 1000.0,
+                        Some(u) => {
+                            problems.push(Problem::new(
+                                "cameras.unit",
+                                format!("unknown unit `{u}` (mm or m)"),
+                            ));
+                            return None;
+                        }
+                    };
+                    let size = c.width.zip(c.height);
+                    import::load_opencv(&rel(f), size, scale)
+                }
+                None => {
+                    problems.push(Problem::new(
+                        "cameras.file",
+                        "an OpenCV import needs `file`",
+                    ));
+                    return None;
+                }
+            },
+            "kalibr" => match &c.file {
+                Some(f) => import::load_kalibr(&rel(f)),
+                None => {
+                    problems.push(Problem::new("cameras.file", "a Kalibr import needs `file`"));
+                    return None;
+                }
+            },
+            "ros" => match (&c.left_info, &c.right_info) {
+                (Some(l), Some(r)) => import::load_ros_pair(
+                    &rel(l),
+                    &rel(r),
+                    c.extrinsics_file.as_deref().map(rel).as_deref(),
+                ),
+                _ => {
+                    problems.push(Problem::new(
+                        "cameras.left_info",
+                        "a ROS import needs `left_info` and `right_info` camera_info files",
+                    ));
+                    return None;
+                }
+            },
+            other => {
+                problems.push(Problem::new(
+                    "cameras.import",
+                    format!("unknown import format `{other}` (opencv, ros or kalibr)"),
+                ));
+                return None;
+            }
+        };
+        return match result {
+            Ok(rig) => Some(rig),
+            Err(e) => {
+                problems.push(Problem::new("cameras", e.to_string()));
+                None
+            }
+        };
+    }
+    let left = match &c.left {
+        Some(l) => camera_from_raw(l, "cameras.left", problems),
+        None => {
+            problems.push(Problem::new("cameras.left", "missing camera"));
+            None
+        }
+    };
+    let right = match &c.right {
+        Some(r) => camera_from_raw(r, "cameras.right", problems),
+        None => {
+            problems.push(Problem::new("cameras.right", "missing camera"));
+            None
+        }
+    };
+    let ex = c.extrinsics.unwrap_or_default();
+    let given = [
+        ex.rotation_rpy_deg.is_some(),
+        ex.rodrigues.is_some(),
+        ex.rotation.is_some(),
+    ]
+    .iter()
+    .filter(|&&b| b)
+    .count();
+    if given > 1 {
+        problems.push(Problem::new(
+            "cameras.extrinsics",
+            "give one of rotation_rpy_deg, rodrigues or rotation, not several",
+        ));
+    }
+    let rotation = if let Some([r, p, y]) = ex.rotation_rpy_deg {
+        Rot3::from_euler_angles(r.to_radians(), p.to_radians(), y.to_radians()).into_inner()
+    } else if let Some(v) = ex.rodrigues {
+        Rot3::from_scaled_axis(Vec3::from(v)).into_inner()
+    } else if let Some(m) = ex.rotation {
+        let m = Mat3::from_fn(|i, j| m[i][j]);
+        if let Err(e) = check_rotation(&m) {
+            problems.push(Problem::new("cameras.extrinsics.rotation", e));
+        }
+        m
+    } else {
+        Mat3::identity()
+    };
+    let translation = match ex.translation {
+        Some(t) if Vec3::from(t).norm() > 0.0 && t.iter().all(|x| x.is_finite()) => Vec3::from(t),
+        Some(_) => {
+            problems.push(Problem::new(
+                "cameras.extrinsics.translation",
+                "the stereo baseline must be non-zero and finite",
+            ));
+            Vec3::x()
+        }
+        None => {
+            problems.push(Problem::new(
+                "cameras.extrinsics.translation",
+                "missing: the right camera centre in the left frame (mm)",
+            ));
+            Vec3::x()
+        }
+    };
+    Some(StereoRig {
+        left: left?,
+        right: right?,
+        rotation,
+        translation,
+    })
+}

@@ -1,0 +1,189 @@
+//! The refractive stereo model: back-projection of a pixel pair to a 3D point (MODEL.md steps 3-4)
+//! and forward projection of a 3D point to its pixel in each camera.
+//!
+//! With an empty layer stack the same code is plain triangulation, which is the TTM baseline.
+
+use super::camera::{Camera, StereoRig};
+use super::math::{Mat3, Mat3x2, Ray, Real, Vec2, Vec3};
+use super::trace::{closest_approach, LayerStack, RayJet};
+use rayon::prelude::*;
+
+/// Which camera of the pair.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Side {
+    Left,
+    Right,
+}
+
+/// A reconstructed point and the closest-approach gap of its two rays (mm): a per-point quality
+/// figure that grows with detection error or a wrong calibration.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StereoPoint {
+    pub point: Vec3,
+    pub gap: Real,
+}
+
+/// Raw (distorted) pixel coordinates of one point in both images: `[ul, vl, ur, vr]`.
+pub type PixelPair = [Real; 4];
+
+/// Forward projection stops when the normalised step is below this (~1e-10 px).
+const PROJECT_STEP_TOL: Real = 1e-13;
+/// A converged forward projection's ray passes this close to the point (mm) or is rejected.
+const PROJECT_RESIDUAL_TOL: Real = 1e-8;
+const PROJECT_MAX_ITERS: usize = 40;
+/// Batches smaller than this run on the calling thread: rayon's fork-join costs more than it saves.
+const PAR_MIN_BATCH: usize = 2048;
+
+/// Cameras plus refracting layers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StereoModel {
+    pub rig: StereoRig,
+    pub stack: LayerStack,
+}
+
+impl StereoModel {
+    pub fn new(rig: StereoRig, stack: LayerStack) -> Self {
+        Self { rig, stack }
+    }
+
+    /// The same cameras without refraction (TTM).
+    pub fn without_refraction(&self) -> Self {
+        Self::new(self.rig, LayerStack::air())
+    }
+
+    pub fn camera(&self, side: Side) -> &Camera {
+        match side {
+            Side::Left => &self.rig.left,
+            Side::Right => &self.rig.right,
+        }
+    }
+
+    /// The camera's ray in air, in the left frame, from undistorted normalised coordinates.
+    #[inline]
+    fn air_ray(&self, side: Side, n: Vec2) -> Ray {
+        let d = Vec3::new(n.x, n.y, 1.0).normalize();
+        match side {
+            Side::Left => Ray::new(Vec3::zeros(), d),
+            Side::Right => Ray::new(self.rig.translation, self.rig.rotation * d),
+        }
+    }
+
+    /// The ray in the last medium for a raw pixel of one camera.
+    #[inline]
+    pub fn back_project(&self, side: Side, u: Real, v: Real) -> Option<Ray> {
+        let n = self.camera(side).undistort(u, v)?;
+        self.stack.trace(self.air_ray(side, n))
+    }
+
+    /// The 3D point (left camera frame, mm) seen at a pixel pair.
+    #[inline]
+    pub fn reconstruct(&self, px: &PixelPair) -> Option<StereoPoint> {
+        let l = self.back_project(Side::Left, px[0], px[1])?;
+        let r = self.back_project(Side::Right, px[2], px[3])?;
+        let (point, gap) = closest_approach(&l, &r)?;
+        point
+            .iter()
+            .all(|c| c.is_finite())
+            .then_some(StereoPoint { point, gap })
+    }
+
+    /// Reconstructs a batch into caller-owned output, on this thread, allocating nothing.
+    pub fn reconstruct_batch(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
+        assert_eq!(pixels.len(), out.len(), "one output slot per pixel pair");
+        for (p, o) in pixels.iter().zip(out.iter_mut()) {
+            *o = self.reconstruct(p);
+        }
+    }
+
+    /// Like [`reconstruct_batch`](Self::reconstruct_batch), on all cores for large batches.
+    pub fn par_reconstruct_batch(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
+        assert_eq!(pixels.len(), out.len(), "one output slot per pixel pair");
+        if pixels.len() < PAR_MIN_BATCH {
+            return self.reconstruct_batch(pixels, out);
+        }
+        pixels
+            .par_chunks(512)
+            .zip(out.par_chunks_mut(512))
+            .for_each(|(p, o)| self.reconstruct_batch(p, o));
+    }
+
+    /// The raw pixel at which one camera sees a left-frame point in the last medium, or `None` when
+    /// it is not visible (outside the image, behind a missed surface, or total internal reflection).
+    ///
+    /// Gauss-Newton on the camera's normalised image coordinates, minimising the distance from the
+    /// point to the traced ray, with the ray's analytic derivatives; started from the pinhole
+    /// projection.
+    pub fn project(&self, side: Side, x: &Vec3) -> Option<Vec2> {
+        let n = self.project_normalised(side, x)?;
+        let px = self.camera(side).distort(n);
+        self.camera(side).contains(px).then_some(px)
+    }
+
+    /// Both cameras' pixels for a point.
+    pub fn project_pair(&self, x: &Vec3) -> (Option<Vec2>, Option<Vec2>) {
+        (self.project(Side::Left, x), self.project(Side::Right, x))
+    }
+
+    /// Forward projection to undistorted normalised coordinates, without the image-bounds check.
+    pub fn project_normalised(&self, side: Side, x: &Vec3) -> Option<Vec2> {
+        let (origin, rot) = match side {
+            Side::Left => (Vec3::zeros(), Mat3::identity()),
+            Side::Right => (self.rig.translation, self.rig.rotation),
+        };
+        let local = rot.transpose() * (x - origin);
+        if local.z <= 0.0 {
+            return None;
+        }
+        let mut n = Vec2::new(local.x / local.z, local.y / local.z);
+        if self.stack.interfaces.is_empty() {
+            return Some(n);
+        }
+        let mut step_scale = 1.0;
+        for _ in 0..PROJECT_MAX_ITERS {
+            let c = Vec3::new(n.x, n.y, 1.0);
+            let cn = c.norm();
+            let d = c / cn;
+            // d(d)/d(n) = (I - d d^T) / |c| times the first two unit columns.
+            let dd = (Mat3::identity() - d * d.transpose()) / cn;
+            let jet_in = RayJet {
+                ray: Ray::new(origin, rot * d),
+                d_origin: Mat3x2::zeros(),
+                d_dir: rot * dd.fixed_columns::<2>(0).into_owned(),
+            };
+            let Some(jet) = self.stack.trace_jet(jet_in) else {
+                // The guess missed a surface: retreat halfway towards the pinhole start.
+                step_scale *= 0.5;
+                if step_scale < 1e-6 {
+                    return None;
+                }
+                n = Vec2::new(local.x / local.z, local.y / local.z) * (1.0 - step_scale)
+                    + n * step_scale;
+                continue;
+            };
+            let r = jet.ray.dir;
+            let w = x - jet.ray.origin;
+            let rw = r.dot(&w);
+            let e = w - r * rw;
+            // de = -(dr (r.w) + r (dr.w)) - (I - r r^T) dP
+            let proj = Mat3::identity() - r * r.transpose();
+            let j: Mat3x2 =
+                -(jet.d_dir * rw + r * (w.transpose() * jet.d_dir)) - proj * jet.d_origin;
+            let jtj = j.transpose() * j;
+            let jte = j.transpose() * e;
+            let step = jtj.try_inverse()? * jte;
+            n -= step;
+            if step.amax() < PROJECT_STEP_TOL {
+                return (e.norm() < PROJECT_RESIDUAL_TOL && rw > 0.0).then_some(n);
+            }
+        }
+        // Out of iterations: accept only if the last state is already exact.
+        let ray = self.stack.trace(self.air_ray_from(origin, rot, n))?;
+        let w = x - ray.origin;
+        let e = w - ray.dir * ray.dir.dot(&w);
+        (e.norm() < PROJECT_RESIDUAL_TOL && ray.dir.dot(&w) > 0.0).then_some(n)
+    }
+
+    fn air_ray_from(&self, origin: Vec3, rot: Mat3, n: Vec2) -> Ray {
+        Ray::new(origin, rot * Vec3::new(n.x, n.y, 1.0).normalize())
+    }
+}

@@ -1,0 +1,379 @@
+//! Refracting surfaces: implicit shapes `f(p) = 0` in their own frame, clipped to the patch that
+//! physically exists, and posed in the left camera frame.
+//!
+//! A shape answers one local question, "where does this ray first meet you, and what is your
+//! gradient there"; the posed [`Surface`] transforms the ray in and the hit out. A hit is the
+//! smallest root `t > T_MIN` whose point lies inside the patch's clips, which is how the physically
+//! right branch is chosen: the lower half of a dome's sphere does not exist, so a camera below the
+//! dome's base meets the upper half only. Shapes that are not one quadric (a fingertip shell of a
+//! cylinder capped by a sphere) are several clipped patches of one surface.
+
+use super::math::{Iso3, Mat3, Ray, Real, Vec3, T_MIN};
+use serde::{Deserialize, Serialize};
+
+/// A quadric `p^T A p + 2 b.p + c = 0` (A symmetric).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Quadric {
+    pub a: Mat3,
+    pub b: Vec3,
+    pub c: Real,
+}
+
+impl Quadric {
+    /// Axis-aligned ellipsoid centred at the origin with semi-axes (ax, ay, az).
+    pub fn ellipsoid(ax: Real, ay: Real, az: Real) -> Self {
+        Self {
+            a: Mat3::from_diagonal(&Vec3::new(
+                1.0 / (ax * ax),
+                1.0 / (ay * ay),
+                1.0 / (az * az),
+            )),
+            b: Vec3::zeros(),
+            c: -1.0,
+        }
+    }
+
+    /// Circular cylinder of the given radius about the local z axis.
+    pub fn cylinder_z(radius: Real) -> Self {
+        Self {
+            a: Mat3::from_diagonal(&Vec3::new(1.0, 1.0, 0.0)),
+            b: Vec3::zeros(),
+            c: -radius * radius,
+        }
+    }
+
+    /// From the ten coefficients of
+    /// `axx x^2 + ayy y^2 + azz z^2 + 2 axy xy + 2 axz xz + 2 ayz yz + 2 bx x + 2 by y + 2 bz z + c`.
+    pub fn from_coefficients(k: [Real; 10]) -> Self {
+        let [axx, ayy, azz, axy, axz, ayz, bx, by, bz, c] = k;
+        Self {
+            a: Mat3::new(axx, axy, axz, axy, ayy, ayz, axz, ayz, azz),
+            b: Vec3::new(bx, by, bz),
+            c,
+        }
+    }
+
+    #[inline]
+    pub fn value(&self, p: &Vec3) -> Real {
+        p.dot(&(self.a * p)) + 2.0 * self.b.dot(p) + self.c
+    }
+}
+
+/// The implicit shape of one patch, in its local frame.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Primitive {
+    /// The plane z = offset, normal +z.
+    Plane { offset: Real },
+    /// A sphere.
+    Sphere { center: Vec3, radius: Real },
+    /// Any quadric: ellipsoids, cylinders, cones, paraboloids.
+    Quadric(Quadric),
+}
+
+impl Primitive {
+    /// Up to two roots of f(o + t d) = 0, ascending; NaN marks an absent root.
+    #[inline]
+    fn roots(&self, o: &Vec3, d: &Vec3) -> [Real; 2] {
+        match *self {
+            Primitive::Plane { offset } => {
+                if d.z.abs() < 1e-15 {
+                    [Real::NAN; 2]
+                } else {
+                    [(offset - o.z) / d.z, Real::NAN]
+                }
+            }
+            Primitive::Sphere { center, radius } => {
+                let oc = o - center;
+                let dd = d.norm_squared();
+                let b = oc.dot(d);
+                let c = oc.norm_squared() - radius * radius;
+                solve_quadratic(dd, b, c)
+            }
+            Primitive::Quadric(q) => {
+                let ad = q.a * d;
+                let qa = d.dot(&ad);
+                let qb = o.dot(&ad) + q.b.dot(d);
+                let qc = q.value(o);
+                solve_quadratic(qa, qb, qc)
+            }
+        }
+    }
+
+    /// Gradient of f at a local point.
+    #[inline]
+    pub fn gradient(&self, p: &Vec3) -> Vec3 {
+        match *self {
+            Primitive::Plane { .. } => Vec3::z(),
+            Primitive::Sphere { center, .. } => 2.0 * (p - center),
+            Primitive::Quadric(q) => 2.0 * (q.a * p + q.b),
+        }
+    }
+
+    /// Hessian of f (constant for all of these shapes).
+    #[inline]
+    pub fn hessian(&self) -> Mat3 {
+        match *self {
+            Primitive::Plane { .. } => Mat3::zeros(),
+            Primitive::Sphere { .. } => 2.0 * Mat3::identity(),
+            Primitive::Quadric(q) => 2.0 * q.a,
+        }
+    }
+
+    /// Value of f at a local point.
+    pub fn value(&self, p: &Vec3) -> Real {
+        match *self {
+            Primitive::Plane { offset } => p.z - offset,
+            Primitive::Sphere { center, radius } => (p - center).norm_squared() - radius * radius,
+            Primitive::Quadric(q) => q.value(p),
+        }
+    }
+}
+
+/// Roots of `a t^2 + 2 b t + c = 0`, ascending, computed without cancellation; NaN for none.
+#[inline]
+fn solve_quadratic(a: Real, b: Real, c: Real) -> [Real; 2] {
+    let scale = a.abs().max(b.abs()).max(c.abs());
+    if scale == 0.0 {
+        return [Real::NAN; 2];
+    }
+    if a.abs() <= 1e-13 * scale {
+        // Degenerate (ray along a ruling direction): one linear root.
+        return if b.abs() > 0.0 {
+            [-c / (2.0 * b), Real::NAN]
+        } else {
+            [Real::NAN; 2]
+        };
+    }
+    let disc = b * b - a * c;
+    if disc < 0.0 {
+        return [Real::NAN; 2];
+    }
+    let q = -(b + b.signum() * disc.sqrt());
+    let (t1, t2) = if q == 0.0 { (0.0, 0.0) } else { (q / a, c / q) };
+    if t1 <= t2 {
+        [t1, t2]
+    } else {
+        [t2, t1]
+    }
+}
+
+/// Keeps the part of a primitive that exists.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Clip {
+    /// Keep points with `normal . p <= offset` (local frame).
+    HalfSpace { normal: Vec3, offset: Real },
+    /// Keep points with `x^2 + y^2 <= radius^2` (a round aperture about the local z axis).
+    MaxRadius { radius: Real },
+}
+
+impl Clip {
+    #[inline]
+    fn keeps(&self, p: &Vec3) -> bool {
+        match *self {
+            Clip::HalfSpace { normal, offset } => normal.dot(p) <= offset,
+            Clip::MaxRadius { radius } => p.x * p.x + p.y * p.y <= radius * radius,
+        }
+    }
+}
+
+/// One clipped primitive of a surface.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Patch {
+    pub primitive: Primitive,
+    #[serde(default)]
+    pub clips: Vec<Clip>,
+}
+
+impl Patch {
+    pub fn new(primitive: Primitive) -> Self {
+        Self {
+            primitive,
+            clips: Vec::new(),
+        }
+    }
+    pub fn clipped(mut self, clip: Clip) -> Self {
+        self.clips.push(clip);
+        self
+    }
+    #[inline]
+    fn keeps(&self, p: &Vec3) -> bool {
+        self.clips.iter().all(|c| c.keeps(p))
+    }
+}
+
+/// Where a ray meets a surface, in the left camera frame.
+#[derive(Clone, Copy, Debug)]
+pub struct Hit {
+    pub t: Real,
+    pub point: Vec3,
+    /// Unit normal oriented along the ray's travel (`dot(dir, normal) > 0`).
+    pub normal: Vec3,
+    /// Length of the (unnormalised) gradient, for derivatives of the normal.
+    pub grad_norm: Real,
+    /// Which patch was hit.
+    pub patch: usize,
+    /// +1 if `normal` points along the gradient, -1 if against it.
+    pub sign: Real,
+}
+
+/// A refracting surface posed in the left camera frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Surface {
+    /// Local frame to left camera frame.
+    pub pose: Iso3,
+    pub patches: Vec<Patch>,
+}
+
+impl Surface {
+    pub fn new(pose: Iso3, patches: Vec<Patch>) -> Self {
+        Self { pose, patches }
+    }
+
+    /// First intersection ahead of the ray's origin, inside a patch.
+    #[inline]
+    pub fn intersect(&self, ray: &Ray) -> Option<Hit> {
+        let o = self.pose.inverse_transform_point(&ray.origin.into()).coords;
+        let d = self.pose.inverse_transform_vector(&ray.dir);
+        let mut best: Option<(Real, usize)> = None;
+        for (k, patch) in self.patches.iter().enumerate() {
+            for t in patch.primitive.roots(&o, &d) {
+                // NaN fails this comparison, so absent roots drop out here.
+                if t > T_MIN && best.is_none_or(|(bt, _)| t < bt) && patch.keeps(&(o + d * t)) {
+                    best = Some((t, k));
+                    break; // roots are ascending: the first kept one is this patch's nearest
+                }
+            }
+        }
+        let (t, k) = best?;
+        let pl = o + d * t;
+        let g = self.patches[k].primitive.gradient(&pl);
+        let grad_norm = g.norm();
+        if grad_norm == 0.0 || !grad_norm.is_finite() {
+            return None;
+        }
+        let mut n = self.pose.rotation * (g / grad_norm);
+        let mut sign = 1.0;
+        if n.dot(&ray.dir) < 0.0 {
+            n = -n;
+            sign = -1.0;
+        }
+        Some(Hit {
+            t,
+            point: ray.at(t),
+            normal: n,
+            grad_norm,
+            patch: k,
+            sign,
+        })
+    }
+
+    /// Derivative of the oriented unit normal with respect to the hit point (left frame),
+    /// `(I - n n^T) * sign * H / |grad f|`: zero for planes.
+    pub fn normal_derivative(&self, hit: &Hit) -> Mat3 {
+        let h = self.patches[hit.patch].primitive.hessian();
+        if h == Mat3::zeros() {
+            return h;
+        }
+        let r = self.pose.rotation.to_rotation_matrix();
+        let hw = r.matrix() * h * r.matrix().transpose();
+        let n = hit.normal;
+        (Mat3::identity() - n * n.transpose()) * hw * (hit.sign / hit.grad_norm)
+    }
+
+    /// The implicit function's value at a left-frame point (the nearest patch's), for tests.
+    pub fn value(&self, p: &Vec3) -> Real {
+        let pl = self.pose.inverse_transform_point(&(*p).into()).coords;
+        self.patches
+            .iter()
+            .map(|pa| pa.primitive.value(&pl))
+            .min_by(|a, b| a.abs().total_cmp(&b.abs()))
+            .unwrap_or(Real::NAN)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::math::Rng;
+
+    #[test]
+    fn quadratic_roots_are_accurate_without_cancellation() {
+        // t^2 - 1e8 t + 1 = 0: roots ~1e-8 and ~1e8.
+        let r = solve_quadratic(1.0, -0.5e8, 1.0);
+        assert!((r[0] - 1e-8).abs() < 1e-20);
+        assert!((r[1] - 1e8).abs() < 1e-6);
+    }
+
+    #[test]
+    fn hemisphere_from_below_hits_the_upper_half_only() {
+        let s = Surface::new(
+            Iso3::translation(0.0, 0.0, 20.0),
+            vec![Patch::new(Primitive::Sphere {
+                center: Vec3::zeros(),
+                radius: 10.0,
+            })
+            .clipped(Clip::HalfSpace {
+                normal: -Vec3::z(),
+                offset: 0.0,
+            })],
+        );
+        let hit = s.intersect(&Ray::new(Vec3::zeros(), Vec3::z())).unwrap();
+        assert!((hit.point.z - 30.0).abs() < 1e-12);
+        assert!(hit.normal.dot(&Vec3::z()) > 0.999_999);
+    }
+
+    #[test]
+    fn hits_lie_on_the_surface_for_random_rays() {
+        let mut rng = Rng::new(3);
+        let shapes = [
+            Primitive::Sphere {
+                center: Vec3::zeros(),
+                radius: 12.0,
+            },
+            Primitive::Quadric(Quadric::ellipsoid(14.0, 10.0, 12.0)),
+            Primitive::Quadric(Quadric::cylinder_z(9.0)),
+        ];
+        for prim in shapes {
+            let s = Surface::new(Iso3::translation(1.0, -0.5, 3.0), vec![Patch::new(prim)]);
+            for _ in 0..1000 {
+                let d = Vec3::new(rng.range(-0.6, 0.6), rng.range(-0.6, 0.6), 1.0).normalize();
+                let hit = s
+                    .intersect(&Ray::new(Vec3::zeros(), d))
+                    .expect("inside: must hit");
+                let pl = hit.point - Vec3::new(1.0, -0.5, 3.0);
+                assert!(prim.value(&pl).abs() < 1e-9, "f = {}", prim.value(&pl));
+                assert!(hit.normal.dot(&d) > 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn capsule_tip_is_two_patches() {
+        // A fingertip: a cylinder (z <= 0) capped by a hemisphere (z >= 0), radius 8.
+        let s = Surface::new(
+            Iso3::translation(0.0, 0.0, 15.0),
+            vec![
+                Patch::new(Primitive::Quadric(Quadric::cylinder_z(8.0))).clipped(Clip::HalfSpace {
+                    normal: Vec3::z(),
+                    offset: 0.0,
+                }),
+                Patch::new(Primitive::Sphere {
+                    center: Vec3::zeros(),
+                    radius: 8.0,
+                })
+                .clipped(Clip::HalfSpace {
+                    normal: -Vec3::z(),
+                    offset: 0.0,
+                }),
+            ],
+        );
+        let on_axis = s.intersect(&Ray::new(Vec3::zeros(), Vec3::z())).unwrap();
+        assert_eq!(on_axis.patch, 1);
+        assert!((on_axis.point.z - 23.0).abs() < 1e-12);
+        let side = s
+            .intersect(&Ray::new(Vec3::new(0.0, 0.0, 10.0), Vec3::x()))
+            .unwrap();
+        assert_eq!(side.patch, 0);
+        assert!((side.point.x - 8.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,113 @@
+//! Marker layouts: reference positions of the dots painted on the contact surface, in {S}.
+
+use super::design::{Design, DesignError};
+use super::values::Values;
+use crate::geometry::math::{Ray, Real, Vec3};
+use serde::{Deserialize, Serialize};
+
+/// How the reference markers are laid out.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "layout", rename_all = "snake_case", deny_unknown_fields)]
+pub enum MarkerSpec {
+    /// A square grid of `pitch` (mm) in the XY plane of {S}, within `half_extent` = [hx, hy],
+    /// lifted along z onto the contact surface (flat gels).
+    Grid {
+        pitch: Real,
+        half_extent: [Real; 2],
+        dot_radius: Real,
+    },
+    /// An even (Fibonacci) pattern on a dome, `pitch` apart, out to `max_angle_deg` from the
+    /// dome's axis, cast from `center` (in {S}) onto the contact surface.
+    Dome {
+        pitch: Real,
+        max_angle_deg: Real,
+        #[serde(default)]
+        center: [Real; 3],
+        /// Radius used to convert the pitch into a point count (mm).
+        reference_radius: Real,
+        dot_radius: Real,
+    },
+    /// Explicit positions in {S} (mm).
+    List {
+        positions: Vec<[Real; 3]>,
+        dot_radius: Real,
+    },
+}
+
+/// A reference marker: its id and position in {S} on the undeformed contact surface.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Marker {
+    pub id: u32,
+    pub position: Vec3,
+}
+
+impl MarkerSpec {
+    pub fn dot_radius(&self) -> Real {
+        match self {
+            MarkerSpec::Grid { dot_radius, .. }
+            | MarkerSpec::Dome { dot_radius, .. }
+            | MarkerSpec::List { dot_radius, .. } => *dot_radius,
+        }
+    }
+
+    /// The markers in {S}. Points whose cast misses the contact surface are left out.
+    pub fn generate(&self, design: &Design, values: &Values) -> Result<Vec<Marker>, DesignError> {
+        let contact = design.contact_in_s(values)?;
+        let mut out = Vec::new();
+        let mut push = |p: Vec3| {
+            out.push(Marker {
+                id: out.len() as u32,
+                position: p,
+            })
+        };
+        match self {
+            MarkerSpec::Grid {
+                pitch, half_extent, ..
+            } => {
+                let nx = (half_extent[0] / pitch).floor() as i64;
+                let ny = (half_extent[1] / pitch).floor() as i64;
+                for iy in -ny..=ny {
+                    for ix in -nx..=nx {
+                        let (x, y) = (ix as Real * pitch, iy as Real * pitch);
+                        let ray = Ray::new(Vec3::new(x, y, -1e4), Vec3::z());
+                        if let Some(h) = contact.intersect(&ray) {
+                            push(h.point);
+                        }
+                    }
+                }
+            }
+            MarkerSpec::Dome {
+                pitch,
+                max_angle_deg,
+                center,
+                reference_radius,
+                ..
+            } => {
+                let cos_max = max_angle_deg.to_radians().cos();
+                let r = *reference_radius;
+                let area = 2.0 * std::f64::consts::PI * r * r * (1.0 - cos_max);
+                // Hexagonal packing density: one point per (sqrt(3)/2) pitch^2.
+                let n = (area / (pitch * pitch * 3f64.sqrt() / 2.0))
+                    .round()
+                    .max(1.0) as usize;
+                let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                let c = Vec3::from(*center);
+                for i in 0..n {
+                    let z = 1.0 - (1.0 - cos_max) * (i as Real + 0.5) / n as Real;
+                    let s = (1.0 - z * z).max(0.0).sqrt();
+                    let phi = golden * i as Real;
+                    let dir = Vec3::new(s * phi.cos(), s * phi.sin(), z);
+                    if let Some(h) = contact.intersect(&Ray::new(c, dir)) {
+                        push(h.point);
+                    }
+                }
+            }
+            MarkerSpec::List { positions, .. } => {
+                for p in positions {
+                    push(Vec3::from(*p));
+                }
+            }
+        }
+        Ok(out)
+    }
+}
