@@ -1,1 +1,108 @@
-fn main() {}
+//! Reconstruction and forward-projection throughput per design.
+//!
+//! `cargo bench --bench reconstruct` prints, per design, the median time per pixel pair on one
+//! thread and on all cores, and per forward projection. `-- --json FILE` also writes the figures
+//! and the pixel pairs used, for `benches/numpy_backproject.py` to run the same work.
+//! Medians of several repetitions, since the machine is shared.
+
+use gelstereo::config::SensorConfig;
+use gelstereo::geometry::{PixelPair, Rng, Side, StereoPoint, Vec3};
+use gelstereo::sensor::PaperDesign;
+use std::hint::black_box;
+use std::time::Instant;
+
+const PAIRS: usize = 200_000;
+const POINTS: usize = 20_000;
+const REPS: usize = 7;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Median seconds of `REPS` runs of `f`.
+fn time(mut f: impl FnMut()) -> f64 {
+    f(); // warm caches and the thread pool
+    median(
+        (0..REPS)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect(),
+    )
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let json_path = args
+        .iter()
+        .position(|a| a == "--json")
+        .and_then(|i| args.get(i + 1))
+        .cloned();
+    let threads = rayon::current_num_threads();
+    println!("threads for the parallel batch: {threads}");
+    println!(
+        "{:<8} {:>14} {:>16} {:>14} {:>12}",
+        "design", "1 thread ns", "all cores ns", "per core ns", "project ns"
+    );
+    let mut json = Vec::new();
+    for d in PaperDesign::ALL {
+        let cfg = SensorConfig::builtin(d.name()).unwrap();
+        let model = cfg.model();
+        // Pixel pairs of points spread through the gel volume, as a press would give.
+        let markers = cfg.markers_at(&cfg.values).unwrap();
+        let mut rng = Rng::new(1);
+        let mut points: Vec<Vec3> = Vec::new();
+        let mut pairs: Vec<PixelPair> = Vec::new();
+        while pairs.len() < 4096 {
+            let m = markers[rng.below(markers.len())].position;
+            let x = m - m.normalize() * rng.range(0.0, 1.0)
+                + Vec3::new(rng.normal(), rng.normal(), 0.0) * 0.3;
+            if let (Some(l), Some(r)) = model.project_pair(&x) {
+                points.push(x);
+                pairs.push([l.x, l.y, r.x, r.y]);
+            }
+        }
+        let batch: Vec<PixelPair> = (0..PAIRS).map(|i| pairs[i % pairs.len()]).collect();
+        let mut out: Vec<Option<StereoPoint>> = vec![None; batch.len()];
+        let one =
+            time(|| model.reconstruct_batch(black_box(&batch), &mut out)) / PAIRS as f64 * 1e9;
+        assert!(out.iter().all(|p| p.is_some()));
+        let all =
+            time(|| model.par_reconstruct_batch(black_box(&batch), &mut out)) / PAIRS as f64 * 1e9;
+        let pts: Vec<Vec3> = (0..POINTS).map(|i| points[i % points.len()]).collect();
+        let proj = time(|| {
+            for p in &pts {
+                black_box(model.project(Side::Left, black_box(p)));
+            }
+        }) / POINTS as f64
+            * 1e9;
+        println!(
+            "{:<8} {:>14.1} {:>16.1} {:>14.1} {:>12.1}",
+            d.name(),
+            one,
+            all,
+            all * threads as f64,
+            proj
+        );
+        let recon: Vec<[f64; 4]> = pairs
+            .iter()
+            .map(|p| {
+                let s = model.reconstruct(p).unwrap();
+                [s.point.x, s.point.y, s.point.z, s.gap]
+            })
+            .collect();
+        json.push(format!(
+            "{{\"design\":\"{}\",\"ns_per_pair_one_thread\":{one},\"ns_per_pair_all_cores\":{all},\"ns_per_projection\":{proj},\"threads\":{threads},\"pairs\":{:?},\"points\":{:?}}}",
+            d.name(),
+            pairs,
+            recon
+        ));
+    }
+    if let Some(p) = json_path {
+        std::fs::write(&p, format!("[{}]\n", json.join(",\n"))).expect("write json");
+        println!("wrote {p}");
+    }
+}

@@ -16,6 +16,8 @@
 //! - Refractive indices: air in front of the first surface is 1; each interface carries the index
 //!   of the medium behind it (further from the camera).
 
+pub mod calibration;
+pub mod cli;
 pub mod config;
 pub mod geometry;
 pub mod sensor;

@@ -1,8 +1,3 @@
 fn main() -> std::process::ExitCode {
-    gelstereo_cli::main()
-}
-mod gelstereo_cli {
-    pub fn main() -> std::process::ExitCode {
-        std::process::ExitCode::SUCCESS
-    }
+    gelstereo::cli::main()
 }

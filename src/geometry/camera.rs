@@ -16,8 +16,10 @@ pub struct Distortion {
     pub k3: Real,
 }
 
-/// Undistortion iterates until the normalised step is below this (about 1e-11 px at f = 1000 px).
-const UNDISTORT_STEP_TOL: Real = 1e-14;
+/// Undistortion stops once a Newton step is below this. Newton converges quadratically
+/// (e_next ~ K e^2 with K of order one for lens polynomials), so the error left after such a step
+/// is ~1e-16, far below the 1e-12 (1e-9 px) the model promises; the tests check the round trip.
+const UNDISTORT_STEP_TOL: Real = 1e-8;
 const UNDISTORT_MAX_ITERS: usize = 30;
 
 impl Distortion {
@@ -70,10 +72,24 @@ impl Distortion {
     /// over (singular Jacobian) or does not converge, which only happens far outside a real lens's field.
     #[inline]
     pub fn remove(&self, xd: Real, yd: Real) -> Option<(Real, Real)> {
+        self.remove_from(xd, yd, xd, yd, UNDISTORT_STEP_TOL)
+    }
+
+    /// Like [`remove`](Self::remove), starting Newton's method from a guess (x0, y0) and stopping
+    /// after a step shorter than `tol`.
+    #[inline]
+    pub fn remove_from(
+        &self,
+        xd: Real,
+        yd: Real,
+        x0: Real,
+        y0: Real,
+        tol: Real,
+    ) -> Option<(Real, Real)> {
         if self.is_zero() {
             return Some((xd, yd));
         }
-        let (mut x, mut y) = (xd, yd);
+        let (mut x, mut y) = (x0, y0);
         for _ in 0..UNDISTORT_MAX_ITERS {
             let ((fx, fy), j) = self.apply_with_jacobian(x, y);
             let (ex, ey) = (fx - xd, fy - yd);
@@ -81,11 +97,12 @@ impl Distortion {
             if det.abs() < 1e-12 || !det.is_finite() {
                 return None;
             }
-            let dx = (j[3] * ex - j[1] * ey) / det;
-            let dy = (-j[2] * ex + j[0] * ey) / det;
+            let inv = 1.0 / det;
+            let dx = (j[3] * ex - j[1] * ey) * inv;
+            let dy = (-j[2] * ex + j[0] * ey) * inv;
             x -= dx;
             y -= dy;
-            if dx.abs().max(dy.abs()) < UNDISTORT_STEP_TOL {
+            if dx.abs().max(dy.abs()) < tol {
                 return Some((x, y));
             }
         }
@@ -150,6 +167,136 @@ impl Camera {
     }
 }
 
+/// Grid spacing (px) of the undistortion start-value table: bilinear interpolation on it is good
+/// to ~5e-7 (normalised) for the lenses of this project, so one Newton step finishes.
+const LUT_STEP: Real = 4.0;
+/// A first Newton step longer than this means the table start was not close: iterate plainly.
+const CHORD_START_MAX: Real = 1e-4;
+/// Chord steps stop below this; the error left is ~K e0 tol, about 1e-14 (5e-12 px).
+const CHORD_STEP_TOL: Real = 1e-9;
+const CHORD_MAX_ITERS: usize = 6;
+/// The table extends this far (px) beyond the image on each side.
+const LUT_MARGIN: Real = 16.0;
+
+/// Fast exact undistortion for one camera: a coarse table of undistorted coordinates gives Newton's
+/// method a start good to ~1e-6, so one or two steps reach full precision. Pixels outside the
+/// table fall back to the plain iteration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Undistorter {
+    cam: Camera,
+    /// No distortion at all: undistortion is the identity.
+    identity: bool,
+    nx: usize,
+    ny: usize,
+    /// Undistorted (x, y) at pixel (-MARGIN + i STEP, -MARGIN + j STEP); NaN where undefined.
+    grid: Vec<[Real; 2]>,
+}
+
+impl Undistorter {
+    pub fn new(cam: &Camera) -> Self {
+        let nx = ((cam.width as Real + 2.0 * LUT_MARGIN) / LUT_STEP).ceil() as usize + 1;
+        let ny = ((cam.height as Real + 2.0 * LUT_MARGIN) / LUT_STEP).ceil() as usize + 1;
+        let mut grid = Vec::with_capacity(nx * ny);
+        for j in 0..ny {
+            for i in 0..nx {
+                let u = -LUT_MARGIN + i as Real * LUT_STEP;
+                let v = -LUT_MARGIN + j as Real * LUT_STEP;
+                grid.push(cam.undistort(u, v).map_or([Real::NAN; 2], |n| [n.x, n.y]));
+            }
+        }
+        Self {
+            cam: *cam,
+            identity: cam.distortion.is_zero(),
+            nx,
+            ny,
+            grid,
+        }
+    }
+
+    pub fn camera(&self) -> &Camera {
+        &self.cam
+    }
+
+    /// Raw pixel to undistorted normalised coordinates, as [`Camera::undistort`].
+    ///
+    /// One Newton step from the table start (error ~K e0^2 ~ 1e-11), then chord steps that reuse
+    /// that Jacobian (each multiplies the error by ~K e0 ~ 1e-5) until a step is below
+    /// `CHORD_STEP_TOL`. A start that is not close (outside the table) takes the plain iteration.
+    #[inline]
+    pub fn undistort(&self, u: Real, v: Real) -> Option<Vec2> {
+        let (xd, yd, x0, y0) = self.start(u, v);
+        let dist = &self.cam.distortion;
+        if self.identity {
+            return Some(Vec2::new(xd, yd));
+        }
+        let ((fx, fy), j) = dist.apply_with_jacobian(x0, y0);
+        let det = j[0] * j[3] - j[1] * j[2];
+        if !(det.abs() >= 1e-12 && det.is_finite()) {
+            return None;
+        }
+        let inv = 1.0 / det;
+        let ji = [j[3] * inv, -j[1] * inv, -j[2] * inv, j[0] * inv];
+        let (ex, ey) = (fx - xd, fy - yd);
+        let (mut x, mut y) = (
+            x0 - (ji[0] * ex + ji[1] * ey),
+            y0 - (ji[2] * ex + ji[3] * ey),
+        );
+        if (x - x0).abs().max((y - y0).abs()) < CHORD_START_MAX {
+            for _ in 0..CHORD_MAX_ITERS {
+                let (fx, fy) = dist.apply(x, y);
+                let (ex, ey) = (fx - xd, fy - yd);
+                let (dx, dy) = (ji[0] * ex + ji[1] * ey, ji[2] * ex + ji[3] * ey);
+                x -= dx;
+                y -= dy;
+                if dx.abs().max(dy.abs()) < CHORD_STEP_TOL {
+                    return Some(Vec2::new(x, y));
+                }
+            }
+        }
+        dist.remove_from(xd, yd, x, y, UNDISTORT_STEP_TOL)
+            .map(|(x, y)| Vec2::new(x, y))
+    }
+
+    /// Distorted normalised coordinates and the table's start value for Newton's method.
+    #[inline]
+    pub fn start(&self, u: Real, v: Real) -> (Real, Real, Real, Real) {
+        let c = &self.cam;
+        let xd = (u - c.cx) / c.fx;
+        let yd = (v - c.cy) / c.fy;
+        let gx = (u + LUT_MARGIN) / LUT_STEP;
+        let gy = (v + LUT_MARGIN) / LUT_STEP;
+        let (x0, y0) =
+            if gx >= 0.0 && gy >= 0.0 && gx < (self.nx - 1) as Real && gy < (self.ny - 1) as Real {
+                let (i, j) = (gx as usize, gy as usize);
+                let (fx, fy) = (gx - i as Real, gy - j as Real);
+                let k = j * self.nx + i;
+                let (a, b, cc, d) = (
+                    self.grid[k],
+                    self.grid[k + 1],
+                    self.grid[k + self.nx],
+                    self.grid[k + self.nx + 1],
+                );
+                let w = [
+                    (1.0 - fx) * (1.0 - fy),
+                    fx * (1.0 - fy),
+                    (1.0 - fx) * fy,
+                    fx * fy,
+                ];
+                (
+                    w[0] * a[0] + w[1] * b[0] + w[2] * cc[0] + w[3] * d[0],
+                    w[0] * a[1] + w[1] * b[1] + w[2] * cc[1] + w[3] * d[1],
+                )
+            } else {
+                (xd, yd)
+            };
+        if x0.is_finite() && y0.is_finite() {
+            (xd, yd, x0, y0)
+        } else {
+            (xd, yd, xd, yd)
+        }
+    }
+}
+
 /// Two cameras; `rotation` and `translation` take right-camera coordinates to left-camera coordinates
 /// (`X_left = R X_right + T`), so `translation` is the right camera centre in the left frame (mm).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -206,6 +353,23 @@ mod tests {
             }
         }
         assert!(worst < 1e-9, "worst round-trip error {worst} px");
+    }
+
+    #[test]
+    fn table_started_undistortion_agrees_with_the_plain_iteration() {
+        let cam = strong();
+        let fast = Undistorter::new(&cam);
+        let mut rng = crate::geometry::math::Rng::new(4);
+        let mut worst: f64 = 0.0;
+        for _ in 0..20_000 {
+            let (u, v) = (rng.range(-40.0, 680.0), rng.range(-40.0, 520.0));
+            let a = cam.undistort(u, v).unwrap();
+            let b = fast.undistort(u, v).unwrap();
+            worst = worst.max((a - b).amax());
+            let back = cam.distort(b);
+            assert!((back.x - u).abs() < 1e-9 && (back.y - v).abs() < 1e-9);
+        }
+        assert!(worst < 1e-12, "table start changes the result by {worst}");
     }
 
     #[test]

@@ -7,7 +7,7 @@ pub mod stereo;
 pub mod surface;
 pub mod trace;
 
-pub use camera::{Camera, Distortion, StereoRig};
+pub use camera::{Camera, Distortion, StereoRig, Undistorter};
 pub use math::{Iso3, Mat3, Ray, Real, Rng, Vec2, Vec3};
 pub use stereo::{PixelPair, Side, StereoModel, StereoPoint};
 pub use surface::{Clip, Patch, Primitive, Quadric, Surface};

@@ -3,10 +3,11 @@
 //!
 //! With an empty layer stack the same code is plain triangulation, which is the TTM baseline.
 
-use super::camera::{Camera, StereoRig};
+use super::camera::{Camera, StereoRig, Undistorter};
 use super::math::{Mat3, Mat3x2, Ray, Real, Vec2, Vec3};
 use super::trace::{closest_approach, LayerStack, RayJet};
 use rayon::prelude::*;
+use std::sync::Arc;
 
 /// Which camera of the pair.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -37,18 +38,45 @@ const PAR_MIN_BATCH: usize = 2048;
 /// Cameras plus refracting layers.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StereoModel {
-    pub rig: StereoRig,
+    rig: StereoRig,
     pub stack: LayerStack,
+    /// Undistortion tables of the left and right cameras, shared by every model with this rig
+    /// (calibration builds thousands of models that differ only in the stack).
+    undistort: Arc<[Undistorter; 2]>,
 }
 
 impl StereoModel {
     pub fn new(rig: StereoRig, stack: LayerStack) -> Self {
-        Self { rig, stack }
+        let undistort = Arc::new([Undistorter::new(&rig.left), Undistorter::new(&rig.right)]);
+        Self {
+            rig,
+            stack,
+            undistort,
+        }
+    }
+
+    /// The same cameras with another layer stack, sharing the undistortion tables.
+    pub fn with_stack(&self, stack: LayerStack) -> Self {
+        Self {
+            rig: self.rig,
+            stack,
+            undistort: self.undistort.clone(),
+        }
     }
 
     /// The same cameras without refraction (TTM).
     pub fn without_refraction(&self) -> Self {
-        Self::new(self.rig, LayerStack::air())
+        self.with_stack(LayerStack::air())
+    }
+
+    pub fn rig(&self) -> &StereoRig {
+        &self.rig
+    }
+
+    /// Raw pixel to undistorted normalised coordinates of one camera.
+    #[inline]
+    pub fn undistort(&self, side: Side, u: Real, v: Real) -> Option<Vec2> {
+        self.undistort[side as usize].undistort(u, v)
     }
 
     pub fn camera(&self, side: Side) -> &Camera {
@@ -71,15 +99,32 @@ impl StereoModel {
     /// The ray in the last medium for a raw pixel of one camera.
     #[inline]
     pub fn back_project(&self, side: Side, u: Real, v: Real) -> Option<Ray> {
-        let n = self.camera(side).undistort(u, v)?;
+        let n = self.undistort(side, u, v)?;
+        self.back_project_undistorted(side, n)
+    }
+
+    /// The ray in the last medium from undistorted normalised coordinates (for callers that
+    /// undistort fixed detections once, like calibration).
+    #[inline]
+    pub fn back_project_undistorted(&self, side: Side, n: Vec2) -> Option<Ray> {
         self.stack.trace(self.air_ray(side, n))
     }
 
     /// The 3D point (left camera frame, mm) seen at a pixel pair.
     #[inline]
     pub fn reconstruct(&self, px: &PixelPair) -> Option<StereoPoint> {
-        let l = self.back_project(Side::Left, px[0], px[1])?;
-        let r = self.back_project(Side::Right, px[2], px[3])?;
+        let l = self.undistort(Side::Left, px[0], px[1])?;
+        let r = self.undistort(Side::Right, px[2], px[3])?;
+        self.reconstruct_undistorted(l, r)
+    }
+
+    /// The 3D point from undistorted normalised coordinates of both cameras.
+    #[inline]
+    pub fn reconstruct_undistorted(&self, left: Vec2, right: Vec2) -> Option<StereoPoint> {
+        let (l, r) = self.stack.trace_pair(
+            self.air_ray(Side::Left, left),
+            self.air_ray(Side::Right, right),
+        )?;
         let (point, gap) = closest_approach(&l, &r)?;
         point
             .iter()

@@ -71,34 +71,6 @@ pub enum Primitive {
 }
 
 impl Primitive {
-    /// Up to two roots of f(o + t d) = 0, ascending; NaN marks an absent root.
-    #[inline]
-    fn roots(&self, o: &Vec3, d: &Vec3) -> [Real; 2] {
-        match *self {
-            Primitive::Plane { offset } => {
-                if d.z.abs() < 1e-15 {
-                    [Real::NAN; 2]
-                } else {
-                    [(offset - o.z) / d.z, Real::NAN]
-                }
-            }
-            Primitive::Sphere { center, radius } => {
-                let oc = o - center;
-                let dd = d.norm_squared();
-                let b = oc.dot(d);
-                let c = oc.norm_squared() - radius * radius;
-                solve_quadratic(dd, b, c)
-            }
-            Primitive::Quadric(q) => {
-                let ad = q.a * d;
-                let qa = d.dot(&ad);
-                let qb = o.dot(&ad) + q.b.dot(d);
-                let qc = q.value(o);
-                solve_quadratic(qa, qb, qc)
-            }
-        }
-    }
-
     /// Gradient of f at a local point.
     #[inline]
     pub fn gradient(&self, p: &Vec3) -> Vec3 {
@@ -166,16 +138,6 @@ pub enum Clip {
     MaxRadius { radius: Real },
 }
 
-impl Clip {
-    #[inline]
-    fn keeps(&self, p: &Vec3) -> bool {
-        match *self {
-            Clip::HalfSpace { normal, offset } => normal.dot(p) <= offset,
-            Clip::MaxRadius { radius } => p.x * p.x + p.y * p.y <= radius * radius,
-        }
-    }
-}
-
 /// One clipped primitive of a surface.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Patch {
@@ -195,10 +157,6 @@ impl Patch {
         self.clips.push(clip);
         self
     }
-    #[inline]
-    fn keeps(&self, p: &Vec3) -> bool {
-        self.clips.iter().all(|c| c.keeps(p))
-    }
 }
 
 /// Where a ray meets a surface, in the left camera frame.
@@ -216,50 +174,210 @@ pub struct Hit {
     pub sign: Real,
 }
 
+/// A patch re-expressed in the left camera frame once, at construction, so that intersecting a ray
+/// needs no change of frame (a quadric stays a quadric under a rigid motion).
+#[derive(Clone, Debug, PartialEq)]
+struct WorldPatch {
+    prim: WorldPrim,
+    clips: Vec<WorldClip>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum WorldPrim {
+    /// `normal . p = offset`, unit normal along the local gradient.
+    Plane {
+        normal: Vec3,
+        offset: Real,
+    },
+    Sphere {
+        center: Vec3,
+        radius: Real,
+    },
+    Quadric(Quadric),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum WorldClip {
+    /// Keep `normal . p <= offset`.
+    HalfSpace { normal: Vec3, offset: Real },
+    /// Keep points within `radius` of the line through `point` along `axis`.
+    Cylinder { point: Vec3, axis: Vec3, r2: Real },
+}
+
+impl WorldPatch {
+    fn from_local(p: &Patch, rot: &Mat3, t: &Vec3) -> Self {
+        let prim = match p.primitive {
+            Primitive::Plane { offset } => {
+                let normal = rot.column(2).into_owned();
+                WorldPrim::Plane {
+                    normal,
+                    offset: offset + normal.dot(t),
+                }
+            }
+            Primitive::Sphere { center, radius } => WorldPrim::Sphere {
+                center: rot * center + t,
+                radius,
+            },
+            Primitive::Quadric(q) => {
+                let a = rot * q.a * rot.transpose();
+                let rb = rot * q.b;
+                WorldPrim::Quadric(Quadric {
+                    a,
+                    b: rb - a * t,
+                    c: t.dot(&(a * t)) - 2.0 * rb.dot(t) + q.c,
+                })
+            }
+        };
+        let clips = p
+            .clips
+            .iter()
+            .map(|c| match *c {
+                Clip::HalfSpace { normal, offset } => {
+                    let n = rot * normal;
+                    WorldClip::HalfSpace {
+                        normal: n,
+                        offset: offset + n.dot(t),
+                    }
+                }
+                Clip::MaxRadius { radius } => WorldClip::Cylinder {
+                    point: *t,
+                    axis: rot.column(2).into_owned(),
+                    r2: radius * radius,
+                },
+            })
+            .collect();
+        Self { prim, clips }
+    }
+
+    #[inline]
+    fn keeps(&self, p: &Vec3) -> bool {
+        self.clips.is_empty()
+            || self.clips.iter().all(|c| match *c {
+                WorldClip::HalfSpace { normal, offset } => normal.dot(p) <= offset,
+                WorldClip::Cylinder { point, axis, r2 } => {
+                    let q = p - point;
+                    let a = q.dot(&axis);
+                    q.norm_squared() - a * a <= r2
+                }
+            })
+    }
+
+    /// Up to two roots of f(o + t d) = 0 for a unit `d`, ascending; NaN marks an absent root.
+    #[inline]
+    fn roots(&self, o: &Vec3, d: &Vec3) -> [Real; 2] {
+        match self.prim {
+            WorldPrim::Plane { normal, offset } => {
+                let dn = normal.dot(d);
+                if dn.abs() < 1e-15 {
+                    [Real::NAN; 2]
+                } else {
+                    [(offset - normal.dot(o)) / dn, Real::NAN]
+                }
+            }
+            WorldPrim::Sphere { center, radius } => {
+                let oc = o - center;
+                solve_quadratic(
+                    d.norm_squared(),
+                    oc.dot(d),
+                    oc.norm_squared() - radius * radius,
+                )
+            }
+            WorldPrim::Quadric(q) => {
+                let ad = q.a * d;
+                solve_quadratic(d.dot(&ad), o.dot(&ad) + q.b.dot(d), q.value(o))
+            }
+        }
+    }
+
+    /// The nearest root ahead of the origin that lies inside the clips.
+    #[inline]
+    fn first_hit(&self, o: &Vec3, d: &Vec3) -> Option<Real> {
+        let [t1, t2] = self.roots(o, d);
+        // NaN fails these comparisons, so absent roots drop out.
+        if t1 > T_MIN && self.keeps(&(o + d * t1)) {
+            return Some(t1);
+        }
+        if t2 > T_MIN && self.keeps(&(o + d * t2)) {
+            return Some(t2);
+        }
+        None
+    }
+}
+
 /// A refracting surface posed in the left camera frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Surface {
     /// Local frame to left camera frame.
-    pub pose: Iso3,
-    pub patches: Vec<Patch>,
+    pose: Iso3,
+    patches: Vec<Patch>,
+    world: Vec<WorldPatch>,
 }
 
 impl Surface {
     pub fn new(pose: Iso3, patches: Vec<Patch>) -> Self {
-        Self { pose, patches }
+        let rot = *pose.rotation.to_rotation_matrix().matrix();
+        let t = pose.translation.vector;
+        let world = patches
+            .iter()
+            .map(|p| WorldPatch::from_local(p, &rot, &t))
+            .collect();
+        Self {
+            pose,
+            patches,
+            world,
+        }
+    }
+
+    pub fn pose(&self) -> &Iso3 {
+        &self.pose
+    }
+
+    pub fn patches(&self) -> &[Patch] {
+        &self.patches
     }
 
     /// First intersection ahead of the ray's origin, inside a patch.
     #[inline]
     pub fn intersect(&self, ray: &Ray) -> Option<Hit> {
-        let o = self.pose.inverse_transform_point(&ray.origin.into()).coords;
-        let d = self.pose.inverse_transform_vector(&ray.dir);
-        let mut best: Option<(Real, usize)> = None;
-        for (k, patch) in self.patches.iter().enumerate() {
-            for t in patch.primitive.roots(&o, &d) {
-                // NaN fails this comparison, so absent roots drop out here.
-                if t > T_MIN && best.is_none_or(|(bt, _)| t < bt) && patch.keeps(&(o + d * t)) {
-                    best = Some((t, k));
-                    break; // roots are ascending: the first kept one is this patch's nearest
+        let (o, d) = (&ray.origin, &ray.dir);
+        let (t, k) = match self.world.as_slice() {
+            [only] => (only.first_hit(o, d)?, 0),
+            patches => {
+                let mut best: Option<(Real, usize)> = None;
+                for (k, patch) in patches.iter().enumerate() {
+                    if let Some(t) = patch.first_hit(o, d) {
+                        if best.is_none_or(|(bt, _)| t < bt) {
+                            best = Some((t, k));
+                        }
+                    }
                 }
+                best?
             }
-        }
-        let (t, k) = best?;
-        let pl = o + d * t;
-        let g = self.patches[k].primitive.gradient(&pl);
-        let grad_norm = g.norm();
-        if grad_norm == 0.0 || !grad_norm.is_finite() {
-            return None;
-        }
-        let mut n = self.pose.rotation * (g / grad_norm);
+        };
+        let point = ray.at(t);
+        // Unit normal along the gradient. Planes and spheres know theirs without a square root.
+        let (mut n, grad_norm) = match self.world[k].prim {
+            WorldPrim::Plane { normal, .. } => (normal, 1.0),
+            WorldPrim::Sphere { center, radius } => {
+                ((point - center) * (1.0 / radius), 2.0 * radius)
+            }
+            WorldPrim::Quadric(q) => {
+                let g = 2.0 * (q.a * point + q.b);
+                let gn = g.norm();
+                if gn == 0.0 || !gn.is_finite() {
+                    return None;
+                }
+                (g * (1.0 / gn), gn)
+            }
+        };
         let mut sign = 1.0;
-        if n.dot(&ray.dir) < 0.0 {
+        if n.dot(d) < 0.0 {
             n = -n;
             sign = -1.0;
         }
         Some(Hit {
             t,
-            point: ray.at(t),
+            point,
             normal: n,
             grad_norm,
             patch: k,
@@ -270,12 +388,11 @@ impl Surface {
     /// Derivative of the oriented unit normal with respect to the hit point (left frame),
     /// `(I - n n^T) * sign * H / |grad f|`: zero for planes.
     pub fn normal_derivative(&self, hit: &Hit) -> Mat3 {
-        let h = self.patches[hit.patch].primitive.hessian();
-        if h == Mat3::zeros() {
-            return h;
-        }
-        let r = self.pose.rotation.to_rotation_matrix();
-        let hw = r.matrix() * h * r.matrix().transpose();
+        let hw = match self.world[hit.patch].prim {
+            WorldPrim::Plane { .. } => return Mat3::zeros(),
+            WorldPrim::Sphere { .. } => 2.0 * Mat3::identity(),
+            WorldPrim::Quadric(q) => 2.0 * q.a,
+        };
         let n = hit.normal;
         (Mat3::identity() - n * n.transpose()) * hw * (hit.sign / hit.grad_norm)
     }

@@ -80,6 +80,26 @@ impl LayerStack {
         Some(ray)
     }
 
+    /// Traces two rays in lockstep, interface by interface: the two dependency chains (square
+    /// roots, divisions) interleave and the processor overlaps them, which makes a stereo pair
+    /// much cheaper than two separate traces. `None` if either ray fails.
+    #[inline]
+    pub fn trace_pair(&self, mut a: Ray, mut b: Ray) -> Option<(Ray, Ray)> {
+        let mut mu = 1.0;
+        for iface in &self.interfaces {
+            let ha = iface.surface.intersect(&a);
+            let hb = iface.surface.intersect(&b);
+            let (ha, hb) = (ha?, hb?);
+            let ratio = mu / iface.mu;
+            let da = refract(&a.dir, &ha.normal, ratio);
+            let db = refract(&b.dir, &hb.normal, ratio);
+            a = Ray::new(ha.point, da?);
+            b = Ray::new(hb.point, db?);
+            mu = iface.mu;
+        }
+        Some((a, b))
+    }
+
     /// Like [`trace`](Self::trace), recording every interface crossing.
     pub fn trace_path(&self, mut ray: Ray, path: &mut Vec<Vertex>) -> Option<Ray> {
         path.clear();

@@ -1,0 +1,240 @@
+//! The calibration file: versioned JSON with the method, the geometry values, residuals, markers
+//! used, a timestamp and the sensor id. Written atomically (temporary file, fsync, rename, fsync of
+//! the directory) and the previous good file is kept beside it as `<name>.prev`, so a crash or a
+//! power cut never leaves a torn file and a bad calibration can be rolled back by hand.
+
+use crate::sensor::params::Parameterisation;
+use crate::sensor::values::Values;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT: &str = "gelstereo-calibration";
+pub const VERSION: u32 = 1;
+
+/// One calibrated parameter with its bounds and, where known, its standard deviation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ParameterEstimate {
+    pub name: String,
+    pub value: f64,
+    pub lower: f64,
+    pub upper: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub std: Option<f64>,
+}
+
+/// A calibration result as stored on disk.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationFile {
+    pub format: String,
+    pub version: u32,
+    pub sensor_id: String,
+    /// `nominal`, `ummr`, `mbsc-paper`, `mbsc`, ...
+    pub method: String,
+    /// UTC, RFC 3339.
+    pub created: String,
+    /// Every geometry value of the sensor (free and fixed) at the calibrated point.
+    pub values: Values,
+    #[serde(default)]
+    pub parameters: Vec<ParameterEstimate>,
+    /// Named residuals (objective value, RMS distances in mm, ...).
+    #[serde(default)]
+    pub residuals: std::collections::BTreeMap<String, f64>,
+    #[serde(default)]
+    pub markers_used: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationFileError {
+    #[error("{}: cannot read: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: not a valid calibration file: {message}", path.display())]
+    Parse { path: PathBuf, message: String },
+    #[error("{}: calibration is for sensor `{found}`, not `{expected}`", path.display())]
+    WrongSensor {
+        path: PathBuf,
+        found: String,
+        expected: String,
+    },
+    #[error("{}: cannot write: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+impl CalibrationFile {
+    pub fn new(sensor_id: &str, method: &str, values: Values) -> Self {
+        Self {
+            format: FORMAT.into(),
+            version: VERSION,
+            sensor_id: sensor_id.into(),
+            method: method.into(),
+            created: now_rfc3339(),
+            values,
+            parameters: Vec::new(),
+            residuals: Default::default(),
+            markers_used: 0,
+        }
+    }
+
+    /// Fills `parameters` from a parameterisation, with optional standard deviations.
+    pub fn with_parameters(mut self, p: &Parameterisation, std: Option<&[f64]>) -> Self {
+        self.parameters = p
+            .params
+            .iter()
+            .enumerate()
+            .map(|(i, q)| ParameterEstimate {
+                name: q.name.clone(),
+                value: self.values.get_or(&q.name, f64::NAN),
+                lower: q.lower,
+                upper: q.upper,
+                std: std.map(|s| s[i]),
+            })
+            .collect();
+        self
+    }
+
+    pub fn read(path: &Path) -> Result<Self, CalibrationFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let f: CalibrationFile =
+            serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?;
+        if f.format != FORMAT || f.version == 0 || f.version > VERSION {
+            return Err(CalibrationFileError::Parse {
+                path: path.to_path_buf(),
+                message: format!(
+                    "format `{}` version {} (this build reads `{FORMAT}` up to version {VERSION})",
+                    f.format, f.version
+                ),
+            });
+        }
+        if let Some((k, v)) = f.values.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(CalibrationFileError::Parse {
+                path: path.to_path_buf(),
+                message: format!("value `{k}` = {v} is not finite"),
+            });
+        }
+        Ok(f)
+    }
+
+    /// Reads and checks the file belongs to this sensor.
+    pub fn read_for(path: &Path, sensor_id: &str) -> Result<Self, CalibrationFileError> {
+        let f = Self::read(path)?;
+        if f.sensor_id != sensor_id {
+            return Err(CalibrationFileError::WrongSensor {
+                path: path.to_path_buf(),
+                found: f.sensor_id,
+                expected: sensor_id.into(),
+            });
+        }
+        Ok(f)
+    }
+
+    /// Writes atomically, keeping the previous file as `<path>.prev`.
+    pub fn write_atomic(&self, path: &Path) -> Result<(), CalibrationFileError> {
+        let err = |source| CalibrationFileError::Write {
+            path: path.to_path_buf(),
+            source,
+        };
+        let text = serde_json::to_string_pretty(self).expect("calibration serialises") + "\n";
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&dir).map_err(err)?;
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "calibration.json".into());
+        let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+        {
+            let mut f = std::fs::File::create(&tmp).map_err(err)?;
+            f.write_all(text.as_bytes()).map_err(err)?;
+            f.sync_all().map_err(err)?;
+        }
+        if path.exists() {
+            // Keep the last good file; a hard link would be cheaper but a copy works everywhere.
+            let prev = dir.join(format!("{name}.prev"));
+            if Self::read(path).is_ok() {
+                std::fs::copy(path, &prev).map_err(err)?;
+            }
+        }
+        std::fs::rename(&tmp, path).map_err(err)?;
+        if let Ok(d) = std::fs::File::open(&dir) {
+            let _ = d.sync_all(); // directory fsync makes the rename durable; not all filesystems allow it
+        }
+        Ok(())
+    }
+}
+
+/// Current UTC time as RFC 3339, without a date-time dependency.
+pub fn now_rfc3339() -> String {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs() as i64)
+        .unwrap_or(0);
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Howard Hinnant's civil-from-days.
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_read_round_trip_keeps_previous() {
+        let dir = std::env::temp_dir().join(format!("gelstereo-calfile-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = dir.join("cal.json");
+        let a = CalibrationFile::new("s1", "mbsc", Values::from([("mu1", 1.4)]));
+        a.write_atomic(&path).unwrap();
+        let b = CalibrationFile::new("s1", "ummr", Values::from([("mu1", 1.5)]));
+        b.write_atomic(&path).unwrap();
+        assert_eq!(CalibrationFile::read(&path).unwrap().method, "ummr");
+        assert_eq!(
+            CalibrationFile::read(&dir.join("cal.json.prev"))
+                .unwrap()
+                .method,
+            "mbsc"
+        );
+        assert!(matches!(
+            CalibrationFile::read_for(&path, "other"),
+            Err(CalibrationFileError::WrongSensor { .. })
+        ));
+        std::fs::write(&path, "{\"format\": \"gelstereo-calibration\"").unwrap();
+        let e = CalibrationFile::read(&path).unwrap_err().to_string();
+        assert!(e.contains("cal.json") && e.contains("not a valid"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn timestamp_looks_like_rfc3339() {
+        let t = now_rfc3339();
+        assert_eq!(t.len(), 20, "{t}");
+        assert!(t.starts_with("20") && t.ends_with('Z'));
+    }
+}

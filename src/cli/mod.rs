@@ -1,0 +1,150 @@
+//! The `gelstereo` command line: argument parsing, and one module per group of subcommands. This is
+//! the binary's edge, so errors are `anyhow` here, carrying an exit code: 2 for bad input the user
+//! must fix (configuration, arguments), 1 for a failure while working.
+
+mod pixels;
+
+use crate::calibration::CalibrationFile;
+use crate::config::SensorConfig;
+use crate::geometry::StereoModel;
+use crate::sensor::Values;
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "gelstereo",
+    version,
+    about = "Calibrated 3D tactile point clouds from GelStereo-type sensors"
+)]
+pub struct Cli {
+    /// Log filter (also read from RUST_LOG), e.g. `info` or `gelstereo=debug`.
+    #[arg(long, global = true, default_value = "info")]
+    pub log: String,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The sensor configuration and calibration shared by most subcommands.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SensorArgs {
+    /// Sensor configuration: a TOML file, or a built-in design name (tip, palm2, palm1, biotip).
+    #[arg(long, short = 'c', default_value = "tip")]
+    pub config: String,
+    /// Calibration file to apply over the configuration's nominal values.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Pixel pairs (`ul,vl,ur,vr` CSV) to 3D points (`x,y,z,gap` in mm, left camera frame).
+    Reconstruct(pixels::ReconstructArgs),
+    /// 3D points (`x,y,z` CSV, mm, left camera frame) to pixel pairs (`ul,vl,ur,vr`).
+    Project(pixels::ProjectArgs),
+    /// Summarise a sensor configuration: cameras, layers, values, markers, calibration bounds.
+    Info(pixels::InfoArgs),
+}
+
+/// An error with the exit code it should produce.
+#[derive(Debug)]
+pub struct Failure {
+    pub code: u8,
+    pub error: anyhow::Error,
+}
+
+impl Failure {
+    /// Bad input the user must fix: exit code 2.
+    pub fn usage(error: impl Into<anyhow::Error>) -> Self {
+        Self {
+            code: 2,
+            error: error.into(),
+        }
+    }
+}
+
+impl<E: Into<anyhow::Error>> From<E> for Failure {
+    fn from(e: E) -> Self {
+        Self {
+            code: 1,
+            error: e.into(),
+        }
+    }
+}
+
+pub type CliResult<T = ()> = Result<T, Failure>;
+
+impl SensorArgs {
+    /// The configuration, with exit code 2 on any problem in it.
+    pub fn load_config(&self) -> CliResult<SensorConfig> {
+        SensorConfig::load_or_builtin(&self.config).map_err(Failure::usage)
+    }
+
+    /// The geometry values: the calibration file's, or the configuration's nominal ones.
+    pub fn values(&self, cfg: &SensorConfig) -> CliResult<Values> {
+        match &self.calibration {
+            None => Ok(cfg.values.clone()),
+            Some(p) => {
+                let f = CalibrationFile::read_for(p, &cfg.id).map_err(Failure::usage)?;
+                let mut v = cfg.values.clone();
+                for (k, x) in f.values.iter() {
+                    v.set(k, *x);
+                }
+                Ok(v)
+            }
+        }
+    }
+
+    /// Configuration and the model at the chosen values.
+    pub fn load_model(&self) -> CliResult<(SensorConfig, StereoModel)> {
+        let cfg = self.load_config()?;
+        let values = self.values(&cfg)?;
+        let model = cfg.model_at(&values).map_err(|e| {
+            Failure::usage(anyhow::anyhow!(
+                "{}: the calibrated values do not give a valid sensor: {e}",
+                self.calibration
+                    .as_deref()
+                    .unwrap_or(std::path::Path::new("?"))
+                    .display()
+            ))
+        })?;
+        Ok((cfg, model))
+    }
+}
+
+fn init_logging(filter: &str) {
+    let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| filter.to_string());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::new(filter))
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::SUCCESS // --help, --version
+            };
+        }
+    };
+    init_logging(&cli.log);
+    let result = match cli.command {
+        Command::Reconstruct(a) => pixels::reconstruct(a),
+        Command::Project(a) => pixels::project(a),
+        Command::Info(a) => pixels::info(a),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(f) => {
+            eprintln!("error: {:#}", f.error);
+            ExitCode::from(f.code)
+        }
+    }
+}

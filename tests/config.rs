@@ -1,0 +1,234 @@
+//! Sensor configurations: the shipped ones load and are plausible; bad values are reported with
+//! file, key and reason; parameterisations map vectors to geometry and back; a custom design can
+//! free any of its numbers and tie indices.
+
+use gelstereo::config::{ConfigError, SensorConfig};
+use gelstereo::geometry::Side;
+use gelstereo::sensor::PaperDesign;
+use std::path::Path;
+
+fn tip_text() -> String {
+    std::fs::read_to_string("config/tip.toml").unwrap()
+}
+
+/// Loads modified text and returns the error message.
+fn error_of(text: &str) -> String {
+    match SensorConfig::from_toml(text, Path::new("bad.toml")) {
+        Ok(_) => panic!("configuration should have been rejected"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn shipped_configurations_load_with_paper_bounds_and_enough_markers() {
+    for d in PaperDesign::ALL {
+        let path = format!("config/{}.toml", d.name());
+        let cfg = SensorConfig::load(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(cfg.design_kind, Some(d));
+        assert_eq!(
+            cfg.parameterisation,
+            d.parameterisation(),
+            "{path}: Table 3 bounds"
+        );
+        assert!(cfg
+            .parameterisation
+            .contains(&cfg.parameterisation.to_vector(&cfg.values)));
+        assert_eq!(cfg.ummr_weights, d.ummr_weights());
+        let model = cfg.model();
+        let visible = cfg
+            .markers_at(&cfg.values)
+            .unwrap()
+            .iter()
+            .filter(|m| {
+                model.project(Side::Left, &m.position).is_some()
+                    && model.project(Side::Right, &m.position).is_some()
+            })
+            .count();
+        assert!(
+            (100..=420).contains(&visible),
+            "{path}: {visible} markers visible in both"
+        );
+        assert!(cfg.board.is_some(), "{path}: a checkerboard for UMMR");
+    }
+}
+
+#[test]
+fn an_index_below_one_is_reported_with_its_key() {
+    let e = error_of(&tip_text().replace("mu2 = 1.405", "mu2 = 0.9"));
+    assert!(
+        e.contains("bad.toml") && e.contains("refraction.values.mu2") && e.contains("below 1"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_non_unit_clip_normal_is_reported() {
+    let text = std::fs::read_to_string("config/palm1.toml")
+        .unwrap()
+        .replace(
+            "shape = { type = \"sphere\", radius = 34.0, hemisphere = true }",
+            "shape = { type = \"sphere\", radius = 34.0, clips = [{ normal = [0.0, 0.0, -2.0] }] }",
+        );
+    let e = error_of(&text);
+    assert!(
+        e.contains("contact.shape.clips[0].normal") && e.contains("not a unit vector"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_unknown_surface_type_is_reported_with_its_location() {
+    let e = error_of(&tip_text().replace(
+        "{ type = \"plane\", offset = 2.0 }",
+        "{ type = \"torus\", offset = 2.0 }",
+    ));
+    assert!(
+        e.contains("bad.toml") && e.contains("torus") && e.contains("line"),
+        "{e}"
+    );
+}
+
+#[test]
+fn bounds_that_exclude_the_nominal_value_are_reported() {
+    let text = tip_text().replace(
+        "[calibration]",
+        "[calibration]\nbounds = { mu1 = [1.21, 1.4], mu2 = [1.21, 1.61] }",
+    );
+    let e = error_of(&text);
+    assert!(
+        e.contains("calibration.bounds.mu1") && e.contains("exclude the nominal value"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_missing_camera_is_reported() {
+    let text = tip_text();
+    let start = text.find("[cameras.right]").unwrap();
+    let end = text.find("[cameras.extrinsics]").unwrap();
+    let e = error_of(&format!("{}{}", &text[..start], &text[end..]));
+    assert!(
+        e.contains("cameras.right") && e.contains("missing camera"),
+        "{e}"
+    );
+}
+
+#[test]
+fn several_problems_are_reported_together() {
+    let text = tip_text()
+        .replace("fx = 452.0", "fx = -452.0")
+        .replace("z_x = -0.011", "z_x = -0.5")
+        .replace("pitch = 1.0", "pitch = 0.0");
+    let e = error_of(&text);
+    assert!(e.contains("cameras.left.fx"), "{e}");
+    assert!(e.contains("calibration.bounds.z_x"), "{e}");
+    assert!(e.contains("markers.pitch"), "{e}");
+    assert!(e.contains("3 invalid values"), "{e}");
+}
+
+#[test]
+fn an_unreadable_file_names_the_path() {
+    let e = SensorConfig::load("config/does-not-exist.toml").unwrap_err();
+    assert!(matches!(e, ConfigError::Read { .. }));
+    assert!(e.to_string().contains("config/does-not-exist.toml"));
+}
+
+#[test]
+fn parameter_vectors_move_the_model() {
+    let cfg = SensorConfig::builtin("palm1").unwrap();
+    let p = &cfg.parameterisation;
+    let x0 = p.to_vector(&cfg.values);
+    let mut x = x0.clone();
+    x[0] += 0.05; // mu1 moves two interfaces at once: the tie mu3 = mu1
+    let stack = cfg.design.stack(&p.apply(&cfg.values, &x)).unwrap();
+    let mus: Vec<f64> = stack.interfaces.iter().map(|i| i.mu).collect();
+    assert!((mus[0] - (x0[0] + 0.05)).abs() < 1e-15 && (mus[2] - mus[0]).abs() < 1e-15);
+    assert_eq!(p.to_vector(&p.apply(&cfg.values, &x)), x);
+}
+
+#[test]
+fn a_custom_capsule_design_can_free_a_shape_value() {
+    // A capsule fingertip (cylinder capped by a hemisphere) whose inner shell radius is a free
+    // value: not one of the paper's parameter sets, declared entirely in the file.
+    let text = r#"
+[sensor]
+name = "capsule tip"
+
+[cameras.left]
+width = 640
+height = 480
+fx = 300.0
+fy = 300.0
+cx = 320.0
+cy = 240.0
+[cameras.right]
+width = 640
+height = 480
+fx = 300.0
+fy = 300.0
+cx = 320.0
+cy = 240.0
+[cameras.extrinsics]
+translation = [6.0, 0.0, 0.0]
+
+[refraction]
+frame = "origin"
+[refraction.values]
+d_x = 3.0
+d_y = 0.0
+d_z = 12.0
+r_shell = 8.0
+mu_shell = 1.49
+mu_gel = 1.40
+
+[[refraction.surfaces]]
+name = "shell inner"
+medium = "mu_shell"
+shape = { type = "patches", patches = [
+  { type = "cylinder", radius = "r_shell", clips = [{ normal = [0.0, 0.0, 1.0], offset = 0.0 }] },
+  { type = "sphere", radius = "r_shell", hemisphere = true },
+] }
+
+[[refraction.surfaces]]
+name = "shell outer"
+medium = "mu_gel"
+shape = { type = "patches", patches = [
+  { type = "cylinder", radius = 9.5, clips = [{ normal = [0.0, 0.0, 1.0], offset = 0.0 }] },
+  { type = "sphere", radius = 9.5, hemisphere = true },
+] }
+
+[contact]
+shape = { type = "sphere", radius = 11.5, hemisphere = true }
+
+[markers]
+layout = "dome"
+pitch = 1.5
+max_angle_deg = 60.0
+reference_radius = 11.5
+dot_radius = 0.25
+
+[calibration]
+bounds = { r_shell = [7.5, 8.5], mu_gel = [1.3, 1.5], d_z = [11.0, 13.0] }
+"#;
+    let cfg =
+        SensorConfig::from_toml(text, Path::new("capsule.toml")).unwrap_or_else(|e| panic!("{e}"));
+    let names: Vec<&str> = cfg.parameterisation.names().collect();
+    assert_eq!(names, ["d_z", "mu_gel", "r_shell"]);
+    let m0 = cfg.model();
+    let mut v = cfg.values.clone();
+    v.set("r_shell", 8.3);
+    let m1 = cfg.model_at(&v).unwrap();
+    let ray0 = m0.back_project(Side::Left, 200.0, 150.0).unwrap();
+    let ray1 = m1.back_project(Side::Left, 200.0, 150.0).unwrap();
+    assert!(
+        (ray1.dir - ray0.dir).norm() > 1e-4,
+        "the free radius changes the ray in the gel"
+    );
+    let visible = cfg
+        .markers_at(&cfg.values)
+        .unwrap()
+        .iter()
+        .filter(|m| m0.project_pair(&m.position).0.is_some())
+        .count();
+    assert!(visible > 50, "{visible}");
+}
