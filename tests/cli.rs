@@ -15,8 +15,7 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn run(cmd: &mut Command) -> Output {
-    let out = cmd.output().expect("run gelstereo");
-    out
+    cmd.output().expect("run gelstereo")
 }
 
 fn rows(text: &str) -> Vec<Vec<Option<f64>>> {

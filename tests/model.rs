@@ -302,7 +302,7 @@ fn ignoring_refraction_costs_millimetres_on_every_design() {
         }
         let (ttm_mede, rsrt_mede) = (err_ttm / n as f64, err_rsrt / n as f64);
         assert!(
-            n >= 100 && n <= 420,
+            (100..=420).contains(&n),
             "{d:?}: {n} markers visible in both cameras"
         );
         assert!(ttm_mede > 1.0, "{d:?}: TTM error only {ttm_mede} mm");

@@ -354,7 +354,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     };
     for p in &parameterisation.params {
         let key = format!("calibration.bounds.{}", p.name);
-        if !(p.lower < p.upper) {
+        if p.lower.is_nan() || p.upper.is_nan() || p.lower >= p.upper {
             problems.push(Problem::new(
                 &key,
                 format!(
@@ -531,7 +531,7 @@ pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) ->
 /// Checks a rotation matrix is orthonormal with determinant +1.
 pub fn check_rotation(m: &Mat3) -> Result<(), String> {
     let err = (m.transpose() * m - Mat3::identity()).amax();
-    if !(err < ROTATION_TOL) {
+    if err.is_nan() || err >= ROTATION_TOL {
         return Err(format!(
             "rotation is not orthonormal (|R^T R - I| = {err:.2e})"
         ));
