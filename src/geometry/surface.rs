@@ -336,6 +336,19 @@ impl Surface {
         &self.patches
     }
 
+    /// `(normal, offset)` with `normal . p = offset` if this surface is one unclipped plane, for
+    /// the tracer's fast path.
+    #[inline]
+    pub fn as_plane(&self) -> Option<(Vec3, Real)> {
+        match self.world.as_slice() {
+            [WorldPatch {
+                prim: WorldPrim::Plane { normal, offset },
+                clips,
+            }] if clips.is_empty() => Some((*normal, *offset)),
+            _ => None,
+        }
+    }
+
     /// First intersection ahead of the ray's origin, inside a patch.
     #[inline]
     pub fn intersect(&self, ray: &Ray) -> Option<Hit> {

@@ -19,6 +19,31 @@ pub fn refract(dir: &Vec3, normal: &Vec3, ratio: Real) -> Option<Vec3> {
     Some(ratio * dir + (k.sqrt() - ratio * c) * normal)
 }
 
+/// The ray after crossing one surface. Unclipped planes (every interface of the flat designs) take
+/// a short path: the intersection's denominator is also the cosine Snell's law needs.
+#[inline]
+fn refract_at(surface: &Surface, ray: &Ray, ratio: Real) -> Option<Ray> {
+    if let Some((n, offset)) = surface.as_plane() {
+        let dn = n.dot(&ray.dir);
+        let t = (offset - n.dot(&ray.origin)) / dn;
+        // A ray parallel to the plane gives an infinite or NaN t.
+        if t.is_nan() || t <= crate::geometry::math::T_MIN || t.is_infinite() {
+            return None;
+        }
+        let (n, c) = if dn < 0.0 { (-n, -dn) } else { (n, dn) };
+        let k = 1.0 - ratio * ratio * (1.0 - c * c);
+        if k < 0.0 {
+            return None;
+        }
+        return Some(Ray::new(
+            ray.at(t),
+            ratio * ray.dir + (k.sqrt() - ratio * c) * n,
+        ));
+    }
+    let hit = surface.intersect(ray)?;
+    Some(Ray::new(hit.point, refract(&ray.dir, &hit.normal, ratio)?))
+}
+
 /// One refracting interface: the surface and the refractive index of the medium behind it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Interface {
@@ -72,9 +97,7 @@ impl LayerStack {
     pub fn trace(&self, mut ray: Ray) -> Option<Ray> {
         let mut mu = 1.0;
         for iface in &self.interfaces {
-            let hit = iface.surface.intersect(&ray)?;
-            let dir = refract(&ray.dir, &hit.normal, mu / iface.mu)?;
-            ray = Ray::new(hit.point, dir);
+            ray = refract_at(&iface.surface, &ray, mu / iface.mu)?;
             mu = iface.mu;
         }
         Some(ray)
@@ -87,14 +110,10 @@ impl LayerStack {
     pub fn trace_pair(&self, mut a: Ray, mut b: Ray) -> Option<(Ray, Ray)> {
         let mut mu = 1.0;
         for iface in &self.interfaces {
-            let ha = iface.surface.intersect(&a);
-            let hb = iface.surface.intersect(&b);
-            let (ha, hb) = (ha?, hb?);
             let ratio = mu / iface.mu;
-            let da = refract(&a.dir, &ha.normal, ratio);
-            let db = refract(&b.dir, &hb.normal, ratio);
-            a = Ray::new(ha.point, da?);
-            b = Ray::new(hb.point, db?);
+            let ra = refract_at(&iface.surface, &a, ratio);
+            let rb = refract_at(&iface.surface, &b, ratio);
+            (a, b) = (ra?, rb?);
             mu = iface.mu;
         }
         Some((a, b))
