@@ -1,0 +1,20 @@
+image_width: 640
+image_height: 480
+camera_name: gelstereo_tip_left
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [452, 0, 321.30000000000001, 0, 451.19999999999999, 238.19999999999999, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.152, 0.060999999999999999, 0.00059999999999999995, -0.00040000000000000002, 0]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [0.99995937747541819, 0.004999796887377091, -0.0074996953310656365, -0.0049999375011718509, 0.99998750023437011, 0, 0.0074996015866317023, 3.7498007933158517e-05, 0.99997187688951583]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [430, 0, 311.5, 0, 0, 430, 240.5, 0, 0, 0, 1, 0]

@@ -1,0 +1,20 @@
+image_width: 640
+image_height: 480
+camera_name: gelstereo_tip_left
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [452.000000, 0.000000, 321.300000, 0.000000, 451.200000, 238.200000, 0.000000, 0.000000, 1.000000]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.152000, 0.061000, 0.000600, -0.000400, 0.000000]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1.000000, 0.000000, 0.000000, 0.000000, 1.000000, 0.000000, 0.000000, 0.000000, 1.000000]
+projection_matrix:
+  rows: 3
+  cols: 4
+  data: [446.812622, 0.000000, 320.784180, 0.000000, 0.000000, 447.301636, 237.943604, 0.000000, 0.000000, 0.000000, 1.000000, 0.000000]
