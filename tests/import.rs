@@ -677,7 +677,7 @@ fn sensor_config_imports_an_opencv_calibration_and_builds_a_model() {
     for m in &markers {
         let (l, r) = model.project_pair(&m.position);
         let (l, r) = (l.expect("left pixel"), r.expect("right pixel"));
-        assert!(model.rig.left.contains(l) && model.rig.right.contains(r));
+        assert!(cfg.rig.left.contains(l) && cfg.rig.right.contains(r));
         let p = model
             .reconstruct(&[l.x, l.y, r.x, r.y])
             .expect("reconstruct");
