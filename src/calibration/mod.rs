@@ -1,5 +1,8 @@
 //! Calibration: the calibration file format (and, as they land, UMMR and MBSC).
 
+pub mod evolution;
 pub mod file;
+pub mod mbsc;
+pub mod polish;
 
 pub use file::{CalibrationFile, CalibrationFileError};

@@ -1,0 +1,429 @@
+//! Marker-based self-calibration: the refractive parameters from one rest frame of the markers,
+//! whose layout on the contact surface is known by design.
+//!
+//! Two methods:
+//! - [`Method::Paper`]: the paper's MBSC (MODEL.md 3.3): voxel-downsample to S key markers and match
+//!   the reconstructed pairwise distances to the layout's. Distances are blind to a rigid shift in
+//!   depth, which is what a wrong gel index does behind a flat plate, so it fails on flat designs.
+//! - [`Method::Absolute`]: ours. The design also says where the marker layer is relative to the
+//!   refracting surfaces (plate and gel thickness), so the model predicts every marker's absolute
+//!   position; we match reconstructed to predicted positions (global search), then minimise the
+//!   reprojection error of the predicted markers in both images (a bundle adjustment, the
+//!   statistically right cost for pixel noise), which also gives per-parameter uncertainties. The
+//!   layout's placement where the design leaves it free (in-plane shift and turn of a flat gel,
+//!   the turn of a pattern on a sphere) is estimated alongside as nuisance parameters.
+
+use super::evolution::{self, DeOptions};
+use super::polish::{self, LmOptions};
+use crate::config::SensorConfig;
+use crate::geometry::math::{Iso3, Rot3};
+use crate::geometry::{Side, StereoModel, Vec2, Vec3};
+use crate::sensor::design::FrameKind;
+use crate::sensor::params::{Parameter, Parameterisation};
+use crate::sensor::shape::ShapeSpec;
+use crate::sensor::Values;
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+/// One marker seen in both images at rest: its id and raw pixel centres.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Observation {
+    pub id: u32,
+    pub left: Vec2,
+    pub right: Vec2,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    Paper,
+    Absolute,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Paper => "mbsc-paper",
+            Method::Absolute => "mbsc",
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct MbscOptions {
+    /// Key markers for the paper's method and for our global stage.
+    pub key_markers: usize,
+    pub de: DeOptions,
+    pub lm: LmOptions,
+    /// Also estimate the layout's placement where the design leaves it free (ours only). Off by
+    /// default: a pattern printed or moulded to the design, like the simulator's, is better
+    /// served without the extra freedom, which trades against the shell's position on a dome.
+    pub layout_nuisance: bool,
+    /// Weak prior towards the nominal values (ours only).
+    pub prior: bool,
+}
+
+impl Default for MbscOptions {
+    fn default() -> Self {
+        Self {
+            key_markers: 60,
+            de: DeOptions {
+                pop_per_dim: 10,
+                max_generations: 200,
+                tol: 1e-4,
+                ..Default::default()
+            },
+            lm: LmOptions::default(),
+            layout_nuisance: false,
+            prior: false,
+        }
+    }
+}
+
+/// A calibration result.
+#[derive(Clone, Debug)]
+pub struct Outcome {
+    pub method: &'static str,
+    /// All geometry values at the calibrated point.
+    pub values: Values,
+    /// The free parameters (design ones first, then any nuisance ones), values and deviations.
+    pub parameterisation: Parameterisation,
+    pub x: Vec<f64>,
+    pub std: Vec<f64>,
+    pub residuals: BTreeMap<String, f64>,
+    pub markers_used: usize,
+    pub generations: usize,
+    pub evaluations: usize,
+    pub seconds: f64,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MbscError {
+    #[error("only {found} markers matched to the layout; at least {needed} are needed")]
+    TooFewMarkers { found: usize, needed: usize },
+    #[error("the configuration has no free calibration parameters ([calibration] bounds)")]
+    NoParameters,
+    #[error("marker id {0} is not in the configuration's layout")]
+    UnknownMarker(u32),
+}
+
+/// Nuisance parameters of the layout placement, by frame and contact shape.
+fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
+    let p = |n: &str, lo: f64, hi: f64| Parameter {
+        name: n.to_string(),
+        lower: lo,
+        upper: hi,
+    };
+    let turn = 2f64.to_radians();
+    match (&cfg.design.frame, &cfg.design.contact) {
+        (FrameKind::Plane, _) => vec![
+            p("layout_tx", -1.0, 1.0),
+            p("layout_ty", -1.0, 1.0),
+            p("layout_rz", -turn, turn),
+        ],
+        (FrameKind::Origin, ShapeSpec::Sphere { .. }) => vec![
+            p("layout_rx", -turn, turn),
+            p("layout_ry", -turn, turn),
+            p("layout_rz", -turn, turn),
+        ],
+        _ => Vec::new(),
+    }
+}
+
+/// The layout's placement in {S} from nuisance values (identity where absent).
+fn layout_pose(v: &Values) -> Iso3 {
+    let r = Rot3::from_euler_angles(
+        v.get_or("layout_rx", 0.0),
+        v.get_or("layout_ry", 0.0),
+        v.get_or("layout_rz", 0.0),
+    );
+    Iso3::from_parts(
+        nalgebra::Translation3::new(v.get_or("layout_tx", 0.0), v.get_or("layout_ty", 0.0), 0.0),
+        r.into(),
+    )
+}
+
+/// Picks about `k` markers spread evenly: voxel-downsampling with the voxel size searched so that
+/// about `k` voxels are occupied, keeping in each the marker nearest the voxel's mean.
+pub fn key_markers(points: &[Vec3], k: usize) -> Vec<usize> {
+    if points.len() <= k {
+        return (0..points.len()).collect();
+    }
+    let (mut lo, mut hi): (f64, f64) = (1e-3, 1e3);
+    let mut best = Vec::new();
+    for _ in 0..40 {
+        let size = (lo * hi).sqrt();
+        let picked = voxel_pick(points, size);
+        if picked.len() > k {
+            lo = size;
+        } else {
+            hi = size;
+        }
+        if best.is_empty() || picked.len().abs_diff(k) < best.len().abs_diff(k) {
+            best = picked;
+        }
+    }
+    best
+}
+
+fn voxel_pick(points: &[Vec3], size: f64) -> Vec<usize> {
+    let mut cells: BTreeMap<(i64, i64, i64), Vec<usize>> = BTreeMap::new();
+    for (i, p) in points.iter().enumerate() {
+        let key = (
+            (p.x / size).floor() as i64,
+            (p.y / size).floor() as i64,
+            (p.z / size).floor() as i64,
+        );
+        cells.entry(key).or_default().push(i);
+    }
+    cells
+        .values()
+        .map(|idx| {
+            let mean = idx.iter().map(|&i| points[i]).sum::<Vec3>() / idx.len() as f64;
+            *idx.iter()
+                .min_by(|&&a, &&b| {
+                    (points[a] - mean)
+                        .norm()
+                        .total_cmp(&(points[b] - mean).norm())
+                })
+                .expect("non-empty cell")
+        })
+        .collect()
+}
+
+/// Observations undistorted once, with their layout positions in {S}.
+struct Prepared {
+    left: Vec<Vec2>,
+    right: Vec<Vec2>,
+    raw: Vec<(Vec2, Vec2)>,
+    layout: Vec<Vec3>,
+}
+
+fn prepare(
+    cfg: &SensorConfig,
+    base: &StereoModel,
+    obs: &[Observation],
+) -> Result<Prepared, MbscError> {
+    let by_id: BTreeMap<u32, Vec3> = cfg
+        .reference_markers
+        .iter()
+        .map(|m| (m.id, m.position))
+        .collect();
+    let mut p = Prepared {
+        left: Vec::new(),
+        right: Vec::new(),
+        raw: Vec::new(),
+        layout: Vec::new(),
+    };
+    for o in obs {
+        let q = *by_id.get(&o.id).ok_or(MbscError::UnknownMarker(o.id))?;
+        let (Some(l), Some(r)) = (
+            base.undistort(Side::Left, o.left.x, o.left.y),
+            base.undistort(Side::Right, o.right.x, o.right.y),
+        ) else {
+            continue;
+        };
+        p.left.push(l);
+        p.right.push(r);
+        p.raw.push((o.left, o.right));
+        p.layout.push(q);
+    }
+    Ok(p)
+}
+
+/// Floor of the pixel noise estimate that weighs the weak prior against reprojection residuals.
+const MIN_NOISE_PX: f64 = 0.002;
+
+/// Penalty (mm) for a marker that a candidate geometry cannot reconstruct.
+const MISS_PENALTY: f64 = 10.0;
+const MIN_MARKERS: usize = 12;
+
+/// Runs a marker-based self-calibration on one rest frame's observations.
+pub fn calibrate(
+    cfg: &SensorConfig,
+    obs: &[Observation],
+    method: Method,
+    opts: &MbscOptions,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<Outcome, MbscError> {
+    let start = Instant::now();
+    if cfg.parameterisation.is_empty() {
+        return Err(MbscError::NoParameters);
+    }
+    let base = cfg.model();
+    let prep = prepare(cfg, &base, obs)?;
+    let n = prep.left.len();
+    if n < MIN_MARKERS {
+        return Err(MbscError::TooFewMarkers {
+            found: n,
+            needed: MIN_MARKERS,
+        });
+    }
+    let mut params = cfg.parameterisation.clone();
+    if method == Method::Absolute && opts.layout_nuisance {
+        params.params.extend(nuisance_parameters(cfg));
+    }
+    let keys = key_markers(&prep.layout, opts.key_markers);
+    let (lo, hi) = (params.lower(), params.upper());
+    // The model at a parameter vector, sharing the cameras' undistortion tables.
+    let model_at = |x: &[f64]| -> Option<(StereoModel, Values)> {
+        let v = params.apply(&cfg.values, x);
+        let stack = cfg.design.stack(&v).ok()?;
+        Some((base.with_stack(stack), v))
+    };
+    let reconstruct = |m: &StereoModel, i: usize| {
+        m.reconstruct_undistorted(prep.left[i], prep.right[i])
+            .map(|s| s.point)
+    };
+
+    let objective = |x: &[f64]| -> f64 {
+        let Some((m, v)) = model_at(x) else {
+            return f64::INFINITY;
+        };
+        match method {
+            Method::Paper => {
+                let pts: Vec<Option<Vec3>> = keys.iter().map(|&i| reconstruct(&m, i)).collect();
+                let (mut sum, mut count) = (0.0, 0usize);
+                for a in 0..keys.len() {
+                    for b in a + 1..keys.len() {
+                        let dq = (prep.layout[keys[a]] - prep.layout[keys[b]]).norm();
+                        sum += match (pts[a], pts[b]) {
+                            (Some(pa), Some(pb)) => ((pa - pb).norm() - dq).abs(),
+                            _ => MISS_PENALTY,
+                        };
+                        count += 1;
+                    }
+                }
+                sum / count.max(1) as f64
+            }
+            Method::Absolute => {
+                let Ok(s_pose) = cfg.design.s_pose(&v) else {
+                    return f64::INFINITY;
+                };
+                let pose = s_pose * layout_pose(&v);
+                let sum: f64 = keys
+                    .iter()
+                    .map(|&i| {
+                        let predicted = pose.transform_point(&prep.layout[i].into()).coords;
+                        reconstruct(&m, i).map_or(MISS_PENALTY, |p| (p - predicted).norm())
+                    })
+                    .sum();
+                sum / keys.len() as f64
+            }
+        }
+    };
+    let de = evolution::minimise(objective, &lo, &hi, &opts.de, &mut progress);
+
+    // Local polish on a smooth least-squares form of the objective.
+    // `noise` weighs the prior; infinite means no prior (before the noise is estimated).
+    let residuals_of = |x: &[f64], out: &mut Vec<f64>, noise: f64| -> bool {
+        out.clear();
+        let Some((m, v)) = model_at(x) else {
+            return false;
+        };
+        match method {
+            Method::Paper => {
+                let pts: Vec<Option<Vec3>> = keys.iter().map(|&i| reconstruct(&m, i)).collect();
+                for a in 0..keys.len() {
+                    for b in a + 1..keys.len() {
+                        let dq = (prep.layout[keys[a]] - prep.layout[keys[b]]).norm();
+                        out.push(match (pts[a], pts[b]) {
+                            (Some(pa), Some(pb)) => (pa - pb).norm() - dq,
+                            _ => MISS_PENALTY,
+                        });
+                    }
+                }
+                true
+            }
+            Method::Absolute => {
+                let Ok(s_pose) = cfg.design.s_pose(&v) else {
+                    return false;
+                };
+                let pose = s_pose * layout_pose(&v);
+                // A weak prior towards the nominal design, as wide as the search bounds: it
+                // decides nothing the markers determine, but holds a direction they cannot see
+                // (behind a thin flat plate, its index trades against its distance) away from
+                // the bounds, where a pinned parameter would bias the ones that matter.
+                for (k, p) in params.params.iter().enumerate() {
+                    let nominal = cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper));
+                    let sigma = 0.5 * (p.upper - p.lower);
+                    out.push(if noise.is_finite() {
+                        (x[k] - nominal) / sigma * noise
+                    } else {
+                        0.0
+                    });
+                }
+                for i in 0..n {
+                    let predicted = pose.transform_point(&prep.layout[i].into()).coords;
+                    let (l, r) = prep.raw[i];
+                    for (side, px) in [(Side::Left, l), (Side::Right, r)] {
+                        match m.project_normalised(side, &predicted) {
+                            Some(nrm) => {
+                                let p = m.camera(side).distort(nrm);
+                                out.push(p.x - px.x);
+                                out.push(p.y - px.y);
+                            }
+                            None => {
+                                out.push(MISS_PENALTY);
+                                out.push(MISS_PENALTY);
+                            }
+                        }
+                    }
+                }
+                true
+            }
+        }
+    };
+    let mut noise = f64::INFINITY;
+    if method == Method::Absolute && opts.prior {
+        // The pixel noise, from the reprojection residuals of a first polish without the prior.
+        let first = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+        let m = first.residuals.saturating_sub(params.len()).max(1);
+        noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
+    }
+    let lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+    let x = if lm.cost.is_finite() {
+        lm.x.clone()
+    } else {
+        de.x.clone()
+    };
+    let values = params.apply(&cfg.values, &x);
+
+    let mut residuals = BTreeMap::new();
+    residuals.insert("objective_de".into(), de.f);
+    residuals.insert("objective".into(), objective(&x));
+    if method == Method::Absolute && lm.residuals > 0 {
+        residuals.insert(
+            "reprojection_rms_px".into(),
+            (lm.cost / lm.residuals as f64).sqrt(),
+        );
+    }
+    // The mean 3D distance between reconstructed and predicted markers, for every method.
+    if let Some((m, v)) = model_at(&x) {
+        if let Ok(s_pose) = cfg.design.s_pose(&v) {
+            let pose = s_pose * layout_pose(&v);
+            let (mut sum, mut cnt) = (0.0, 0);
+            for i in 0..n {
+                if let Some(p) = reconstruct(&m, i) {
+                    sum += (p - pose.transform_point(&prep.layout[i].into()).coords).norm();
+                    cnt += 1;
+                }
+            }
+            residuals.insert("marker_distance_mm".into(), sum / cnt.max(1) as f64);
+        }
+    }
+    Ok(Outcome {
+        method: method.name(),
+        values,
+        parameterisation: params,
+        x,
+        std: lm.std,
+        residuals,
+        markers_used: match method {
+            Method::Paper => keys.len(),
+            Method::Absolute => n,
+        },
+        generations: de.generations,
+        evaluations: de.evaluations + lm.evaluations,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
