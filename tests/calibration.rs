@@ -2,78 +2,13 @@
 //! observations from the true model with pixel noise, and the reconstruction error of calibrated
 //! models compared with the oracle (the true parameters, same noisy pixels).
 
-use gelstereo::calibration::mbsc::{self, MbscOptions, Method, Observation};
+use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
 use gelstereo::config::SensorConfig;
-use gelstereo::geometry::{Rng, StereoModel, Vec2, Vec3};
-use gelstereo::sensor::{PaperDesign, Values};
+use gelstereo::sensor::PaperDesign;
 
 /// Detection noise of one frame (px): the detector's target RMS.
-const PIXEL_NOISE: f64 = 0.05;
-/// Self-calibration averages the detections of this many rest frames (as the daemon does).
-const REST_FRAMES: usize = 16;
-
-fn noisy(rng: &mut Rng, p: Vec2) -> Vec2 {
-    p + Vec2::new(rng.normal(), rng.normal()) * PIXEL_NOISE
-}
-
-/// A "true" sensor inside the bounds and its rest-frame marker observations.
-fn true_sensor(cfg: &SensorConfig, seed: u64) -> (Values, Vec<Observation>) {
-    let mut rng = Rng::new(seed);
-    let x = cfg.parameterisation.sample(&mut rng, 0.15);
-    let truth = cfg.parameterisation.apply(&cfg.values, &x);
-    let model = cfg.model_at(&truth).unwrap();
-    let obs = cfg
-        .markers_at(&truth)
-        .unwrap()
-        .iter()
-        .filter_map(|m| {
-            let (l, r) = model.project_pair(&m.position);
-            let (l, r) = (l?, r?);
-            let mean = |rng: &mut Rng, p: Vec2| {
-                (0..REST_FRAMES).map(|_| noisy(rng, p)).sum::<Vec2>() / REST_FRAMES as f64
-            };
-            Some(Observation {
-                id: m.id,
-                left: mean(&mut rng, l),
-                right: mean(&mut rng, r),
-            })
-        })
-        .collect();
-    (truth, obs)
-}
-
-/// Probe-like test points pressed into the gel, and their noisy pixels under the true model.
-fn probe_points(
-    cfg: &SensorConfig,
-    truth: &Values,
-    design: PaperDesign,
-    seed: u64,
-) -> Vec<(Vec3, [f64; 4])> {
-    let model = cfg.model_at(truth).unwrap();
-    let depth = match design {
-        PaperDesign::Tip | PaperDesign::Palm2 => 3.0,
-        PaperDesign::Palm1 => 2.8,
-        PaperDesign::Biotip => 1.2,
-    };
-    let mut rng = Rng::new(seed ^ 0xABCD);
-    let markers = cfg.markers_at(truth).unwrap();
-    let mut out = Vec::new();
-    for m in markers.iter().step_by(3) {
-        let x = m.position - m.position.normalize() * rng.range(0.0, depth);
-        if let (Some(l), Some(r)) = model.project_pair(&x) {
-            let (l, r) = (noisy(&mut rng, l), noisy(&mut rng, r));
-            out.push((x, [l.x, l.y, r.x, r.y]));
-        }
-    }
-    out
-}
-
-fn mede(model: &StereoModel, pts: &[(Vec3, [f64; 4])]) -> f64 {
-    pts.iter()
-        .map(|(x, px)| model.reconstruct(px).map_or(10.0, |p| (p.point - x).norm()))
-        .sum::<f64>()
-        / pts.len() as f64
-}
+mod common;
+use common::*;
 
 struct Run {
     oracle: f64,

@@ -4,5 +4,6 @@ pub mod evolution;
 pub mod file;
 pub mod mbsc;
 pub mod polish;
+pub mod ummr;
 
 pub use file::{CalibrationFile, CalibrationFileError};

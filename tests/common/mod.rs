@@ -1,0 +1,140 @@
+//! Shared ground-truth fixtures for the calibration tests: true sensors drawn inside the bounds,
+//! noisy observations from the true model, probe points in the gel, and the MEDE metric.
+#![allow(dead_code)]
+
+use gelstereo::calibration::mbsc::Observation;
+use gelstereo::calibration::ummr::{BoardCorner, BoardView};
+use gelstereo::config::SensorConfig;
+use gelstereo::geometry::{Rng, StereoModel, Vec2, Vec3};
+use gelstereo::sensor::{PaperDesign, Values};
+
+pub const PIXEL_NOISE: f64 = 0.05;
+/// Self-calibration averages the detections of this many rest frames (as the daemon does).
+pub const REST_FRAMES: usize = 16;
+
+pub fn noisy(rng: &mut Rng, p: Vec2) -> Vec2 {
+    p + Vec2::new(rng.normal(), rng.normal()) * PIXEL_NOISE
+}
+
+/// A "true" sensor inside the bounds and its rest-frame marker observations.
+pub fn true_sensor(cfg: &SensorConfig, seed: u64) -> (Values, Vec<Observation>) {
+    let mut rng = Rng::new(seed);
+    let x = cfg.parameterisation.sample(&mut rng, 0.15);
+    let truth = cfg.parameterisation.apply(&cfg.values, &x);
+    let model = cfg.model_at(&truth).unwrap();
+    let obs = cfg
+        .markers_at(&truth)
+        .unwrap()
+        .iter()
+        .filter_map(|m| {
+            let (l, r) = model.project_pair(&m.position);
+            let (l, r) = (l?, r?);
+            let mean = |rng: &mut Rng, p: Vec2| {
+                (0..REST_FRAMES).map(|_| noisy(rng, p)).sum::<Vec2>() / REST_FRAMES as f64
+            };
+            Some(Observation {
+                id: m.id,
+                left: mean(&mut rng, l),
+                right: mean(&mut rng, r),
+            })
+        })
+        .collect();
+    (truth, obs)
+}
+
+/// Probe-like test points pressed into the gel, and their noisy pixels under the true model.
+pub fn probe_points(
+    cfg: &SensorConfig,
+    truth: &Values,
+    design: PaperDesign,
+    seed: u64,
+) -> Vec<(Vec3, [f64; 4])> {
+    let model = cfg.model_at(truth).unwrap();
+    let depth = match design {
+        PaperDesign::Tip | PaperDesign::Palm2 => 3.0,
+        PaperDesign::Palm1 => 2.8,
+        PaperDesign::Biotip => 1.2,
+    };
+    let mut rng = Rng::new(seed ^ 0xABCD);
+    let markers = cfg.markers_at(truth).unwrap();
+    let mut out = Vec::new();
+    for m in markers.iter().step_by(3) {
+        let x = m.position - m.position.normalize() * rng.range(0.0, depth);
+        if let (Some(l), Some(r)) = model.project_pair(&x) {
+            let (l, r) = (noisy(&mut rng, l), noisy(&mut rng, r));
+            out.push((x, [l.x, l.y, r.x, r.y]));
+        }
+    }
+    out
+}
+
+pub fn mede(model: &StereoModel, pts: &[(Vec3, [f64; 4])]) -> f64 {
+    pts.iter()
+        .map(|(x, px)| model.reconstruct(px).map_or(10.0, |p| (p.point - x).norm()))
+        .sum::<f64>()
+        / pts.len() as f64
+}
+
+/// Board views pressed into the gel of a true sensor: a board tangent to the contact surface at a
+/// random marker, pressed in by 0.3 mm to `max_depth` and tilted by up to `tilt_deg`, turned in its plane;
+/// corners with noisy pixels in both images (averaged over a few frames, as a held board gives).
+pub fn board_views(
+    cfg: &SensorConfig,
+    truth: &Values,
+    views: usize,
+    tilt_deg: f64,
+    max_depth: f64,
+    seed: u64,
+) -> Vec<BoardView> {
+    let board = cfg.board.expect("configuration has a board");
+    let model = cfg.model_at(truth).unwrap();
+    let contact = cfg.contact_at(truth).unwrap();
+    let markers = cfg.markers_at(truth).unwrap();
+    let mut rng = Rng::new(seed ^ 0xB0A2D);
+    let mut out = Vec::new();
+    let (nc, nr) = (board.cols - 1, board.rows - 1);
+    while out.len() < views {
+        let m = markers[rng.below(markers.len())].position;
+        // Surface normal at the marker, pointing into the gel (towards the cameras).
+        let Some(hit) =
+            contact.intersect(&gelstereo::geometry::Ray::new(Vec3::zeros(), m.normalize()))
+        else {
+            continue;
+        };
+        let n_in = -hit.normal;
+        let depth = rng.range(0.3, max_depth);
+        let centre = hit.point + n_in * depth;
+        // Board axes: tangent plane, turned and tilted.
+        let a0 = n_in.cross(&Vec3::y()).normalize();
+        let b0 = n_in.cross(&a0);
+        let turn = rng.range(0.0, std::f64::consts::TAU);
+        let (ca, sa) = (turn.cos(), turn.sin());
+        let (mut ax, mut bx) = (a0 * ca + b0 * sa, -a0 * sa + b0 * ca);
+        let t1 = rng.range(-tilt_deg, tilt_deg).to_radians();
+        let t2 = rng.range(-tilt_deg, tilt_deg).to_radians();
+        ax = (ax + n_in * t1.tan()).normalize();
+        bx = (bx + n_in * t2.tan() - ax * ax.dot(&(bx + n_in * t2.tan()))).normalize();
+        let mut corners = Vec::new();
+        for r in 0..nr {
+            for c in 0..nc {
+                let x = (c as f64 - (nc - 1) as f64 / 2.0) * board.square;
+                let y = (r as f64 - (nr - 1) as f64 / 2.0) * board.square;
+                let p = centre + ax * x + bx * y;
+                if let (Some(l), Some(rr)) = model.project_pair(&p) {
+                    let mean =
+                        |rng: &mut Rng, q: Vec2| (0..4).map(|_| noisy(rng, q)).sum::<Vec2>() / 4.0;
+                    corners.push(BoardCorner {
+                        row: r,
+                        col: c,
+                        left: mean(&mut rng, l),
+                        right: mean(&mut rng, rr),
+                    });
+                }
+            }
+        }
+        if corners.len() == (nr * nc) as usize {
+            out.push(BoardView { corners });
+        }
+    }
+    out
+}
