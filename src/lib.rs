@@ -20,4 +20,6 @@ pub mod calibration;
 pub mod cli;
 pub mod config;
 pub mod geometry;
+pub mod recording;
 pub mod sensor;
+pub mod sim;

@@ -3,6 +3,7 @@
 //! must fix (configuration, arguments), 1 for a failure while working.
 
 mod pixels;
+mod simulate;
 
 use crate::calibration::CalibrationFile;
 use crate::config::SensorConfig;
@@ -45,6 +46,8 @@ pub enum Command {
     Project(pixels::ProjectArgs),
     /// Summarise a sensor configuration: cameras, layers, values, markers, calibration bounds.
     Info(pixels::InfoArgs),
+    /// Render a simulated sensor scene (rest, press, checkerboard, air, probe) into a recording.
+    Simulate(simulate::SimulateArgs),
 }
 
 /// An error with the exit code it should produce.
@@ -139,6 +142,7 @@ pub fn main() -> ExitCode {
         Command::Reconstruct(a) => pixels::reconstruct(a),
         Command::Project(a) => pixels::project(a),
         Command::Info(a) => pixels::info(a),
+        Command::Simulate(a) => simulate::simulate(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

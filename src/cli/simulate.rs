@@ -1,0 +1,197 @@
+//! `simulate`: render a scene of a simulated sensor into a recording directory.
+
+use super::{CliResult, Failure};
+use crate::config::SensorConfig;
+use crate::recording::{Layout, RecordingWriter};
+use crate::sim::{RenderOptions, Scene, SimConfig, Simulation};
+use anyhow::{anyhow, Context};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SceneArg {
+    /// The undeformed gel with its markers (marker-based self-calibration).
+    Rest,
+    /// Scripted presses and slides of spherical and flat indenters.
+    Press,
+    /// A checkerboard pressed onto the unpainted gel at random poses (UMMR calibration).
+    Checkerboard,
+    /// The board seen by the bare cameras in air (in-air stereo calibration).
+    Air,
+    /// A probe dot pressed on a grid of points at the paper's depth steps.
+    Probe,
+}
+
+impl From<SceneArg> for Scene {
+    fn from(s: SceneArg) -> Self {
+        match s {
+            SceneArg::Rest => Scene::Rest,
+            SceneArg::Press => Scene::Press,
+            SceneArg::Checkerboard => Scene::Checkerboard,
+            SceneArg::Air => Scene::Air,
+            SceneArg::Probe => Scene::Probe,
+        }
+    }
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LayoutArg {
+    /// frames/NNNNNN_left.png and frames/NNNNNN_right.png
+    Pair,
+    /// one image frames/NNNNNN.png per frame, left half the left camera
+    SideBySide,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SimulateArgs {
+    /// Sensor configuration: a TOML file, or a built-in design name (tip, palm2, palm1, biotip).
+    #[arg(long, short = 'c', default_value = "tip")]
+    pub config: String,
+    #[arg(long, value_enum)]
+    pub scene: SceneArg,
+    /// Number of frames (default: rest 5, press 90, checkerboard 15, air 20, probe the full grid).
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Seed of everything random (same seed, same bytes).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Draw the true geometry inside the calibration bounds (assembly error) instead of nominal.
+    #[arg(long)]
+    pub perturb: bool,
+    /// Gaussian sensor noise (grey levels).
+    #[arg(long, default_value_t = 2.0)]
+    pub noise: f64,
+    /// Fast mode (cached rest image, no supersampling where the gel deforms).
+    #[arg(long)]
+    pub fast: bool,
+    /// Supersampling grid S (S x S samples in pixels an edge crosses).
+    #[arg(long, default_value_t = 3)]
+    pub supersample: u32,
+    /// Gaussian blur (pixels).
+    #[arg(long, default_value_t = 0.0)]
+    pub blur: f64,
+    /// Exposure multiplier.
+    #[arg(long, default_value_t = 1.0)]
+    pub exposure: f64,
+    /// Relative standard deviation of a random per-frame exposure change.
+    #[arg(long, default_value_t = 0.0)]
+    pub exposure_jitter: f64,
+    /// RMS deviation (mm) of curved shells from their design shape (degree 2-3 harmonics).
+    #[arg(long, default_value_t = 0.0)]
+    pub shell_error: f64,
+    /// Frame rate (frames per second) for the time stamps.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    #[arg(long, value_enum, default_value = "pair")]
+    pub layout: LayoutArg,
+    /// Replace a recording already in the output directory.
+    #[arg(long)]
+    pub force: bool,
+    /// Output recording directory.
+    #[arg(long, short = 'o')]
+    pub out: PathBuf,
+}
+
+/// The configuration's TOML text: the file's, or the built-in one's.
+fn config_text(arg: &str) -> CliResult<String> {
+    let p = Path::new(arg);
+    if !p.exists() {
+        let text = match arg {
+            "tip" => Some(include_str!("../../config/tip.toml")),
+            "palm2" => Some(include_str!("../../config/palm2.toml")),
+            "palm1" => Some(include_str!("../../config/palm1.toml")),
+            "biotip" => Some(include_str!("../../config/biotip.toml")),
+            _ => None,
+        };
+        if let Some(t) = text {
+            return Ok(t.to_string());
+        }
+    }
+    std::fs::read_to_string(p)
+        .with_context(|| format!("{}: cannot read", p.display()))
+        .map_err(Failure::usage)
+}
+
+pub fn simulate(a: SimulateArgs) -> CliResult {
+    let cfg = SensorConfig::load_or_builtin(&a.config).map_err(Failure::usage)?;
+    let text = config_text(&a.config)?;
+    for (name, v) in [
+        ("--noise", a.noise),
+        ("--blur", a.blur),
+        ("--shell-error", a.shell_error),
+        ("--exposure-jitter", a.exposure_jitter),
+    ] {
+        if !(v >= 0.0 && v.is_finite()) {
+            return Err(Failure::usage(anyhow!(
+                "{name} must be a non-negative number"
+            )));
+        }
+    }
+    if !(a.exposure > 0.0 && a.exposure.is_finite() && a.fps > 0.0 && a.fps.is_finite()) {
+        return Err(Failure::usage(anyhow!(
+            "--exposure and --fps must be positive"
+        )));
+    }
+    if a.supersample == 0 || a.supersample > 8 {
+        return Err(Failure::usage(anyhow!("--supersample must be 1 to 8")));
+    }
+    if a.frames == Some(0) {
+        return Err(Failure::usage(anyhow!("--frames must be at least 1")));
+    }
+    let sim_cfg = SimConfig {
+        scene: a.scene.into(),
+        frames: a.frames,
+        seed: a.seed,
+        perturb: a.perturb,
+        shell_error: a.shell_error,
+        render: RenderOptions {
+            supersample: a.supersample,
+            noise_sigma: a.noise,
+            blur_sigma: a.blur,
+            exposure: a.exposure,
+            fast: a.fast,
+        },
+        frame_rate: a.fps,
+        exposure_jitter: a.exposure_jitter,
+        ..SimConfig::default()
+    };
+    let sim = Simulation::new(&cfg, sim_cfg).map_err(Failure::usage)?;
+    let layout = match a.layout {
+        LayoutArg::Pair => Layout::Pair,
+        LayoutArg::SideBySide => Layout::SideBySide,
+    };
+    let mut writer = RecordingWriter::create(&a.out, sim.header(text, layout), a.force)
+        .map_err(Failure::usage)?;
+    let bar = if std::io::stderr().is_terminal() {
+        ProgressBar::with_draw_target(Some(sim.len() as u64), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({eta})") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(format!("{} {}", cfg.name, a.scene_name()));
+    for i in 0..sim.len() {
+        let f = sim
+            .render(i)
+            .ok_or_else(|| anyhow!("frame {i} is not in the script"))?;
+        writer.write_frame(f.stamp_s, &f.left, &f.right, Some(&f.truth))?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let n = writer.len();
+    let dir = writer.finish()?;
+    println!(
+        "wrote {n} frames of scene {} to {}",
+        a.scene_name(),
+        dir.display()
+    );
+    Ok(())
+}
+
+impl SimulateArgs {
+    fn scene_name(&self) -> &'static str {
+        Scene::from(self.scene).name()
+    }
+}
