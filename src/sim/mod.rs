@@ -13,6 +13,7 @@
 //! the tracer is tested on its own in `tests/model.rs`.
 
 pub mod deform;
+pub mod measure;
 pub mod render;
 pub mod scene;
 pub mod sensor;

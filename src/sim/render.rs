@@ -131,6 +131,9 @@ pub struct Board {
 }
 
 impl Board {
+    fn size(&self) -> (Real, Real) {
+        (self.width(), self.height())
+    }
     pub fn width(&self) -> Real {
         self.cols as Real * self.square
     }
@@ -172,6 +175,8 @@ impl Board {
     fn shade(&self, x: Real, y: Real, w: Real) -> (Real, Real) {
         let (bw, bh) = (self.width(), self.height());
         let b = self.border;
+        // Near the horizon of a tilted board the footprint explodes; no edge is wider than a square.
+        let w = w.min(self.square);
         // Box-filtered indicator of an interval, and the distance to its ends.
         let ramp = |d: Real| {
             if w <= 0.0 {
@@ -209,8 +214,11 @@ impl Board {
             };
             (v, dist)
         };
-        let (sx, ex) = wave(x);
-        let (sy, ey) = wave(y);
+        // The squares' parity is taken inside the squares area, so its boundary with the white
+        // border is a single edge (no half-grey line where a white square meets the border).
+        let inside = |x: Real, hi: Real| x.clamp(0.5 * w.min(hi), hi - 0.5 * w.min(hi));
+        let (sx, ex) = wave(inside(x, bw));
+        let (sy, ey) = wave(inside(y, bh));
         if ix > 0.0 && iy > 0.0 {
             edge = edge.min(ex).min(ey);
         }
@@ -237,6 +245,18 @@ pub enum View {
         pose: Iso3,
         in_air: bool,
     },
+}
+
+fn board_of(view: &View) -> Board {
+    match view {
+        View::Board { board, .. } => *board,
+        View::Contact { .. } => Board {
+            cols: 0,
+            rows: 0,
+            square: 1.0,
+            border: 0.0,
+        },
+    }
 }
 
 /// What is painted on the contact surface.
@@ -418,6 +438,7 @@ pub struct Renderer {
     pub lighting: [Lighting; 2],
     markers: MarkerIndex,
     caches: [RayCache; 2],
+    air_caches: [std::sync::OnceLock<Vec<Option<Ray>>>; 2],
     rest: [Mutex<Option<Arc<RestImage>>>; 2],
 }
 
@@ -453,6 +474,7 @@ impl Renderer {
             ],
             markers,
             caches,
+            air_caches: Default::default(),
             rest: [Mutex::new(None), Mutex::new(None)],
         }
     }
@@ -508,10 +530,17 @@ impl Renderer {
                     None => s.contact.intersect(ray).map(|h| h.t),
                 };
                 // The board ends the ray where it lies in the gel (before the rest surface).
+                // The ray ends on the board where it meets it (where the board does not touch
+                // the gel the thin air gap between them is neglected), on the gel elsewhere.
+                let on_board = tp > 0.0 && {
+                    let q = pose.inverse_transform_point(&ray.at(tp).into()).coords;
+                    let b = board_of(&frame.view).border;
+                    let (bw, bh) = board_of(&frame.view).size();
+                    q.x >= -b && q.y >= -b && q.x <= bw + b && q.y <= bh + b
+                };
                 let t = match t_rest {
-                    Some(tr) if tp > 0.0 && tp <= tr + 1e-9 => tp,
+                    _ if on_board => tp,
                     Some(tr) => tr,
-                    None if tp > 0.0 => tp,
                     None => return None,
                 };
                 let p = ray.at(t);
@@ -545,11 +574,29 @@ impl Renderer {
     fn ray_at(&self, frame: &FrameSpec, side: Side, u: Real, v: Real) -> Option<Ray> {
         match frame.view {
             View::Board { in_air: true, .. } => {
-                let n = self.sensor.model.undistort(side, u, v)?;
+                let n = self.sensor.undistort(side, u, v)?;
                 Some(self.sensor.air_ray(side, n))
             }
             _ => self.sensor.gel_ray(side, u, v),
         }
+    }
+
+    /// Pixel-centre rays in air, computed on first use.
+    fn air_rays(&self, side: Side) -> &[Option<Ray>] {
+        self.air_caches[side_index(side)].get_or_init(|| {
+            let cam = *self.sensor.model.camera(side);
+            let w = cam.width as usize;
+            let mut rays = vec![None; w * cam.height as usize];
+            rays.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+                for (u, slot) in row.iter_mut().enumerate() {
+                    *slot = self
+                        .sensor
+                        .undistort(side, u as Real, v as Real)
+                        .map(|n| self.sensor.air_ray(side, n));
+                }
+            });
+            rays
+        })
     }
 
     /// The pixel-centre ray and its rest hit, from the cache.
@@ -563,7 +610,10 @@ impl Renderer {
         v: Real,
     ) -> Option<(Ray, Option<Real>)> {
         match frame.view {
-            View::Board { in_air: true, .. } => self.ray_at(frame, side, u, v).map(|r| (r, None)),
+            View::Board { in_air: true, .. } => {
+                let _ = (u, v);
+                self.air_rays(side)[k].map(|r| (r, None))
+            }
             _ => self.caches[side_index(side)].rays[k].map(|(r, t)| (r, Some(t))),
         }
     }

@@ -622,9 +622,16 @@ impl Simulation {
                 let ey = nrm.cross(&ex);
                 let rot = Mat3::from_columns(&[ex, ey, nrm]);
                 let q = UnitQuat::from_rotation_matrix(&Rot3::from_matrix_unchecked(rot));
-                // Press deep enough that the whole board touches the gel.
+                // Press deep enough that the squares (all corners) touch the gel.
                 let mut depth: Real = 0.0;
-                for p in board.outline() {
+                let (w, h) = (board.width(), board.height());
+                let squares = [
+                    Vec3::zeros(),
+                    Vec3::new(w, 0.0, 0.0),
+                    Vec3::new(w, h, 0.0),
+                    Vec3::new(0.0, h, 0.0),
+                ];
+                for p in squares {
                     let x = c + q * (p - centre_b);
                     let below = shape.retract(&x);
                     depth = depth.max((x - below).dot(&nrm));
@@ -632,7 +639,7 @@ impl Simulation {
                 if !matches!(shape, RestShape::Plane { .. }) {
                     depth += 0.02;
                 }
-                if depth > 0.9 * max_depth(&self.sensor.config).max(0.5) {
+                if depth > 0.85 * self.gel_thickness(&c, &nrm) {
                     continue;
                 }
                 let origin = c - nrm * depth - q * centre_b;
@@ -652,6 +659,22 @@ impl Simulation {
             });
         }
         Ok(out)
+    }
+
+    /// Thickness of the gel at a contact point: distance along the inward normal to the last
+    /// refracting interface (infinite if it cannot be found).
+    fn gel_thickness(&self, c: &Vec3, n: &Vec3) -> Real {
+        self.sensor
+            .model
+            .stack
+            .interfaces
+            .last()
+            .and_then(|i| {
+                i.surface
+                    .intersect(&crate::geometry::Ray::new(*c, -n))
+                    .map(|h| h.t)
+            })
+            .unwrap_or(Real::INFINITY)
     }
 
     /// The probe grid: points over the visible surface, each pressed through the paper's depths.

@@ -345,6 +345,30 @@ pub struct SimSensor {
     pub markers: Vec<Marker>,
     /// Pose of {S} at the true values.
     pub s_pose: Iso3,
+    /// Squared undistorted and distorted normalised radii where each camera's radial distortion
+    /// folds over.
+    fold2: [[Real; 2]; 2],
+}
+
+/// The undistorted radius at which r (1 + k1 r^2 + k2 r^4 + k3 r^6) stops increasing (a little
+/// inside it) and the distorted radius there, squared; infinite if it never does within r = 3.
+fn fold_radius2(cam: &crate::geometry::Camera) -> [Real; 2] {
+    let d = cam.distortion;
+    let slope = |r: Real| {
+        let r2 = r * r;
+        1.0 + 3.0 * d.k1 * r2 + 5.0 * d.k2 * r2 * r2 + 7.0 * d.k3 * r2 * r2 * r2
+    };
+    let mut r = 0.0;
+    while r < 3.0 {
+        if slope(r + 1e-3) <= 0.0 {
+            let f = 0.98 * r;
+            let f2 = f * f;
+            let rd = f * (1.0 + f2 * (d.k1 + f2 * (d.k2 + f2 * d.k3)));
+            return [f2, rd * rd];
+        }
+        r += 1e-3;
+    }
+    [Real::INFINITY; 2]
 }
 
 impl SimSensor {
@@ -403,13 +427,17 @@ impl SimSensor {
         Ok(Self {
             config: config.clone(),
             values: values.clone(),
-            model,
             deviation_rms: if deviated { deviation_rms } else { 0.0 },
             interfaces,
             deviated,
             contact,
             markers,
             s_pose,
+            fold2: [
+                fold_radius2(model.camera(Side::Left)),
+                fold_radius2(model.camera(Side::Right)),
+            ],
+            model,
         })
     }
 
@@ -443,13 +471,28 @@ impl SimSensor {
         }
     }
 
+    /// Undistorted normalised coordinates of a raw pixel, `None` beyond the radius at which the
+    /// lens polynomial folds over (where a real lens's field ends; without this limit, pixels
+    /// out there scatter onto spurious far roots).
+    #[inline]
+    pub fn undistort(&self, side: Side, u: Real, v: Real) -> Option<Vec2> {
+        let cam = self.model.camera(side);
+        let (xd, yd) = ((u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy);
+        let [ru2, rd2] = self.fold2[side as usize];
+        if xd * xd + yd * yd > rd2 {
+            return None;
+        }
+        let n = self.model.undistort(side, u, v)?;
+        (n.norm_squared() < ru2).then_some(n)
+    }
+
     /// The ray in the gel for a raw pixel, or `None` if it does not get through.
     #[inline]
     pub fn gel_ray(&self, side: Side, u: Real, v: Real) -> Option<Ray> {
+        let n = self.undistort(side, u, v)?;
         if !self.deviated {
-            return self.model.back_project(side, u, v);
+            return self.model.back_project_undistorted(side, n);
         }
-        let n = self.model.undistort(side, u, v)?;
         self.trace(self.air_ray(side, n))
     }
 
