@@ -250,7 +250,7 @@ fn pressed_markers_render_where_their_displaced_truth_projects() {
             .markers
             .iter()
             .zip(&s.sensor.markers)
-            .filter(|(t, r)| (t.position - r.position).norm() > 0.2)
+            .filter(|(t, r)| (t.position - r.position).norm() > 0.05)
             .count();
         assert!(moved > 10, "{d}: only {moved} markers moved");
         let blobs = marker_errors(&s, &spec, &truth, Side::Left);

@@ -113,7 +113,12 @@ pub struct Indentation {
     contact_radius: Real,
     w_contact: Real,
     support: Real,
+    /// w and the shear decay tabulated on [0, support] with their slopes (cubic Hermite).
+    table: std::sync::Arc<Vec<[Real; 4]>>,
 }
+
+/// Nodes of the profile tables.
+const TABLE_NODES: usize = 2048;
 
 impl Indentation {
     /// An indentation at the rest-surface point nearest `at`, `depth` mm deep, slid by `shear`
@@ -183,8 +188,8 @@ impl Indentation {
             t
         };
         let axis_point = shape.retract(&(contact + shear));
-        let support = a + 1.0 + 1.5 * a + depth;
-        Ok(Self {
+        let support = 2.5 * a + 1.0;
+        let mut ind = Self {
             indenter,
             contact,
             normal,
@@ -195,7 +200,53 @@ impl Indentation {
             contact_radius: a,
             w_contact,
             support,
-        })
+            table: Default::default(),
+        };
+        // Tabulate the exact profiles: evaluating asin and square roots several times per
+        // Newton step dominated rendering a press. Slopes by central differences (the profiles
+        // are C1; one-sided at the ends).
+        let dr = support / (TABLE_NODES - 1) as Real;
+        let h = 1e-6 * support;
+        let f = |r: Real| [ind.w_exact(r), ind.stick_exact(r)];
+        let table = (0..TABLE_NODES)
+            .map(|i| {
+                let r = i as Real * dr;
+                let v = f(r);
+                let (lo, hi) = ((r - h).max(0.0), (r + h).min(support));
+                let (a, b) = (f(lo), f(hi));
+                [
+                    v[0],
+                    v[1],
+                    (b[0] - a[0]) / (hi - lo),
+                    (b[1] - a[1]) / (hi - lo),
+                ]
+            })
+            .collect();
+        ind.table = std::sync::Arc::new(table);
+        Ok(ind)
+    }
+
+    /// (w, stick) at r from the tables.
+    #[inline]
+    fn profiles(&self, r: Real) -> (Real, Real) {
+        if self.depth <= 0.0 || r >= self.support || self.table.is_empty() {
+            return (0.0, 0.0);
+        }
+        let dr = self.support / (TABLE_NODES - 1) as Real;
+        let s = r / dr;
+        let i = (s as usize).min(TABLE_NODES - 2);
+        let t = s - i as Real;
+        let (p, q) = (&self.table[i], &self.table[i + 1]);
+        let t2 = t * t;
+        let t3 = t2 * t;
+        let h00 = 2.0 * t3 - 3.0 * t2 + 1.0;
+        let h10 = t3 - 2.0 * t2 + t;
+        let h01 = -2.0 * t3 + 3.0 * t2;
+        let h11 = t3 - t2;
+        (
+            h00 * p[0] + h10 * dr * p[2] + h01 * q[0] + h11 * dr * q[2],
+            h00 * p[1] + h10 * dr * p[3] + h01 * q[1] + h11 * dr * q[3],
+        )
     }
 
     pub fn contact_radius(&self) -> Real {
@@ -203,7 +254,7 @@ impl Indentation {
     }
 
     /// Inward displacement at distance r from the (moved) indenter axis.
-    fn w(&self, r: Real) -> Real {
+    fn w_exact(&self, r: Real) -> Real {
         let a = self.contact_radius;
         if self.depth <= 0.0 || r >= self.support {
             return 0.0;
@@ -222,7 +273,7 @@ impl Indentation {
     }
 
     /// Tangential decay of the shear (1 in the contact region).
-    fn stick(&self, r: Real) -> Real {
+    fn stick_exact(&self, r: Real) -> Real {
         let a = self.contact_radius;
         if r <= a {
             1.0
@@ -236,9 +287,10 @@ impl Indentation {
     /// A ball that holds every displaced point and every point that moves: rays that stay out of
     /// it see the rest surface.
     pub fn influence(&self) -> (Vec3, Real) {
+        let r = self.support + self.shear.norm();
         (
             self.contact,
-            self.support + self.shear.norm() + self.depth + 0.05,
+            (r * r + self.depth * self.depth).sqrt() + 0.05,
         )
     }
 
@@ -252,13 +304,13 @@ impl Indentation {
             return *x;
         }
         let a = self.contact_radius;
-        let w0 = self.w(r);
+        let (w0, stick) = self.profiles(r);
         let radial = if r > 1e-12 {
             rv * (-KAPPA * w0 / (r * r + a * a).sqrt())
         } else {
             Vec3::zeros()
         };
-        let moved = x + radial + self.shear * self.stick(r);
+        let moved = x + radial + self.shear * stick;
         let y = if radial.norm_squared() + self.shear.norm_squared() > 0.0 {
             shape.retract(&moved)
         } else {
@@ -266,7 +318,25 @@ impl Indentation {
         };
         let qa = y - self.axis_point;
         let r2 = (qa - n * n.dot(&qa)).norm();
-        y - n * self.w(r2)
+        y - n * self.profiles(r2).0
+    }
+
+    /// Like [`displace`](Self::displace), also returning the tilt of the deformed surface's
+    /// normal, `w'(r) e_r` (add it to the rest normal and normalise): the normal of the displaced
+    /// height field, neglecting the tangential motion's small contribution.
+    pub fn displace_sloped(&self, shape: &RestShape, x: &Vec3) -> (Vec3, Vec3) {
+        let p = self.displace(shape, x);
+        let n = self.normal;
+        let q = p - self.axis_point;
+        let qt = q - n * n.dot(&q);
+        let r = qt.norm();
+        if r >= self.support || r < 1e-12 || self.depth <= 0.0 {
+            return (p, Vec3::zeros());
+        }
+        let h = 1e-5 * self.support;
+        let (lo, hi) = ((r - h).max(0.0), r + h);
+        let dw = (self.profiles(hi).0 - self.profiles(lo).0) / (hi - lo);
+        (p, qt * (dw / r))
     }
 }
 
@@ -312,6 +382,53 @@ pub fn affected(ind: &Indentation, ray: &Ray, t_rest: Real) -> bool {
     segment_distance(&ray.origin, &ray.at(t_rest), &c) < r
 }
 
+/// A Newton state that a nearby ray can start from: the material point, ray parameter offset,
+/// and the inverse Jacobian in a tangent frame.
+#[derive(Clone, Copy, Debug)]
+pub struct Warm {
+    material: Vec3,
+    /// Ray parameter minus the rest hit's.
+    dt: Real,
+    /// Change of (material, dt) from the ray solved before, for a linear prediction along a
+    /// row of evenly spaced rays.
+    d_material: Vec3,
+    d_dt: Real,
+    e1: Vec3,
+    e2: Vec3,
+    jinv: Mat3,
+}
+
+/// Jacobian of (surface coordinates, ray parameter) -> deformed point minus ray point, by forward
+/// differences; also the deformed point and the two tangent columns.
+fn jacobian(
+    shape: &RestShape,
+    ind: &Indentation,
+    x: &Vec3,
+    dir: &Vec3,
+) -> Option<(Warm, Vec3, Vec3, Vec3)> {
+    let h = 1e-6;
+    let n = shape.normal(x);
+    let (e1, e2) = tangent_basis(&n);
+    let p = ind.displace(shape, x);
+    let ja = (ind.displace(shape, &shape.retract(&(x + e1 * h))) - p) / h;
+    let jb = (ind.displace(shape, &shape.retract(&(x + e2 * h))) - p) / h;
+    let jinv = Mat3::from_columns(&[ja, jb, -dir]).try_inverse()?;
+    Some((
+        Warm {
+            material: *x,
+            dt: 0.0,
+            d_material: Vec3::zeros(),
+            d_dt: 0.0,
+            e1,
+            e2,
+            jinv,
+        },
+        p,
+        ja,
+        jb,
+    ))
+}
+
 /// The first hit of a ray on the deformed surface, by Newton's method on (two surface coordinates
 /// around the current material point, ray parameter), started at the rest hit.
 pub fn intersect_deformed(
@@ -321,40 +438,87 @@ pub fn intersect_deformed(
     rest_material: Vec3,
     rest_t: Real,
 ) -> Option<DeformedHit> {
-    let mut x = rest_material;
-    let mut t = rest_t;
-    let h = 1e-6;
-    for _ in 0..30 {
-        let n = shape.normal(&x);
-        let (e1, e2) = tangent_basis(&n);
-        let p = ind.displace(shape, &x);
-        let pa = ind.displace(shape, &shape.retract(&(x + e1 * h)));
-        let pb = ind.displace(shape, &shape.retract(&(x + e2 * h)));
-        let ja = (pa - p) / h;
-        let jb = (pb - p) / h;
-        let f = p - ray.at(t);
-        let j = Mat3::from_columns(&[ja, jb, -ray.dir]);
-        let step = j.try_inverse()? * f;
-        x = shape.retract(&(x - e1 * step.x - e2 * step.y));
+    intersect_deformed_warm(shape, ind, ray, rest_material, rest_t, None, false).map(|(h, _)| h)
+}
+
+/// Like [`intersect_deformed`], started from a nearby ray's solution when given (chord steps
+/// with its Jacobian, refreshed if they converge slowly); with `predict`, from the linear
+/// extrapolation of the two rays before (rays evenly spaced along a row). Returns the state for
+/// the next ray.
+pub fn intersect_deformed_warm(
+    shape: &RestShape,
+    ind: &Indentation,
+    ray: &Ray,
+    rest_material: Vec3,
+    rest_t: Real,
+    warm: Option<&Warm>,
+    predict: bool,
+) -> Option<(DeformedHit, Warm)> {
+    let (mut x, mut t, mut w) = match warm {
+        Some(w) if predict => (
+            shape.retract(&(w.material + w.d_material)),
+            rest_t + w.dt + w.d_dt,
+            *w,
+        ),
+        Some(w) => (w.material, rest_t + w.dt, *w),
+        None => (
+            rest_material,
+            rest_t,
+            jacobian(shape, ind, &rest_material, &ray.dir)?.0,
+        ),
+    };
+    let mut converged = false;
+    let mut iters = 0;
+    for it in 0..40 {
+        if it > 0 && it % 4 == 0 {
+            w = jacobian(shape, ind, &x, &ray.dir)?.0;
+        }
+        let f = ind.displace(shape, &x) - ray.at(t);
+        let step = w.jinv * f;
+        x = shape.retract(&(x - w.e1 * step.x - w.e2 * step.y));
         t -= step.z;
-        if step.amax() < 1e-10 {
-            let mut normal = ja.cross(&jb);
-            let nn = normal.norm();
-            if nn == 0.0 || !nn.is_finite() {
-                return None;
-            }
-            normal /= nn;
-            if normal.dot(&n) < 0.0 {
-                normal = -normal;
-            }
-            return (t > 0.0).then(|| DeformedHit {
-                material: x,
-                point: ind.displace(shape, &x),
-                normal,
-            });
+        iters = it + 1;
+        // 1e-7 mm is ~1e-6 px.
+        if step.amax() < 1e-7 {
+            converged = true;
+            break;
         }
     }
-    None
+    if !converged || t <= 0.0 {
+        // A warm start that did not converge gets one cold try.
+        return match warm {
+            Some(_) => intersect_deformed_warm(shape, ind, ray, rest_material, rest_t, None, false),
+            None => None,
+        };
+    }
+    // Keep the Jacobian for the next ray unless the chord steps were slow with it.
+    let mut next = if iters > 3 {
+        jacobian(shape, ind, &x, &ray.dir)?.0
+    } else {
+        w
+    };
+    match warm {
+        Some(prev) => {
+            next.d_material = x - prev.material;
+            next.d_dt = (t - rest_t) - prev.dt;
+        }
+        None => {
+            next.d_material = Vec3::zeros();
+            next.d_dt = 0.0;
+        }
+    }
+    next.material = x;
+    next.dt = t - rest_t;
+    let (point, tilt) = ind.displace_sloped(shape, &x);
+    let normal = (shape.normal(&x) + tilt).normalize();
+    Some((
+        DeformedHit {
+            material: x,
+            point,
+            normal,
+        },
+        next,
+    ))
 }
 
 #[cfg(test)]

@@ -24,7 +24,7 @@
 //! re-renders only the pixels whose ray in the gel passes near the indentation (the displacement has
 //! compact support, so the others see exactly the rest surface), at S = 1.
 
-use super::deform::{affected, intersect_deformed, Indentation};
+use super::deform::{affected, intersect_deformed_warm, Indentation, Warm};
 use super::sensor::{RestShape, SimSensor};
 use crate::geometry::math::{Iso3, Ray, Real, Rng, Vec3};
 use crate::geometry::Side;
@@ -485,7 +485,16 @@ impl Renderer {
 
     /// Where a ray in the gel (or in air, for an in-air board) ends, and how it is shaded.
     #[inline]
-    fn see(&self, frame: &FrameSpec, ray: &Ray, rest_t: Option<Real>) -> Option<Seen> {
+    fn see(
+        &self,
+        frame: &FrameSpec,
+        ray: &Ray,
+        rest_t: Option<Real>,
+        warm: &mut Option<Warm>,
+    ) -> Option<Seen> {
+        // Pixel centres come in evenly spaced rows (extrapolate the Newton start); sub-pixel
+        // samples do not.
+        let predict = rest_t.is_some();
         let s = &self.sensor;
         match &frame.view {
             View::Contact { indentation } => {
@@ -496,12 +505,27 @@ impl Renderer {
                 let rest_point = ray.at(t);
                 let (material, point, relief) = match indentation {
                     Some(ind) if affected(ind, ray, t) => {
-                        let hit = intersect_deformed(&s.contact, ind, ray, rest_point, t)?;
+                        let Some((hit, next)) = intersect_deformed_warm(
+                            &s.contact,
+                            ind,
+                            ray,
+                            rest_point,
+                            t,
+                            warm.as_ref(),
+                            predict,
+                        ) else {
+                            *warm = None;
+                            return None;
+                        };
+                        *warm = Some(next);
                         let n0 = s.contact.normal(&hit.material);
                         let relief = self.lighting[0].relief(&n0, &hit.normal);
                         (hit.material, hit.point, relief)
                     }
-                    _ => (rest_point, rest_point, 1.0),
+                    _ => {
+                        *warm = None;
+                        (rest_point, rest_point, 1.0)
+                    }
                 };
                 let coord = match frame.paint {
                     Paint::ProbeDot { .. } => point,
@@ -626,11 +650,12 @@ impl Renderer {
         // Pass 1: pixel centres.
         let mut centre: Vec<Option<(Seen, Real, Real)>> = vec![None; w * h];
         centre.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+            let mut warm = None;
             for (u, slot) in row.iter_mut().enumerate() {
                 let k = v * w + u;
                 *slot = self
                     .centre_ray(frame, side, k, u as Real, v as Real)
-                    .and_then(|(ray, t)| self.see(frame, &ray, t))
+                    .and_then(|(ray, t)| self.see(frame, &ray, t, &mut warm))
                     .map(|seen| {
                         let (alb, edge) = self.paint(frame, &seen, 0.0);
                         (seen, alb, edge)
@@ -646,6 +671,7 @@ impl Renderer {
             .zip(foot.par_chunks_mut(w))
             .enumerate()
             .for_each(|(v, (row, frow))| {
+                let mut warm = None;
                 for u in 0..w {
                     let k = v * w + u;
                     let mut f: Real = 0.0;
@@ -689,7 +715,7 @@ impl Renderer {
                                 let sv = v as Real + (j as Real + 0.5) / n - 0.5;
                                 let sample = self
                                     .ray_at(frame, side, su, sv)
-                                    .and_then(|r| self.see(frame, &r, None));
+                                    .and_then(|r| self.see(frame, &r, None, &mut warm));
                                 acc += match sample {
                                     Some(s) => {
                                         light.at(su, sv, cam.width, cam.height)
@@ -725,16 +751,19 @@ impl Renderer {
         let cache = &self.caches[side_index(side)];
         let mut out = rest.values.clone();
         out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+            let mut warm = None;
             for (u, px) in row.iter_mut().enumerate() {
                 let k = v * w + u;
                 let Some((ray, t)) = cache.rays[k] else {
+                    warm = None;
                     continue;
                 };
                 if !affected(ind, &ray, t) {
+                    warm = None;
                     continue;
                 }
                 let lit = light.at(u as Real, v as Real, cam.width, cam.height);
-                *px = match self.see(frame, &ray, Some(t)) {
+                *px = match self.see(frame, &ray, Some(t), &mut warm) {
                     Some(s) => {
                         (lit * self.paint(frame, &s, rest.footprint[k] as Real).0 * s.relief) as f32
                     }
@@ -817,17 +846,29 @@ impl Renderer {
     }
 }
 
+/// 2^16 standard normal deviates (fixed), drawn from by a per-pixel random index: as good as
+/// fresh Gaussian noise for an image, and several times cheaper than Box-Muller per pixel.
+fn normal_table() -> &'static [f32] {
+    static TABLE: std::sync::OnceLock<Vec<f32>> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut rng = Rng::new(0x005E_ED0F_6E15);
+        (0..1 << 16).map(|_| rng.normal() as f32).collect()
+    })
+}
+
 /// Adds Gaussian noise (one generator per row, seeded from `seed` and the row) and rounds to u8.
 pub fn quantise(vals: &[f32], width: u32, height: u32, sigma: Real, seed: u64) -> GrayImage {
     let w = width as usize;
     let mut out = vec![0u8; w * height as usize];
+    let table = normal_table();
+    let sigma = sigma as f32;
     out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         let mut rng =
             Rng::new(seed.wrapping_add((v as u64 + 1).wrapping_mul(0x9FB2_1C65_1E98_DF25)));
         for (u, px) in row.iter_mut().enumerate() {
-            let mut x = vals[v * w + u] as Real;
+            let mut x = vals[v * w + u];
             if sigma > 0.0 {
-                x += sigma * rng.normal();
+                x += sigma * table[(rng.next_u64() >> 48) as usize];
             }
             *px = x.round().clamp(0.0, 255.0) as u8;
         }
