@@ -9,11 +9,15 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "layout", rename_all = "snake_case", deny_unknown_fields)]
 pub enum MarkerSpec {
-    /// A square grid of `pitch` (mm) in the XY plane of {S}, within `half_extent` = [hx, hy],
-    /// lifted along z onto the contact surface (flat gels).
+    /// A square grid of `pitch` (mm) in the XY plane of {S}, centred at `center` (mm in {S}; a
+    /// flat design's {S} origin is in front of the left camera, so the gel's centre is usually
+    /// half a baseline to the right), within `half_extent` = [hx, hy], lifted along z onto the
+    /// contact surface (flat gels).
     Grid {
         pitch: Real,
         half_extent: [Real; 2],
+        #[serde(default)]
+        center: [Real; 2],
         dot_radius: Real,
     },
     /// An even (Fibonacci) pattern on a dome, `pitch` apart, out to `max_angle_deg` from the
@@ -62,13 +66,16 @@ impl MarkerSpec {
         };
         match self {
             MarkerSpec::Grid {
-                pitch, half_extent, ..
+                pitch,
+                half_extent,
+                center,
+                ..
             } => {
                 let nx = (half_extent[0] / pitch).floor() as i64;
                 let ny = (half_extent[1] / pitch).floor() as i64;
                 for iy in -ny..=ny {
                     for ix in -nx..=nx {
-                        let (x, y) = (ix as Real * pitch, iy as Real * pitch);
+                        let (x, y) = (center[0] + ix as Real * pitch, center[1] + iy as Real * pitch);
                         let ray = Ray::new(Vec3::new(x, y, -1e4), Vec3::z());
                         if let Some(h) = contact.intersect(&ray) {
                             push(h.point);
