@@ -20,9 +20,20 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-fn time(mut f: impl FnMut()) -> f64 {
+/// CPU seconds of this process so far (user + system, Linux `/proc/self/stat`), if readable.
+fn cpu_seconds() -> Option<f64> {
+    let st = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = st.rsplit(')').next()?.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// Median wall seconds of `REPS` runs, and mean CPU seconds per run (all threads), which does not
+/// depend on what else the machine is running.
+fn time(mut f: impl FnMut()) -> (f64, Option<f64>) {
     f();
-    median(
+    let c0 = cpu_seconds();
+    let wall = median(
         (0..REPS)
             .map(|_| {
                 let t = Instant::now();
@@ -30,7 +41,9 @@ fn time(mut f: impl FnMut()) -> f64 {
                 t.elapsed().as_secs_f64()
             })
             .collect(),
-    )
+    );
+    let cpu = c0.zip(cpu_seconds()).map(|(a, b)| (b - a) / REPS as f64);
+    (wall, cpu)
 }
 
 fn simulation(cfg: &SensorConfig, fast: bool) -> Simulation {
@@ -82,8 +95,9 @@ fn main() {
         "threads: {}; medians of {REPS} runs, milliseconds per 640x480 stereo pair",
         rayon::current_num_threads()
     );
+    println!("wall-clock medians, with CPU milliseconds (all threads) in parentheses");
     println!(
-        "{:<8} {:>10} {:>12} {:>14} {:>12} {:>14}",
+        "{:<8} {:>8} {:>16} {:>16} {:>16} {:>16}",
         "design", "setup", "full rest", "full pressed", "fast rest", "fast pressed"
     );
     for d in PaperDesign::ALL {
@@ -95,12 +109,16 @@ fn main() {
         let rest = full.frame_spec(0).expect("frame").clone();
         let press = pressed(&full);
         let ms = |s: &Simulation, f: &FrameSpec| {
-            1e3 * time(|| {
+            let (wall, cpu) = time(|| {
                 black_box(s.renderer.render(black_box(f), 1));
-            })
+            });
+            match cpu {
+                Some(c) => format!("{:.1} ({:.0})", 1e3 * wall, 1e3 * c),
+                None => format!("{:.1}", 1e3 * wall),
+            }
         };
         println!(
-            "{:<8} {:>10.1} {:>12.1} {:>14.1} {:>12.1} {:>14.1}",
+            "{:<8} {:>8.1} {:>16} {:>16} {:>16} {:>16}",
             d.name(),
             1e3 * setup,
             ms(&full, &rest),

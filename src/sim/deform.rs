@@ -333,10 +333,26 @@ impl Indentation {
         if r >= self.support || r < 1e-12 || self.depth <= 0.0 {
             return (p, Vec3::zeros());
         }
-        let h = 1e-5 * self.support;
-        let (lo, hi) = ((r - h).max(0.0), r + h);
-        let dw = (self.profiles(hi).0 - self.profiles(lo).0) / (hi - lo);
-        (p, qt * (dw / r))
+        (p, qt * (self.w_slope(r) / r))
+    }
+
+    /// dw/dr from the tabulated profile (the derivative of its cubic Hermite interpolant).
+    #[inline]
+    fn w_slope(&self, r: Real) -> Real {
+        if self.depth <= 0.0 || r >= self.support || self.table.is_empty() {
+            return 0.0;
+        }
+        let dr = self.support / (TABLE_NODES - 1) as Real;
+        let s = r / dr;
+        let i = (s as usize).min(TABLE_NODES - 2);
+        let t = s - i as Real;
+        let (p, q) = (&self.table[i], &self.table[i + 1]);
+        let t2 = t * t;
+        let d00 = 6.0 * t2 - 6.0 * t;
+        let d10 = 3.0 * t2 - 4.0 * t + 1.0;
+        let d01 = -6.0 * t2 + 6.0 * t;
+        let d11 = 3.0 * t2 - 2.0 * t;
+        (d00 * p[0] + d01 * q[0]) / dr + d10 * p[2] + d11 * q[2]
     }
 }
 

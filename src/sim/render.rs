@@ -301,7 +301,8 @@ struct MarkerIndex {
 
 impl MarkerIndex {
     fn new(markers: &[Marker], radius: Real) -> Self {
-        let search = radius + 1.0;
+        // Edge distances beyond 0.5 mm only need to say "more than any pixel footprint".
+        let search = radius + 0.5;
         let cell = 2.0 * search;
         let mut min = Vec3::repeat(Real::INFINITY);
         let mut max = Vec3::repeat(Real::NEG_INFINITY);
