@@ -75,7 +75,10 @@ impl MarkerSpec {
                 let ny = (half_extent[1] / pitch).floor() as i64;
                 for iy in -ny..=ny {
                     for ix in -nx..=nx {
-                        let (x, y) = (center[0] + ix as Real * pitch, center[1] + iy as Real * pitch);
+                        let (x, y) = (
+                            center[0] + ix as Real * pitch,
+                            center[1] + iy as Real * pitch,
+                        );
                         let ray = Ray::new(Vec3::new(x, y, -1e4), Vec3::z());
                         if let Some(h) = contact.intersect(&ray) {
                             push(h.point);
