@@ -232,3 +232,27 @@ bounds = { r_shell = [7.5, 8.5], mu_gel = [1.3, 1.5], d_z = [11.0, 13.0] }
         .count();
     assert!(visible > 50, "{visible}");
 }
+
+#[test]
+fn a_contact_surface_inside_the_plate_is_rejected() {
+    // Regression: this was accepted and `info` printed a NaN error with no marker in view.
+    let e = error_of(&tip_text().replace(
+        "shape = { type = \"plane\", offset = 6.0 }",
+        "shape = { type = \"plane\", offset = 1.0 }",
+    ));
+    assert!(
+        e.contains("contact.shape") && e.contains("visible in both cameras"),
+        "{e}"
+    );
+}
+
+#[test]
+fn an_unknown_design_name_lists_the_built_in_ones() {
+    let e = SensorConfig::load_or_builtin("tipp")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("neither a file nor a built-in") && e.contains("palm1"),
+        "{e}"
+    );
+}

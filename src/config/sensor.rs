@@ -186,6 +186,13 @@ impl SensorConfig {
             if let Some(c) = Self::builtin(arg) {
                 return Ok(c);
             }
+            if !arg.contains(['/', '.']) {
+                return Err(ConfigError::invalid(
+                    arg,
+                    "--config",
+                    format!("`{arg}` is neither a file nor a built-in configuration (tip, palm2, palm1, biotip)"),
+                ));
+            }
         }
         Self::load(p)
     }
@@ -406,6 +413,17 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
                 ));
                 Vec::new()
             }
+            Ok(m) if !any_marker_visible(rig.as_ref(), &design, &values, &m) => {
+                problems.push(Problem::new(
+                    "contact.shape",
+                    format!(
+                        "none of the {} markers is visible in both cameras at the nominal values: \
+                         is the contact surface beyond the last refracting surface, and in view?",
+                        m.len()
+                    ),
+                ));
+                Vec::new()
+            }
             Ok(m) => m,
             Err(e) => {
                 problems.push(Problem::new("markers", e.to_string()));
@@ -436,6 +454,25 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         parameterisation,
         ummr_weights,
         board: raw.calibration.board,
+    })
+}
+
+/// True if some marker, placed in the camera frame, projects into both images.
+fn any_marker_visible(
+    rig: Option<&StereoRig>,
+    design: &Design,
+    values: &Values,
+    markers: &[Marker],
+) -> bool {
+    let (Some(rig), Ok(stack), Ok(pose)) = (rig, design.stack(values), design.s_pose(values))
+    else {
+        return true; // reported elsewhere
+    };
+    let model = StereoModel::new(*rig, stack);
+    markers.iter().any(|m| {
+        let p = pose.transform_point(&m.position.into()).coords;
+        let (l, r) = model.project_pair(&p);
+        l.is_some() && r.is_some()
     })
 }
 

@@ -609,7 +609,7 @@ impl RecordingWriter {
         if dir.join("manifest.json").exists() {
             if !overwrite {
                 return Err(RecordingError::Write(format!(
-                    "{}: already holds a recording (overwrite to replace it)",
+                    "{}: already holds a recording (use --force to replace it)",
                     dir.display()
                 )));
             }
