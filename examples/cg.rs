@@ -1,3 +1,4 @@
+//! Instruction-count harness for one Tip reconstruction loop: `valgrind --tool=callgrind target/release/examples/cg` (load-independent, see BENCHMARKS.md).
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::*;
 use std::hint::black_box;
