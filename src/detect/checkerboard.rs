@@ -1,0 +1,1100 @@
+//! Checkerboard inner-corner detection with sub-pixel refinement, for 8-bit grey images.
+//!
+//! # Method
+//! 1. The image is smoothed with a Gaussian (`DetectOptions::smoothing_px`) and every pixel scored
+//!    by its saddle strength `sqrt(max(0, Ixy^2 - Ixx Iyy))` (minus the Hessian determinant: zero on
+//!    straight edges and flat areas, large at X-junctions). Local maxima above a fraction of the
+//!    strongest are candidates.
+//! 2. A candidate is kept if a circle around it crosses the mid grey exactly four times, with
+//!    opposite crossings opposite each other (two straight edges crossing); the crossings give
+//!    the corner's two edge directions.
+//! 3. The grid is grown locally from a seed candidate: its four neighbours lie along its edge
+//!    directions; every further corner is predicted from already accepted ones (linear extrapolation
+//!    along a grid line, or completing a parallelogram) and the nearest candidate within a fraction
+//!    of the local spacing, with an edge along the grid line, is accepted. No global homography is
+//!    used, so the detector works on boards seen through refracting media (a board pressed on the
+//!    gel), where the grid is not a projective image of a plane.
+//! 4. Each corner is refined to sub-pixel accuracy as the saddle point of a quadratic fitted to the
+//!    smoothed image with Gaussian weights centred on the current estimate, iterated to a fixed
+//!    point. An X-junction is point-symmetric about its centre, so the fit's linear terms vanish
+//!    exactly there whatever the angle between the edges and however blurred: the fixed point is
+//!    unbiased. The window adapts to the local grid spacing.
+//! 5. The squares between corners must alternate dark and bright, else the grid is rejected.
+//!
+//! # Ordering rule
+//! Corners are returned row-major: index `r * cols + c`, with columns along the board's x axis and
+//! rows along its y axis ([`Board::point`]). Of the index assignments that fit the `cols x rows`
+//! grid, only those that show the board from the front are allowed: going from the column
+//! direction to the row direction turns clockwise in the image (x right, y down), as when the
+//! board's x axis points right and its y axis down. This leaves a 180-degree ambiguity (and 90
+//! degrees for square grids), resolved by:
+//! - **Colour** (boards whose `cols + rows` is odd, i.e. an even by odd count of squares): the
+//!   square between corners (0,0), (0,1), (1,0), (1,1) is dark. This names the same physical corner
+//!   in every view and in both cameras.
+//! - **Image** (symmetric boards): corner (0,0) is the candidate nearest the image's top-left
+//!   corner; a view where the choices are within one square of each other is rejected as ambiguous.
+//! - **Stereo** ([`detect_stereo`], symmetric boards): the right image's ordering is the one whose
+//!   grid axes point the same way in the image as the left's (the cameras of a stereo pair are
+//!   nearly parallel), so both images name the same physical corner alike.
+
+use crate::geometry::math::{Real, Vec2, Vec3};
+use image::GrayImage;
+use nalgebra::{Matrix6, Vector6};
+use std::collections::HashMap;
+use std::fmt;
+use std::str::FromStr;
+
+/// A checkerboard: `cols x rows` inner corners `square` mm apart.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Board {
+    pub cols: usize,
+    pub rows: usize,
+    /// Square size (mm).
+    pub square: Real,
+}
+
+/// A board specification that cannot be used.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum BoardError {
+    #[error(
+        "board `{0}`: expected COLSxROWSxSQUARE (inner corners, square size in mm), e.g. 9x6x5.0"
+    )]
+    Syntax(String),
+    #[error("board {cols}x{rows}x{square}: needs at least 3 x 3 inner corners and a positive square size")]
+    Invalid {
+        cols: usize,
+        rows: usize,
+        square: Real,
+    },
+}
+
+impl Board {
+    pub fn new(cols: usize, rows: usize, square: Real) -> Result<Self, BoardError> {
+        if cols < 3 || rows < 3 || !(square > 0.0 && square.is_finite()) {
+            return Err(BoardError::Invalid { cols, rows, square });
+        }
+        Ok(Self { cols, rows, square })
+    }
+
+    /// Number of inner corners.
+    pub fn len(&self) -> usize {
+        self.cols * self.rows
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Corner (row, col) on the board plane (mm): x along columns, y along rows, z = 0.
+    pub fn point(&self, row: usize, col: usize) -> Vec3 {
+        Vec3::new(col as Real * self.square, row as Real * self.square, 0.0)
+    }
+
+    /// All corners, row-major (the order of [`Corners::points`]).
+    pub fn points(&self) -> Vec<Vec3> {
+        (0..self.rows)
+            .flat_map(|r| (0..self.cols).map(move |c| self.point(r, c)))
+            .collect()
+    }
+
+    /// Whether the colour rule fixes the ordering (an even by odd count of squares).
+    pub fn is_asymmetric(&self) -> bool {
+        (self.cols + self.rows) % 2 == 1
+    }
+}
+
+impl FromStr for Board {
+    type Err = BoardError;
+    /// `COLSxROWSxSQUARE`, e.g. `9x6x5.0` (`X` and `*` also separate).
+    fn from_str(s: &str) -> Result<Self, BoardError> {
+        let bad = || BoardError::Syntax(s.to_string());
+        let parts: Vec<&str> = s.trim().split(['x', 'X', '*']).collect();
+        if parts.len() != 3 {
+            return Err(bad());
+        }
+        let cols = parts[0].trim().parse::<usize>().map_err(|_| bad())?;
+        let rows = parts[1].trim().parse::<usize>().map_err(|_| bad())?;
+        let square = parts[2].trim().parse::<Real>().map_err(|_| bad())?;
+        Board::new(cols, rows, square)
+    }
+}
+
+impl fmt::Display for Board {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}x{}x{}", self.cols, self.rows, self.square)
+    }
+}
+
+/// Why a view gives no corners.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum DetectError {
+    #[error("no checkerboard found")]
+    NotFound,
+    #[error("partial checkerboard: {found} of {expected} corners")]
+    Partial { found: usize, expected: usize },
+    #[error("too blurred: edge blur {blur_px:.2} px (sigma) exceeds {max_px:.2} px")]
+    TooBlurred { blur_px: Real, max_px: Real },
+    #[error("ambiguous: {0}")]
+    Ambiguous(String),
+}
+
+/// Which rule fixed the ordering (see the module documentation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OrderingRule {
+    Colour,
+    Image,
+    Stereo,
+}
+
+/// The corners of one view.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Corners {
+    pub cols: usize,
+    pub rows: usize,
+    /// Raw pixel coordinates, row-major (`r * cols + c`).
+    pub points: Vec<Vec2>,
+    /// Estimated Gaussian blur of the board's edges in the image (px, sigma), from edge gradients.
+    pub blur_px: Real,
+    /// Median distance between neighbouring corners (px).
+    pub spacing_px: Real,
+    pub rule: OrderingRule,
+}
+
+impl Corners {
+    pub fn at(&self, row: usize, col: usize) -> Vec2 {
+        self.points[row * self.cols + col]
+    }
+}
+
+/// Detector settings; the defaults suit boards with squares of 10 px or more.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DetectOptions {
+    /// Gaussian smoothing before scoring and refinement (px, sigma).
+    pub smoothing_px: Real,
+    /// Candidates score at least this fraction of the strongest saddle in the image.
+    pub min_response: Real,
+    /// Least grey-level difference between a corner's dark and bright squares.
+    pub min_contrast: Real,
+    /// Views whose edges are blurred more than this (px, sigma) are rejected.
+    pub max_blur_px: Real,
+    /// How many seeds grid growing tries before giving up.
+    pub max_seeds: usize,
+}
+
+impl Default for DetectOptions {
+    fn default() -> Self {
+        Self {
+            smoothing_px: 1.2,
+            min_response: 0.04,
+            min_contrast: 12.0,
+            max_blur_px: 3.0,
+            max_seeds: 40,
+        }
+    }
+}
+
+/// Detects the board's inner corners in one image.
+pub fn detect(
+    img: &GrayImage,
+    board: &Board,
+    opts: &DetectOptions,
+) -> Result<Corners, DetectError> {
+    let grid = find_grid(img, board, opts)?;
+    let (order, rule) = grid.choose_alone()?;
+    Ok(grid.corners(order, rule))
+}
+
+/// Detects the board in both images of a stereo pair, with orderings that agree (see the module
+/// documentation). Each side's result is independent where the colour rule applies.
+pub fn detect_stereo(
+    left: &GrayImage,
+    right: &GrayImage,
+    board: &Board,
+    opts: &DetectOptions,
+) -> (Result<Corners, DetectError>, Result<Corners, DetectError>) {
+    let (gl, gr) = rayon::join(
+        || find_grid(left, board, opts),
+        || find_grid(right, board, opts),
+    );
+    match (gl, gr) {
+        (Ok(l), Ok(r)) => {
+            if l.colour_decides() && r.colour_decides() {
+                let a = l.choose_alone().map(|(o, rule)| l.corners(o, rule));
+                let b = r.choose_alone().map(|(o, rule)| r.corners(o, rule));
+                return (a, b);
+            }
+            // Symmetric board: one side by the image rule, the other following it.
+            match (l.choose_alone(), r.choose_alone()) {
+                (Ok((ol, rule)), _) => {
+                    let cl = l.corners(ol, rule);
+                    let or = r.follow(&cl.points, cl.cols, cl.rows);
+                    let cr = r.corners(or, OrderingRule::Stereo);
+                    (Ok(cl), Ok(cr))
+                }
+                (Err(_), Ok((or, rule))) => {
+                    let cr = r.corners(or, rule);
+                    let ol = l.follow(&cr.points, cr.cols, cr.rows);
+                    let cl = l.corners(ol, OrderingRule::Stereo);
+                    (Ok(cl), Ok(cr))
+                }
+                (Err(e), Err(f)) => (Err(e), Err(f)),
+            }
+        }
+        (a, b) => (
+            a.and_then(|g| g.choose_alone().map(|(o, rule)| g.corners(o, rule))),
+            b.and_then(|g| g.choose_alone().map(|(o, rule)| g.corners(o, rule))),
+        ),
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Image planes.
+
+/// A float image with clamped access and bilinear sampling.
+#[derive(Clone, Debug)]
+struct Plane {
+    w: usize,
+    h: usize,
+    d: Vec<f32>,
+}
+
+impl Plane {
+    fn from_gray(img: &GrayImage) -> Self {
+        Self {
+            w: img.width() as usize,
+            h: img.height() as usize,
+            d: img.as_raw().iter().map(|&v| v as f32).collect(),
+        }
+    }
+
+    #[inline]
+    fn at(&self, x: usize, y: usize) -> f32 {
+        self.d[y * self.w + x]
+    }
+
+    /// Bilinear interpolation, clamped at the borders.
+    #[inline]
+    fn sample(&self, x: Real, y: Real) -> Real {
+        let xm = (self.w - 1) as Real;
+        let ym = (self.h - 1) as Real;
+        let x = x.clamp(0.0, xm);
+        let y = y.clamp(0.0, ym);
+        let x0 = (x.floor() as usize).min(self.w.saturating_sub(2));
+        let y0 = (y.floor() as usize).min(self.h.saturating_sub(2));
+        let fx = x - x0 as Real;
+        let fy = y - y0 as Real;
+        let a = self.at(x0, y0) as Real;
+        let b = self.at(x0 + 1, y0) as Real;
+        let c = self.at(x0, y0 + 1) as Real;
+        let d = self.at(x0 + 1, y0 + 1) as Real;
+        (a * (1.0 - fx) + b * fx) * (1.0 - fy) + (c * (1.0 - fx) + d * fx) * fy
+    }
+
+    /// Separable Gaussian smoothing with clamped borders.
+    fn blur(&self, sigma: Real) -> Self {
+        if sigma <= 0.0 {
+            return self.clone();
+        }
+        let rad = (3.0 * sigma).ceil() as isize;
+        let mut k: Vec<f32> = (-rad..=rad)
+            .map(|i| (-(i * i) as Real / (2.0 * sigma * sigma)).exp() as f32)
+            .collect();
+        let sum: f32 = k.iter().sum();
+        k.iter_mut().for_each(|v| *v /= sum);
+        let (w, h) = (self.w as isize, self.h as isize);
+        let mut tmp = vec![0f32; self.d.len()];
+        for y in 0..h {
+            let row = &self.d[(y * w) as usize..((y + 1) * w) as usize];
+            for x in 0..w {
+                let mut acc = 0f32;
+                for (j, kv) in k.iter().enumerate() {
+                    let xx = (x + j as isize - rad).clamp(0, w - 1);
+                    acc += kv * row[xx as usize];
+                }
+                tmp[(y * w + x) as usize] = acc;
+            }
+        }
+        let mut out = vec![0f32; self.d.len()];
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0f32;
+                for (j, kv) in k.iter().enumerate() {
+                    let yy = (y + j as isize - rad).clamp(0, h - 1);
+                    acc += kv * tmp[(yy * w + x) as usize];
+                }
+                out[(y * w + x) as usize] = acc;
+            }
+        }
+        Self {
+            w: self.w,
+            h: self.h,
+            d: out,
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Candidates.
+
+#[derive(Clone, Copy, Debug)]
+struct Candidate {
+    p: Vec2,
+    /// Edge directions (radians, in [0, pi)).
+    dirs: [Real; 2],
+}
+
+/// Saddle strength at every pixel of the smoothed image.
+fn saddle_response(s: &Plane) -> Vec<f32> {
+    let (w, h) = (s.w, s.h);
+    let mut r = vec![0f32; w * h];
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w - 1 {
+            let c = s.at(x, y);
+            let ixx = s.at(x + 1, y) - 2.0 * c + s.at(x - 1, y);
+            let iyy = s.at(x, y + 1) - 2.0 * c + s.at(x, y - 1);
+            let ixy = 0.25
+                * (s.at(x + 1, y + 1) - s.at(x + 1, y - 1) - s.at(x - 1, y + 1)
+                    + s.at(x - 1, y - 1));
+            let d = ixy * ixy - ixx * iyy;
+            r[y * w + x] = if d > 0.0 { d.sqrt() } else { 0.0 };
+        }
+    }
+    r
+}
+
+/// Local maxima of the response above the threshold, strongest first.
+fn local_maxima(r: &[f32], w: usize, h: usize, rel: Real, nms: usize) -> Vec<(usize, usize, f32)> {
+    let max = r.iter().cloned().fold(0f32, f32::max);
+    if max <= 0.0 {
+        return Vec::new();
+    }
+    let thr = (rel as f32) * max;
+    let mut out = Vec::new();
+    let border = nms.max(2);
+    for y in border..h.saturating_sub(border) {
+        for x in border..w.saturating_sub(border) {
+            let v = r[y * w + x];
+            if v < thr {
+                continue;
+            }
+            let mut is_max = true;
+            'win: for yy in y - nms..=y + nms {
+                for xx in x - nms..=x + nms {
+                    let u = r[yy * w + xx];
+                    // Ties broken by position so a plateau yields one maximum.
+                    if u > v || (u == v && (yy, xx) < (y, x)) {
+                        is_max = false;
+                        break 'win;
+                    }
+                }
+            }
+            if is_max {
+                out.push((x, y, v));
+            }
+        }
+    }
+    out.sort_by(|a, b| b.2.total_cmp(&a.2));
+    out
+}
+
+/// The two edge directions of an X-junction at `p`, from the mid-grey crossings of a circle of
+/// radius `r`, or `None` if the circle does not show two straight edges crossing.
+fn x_junction(s: &Plane, p: Vec2, r: Real, min_contrast: Real) -> Option<[Real; 2]> {
+    const N: usize = 48;
+    let step = std::f64::consts::TAU / N as Real;
+    let mut v = [0.0; N];
+    for (k, vk) in v.iter_mut().enumerate() {
+        let a = k as Real * step;
+        *vk = s.sample(p.x + r * a.cos(), p.y + r * a.sin());
+    }
+    let (lo, hi) = v.iter().fold((Real::MAX, Real::MIN), |(lo, hi), &x| {
+        (lo.min(x), hi.max(x))
+    });
+    if hi - lo < min_contrast {
+        return None;
+    }
+    let mid = 0.5 * (lo + hi);
+    let mut cross = Vec::with_capacity(4);
+    for k in 0..N {
+        let (a, b) = (v[k], v[(k + 1) % N]);
+        if (a > mid) != (b > mid) {
+            if cross.len() == 4 {
+                return None;
+            }
+            cross.push((k as Real + (mid - a) / (b - a)) * step);
+        }
+    }
+    if cross.len() != 4 {
+        return None;
+    }
+    let pi = std::f64::consts::PI;
+    let tol = 0.45;
+    let opp = |a: Real, b: Real| wrap_pi(b - a - pi).abs() < tol;
+    if !opp(cross[0], cross[2]) || !opp(cross[1], cross[3]) {
+        return None;
+    }
+    let d0 = mean_axis(cross[0], cross[2]);
+    let d1 = mean_axis(cross[1], cross[3]);
+    (axis_diff(d0, d1) > 0.3).then_some([d0, d1])
+}
+
+/// Wraps an angle to (-pi, pi].
+fn wrap_pi(a: Real) -> Real {
+    let t = std::f64::consts::TAU;
+    let mut a = a % t;
+    if a > std::f64::consts::PI {
+        a -= t;
+    } else if a <= -std::f64::consts::PI {
+        a += t;
+    }
+    a
+}
+
+/// The mean of two directions taken as axes (mod pi), in [0, pi).
+fn mean_axis(a: Real, b: Real) -> Real {
+    let (s, c) = (
+        (2.0 * a).sin() + (2.0 * b).sin(),
+        (2.0 * a).cos() + (2.0 * b).cos(),
+    );
+    (0.5 * s.atan2(c)).rem_euclid(std::f64::consts::PI)
+}
+
+/// Angle between two axes (mod pi), in [0, pi/2].
+fn axis_diff(a: Real, b: Real) -> Real {
+    let d = (a - b).rem_euclid(std::f64::consts::PI);
+    d.min(std::f64::consts::PI - d)
+}
+
+/// Sub-pixel saddle point: the stationary point of a quadratic fitted to the smoothed image with
+/// Gaussian weights (sigma `sw`, within radius `rad`) centred on the estimate, iterated to a fixed
+/// point. `None` if the fit is not a saddle or the estimate wanders off.
+fn refine_saddle(s: &Plane, p0: Vec2, sw: Real, rad: Real) -> Option<Vec2> {
+    let mut c = p0;
+    let ri = rad.ceil() as isize;
+    let inv2s2 = 1.0 / (2.0 * sw * sw);
+    for _ in 0..12 {
+        let (cx, cy) = (c.x.round() as isize, c.y.round() as isize);
+        if cx - ri < 0 || cy - ri < 0 || cx + ri >= s.w as isize || cy + ri >= s.h as isize {
+            return None;
+        }
+        let mut ata = Matrix6::<Real>::zeros();
+        let mut atb = Vector6::<Real>::zeros();
+        for y in cy - ri..=cy + ri {
+            for x in cx - ri..=cx + ri {
+                let dx = x as Real - c.x;
+                let dy = y as Real - c.y;
+                let r2 = dx * dx + dy * dy;
+                if r2 > rad * rad {
+                    continue;
+                }
+                let wgt = (-r2 * inv2s2).exp();
+                let f = Vector6::new(dx * dx, dx * dy, dy * dy, dx, dy, 1.0);
+                ata += f * f.transpose() * wgt;
+                atb += f * (wgt * s.at(x as usize, y as usize) as Real);
+            }
+        }
+        let q = ata.cholesky()?.solve(&atb);
+        let (a, b, cc, d, e) = (q[0], q[1], q[2], q[3], q[4]);
+        let det = 4.0 * a * cc - b * b;
+        if det >= 0.0 || !det.is_finite() {
+            return None;
+        }
+        // Gradient zero: [2a b; b 2c] o = -[d; e].
+        let ox = -(2.0 * cc * d - b * e) / det;
+        let oy = -(2.0 * a * e - b * d) / det;
+        c += Vec2::new(ox, oy);
+        if (c - p0).norm() > rad.max(2.0) {
+            return None;
+        }
+        if ox.abs().max(oy.abs()) < 1e-4 {
+            return Some(c);
+        }
+    }
+    Some(c)
+}
+
+fn find_candidates(s: &Plane, opts: &DetectOptions) -> Vec<Candidate> {
+    let resp = saddle_response(s);
+    let nms = (2.0 * opts.smoothing_px).ceil().max(2.0) as usize;
+    let maxima = local_maxima(&resp, s.w, s.h, opts.min_response, nms);
+    let r0 = (2.5 * opts.smoothing_px).max(3.5);
+    let mut out: Vec<Candidate> = Vec::new();
+    for (x, y, _) in maxima {
+        let p = Vec2::new(x as Real, y as Real);
+        let Some(q) = refine_saddle(s, p, 1.5, 3.5) else {
+            continue;
+        };
+        let dirs = [r0, 1.6 * r0, 2.5 * r0]
+            .iter()
+            .find_map(|&r| x_junction(s, q, r, opts.min_contrast));
+        let Some(dirs) = dirs else { continue };
+        // Maxima that refine to the same corner count once.
+        if out.iter().any(|c| (c.p - q).norm() < 1.5) {
+            continue;
+        }
+        out.push(Candidate { p: q, dirs });
+    }
+    out
+}
+
+// ------------------------------------------------------------------------------------------------
+// Grid growing.
+
+type Cell = (i32, i32);
+const STEPS: [Cell; 4] = [(0, 1), (0, -1), (1, 0), (-1, 0)];
+
+struct Grower<'a> {
+    cands: &'a [Candidate],
+    cells: HashMap<Cell, usize>,
+    used: Vec<bool>,
+}
+
+impl<'a> Grower<'a> {
+    fn pos(&self, c: Cell) -> Option<Vec2> {
+        self.cells.get(&c).map(|&k| self.cands[k].p)
+    }
+
+    /// Nearest unused candidate within `tol` of `p` with an edge along `axis` (radians).
+    fn nearest(&self, p: Vec2, tol: Real, axis: Real) -> Option<usize> {
+        let mut best: Option<(usize, Real)> = None;
+        for (k, c) in self.cands.iter().enumerate() {
+            if self.used[k] {
+                continue;
+            }
+            let d = (c.p - p).norm();
+            if d < tol && best.is_none_or(|(_, bd)| d < bd) {
+                let along = axis_diff(c.dirs[0], axis).min(axis_diff(c.dirs[1], axis));
+                if along < 0.35 {
+                    best = Some((k, d));
+                }
+            }
+        }
+        best.map(|(k, _)| k)
+    }
+
+    /// The nearest unused candidate in the cone of half-angle 0.3 rad around direction `dir`
+    /// (radians) from `p`, with an edge along that direction.
+    fn along(&self, p: Vec2, dir: Real) -> Option<usize> {
+        let u = Vec2::new(dir.cos(), dir.sin());
+        let mut best: Option<(usize, Real)> = None;
+        for (k, c) in self.cands.iter().enumerate() {
+            if self.used[k] {
+                continue;
+            }
+            let d = c.p - p;
+            let n = d.norm();
+            if n < 3.0 || d.dot(&u) < n * 0.3f64.cos() {
+                continue;
+            }
+            let ax = d.y.atan2(d.x);
+            let along = axis_diff(c.dirs[0], ax).min(axis_diff(c.dirs[1], ax));
+            if along < 0.35 && best.is_none_or(|(_, bd)| n < bd) {
+                best = Some((k, n));
+            }
+        }
+        best.map(|(k, _)| k)
+    }
+
+    fn assign(&mut self, cell: Cell, k: usize) {
+        self.cells.insert(cell, k);
+        self.used[k] = true;
+    }
+
+    /// Predicted position of an empty cell and the local spacing, from its accepted neighbours.
+    fn predict(&self, t: Cell) -> Option<(Vec2, Real, Real)> {
+        let mut sum = Vec2::zeros();
+        let mut n = 0.0;
+        let mut spacing = Real::MAX;
+        let mut axis = None;
+        for (di, dj) in STEPS {
+            let a = (t.0 - di, t.1 - dj);
+            let b = (t.0 - 2 * di, t.1 - 2 * dj);
+            if let (Some(pa), Some(pb)) = (self.pos(a), self.pos(b)) {
+                let p = pa * 2.0 - pb;
+                sum += p;
+                n += 1.0;
+                spacing = spacing.min((pa - pb).norm());
+                let d = p - pa;
+                axis.get_or_insert(d.y.atan2(d.x));
+            }
+        }
+        for (di, dj) in [(0, 1), (0, -1)] {
+            for (ei, ej) in [(1, 0), (-1, 0)] {
+                let a = (t.0 - di, t.1 - dj);
+                let b = (t.0 - ei, t.1 - ej);
+                let c = (t.0 - di - ei, t.1 - dj - ej);
+                if let (Some(pa), Some(pb), Some(pc)) = (self.pos(a), self.pos(b), self.pos(c)) {
+                    let p = pa + pb - pc;
+                    sum += p;
+                    n += 1.0;
+                    spacing = spacing.min((pa - pc).norm()).min((pb - pc).norm());
+                    let d = p - pa;
+                    axis.get_or_insert(d.y.atan2(d.x));
+                }
+            }
+        }
+        (n > 0.0).then(|| (sum / n, spacing, axis.unwrap_or(0.0)))
+    }
+
+    fn grow(&mut self) {
+        loop {
+            let mut frontier: Vec<Cell> = Vec::new();
+            for &(i, j) in self.cells.keys() {
+                for (di, dj) in STEPS {
+                    let t = (i + di, j + dj);
+                    if !self.cells.contains_key(&t) && !frontier.contains(&t) {
+                        frontier.push(t);
+                    }
+                }
+            }
+            frontier.sort_unstable();
+            let mut added = false;
+            for t in frontier {
+                if let Some((p, spacing, axis)) = self.predict(t) {
+                    if let Some(k) = self.nearest(p, 0.3 * spacing, axis) {
+                        self.assign(t, k);
+                        added = true;
+                    }
+                }
+            }
+            if !added {
+                return;
+            }
+        }
+    }
+}
+
+/// Grows a grid from one seed; `None` if the seed has no four neighbours along its edges.
+fn grow_from(cands: &[Candidate], seed: usize) -> Option<HashMap<Cell, usize>> {
+    let mut g = Grower {
+        cands,
+        cells: HashMap::new(),
+        used: vec![false; cands.len()],
+    };
+    g.assign((0, 0), seed);
+    let s = cands[seed];
+    let pi = std::f64::consts::PI;
+    let dirs = [
+        ((0, 1), s.dirs[0]),
+        ((0, -1), s.dirs[0] + pi),
+        ((1, 0), s.dirs[1]),
+        ((-1, 0), s.dirs[1] + pi),
+    ];
+    let mut found = Vec::new();
+    for (cell, d) in dirs {
+        let k = g.along(s.p, d)?;
+        found.push((cell, k));
+        g.used[k] = true;
+    }
+    // Opposite neighbours at similar distances (perspective changes them only gradually).
+    let dist = |k: usize| (cands[k].p - s.p).norm();
+    for pair in [(0, 1), (2, 3)] {
+        let (a, b) = (dist(found[pair.0].1), dist(found[pair.1].1));
+        if a.max(b) > 1.6 * a.min(b) {
+            return None;
+        }
+    }
+    for (cell, k) in found {
+        g.assign(cell, k);
+    }
+    g.grow();
+    Some(g.cells)
+}
+
+/// A grown grid, dense over its bounding box.
+#[derive(Clone, Debug)]
+struct Grid {
+    /// Rows (first index) and columns (second index) of the bounding box.
+    na: usize,
+    nb: usize,
+    /// `Some` candidate index per cell, row-major.
+    cells: Vec<Option<usize>>,
+}
+
+impl Grid {
+    fn from_map(m: &HashMap<Cell, usize>) -> Self {
+        let imin = m.keys().map(|c| c.0).min().unwrap_or(0);
+        let imax = m.keys().map(|c| c.0).max().unwrap_or(0);
+        let jmin = m.keys().map(|c| c.1).min().unwrap_or(0);
+        let jmax = m.keys().map(|c| c.1).max().unwrap_or(0);
+        let na = (imax - imin + 1) as usize;
+        let nb = (jmax - jmin + 1) as usize;
+        let mut cells = vec![None; na * nb];
+        for (&(i, j), &k) in m {
+            cells[(i - imin) as usize * nb + (j - jmin) as usize] = Some(k);
+        }
+        Self { na, nb, cells }
+    }
+
+    fn count(&self) -> usize {
+        self.cells.iter().filter(|c| c.is_some()).count()
+    }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Ordering, refinement and checks.
+
+/// A complete grid found in one image, with the orderings still allowed.
+struct Found {
+    smooth: Plane,
+    /// Refined corners in grid order (na x nb, row-major).
+    pts: Vec<Vec2>,
+    cols: usize,
+    rows: usize,
+    /// Front-facing orderings: for each, the grid index of board corner `r * cols + c`.
+    orders: Vec<Vec<usize>>,
+    blur_px: Real,
+    spacing_px: Real,
+    min_contrast: Real,
+}
+
+fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Found, DetectError> {
+    if img.width() < 16 || img.height() < 16 {
+        return Err(DetectError::NotFound);
+    }
+    let raw = Plane::from_gray(img);
+    let smooth = raw.blur(opts.smoothing_px);
+    let cands = find_candidates(&smooth, opts);
+    if cands.len() < 9 {
+        return Err(DetectError::NotFound);
+    }
+    let expected = board.len();
+    let mut best: Option<Grid> = None;
+    let mut tried = vec![false; cands.len()];
+    let mut seeds = 0;
+    for seed in 0..cands.len() {
+        if tried[seed] {
+            continue;
+        }
+        if seeds >= opts.max_seeds {
+            break;
+        }
+        seeds += 1;
+        let Some(m) = grow_from(&cands, seed) else {
+            continue;
+        };
+        for &k in m.values() {
+            tried[k] = true;
+        }
+        let g = Grid::from_map(&m);
+        let full = g.count() == g.na * g.nb;
+        let fits = (g.na == board.rows && g.nb == board.cols)
+            || (g.na == board.cols && g.nb == board.rows);
+        if best.as_ref().is_none_or(|b| g.count() > b.count()) {
+            best = Some(g);
+        }
+        if full && fits {
+            break;
+        }
+    }
+    let Some(g) = best else {
+        return Err(DetectError::NotFound);
+    };
+    let count = g.count();
+    if count < 9 {
+        return Err(DetectError::NotFound);
+    }
+    let full = count == g.na * g.nb;
+    let fits =
+        (g.na == board.rows && g.nb == board.cols) || (g.na == board.cols && g.nb == board.rows);
+    let too_big =
+        g.na.max(g.nb) > board.rows.max(board.cols) || g.na.min(g.nb) > board.rows.min(board.cols);
+    if too_big {
+        return Err(DetectError::Ambiguous(format!(
+            "a grid of {} x {} corners, larger than the {} x {} board",
+            g.nb, g.na, board.cols, board.rows
+        )));
+    }
+    // Final refinement with a window sized to the local spacing.
+    let raw_pts: Vec<Option<Vec2>> = g.cells.iter().map(|c| c.map(|k| cands[k].p)).collect();
+    let mut pts = vec![Vec2::zeros(); raw_pts.len()];
+    let mut dists = Vec::new();
+    for a in 0..g.na {
+        for b in 0..g.nb {
+            let Some(p) = raw_pts[a * g.nb + b] else {
+                continue;
+            };
+            let mut near = Real::MAX;
+            for (da, db) in STEPS {
+                let (aa, bb) = (a as i32 + da, b as i32 + db);
+                if aa < 0 || bb < 0 || aa >= g.na as i32 || bb >= g.nb as i32 {
+                    continue;
+                }
+                if let Some(q) = raw_pts[aa as usize * g.nb + bb as usize] {
+                    let d = (q - p).norm();
+                    near = near.min(d);
+                    if (da, db) == (0, 1) || (da, db) == (1, 0) {
+                        dists.push(d);
+                    }
+                }
+            }
+            let sw = (0.2 * near).clamp(1.0, 4.0);
+            let rad = (2.5 * sw).min(0.6 * near);
+            pts[a * g.nb + b] = refine_saddle(&smooth, p, sw, rad).unwrap_or(p);
+        }
+    }
+    dists.sort_by(f64::total_cmp);
+    let spacing_px = dists.get(dists.len() / 2).copied().unwrap_or(0.0);
+    let blur_px = edge_blur(&smooth, &pts, &g, opts.smoothing_px);
+    if blur_px > opts.max_blur_px {
+        return Err(DetectError::TooBlurred {
+            blur_px,
+            max_px: opts.max_blur_px,
+        });
+    }
+    if !(full && fits) {
+        return Err(DetectError::Partial {
+            found: count.min(expected),
+            expected,
+        });
+    }
+    if !alternates(&smooth, &pts, g.na, g.nb, opts.min_contrast * 0.5) {
+        return Err(DetectError::Ambiguous(
+            "the squares between the corners do not alternate dark and bright".into(),
+        ));
+    }
+    let orders = front_orders(&pts, g.na, g.nb, board.cols, board.rows);
+    if orders.is_empty() {
+        return Err(DetectError::Ambiguous(
+            "the grid cannot be ordered as a front-facing board".into(),
+        ));
+    }
+    Ok(Found {
+        smooth,
+        pts,
+        cols: board.cols,
+        rows: board.rows,
+        orders,
+        blur_px,
+        spacing_px,
+        min_contrast: opts.min_contrast,
+    })
+}
+
+/// Median edge blur (px, sigma) of the image: at the midpoint of each grid edge the smoothed image's
+/// gradient peaks at `C / (sqrt(2 pi) sigma_total)`, with C the contrast of the two squares beside
+/// the edge; the smoothing is then taken off in quadrature.
+fn edge_blur(s: &Plane, pts: &[Vec2], g: &Grid, smoothing: Real) -> Real {
+    let idx = |a: usize, b: usize| a * g.nb + b;
+    let ok = |a: usize, b: usize| g.cells[idx(a, b)].is_some();
+    let mut sig = Vec::new();
+    for a in 0..g.na {
+        for b in 0..g.nb {
+            for (da, db) in [(0usize, 1usize), (1, 0)] {
+                let (a2, b2) = (a + da, b + db);
+                if a2 >= g.na || b2 >= g.nb || !ok(a, b) || !ok(a2, b2) {
+                    continue;
+                }
+                let p = pts[idx(a, b)];
+                let q = pts[idx(a2, b2)];
+                let m = (p + q) * 0.5;
+                let e = q - p;
+                let len = e.norm();
+                if len < 4.0 {
+                    continue;
+                }
+                let n = Vec2::new(-e.y, e.x) / len;
+                // Square centres on either side, a third of the spacing away.
+                let c1 = s.sample(m.x + n.x * len * 0.35, m.y + n.y * len * 0.35);
+                let c2 = s.sample(m.x - n.x * len * 0.35, m.y - n.y * len * 0.35);
+                let h = 0.5;
+                let gx = (s.sample(m.x + h * n.x, m.y + h * n.y)
+                    - s.sample(m.x - h * n.x, m.y - h * n.y))
+                    / (2.0 * h);
+                let contrast = (c1 - c2).abs();
+                if gx.abs() < 1e-6 || contrast < 1.0 {
+                    continue;
+                }
+                let total = contrast / ((std::f64::consts::TAU).sqrt() * gx.abs());
+                sig.push((total * total - smoothing * smoothing).max(0.0).sqrt());
+            }
+        }
+    }
+    if sig.is_empty() {
+        return 0.0;
+    }
+    sig.sort_by(f64::total_cmp);
+    sig[sig.len() / 2]
+}
+
+/// Mean grey level of the square whose top-left corner is grid corner (a, b).
+fn cell_value(s: &Plane, pts: &[Vec2], nb: usize, a: usize, b: usize) -> Real {
+    let c =
+        (pts[a * nb + b] + pts[a * nb + b + 1] + pts[(a + 1) * nb + b] + pts[(a + 1) * nb + b + 1])
+            * 0.25;
+    s.sample(c.x, c.y)
+}
+
+/// Whether neighbouring squares differ in grey by at least `min` with alternating sign.
+fn alternates(s: &Plane, pts: &[Vec2], na: usize, nb: usize, min: Real) -> bool {
+    let v: Vec<Real> = (0..na - 1)
+        .flat_map(|a| (0..nb - 1).map(move |b| (a, b)))
+        .map(|(a, b)| cell_value(s, pts, nb, a, b))
+        .collect();
+    let w = nb - 1;
+    let sign0 = if v[0] > v[1.min(v.len() - 1)] {
+        1.0
+    } else {
+        -1.0
+    };
+    for a in 0..na - 1 {
+        for b in 0..w {
+            let par = if (a + b) % 2 == 0 { sign0 } else { -sign0 };
+            if b + 1 < w && par * (v[a * w + b] - v[a * w + b + 1]) < min {
+                return false;
+            }
+            if a + 2 < na && par * (v[a * w + b] - v[(a + 1) * w + b]) < min {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+/// The orderings of the grid as the board seen from the front: for each, the grid index of board
+/// corner `r * cols + c`.
+fn front_orders(pts: &[Vec2], na: usize, nb: usize, cols: usize, rows: usize) -> Vec<Vec<usize>> {
+    let mut out = Vec::new();
+    for transpose in [false, true] {
+        if (!transpose && (na, nb) != (rows, cols)) || (transpose && (na, nb) != (cols, rows)) {
+            continue;
+        }
+        for flip_r in [false, true] {
+            for flip_c in [false, true] {
+                let order: Vec<usize> = (0..rows)
+                    .flat_map(|r| (0..cols).map(move |c| (r, c)))
+                    .map(|(r, c)| {
+                        let r = if flip_r { rows - 1 - r } else { r };
+                        let c = if flip_c { cols - 1 - c } else { c };
+                        if transpose {
+                            c * nb + r
+                        } else {
+                            r * nb + c
+                        }
+                    })
+                    .collect();
+                let q = |r: usize, c: usize| pts[order[r * cols + c]];
+                let poly = [
+                    q(0, 0),
+                    q(0, cols - 1),
+                    q(rows - 1, cols - 1),
+                    q(rows - 1, 0),
+                ];
+                let area: Real = (0..4)
+                    .map(|i| {
+                        let (p, n) = (poly[i], poly[(i + 1) % 4]);
+                        p.x * n.y - n.x * p.y
+                    })
+                    .sum();
+                if area > 0.0 {
+                    out.push(order);
+                }
+            }
+        }
+    }
+    out
+}
+
+impl Found {
+    fn ordered(&self, order: &[usize]) -> Vec<Vec2> {
+        order.iter().map(|&k| self.pts[k]).collect()
+    }
+
+    /// Grey level difference (cell (0,1) minus cell (0,0)) for an ordering: positive when the
+    /// square at corner (0,0) is dark.
+    fn first_cell_darkness(&self, order: &[usize]) -> Real {
+        let p = self.ordered(order);
+        let v00 = cell_value(&self.smooth, &p, self.cols, 0, 0);
+        let v01 = cell_value(&self.smooth, &p, self.cols, 0, 1);
+        v01 - v00
+    }
+
+    /// The orderings the colour rule allows.
+    fn colour_orders(&self) -> Vec<usize> {
+        (0..self.orders.len())
+            .filter(|&i| self.first_cell_darkness(&self.orders[i]) > 0.5 * self.min_contrast)
+            .collect()
+    }
+
+    fn colour_decides(&self) -> bool {
+        self.colour_orders().len() == 1
+    }
+
+    /// The ordering chosen from this image alone.
+    fn choose_alone(&self) -> Result<(usize, OrderingRule), DetectError> {
+        let by_colour = self.colour_orders();
+        if by_colour.len() == 1 {
+            return Ok((by_colour[0], OrderingRule::Colour));
+        }
+        let pool: Vec<usize> = if by_colour.is_empty() {
+            (0..self.orders.len()).collect()
+        } else {
+            by_colour
+        };
+        let mut ranked: Vec<(usize, Real)> = pool
+            .iter()
+            .map(|&i| (i, self.pts[self.orders[i][0]].norm()))
+            .collect();
+        ranked.sort_by(|a, b| a.1.total_cmp(&b.1));
+        if ranked.len() > 1 && ranked[1].1 - ranked[0].1 < self.spacing_px {
+            return Err(DetectError::Ambiguous(
+                "symmetric board with no corner clearly nearest the image's top-left".into(),
+            ));
+        }
+        Ok((ranked[0].0, OrderingRule::Image))
+    }
+
+    /// The ordering whose grid axes point most nearly the same way as the other image's corners.
+    fn follow(&self, other: &[Vec2], cols: usize, rows: usize) -> usize {
+        let axes = |p: &[Vec2]| {
+            let c = (p[cols - 1] - p[0]).normalize();
+            let r = (p[(rows - 1) * cols] - p[0]).normalize();
+            (c, r)
+        };
+        let (oc, or) = axes(other);
+        let mut best = (0, Real::MIN);
+        for (i, o) in self.orders.iter().enumerate() {
+            let (c, r) = axes(&self.ordered(o));
+            let s = c.dot(&oc) + r.dot(&or);
+            if s > best.1 {
+                best = (i, s);
+            }
+        }
+        best.0
+    }
+
+    fn corners(&self, order: usize, rule: OrderingRule) -> Corners {
+        Corners {
+            cols: self.cols,
+            rows: self.rows,
+            points: self.ordered(&self.orders[order]),
+            blur_px: self.blur_px,
+            spacing_px: self.spacing_px,
+            rule,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn board_parses_and_rejects_nonsense() {
+        let b: Board = "9x6x5.5".parse().unwrap();
+        assert_eq!((b.cols, b.rows, b.square), (9, 6, 5.5));
+        assert!(b.is_asymmetric());
+        assert!("9x6".parse::<Board>().is_err());
+        assert!("2x6x1".parse::<Board>().is_err());
+        assert!("9x6x-1".parse::<Board>().is_err());
+        assert_eq!(b.points()[10], Vec3::new(5.5, 5.5, 0.0));
+    }
+
+    #[test]
+    fn axis_helpers() {
+        let pi = std::f64::consts::PI;
+        assert!((mean_axis(0.1, pi + 0.1 - 2.0 * pi) - 0.1).abs() < 1e-12);
+        assert!((axis_diff(0.05, pi - 0.05) - 0.1).abs() < 1e-12);
+        assert!((wrap_pi(3.0 * pi) - pi).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,207 @@
+//! Checkerboard detection on synthetic views rendered by `support/render.rs` (independent of the
+//! simulator): sub-pixel accuracy against exact projections, ordering, and rejections.
+
+#[path = "support/render.rs"]
+mod render;
+
+use gelstereo::detect::checkerboard::{
+    detect, detect_stereo, Board, DetectError, DetectOptions, OrderingRule,
+};
+use gelstereo::geometry::{Distortion, Rng, Vec2};
+use nalgebra::{Rotation3, Vector3};
+use render::*;
+
+fn rms(a: &[Vec2], b: &[Vec2]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    (a.iter()
+        .zip(b)
+        .map(|(p, q)| (p - q).norm_squared())
+        .sum::<f64>()
+        / a.len() as f64)
+        .sqrt()
+}
+
+#[test]
+fn corners_are_within_0_05_px_rms_of_the_exact_projections_at_default_noise() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(11);
+    let opts = DetectOptions::default();
+    let mut sq = 0.0;
+    let mut n = 0;
+    let mut worst: f64 = 0.0;
+    for _ in 0..12 {
+        let pose = random_pose(&rig, &board, &mut rng, 15.0);
+        let img = render(&rig.left, &board, &pose, 2.0, 0.0, &mut rng);
+        let c = detect(&img, &board, &opts).expect("detected");
+        assert_eq!(c.rule, OrderingRule::Colour);
+        let t = truth(&rig.left, &board, &pose);
+        for (p, q) in c.points.iter().zip(&t) {
+            sq += (p - q).norm_squared();
+            n += 1;
+            worst = worst.max((p - q).norm());
+        }
+    }
+    let e = (sq / n as f64).sqrt();
+    eprintln!("corner RMS {e:.4} px, worst {worst:.4} px over {n} corners");
+    assert!(e < 0.05, "corner RMS {e} px");
+    assert!(worst < 0.25, "worst corner {worst} px");
+}
+
+#[test]
+fn ordering_follows_the_board_in_both_cameras_even_upside_down() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(5);
+    let opts = DetectOptions::default();
+    for k in 0..4 {
+        let mut pose = random_pose(&rig, &board, &mut rng, 15.0);
+        if k % 2 == 1 {
+            // Turn the board half a turn about its centre.
+            let c = Vector3::new(80.0, 50.0, 0.0);
+            let flip = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+            let centre = pose.rot * c + pose.t;
+            pose.rot *= flip;
+            pose.t = centre - pose.rot * c;
+            if random_inside(&rig, &board, &pose).is_none() {
+                continue;
+            }
+        }
+        let l = render(&rig.left, &board, &pose, 2.0, 0.0, &mut rng);
+        let pr = pose.in_right(&rig);
+        let r = render(&rig.right, &board, &pr, 2.0, 0.0, &mut rng);
+        let (cl, cr) = detect_stereo(&l, &r, &board, &opts);
+        let (cl, cr) = (cl.expect("left"), cr.expect("right"));
+        assert!(rms(&cl.points, &truth(&rig.left, &board, &pose)) < 0.1);
+        assert!(rms(&cr.points, &truth(&rig.right, &board, &pr)) < 0.1);
+    }
+}
+
+/// Some(()) when every corner is inside both images.
+fn random_inside(rig: &gelstereo::geometry::StereoRig, board: &Board, pose: &Pose) -> Option<()> {
+    for (cam, p) in [(&rig.left, *pose), (&rig.right, pose.in_right(rig))] {
+        for q in board.points() {
+            let px = cam.project(p.apply(q))?;
+            if px.x < 15.0 || px.y < 15.0 || px.x > 625.0 || px.y > 465.0 {
+                return None;
+            }
+        }
+    }
+    Some(())
+}
+
+#[test]
+fn symmetric_boards_agree_between_left_and_right() {
+    let rig = rig();
+    let board = Board::new(8, 6, 20.0).unwrap();
+    assert!(!board.is_asymmetric());
+    let mut rng = Rng::new(8);
+    let opts = DetectOptions::default();
+    let mut seen = 0;
+    for _ in 0..6 {
+        let pose = random_pose(&rig, &board, &mut rng, 15.0);
+        let pr = pose.in_right(&rig);
+        let l = render(&rig.left, &board, &pose, 2.0, 0.0, &mut rng);
+        let r = render(&rig.right, &board, &pr, 2.0, 0.0, &mut rng);
+        let (cl, cr) = detect_stereo(&l, &r, &board, &opts);
+        let (Ok(cl), Ok(cr)) = (cl, cr) else { continue };
+        seen += 1;
+        let tl = truth(&rig.left, &board, &pose);
+        let tr = truth(&rig.right, &board, &pr);
+        // Either both match the truth's ordering or both match it turned half a turn.
+        let rev = |v: &[Vec2]| v.iter().rev().cloned().collect::<Vec<_>>();
+        let direct = rms(&cl.points, &tl) < 0.1 && rms(&cr.points, &tr) < 0.1;
+        let turned = rms(&cl.points, &rev(&tl)) < 0.1 && rms(&cr.points, &rev(&tr)) < 0.1;
+        assert!(direct || turned, "left and right disagree");
+        assert!(matches!(
+            cl.rule,
+            OrderingRule::Image | OrderingRule::Stereo
+        ));
+    }
+    assert!(seen >= 4, "only {seen} of 6 symmetric views detected");
+}
+
+#[test]
+fn boards_partly_outside_the_image_are_partial() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(3);
+    let mut pose = random_pose(&rig, &board, &mut rng, 15.0);
+    pose.t.x += 150.0; // slide the board off the right edge
+    let img = render(&rig.left, &board, &pose, 2.0, 0.0, &mut rng);
+    match detect(&img, &board, &DetectOptions::default()) {
+        Err(DetectError::Partial { found, expected }) => {
+            assert_eq!(expected, 54);
+            assert!(found < 54 && found >= 9, "found {found}");
+        }
+        other => panic!("expected a partial board, got {other:?}"),
+    }
+}
+
+#[test]
+fn blurred_views_are_rejected_with_the_blur() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(4);
+    let pose = random_pose(&rig, &board, &mut rng, 15.0);
+    let sharp = render(&rig.left, &board, &pose, 2.0, 1.0, &mut rng);
+    let c = detect(&sharp, &board, &DetectOptions::default()).expect("1 px blur is fine");
+    assert!(
+        (c.blur_px - 1.0).abs() < 0.35,
+        "blur estimate {}",
+        c.blur_px
+    );
+    let img = render(&rig.left, &board, &pose, 2.0, 4.5, &mut rng);
+    match detect(&img, &board, &DetectOptions::default()) {
+        Err(DetectError::TooBlurred { blur_px, .. }) => assert!(blur_px > 3.0),
+        other => panic!("expected too blurred, got {other:?}"),
+    }
+}
+
+#[test]
+fn empty_and_wrong_size_views_are_rejected() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(6);
+    let blank = image::GrayImage::from_fn(640, 480, |x, y| {
+        image::Luma([(100.0 + 2.0 * rng.normal() + (x + y) as f64 * 0.05) as u8])
+    });
+    assert_eq!(
+        detect(&blank, &board, &DetectOptions::default()),
+        Err(DetectError::NotFound)
+    );
+    let pose = random_pose(&rig, &board, &mut rng, 15.0);
+    let img = render(&rig.left, &board, &pose, 2.0, 0.0, &mut rng);
+    let smaller = Board::new(7, 5, 20.0).unwrap();
+    assert!(matches!(
+        detect(&img, &smaller, &DetectOptions::default()),
+        Err(DetectError::Ambiguous(_))
+    ));
+}
+
+#[test]
+fn strongly_warped_boards_are_found_without_a_homography() {
+    // A lens far from a homography (strong barrel distortion), standing in for the gel's warp.
+    let mut cam = left_camera();
+    cam.distortion = Distortion {
+        k1: -0.42,
+        k2: 0.17,
+        p1: 0.002,
+        p2: 0.0,
+        k3: -0.03,
+    };
+    let board = board();
+    let mut rng = Rng::new(9);
+    let rig = gelstereo::geometry::StereoRig {
+        left: cam,
+        right: cam,
+        rotation: nalgebra::Matrix3::identity(),
+        translation: gelstereo::geometry::Vec3::zeros(),
+    };
+    let mut pose = random_pose(&rig, &board, &mut rng, 20.0);
+    pose.t.z *= 0.75; // closer: the board fills more of the warped field
+    let img = render(&cam, &board, &pose, 2.0, 0.0, &mut rng);
+    let c = detect(&img, &board, &DetectOptions::default()).expect("warped board");
+    let e = rms(&c.points, &truth(&cam, &board, &pose));
+    assert!(e < 0.06, "warped corner RMS {e}");
+}
