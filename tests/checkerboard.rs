@@ -132,7 +132,7 @@ fn boards_partly_outside_the_image_are_partial() {
     match detect(&img, &board, &DetectOptions::default()) {
         Err(DetectError::Partial { found, expected }) => {
             assert_eq!(expected, 54);
-            assert!(found < 54 && found >= 9, "found {found}");
+            assert!((9..54).contains(&found), "found {found}");
         }
         other => panic!("expected a partial board, got {other:?}"),
     }
@@ -204,4 +204,21 @@ fn strongly_warped_boards_are_found_without_a_homography() {
     let c = detect(&img, &board, &DetectOptions::default()).expect("warped board");
     let e = rms(&c.points, &truth(&cam, &board, &pose));
     assert!(e < 0.06, "warped corner RMS {e}");
+}
+
+#[test]
+#[ignore]
+fn timing() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(11);
+    let pose = random_pose(&rig, &board, &mut rng, 15.0);
+    let t = std::time::Instant::now();
+    let img = render(&rig.left, &board, &pose, 2.0, 0.0, &mut rng);
+    eprintln!("render {:?}", t.elapsed());
+    let t = std::time::Instant::now();
+    for _ in 0..5 {
+        detect(&img, &board, &DetectOptions::default()).unwrap();
+    }
+    eprintln!("detect {:?}", t.elapsed() / 5);
 }

@@ -14,17 +14,22 @@ use render::*;
 fn views(rig: &StereoRig, n: usize, seed: u64) -> Vec<StereoView> {
     let board = board();
     let mut rng = Rng::new(seed);
-    let poses: Vec<Pose> = (0..n).map(|_| random_pose(rig, &board, &mut rng, 15.0)).collect();
+    let poses: Vec<Pose> = (0..n)
+        .map(|_| random_pose(rig, &board, &mut rng, 15.0))
+        .collect();
+    use rayon::prelude::*;
     let imgs: Vec<_> = poses
-        .iter()
-        .map(|p| {
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut rng = Rng::new(seed * 1000 + i as u64);
             (
                 render(&rig.left, &board, p, 2.0, 0.0, &mut rng),
                 render(&rig.right, &board, &p.in_right(rig), 2.0, 0.0, &mut rng),
             )
         })
         .collect();
-    imgs.iter()
+    imgs.par_iter()
         .map(|(l, r)| {
             let (a, b) = detect_stereo(l, r, &board, &DetectOptions::default());
             StereoView::from_detections(a.ok().as_ref(), b.ok().as_ref())
@@ -43,11 +48,19 @@ fn twenty_in_air_views_recover_the_rig() {
     let truth = rig();
     let v = views(&truth, 20, 21);
     assert!(v.iter().all(|v| v.left.is_some() && v.right.is_some()));
-    let c = calibrate_stereo(&board(), &v, (640, 480), (640, 480), &ZhangOptions::default())
-        .expect("calibration");
+    let c = calibrate_stereo(
+        &board(),
+        &v,
+        (640, 480),
+        (640, 480),
+        &ZhangOptions::default(),
+    )
+    .expect("calibration");
     eprintln!("{}", gelstereo::calibration::zhang::summary_table(&c));
     for (est, tru) in [(&c.rig.left, &truth.left), (&c.rig.right, &truth.right)] {
-        let df = ((est.fx - tru.fx) / tru.fx).abs().max(((est.fy - tru.fy) / tru.fy).abs());
+        let df = ((est.fx - tru.fx) / tru.fx)
+            .abs()
+            .max(((est.fy - tru.fy) / tru.fy).abs());
         let dc = (est.cx - tru.cx).abs().max((est.cy - tru.cy).abs());
         eprintln!("focal rel err {df:.2e}, principal point err {dc:.3} px");
         assert!(df < 1e-3, "focal length off by {df}");
@@ -55,7 +68,10 @@ fn twenty_in_air_views_recover_the_rig() {
     }
     let dt = (c.rig.translation - truth.translation).norm();
     let dr = rotation_error_deg(&c.rig.rotation, &truth.rotation);
-    eprintln!("translation err {dt:.4} mm, rotation err {dr:.5} deg, rms {:.4} px", c.rms_px);
+    eprintln!(
+        "translation err {dt:.4} mm, rotation err {dr:.5} deg, rms {:.4} px",
+        c.rms_px
+    );
     assert!(dt < 0.05, "translation off by {dt} mm");
     assert!(dr < 0.01, "rotation off by {dr} deg");
     assert!(c.rms_px < 0.06, "rms {}", c.rms_px);
@@ -79,8 +95,7 @@ fn exact_corners_give_an_exact_calibration() {
             }
         })
         .collect();
-    let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default())
-        .unwrap();
+    let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
     assert!(c.rms_px < 1e-6, "rms {}", c.rms_px);
     assert!((c.rig.left.fx - truth.left.fx).abs() < 1e-5);
     assert!((c.rig.right.distortion.k1 - truth.right.distortion.k1).abs() < 1e-7);
@@ -111,8 +126,7 @@ fn views_seen_by_one_camera_only_still_count() {
         .collect();
     v[1].right = None;
     v[4].left = None;
-    let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default())
-        .unwrap();
+    let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
     assert!(c.views[1].rms_right_px.is_none() && c.views[4].rms_left_px.is_none());
     assert!((c.rig.translation - truth.translation).norm() < 0.1);
 }
@@ -129,7 +143,8 @@ fn cpam_on_single_plane_views_holds_the_principal_point_and_triangulates_the_pla
     while v.len() < 10 {
         let spin = Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), rng.range(-0.4, 0.4));
         let rot = base * spin;
-        let centre = nalgebra::Vector3::new(30.0 + rng.range(-40.0, 40.0), rng.range(-30.0, 30.0), 0.0);
+        let centre =
+            nalgebra::Vector3::new(30.0 + rng.range(-40.0, 40.0), rng.range(-30.0, 30.0), 0.0);
         // Points on the plane z' = 400 of the tilted frame `base`.
         let c = base * nalgebra::Vector3::new(centre.x, centre.y, 0.0)
             + nalgebra::Vector3::new(0.0, 0.0, 400.0);
@@ -137,9 +152,15 @@ fn cpam_on_single_plane_views_holds_the_principal_point_and_triangulates_the_pla
         let p = Pose { rot, t };
         let l = render::truth(&truth.left, &board, &p);
         let r = render::truth(&truth.right, &board, &p.in_right(&truth));
-        let ok = |pts: &[Vec2]| pts.iter().all(|q| q.x > 10.0 && q.y > 10.0 && q.x < 630.0 && q.y < 470.0);
+        let ok = |pts: &[Vec2]| {
+            pts.iter()
+                .all(|q| q.x > 10.0 && q.y > 10.0 && q.x < 630.0 && q.y < 470.0)
+        };
         if ok(&l) && ok(&r) {
-            v.push(StereoView { left: Some(l), right: Some(r) });
+            v.push(StereoView {
+                left: Some(l),
+                right: Some(r),
+            });
         }
     }
     let (c, model) =
@@ -149,8 +170,47 @@ fn cpam_on_single_plane_views_holds_the_principal_point_and_triangulates_the_pla
     // Corners of the views triangulate to a board of the right size.
     let l = v[0].left.as_ref().unwrap();
     let r = v[0].right.as_ref().unwrap();
-    let p0 = model.reconstruct(&[l[0].x, l[0].y, r[0].x, r[0].y]).unwrap().point;
-    let p8 = model.reconstruct(&[l[8].x, l[8].y, r[8].x, r[8].y]).unwrap().point;
+    let p0 = model
+        .reconstruct(&[l[0].x, l[0].y, r[0].x, r[0].y])
+        .unwrap()
+        .point;
+    let p8 = model
+        .reconstruct(&[l[8].x, l[8].y, r[8].x, r[8].y])
+        .unwrap()
+        .point;
     let len = (p8 - p0).norm();
     assert!((len - 160.0).abs() < 1.0, "board row length {len} mm");
+}
+
+#[test]
+fn outputs_load_back_through_the_importers() {
+    let truth = rig();
+    let board = board();
+    let mut rng = Rng::new(7);
+    let v: Vec<StereoView> = (0..6)
+        .map(|_| {
+            let p = random_pose(&truth, &board, &mut rng, 15.0);
+            StereoView {
+                left: Some(render::truth(&truth.left, &board, &p)),
+                right: Some(render::truth(&truth.right, &board, &p.in_right(&truth))),
+            }
+        })
+        .collect();
+    let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
+    let dir = std::env::temp_dir().join(format!("gelstereo-zhang-{}", std::process::id()));
+    let files = gelstereo::calibration::zhang::write_outputs(&c, &dir).unwrap();
+    let a = gelstereo::config::import::load_opencv(&files.stereo, None, 1.0).unwrap();
+    let b =
+        gelstereo::config::import::load_ros_pair(&files.left, &files.right, Some(&files.stereo))
+            .unwrap();
+    for r in [a, b] {
+        assert!((r.left.fx - c.rig.left.fx).abs() < 1e-9);
+        assert!((r.right.distortion.k1 - c.rig.right.distortion.k1).abs() < 1e-12);
+        assert!((r.translation - c.rig.translation).norm() < 1e-9);
+        assert!((r.rotation - c.rig.rotation).amax() < 1e-9);
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&files.report).unwrap()).unwrap();
+    assert!(report["rms_px"].as_f64().unwrap() < 1e-6);
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -113,7 +113,9 @@ pub fn standard_deviations(j: &DMatrix<f64>, r: &DVector<f64>) -> DVector<f64> {
     let var = r.norm_squared() / dof;
     let jtj = j.transpose() * j;
     // Scale to unit diagonal first so the inverse is well conditioned numerically.
-    let d: DVector<f64> = jtj.diagonal().map(|x| if x > 0.0 { 1.0 / x.sqrt() } else { 0.0 });
+    let d: DVector<f64> = jtj
+        .diagonal()
+        .map(|x| if x > 0.0 { 1.0 / x.sqrt() } else { 0.0 });
     let mut s = jtj.clone();
     for a in 0..n {
         for b in 0..n {
@@ -174,6 +176,9 @@ mod tests {
         assert!((out.params[0] - 2.0).abs() < 2e-3, "{}", out.params);
         assert!((out.params[1] - 0.7).abs() < 2e-3, "{}", out.params);
         let sd = standard_deviations(&out.jacobian, &out.residuals);
-        assert!(sd[0] > 0.0 && sd[0] < 1e-2 && sd[1] > 0.0 && sd[1] < 1e-2, "{sd}");
+        assert!(
+            sd[0] > 0.0 && sd[0] < 1e-2 && sd[1] > 0.0 && sd[1] < 1e-2,
+            "{sd}"
+        );
     }
 }

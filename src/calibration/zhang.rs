@@ -23,7 +23,7 @@
 use super::lm::{self, LmOptions};
 use crate::detect::checkerboard::{Board, Corners};
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
-use crate::geometry::math::{Mat3, Real, Vec2, Vec3};
+use crate::geometry::math::{Real, Vec2, Vec3};
 use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, UnitQuaternion};
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -267,7 +267,9 @@ fn closed_form_intrinsics(
         let mut svs: Vec<Real> = sv.iter().cloned().collect();
         svs.sort_by(|x, y| y.total_cmp(x));
         if svs.len() < 6 || svs[4] < 1e-9 * svs[0] {
-            return Err("the views do not determine the intrinsics (all boards in one plane?)".into());
+            return Err(
+                "the views do not determine the intrinsics (all boards in one plane?)".into(),
+            );
         }
         let b = smallest_singular_vector(&a).ok_or("no solution")?;
         let (b11, b12, b22, b13, b23, b33) = (b[0], b[1], b[2], b[3], b[4], b[5]);
@@ -277,7 +279,9 @@ fn closed_form_intrinsics(
         let alpha2 = lam / b11;
         let beta2 = lam * b11 / den;
         if !(alpha2 > 0.0 && beta2 > 0.0 && alpha2.is_finite() && beta2.is_finite()) {
-            return Err("the closed-form intrinsics are not real (too few or too similar views)".into());
+            return Err(
+                "the closed-form intrinsics are not real (too few or too similar views)".into(),
+            );
         }
         let (alpha, beta) = (alpha2.sqrt(), beta2.sqrt());
         let u0 = -b13 * alpha2 / lam;
@@ -508,7 +512,9 @@ fn fixed_mask(n: usize, cams: &[usize], opts: &ZhangOptions, fix_pp: bool) -> Ve
     let mut fixed = vec![false; n];
     for c in 0..2 {
         if !cams.contains(&c) {
-            fixed[c * CAM..c * CAM + CAM].iter_mut().for_each(|f| *f = true);
+            fixed[c * CAM..c * CAM + CAM]
+                .iter_mut()
+                .for_each(|f| *f = true);
             continue;
         }
         let o = c * CAM;
@@ -784,106 +790,50 @@ pub fn calibrate_stereo(
 }
 
 // ------------------------------------------------------------------------------------------------
-// Output files. These follow `crate::config::import`'s formats (ROS camera_info; OpenCV
-// `stereoCalibrate` YAML with OpenCV's X2 = R X1 + T, in mm with a `unit: mm` key), so the
-// importers read them back.
+// Output files: the formats of `crate::config::import`, whose loaders read them back.
 
-fn yaml_float(x: Real) -> String {
-    if x.is_finite() {
-        // Debug formatting round-trips f64 exactly.
-        let s = format!("{x:?}");
-        if s.contains(['.', 'e', 'E']) {
-            s
-        } else {
-            format!("{s}.0")
-        }
-    } else {
-        ".nan".into()
-    }
+/// The files [`write_outputs`] writes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OutputFiles {
+    /// ROS `camera_info` of the left camera (`left.yaml`).
+    pub left: std::path::PathBuf,
+    /// ROS `camera_info` of the right camera (`right.yaml`).
+    pub right: std::path::PathBuf,
+    /// OpenCV `stereoCalibrate`-style K1 D1 K2 D2 R T (`stereo.yaml`, mm), the file a sensor
+    /// configuration imports with `import = "opencv"`.
+    pub stereo: std::path::PathBuf,
+    /// The quality figures (`calibration.json`): RMS errors, standard deviations, per-view fits.
+    pub report: std::path::PathBuf,
 }
 
-fn list(v: &[Real]) -> String {
-    v.iter().map(|&x| yaml_float(x)).collect::<Vec<_>>().join(", ")
-}
-
-fn row_major(m: &Mat3) -> Vec<Real> {
-    (0..9).map(|i| m[(i / 3, i % 3)]).collect()
-}
-
-/// A ROS `camera_info` YAML (plumb_bob, identity rectification).
-pub fn camera_info_yaml(cam: &Camera, camera_name: &str) -> String {
-    let p = [
-        cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-    ];
-    let ident = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
-    let name: String = camera_name
-        .chars()
-        .map(|c| {
-            if c.is_ascii_alphanumeric() || c == '_' {
-                c
-            } else {
-                '_'
-            }
-        })
-        .collect();
-    let mut s = String::new();
-    let _ = writeln!(s, "image_width: {}", cam.width);
-    let _ = writeln!(s, "image_height: {}", cam.height);
-    let _ = writeln!(s, "camera_name: {name}");
-    let _ = writeln!(
-        s,
-        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]",
-        list(&row_major(&cam.k()))
-    );
-    let _ = writeln!(s, "distortion_model: plumb_bob");
-    let _ = writeln!(
-        s,
-        "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [{}]",
-        list(&cam.distortion.to_array())
-    );
-    let _ = writeln!(
-        s,
-        "rectification_matrix:\n  rows: 3\n  cols: 3\n  data: [{}]",
-        list(&ident)
-    );
-    let _ = writeln!(
-        s,
-        "projection_matrix:\n  rows: 3\n  cols: 4\n  data: [{}]",
-        list(&p)
-    );
-    s
-}
-
-fn opencv_matrix(out: &mut String, name: &str, rows: usize, cols: usize, data: &[Real]) {
-    let _ = writeln!(
-        out,
-        "{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n   data: [ {} ]",
-        list(data)
-    );
-}
-
-/// An OpenCV `stereoCalibrate`-style YAML: K1 D1 K2 D2 R T with OpenCV's `X2 = R X1 + T` (so R and
-/// T are the inverse of the rig's right-to-left transform), T in mm, and `unit: mm`.
-pub fn stereo_yaml(rig: &StereoRig) -> String {
-    let r = rig.rotation.transpose();
-    let t = -(rig.rotation.transpose() * rig.translation);
-    let mut s = String::from("%YAML:1.0\n---\n");
-    let _ = writeln!(s, "imageSize: [ {}, {} ]", rig.left.width, rig.left.height);
-    if (rig.right.width, rig.right.height) != (rig.left.width, rig.left.height) {
-        let _ = writeln!(
-            s,
-            "imageSize2: [ {}, {} ]",
-            rig.right.width, rig.right.height
-        );
-    }
-    opencv_matrix(&mut s, "K1", 3, 3, &row_major(&rig.left.k()));
-    opencv_matrix(&mut s, "D1", 1, 5, &rig.left.distortion.to_array());
-    opencv_matrix(&mut s, "K2", 3, 3, &row_major(&rig.right.k()));
-    opencv_matrix(&mut s, "D2", 1, 5, &rig.right.distortion.to_array());
-    opencv_matrix(&mut s, "R", 3, 3, &row_major(&r));
-    opencv_matrix(&mut s, "T", 3, 1, t.as_slice());
-    s.push_str("unit: mm\n");
-    s
+/// Writes a stereo calibration into `dir` (created if missing): see [`OutputFiles`].
+pub fn write_outputs(c: &StereoCalibration, dir: &std::path::Path) -> std::io::Result<OutputFiles> {
+    use crate::config::import::{opencv_stereo_yaml, ros_camera_info_yaml};
+    std::fs::create_dir_all(dir)?;
+    let files = OutputFiles {
+        left: dir.join("left.yaml"),
+        right: dir.join("right.yaml"),
+        stereo: dir.join("stereo.yaml"),
+        report: dir.join("calibration.json"),
+    };
+    std::fs::write(&files.left, ros_camera_info_yaml(&c.rig.left, "left"))?;
+    std::fs::write(&files.right, ros_camera_info_yaml(&c.rig.right, "right"))?;
+    std::fs::write(&files.stereo, opencv_stereo_yaml(&c.rig))?;
+    let report = serde_json::json!({
+        "rms_px": c.rms_px,
+        "rms_left_px": c.rms_left_px,
+        "rms_right_px": c.rms_right_px,
+        "left_std": c.left_std,
+        "right_std": c.right_std,
+        "rotation_std_deg": c.rotation_std_deg,
+        "translation_std_mm": c.translation_std_mm,
+        "principal_point_fixed": c.principal_point_fixed,
+        "iterations": c.iterations,
+        "views": c.views,
+    });
+    let text = serde_json::to_string_pretty(&report).map_err(std::io::Error::other)?;
+    std::fs::write(&files.report, text + "\n")?;
+    Ok(files)
 }
 
 /// A plain-text summary table of a stereo calibration.
@@ -901,7 +851,10 @@ pub fn summary_table(c: &StereoCalibration) -> String {
     let row = |s: &mut String, name: &str, f: &dyn Fn(&Camera, &CameraStd) -> (Real, Real)| {
         let (a, sa) = f(cams[0].1, cams[0].2);
         let (b, sb) = f(cams[1].1, cams[1].2);
-        let _ = writeln!(s, "{name:<10} {a:>14.6} {b:>14.6}   {sa:>12.2e} {sb:>12.2e}");
+        let _ = writeln!(
+            s,
+            "{name:<10} {a:>14.6} {b:>14.6}   {sa:>12.2e} {sb:>12.2e}"
+        );
     };
     row(&mut s, "fx (px)", &|c, d| (c.fx, d.fx));
     row(&mut s, "fy (px)", &|c, d| (c.fy, d.fy));

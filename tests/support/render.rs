@@ -7,7 +7,7 @@
 #![allow(dead_code)]
 
 use gelstereo::detect::checkerboard::Board;
-use gelstereo::geometry::{Camera, Distortion, Rng, StereoRig, Vec2, Vec3};
+use gelstereo::geometry::{Camera, Distortion, Rng, StereoRig, Undistorter, Vec2, Vec3};
 use image::GrayImage;
 use nalgebra::{Rotation3, Vector3};
 
@@ -67,11 +67,13 @@ pub fn render(
     let inv = pose.rot.inverse();
     let n = pose.rot * Vector3::z();
     // Board coordinates at the pixel corners (u - 0.5, v - 0.5).
+    let und = Undistorter::new(cam);
     let mut grid = vec![None::<(f64, f64)>; (w + 1) * (h + 1)];
     for j in 0..=h {
         for i in 0..=w {
             let (u, v) = (i as f64 - 0.5, j as f64 - 0.5);
-            grid[j * (w + 1) + i] = cam.ray(u, v).and_then(|d| {
+            let ray = und.undistort(u, v).map(|n| Vector3::new(n.x, n.y, 1.0));
+            grid[j * (w + 1) + i] = ray.and_then(|d| {
                 let den = n.dot(&d);
                 if den.abs() < 1e-12 {
                     return None;
