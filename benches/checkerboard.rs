@@ -1,0 +1,222 @@
+//! Checkerboard detection and stereo calibration: accuracy against the truth, and time.
+//!
+//! `cargo bench --bench checkerboard -- [--out DIR] [--views N] [--seed S] [--noise SIGMA]`
+//! renders N stereo views of a 9x6 board (20 mm squares) through a distorted 640x480 stereo pair
+//! with the independent test renderer (`tests/support/render.rs`), writes them as PNGs into DIR
+//! (default `target/checkerboard-bench`) with `truth.json` (rig, board, exact corner projections),
+//! runs our detector and calibration on them, prints a table and writes `ours.json`.
+//! `benches/opencv_checkerboard.py DIR` runs OpenCV on the same PNGs and compares.
+//! Times are medians of several repetitions, since the machine is shared.
+
+#[path = "../tests/support/render.rs"]
+mod render;
+
+use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions};
+use gelstereo::detect::checkerboard::{detect, DetectOptions};
+use gelstereo::geometry::{Camera, Rng, StereoRig, Vec2};
+use nalgebra::Rotation3;
+use render::*;
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn arg<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn cam_json(c: &Camera) -> serde_json::Value {
+    json!({
+        "width": c.width, "height": c.height,
+        "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
+        "dist": c.distortion.to_array(),
+    })
+}
+
+fn rig_json(r: &StereoRig) -> serde_json::Value {
+    let m = |i: usize| [r.rotation[(i, 0)], r.rotation[(i, 1)], r.rotation[(i, 2)]];
+    json!({
+        "left": cam_json(&r.left), "right": cam_json(&r.right),
+        "R": [m(0), m(1), m(2)],
+        "T": [r.translation.x, r.translation.y, r.translation.z],
+        "convention": "X_left = R X_right + T, mm",
+    })
+}
+
+fn pts_json(p: &[Vec2]) -> serde_json::Value {
+    json!(p.iter().map(|q| [q.x, q.y]).collect::<Vec<_>>())
+}
+
+/// Calibration errors against the truth, in the units of the comparison table.
+pub fn calib_errors(est: &StereoRig, truth: &StereoRig) -> serde_json::Value {
+    let cam = |e: &Camera, t: &Camera| {
+        json!({
+            "f_rel": ((e.fx - t.fx) / t.fx).abs().max(((e.fy - t.fy) / t.fy).abs()),
+            "c_px": (e.cx - t.cx).abs().max((e.cy - t.cy).abs()),
+        })
+    };
+    let rot = Rotation3::from_matrix_unchecked(est.rotation.transpose() * truth.rotation)
+        .angle()
+        .to_degrees();
+    json!({
+        "left": cam(&est.left, &truth.left),
+        "right": cam(&est.right, &truth.right),
+        "T_mm": (est.translation - truth.translation).norm(),
+        "R_deg": rot,
+    })
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let out: PathBuf = arg(&args, "--out", PathBuf::from("target/checkerboard-bench"));
+    let n: usize = arg(&args, "--views", 20);
+    let seed: u64 = arg(&args, "--seed", 21);
+    let noise: f64 = arg(&args, "--noise", 2.0);
+    let reps: usize = arg(&args, "--reps", 5);
+    std::fs::create_dir_all(&out).expect("output directory");
+
+    let truth = rig();
+    let board = board();
+    let mut rng = Rng::new(seed);
+    let poses: Vec<Pose> = (0..n)
+        .map(|_| random_pose(&truth, &board, &mut rng, 15.0))
+        .collect();
+    let mut images = Vec::new();
+    let mut views_truth = Vec::new();
+    for (i, p) in poses.iter().enumerate() {
+        let pr = p.in_right(&truth);
+        let l = render(&truth.left, &board, p, noise, 0.0, &mut rng);
+        let r = render(&truth.right, &board, &pr, noise, 0.0, &mut rng);
+        for (img, side) in [(&l, "left"), (&r, "right")] {
+            img.save(out.join(format!("view_{i:02}_{side}.png")))
+                .expect("write PNG");
+        }
+        views_truth.push(json!({
+            "left": pts_json(&render::truth(&truth.left, &board, p)),
+            "right": pts_json(&render::truth(&truth.right, &board, &pr)),
+        }));
+        images.push((l, r));
+    }
+    let truth_doc = json!({
+        "board": { "cols": board.cols, "rows": board.rows, "square_mm": board.square },
+        "rig": rig_json(&truth),
+        "noise_sigma": noise,
+        "views": views_truth,
+        "files": (0..n).map(|i| [format!("view_{i:02}_left.png"), format!("view_{i:02}_right.png")]).collect::<Vec<_>>(),
+    });
+    std::fs::write(
+        out.join("truth.json"),
+        serde_json::to_string_pretty(&truth_doc).expect("json"),
+    )
+    .expect("write truth.json");
+
+    // Detection: accuracy and the median time per image (one thread).
+    let opts = DetectOptions::default();
+    let mut sq = 0.0;
+    let mut count = 0usize;
+    let mut found = 0usize;
+    let mut times = Vec::new();
+    let mut views = Vec::new();
+    for (i, (l, r)) in images.iter().enumerate() {
+        let mut got = [None, None];
+        for (s, img) in [l, r].into_iter().enumerate() {
+            let mut t = Vec::new();
+            let mut res = None;
+            for _ in 0..reps {
+                let t0 = Instant::now();
+                res = Some(detect(img, &board, &opts));
+                t.push(t0.elapsed().as_secs_f64());
+            }
+            times.push(median(t));
+            if let Some(Ok(c)) = res {
+                let key = if s == 0 { "left" } else { "right" };
+                let tr = &views_truth[i][key];
+                for (k, p) in c.points.iter().enumerate() {
+                    let q = Vec2::new(
+                        tr[k][0].as_f64().unwrap_or(0.0),
+                        tr[k][1].as_f64().unwrap_or(0.0),
+                    );
+                    sq += (p - q).norm_squared();
+                    count += 1;
+                }
+                found += 1;
+                got[s] = Some(c.points);
+            }
+        }
+        let [a, b] = got;
+        views.push(StereoView { left: a, right: b });
+    }
+    let corner_rms = (sq / count.max(1) as f64).sqrt();
+    let detect_ms = median(times) * 1e3;
+
+    // Calibration: accuracy and time.
+    let mut t = Vec::new();
+    let mut calib = None;
+    for _ in 0..reps.min(3) {
+        let t0 = Instant::now();
+        calib = Some(calibrate_stereo(
+            &board,
+            &views,
+            (640, 480),
+            (640, 480),
+            &ZhangOptions::default(),
+        ));
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    let calib_ms = median(t) * 1e3;
+    let calib = calib.and_then(|c| c.ok());
+    let errors = calib.as_ref().map(|c| calib_errors(&c.rig, &truth));
+    let corners: Vec<serde_json::Value> = views
+        .iter()
+        .map(|v| {
+            json!({
+                "left": v.left.as_deref().map(pts_json),
+                "right": v.right.as_deref().map(pts_json),
+            })
+        })
+        .collect();
+    let doc = json!({
+        "detector": "gelstereo",
+        "corners": corners,
+        "images": 2 * n,
+        "found": found,
+        "corner_rms_px": corner_rms,
+        "detect_ms_per_image": detect_ms,
+        "calibration": calib.as_ref().map(|c| json!({
+            "rms_px": c.rms_px,
+            "rig": rig_json(&c.rig),
+            "errors": errors,
+            "ms": calib_ms,
+        })),
+    });
+    std::fs::write(
+        out.join("ours.json"),
+        serde_json::to_string_pretty(&doc).expect("json"),
+    )
+    .expect("write ours.json");
+    println!("views: {n} stereo pairs in {}", out.display());
+    println!(
+        "gelstereo detect: {found}/{} found, corner RMS {corner_rms:.4} px, {detect_ms:.2} ms/image",
+        2 * n
+    );
+    if let (Some(c), Some(e)) = (&calib, &errors) {
+        println!(
+            "gelstereo calibrate: rms {:.4} px, f rel err {:.2e}/{:.2e}, c err {:.3}/{:.3} px, T err {:.4} mm, R err {:.5} deg, {calib_ms:.0} ms",
+            c.rms_px,
+            e["left"]["f_rel"].as_f64().unwrap_or(f64::NAN),
+            e["right"]["f_rel"].as_f64().unwrap_or(f64::NAN),
+            e["left"]["c_px"].as_f64().unwrap_or(f64::NAN),
+            e["right"]["c_px"].as_f64().unwrap_or(f64::NAN),
+            e["T_mm"].as_f64().unwrap_or(f64::NAN),
+            e["R_deg"].as_f64().unwrap_or(f64::NAN),
+        );
+    }
+}
