@@ -301,28 +301,31 @@ impl Plane {
             .collect();
         let sum: f32 = k.iter().sum();
         k.iter_mut().for_each(|v| *v /= sum);
-        let (w, h) = (self.w as isize, self.h as isize);
+        let (w, h, r) = (self.w, self.h, rad as usize);
+        // Rows: a padded copy of each row so the inner loop needs no clamping.
         let mut tmp = vec![0f32; self.d.len()];
+        let mut pad = vec![0f32; w + 2 * r];
         for y in 0..h {
-            let row = &self.d[(y * w) as usize..((y + 1) * w) as usize];
-            for x in 0..w {
-                let mut acc = 0f32;
-                for (j, kv) in k.iter().enumerate() {
-                    let xx = (x + j as isize - rad).clamp(0, w - 1);
-                    acc += kv * row[xx as usize];
+            let row = &self.d[y * w..(y + 1) * w];
+            pad[r..r + w].copy_from_slice(row);
+            pad[..r].fill(row[0]);
+            pad[r + w..].fill(row[w - 1]);
+            let dst = &mut tmp[y * w..(y + 1) * w];
+            for (j, &kv) in k.iter().enumerate() {
+                for (d, &p) in dst.iter_mut().zip(&pad[j..j + w]) {
+                    *d += kv * p;
                 }
-                tmp[(y * w + x) as usize] = acc;
             }
         }
+        // Columns: whole rows scaled and added, which vectorises.
         let mut out = vec![0f32; self.d.len()];
         for y in 0..h {
-            for x in 0..w {
-                let mut acc = 0f32;
-                for (j, kv) in k.iter().enumerate() {
-                    let yy = (y + j as isize - rad).clamp(0, h - 1);
-                    acc += kv * tmp[(yy * w + x) as usize];
+            let dst = &mut out[y * w..(y + 1) * w];
+            for (j, &kv) in k.iter().enumerate() {
+                let yy = (y + j).saturating_sub(r).min(h - 1);
+                for (d, &p) in dst.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+                    *d += kv * p;
                 }
-                out[(y * w + x) as usize] = acc;
             }
         }
         Self {
