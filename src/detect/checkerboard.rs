@@ -472,18 +472,31 @@ fn axis_diff(a: Real, b: Real) -> Real {
 /// Gaussian weights (sigma `sw`, within radius `rad`) centred on the estimate, iterated to a fixed
 /// point. `None` if the fit is not a saddle or the estimate wanders off.
 fn refine_saddle(s: &Plane, p0: Vec2, sw: Real, rad: Real) -> Option<Vec2> {
+    refine_saddle_lit(s, p0, sw, rad, Vec2::zeros())
+}
+
+/// [`refine_saddle`] on the image divided by a linear illumination `1 + g . (x - p0)`: a brightness
+/// gradient across the window (vignetting, uneven lighting) breaks the X-junction's point symmetry
+/// and would shift the saddle by about `g pi sw^2 / 2` px.
+fn refine_saddle_lit(s: &Plane, p0: Vec2, sw: Real, rad: Real, g: Vec2) -> Option<Vec2> {
     let mut c = p0;
     let ri = rad.ceil() as isize;
     let inv2s2 = 1.0 / (2.0 * sw * sw);
     for _ in 0..12 {
         let (cx, cy) = (c.x.round() as isize, c.y.round() as isize);
-        if cx - ri < 0 || cy - ri < 0 || cx + ri >= s.w as isize || cy + ri >= s.h as isize {
+        if cx < 0 || cy < 0 || cx >= s.w as isize || cy >= s.h as isize {
+            return None;
+        }
+        // Windows are clipped at the image border (corners near it stay usable).
+        let (x0, x1) = ((cx - ri).max(0), (cx + ri).min(s.w as isize - 1));
+        let (y0, y1) = ((cy - ri).max(0), (cy + ri).min(s.h as isize - 1));
+        if (x1 - x0).min(y1 - y0) < ri {
             return None;
         }
         let mut ata = Matrix6::<Real>::zeros();
         let mut atb = Vector6::<Real>::zeros();
-        for y in cy - ri..=cy + ri {
-            for x in cx - ri..=cx + ri {
+        for y in y0..=y1 {
+            for x in x0..=x1 {
                 let dx = x as Real - c.x;
                 let dy = y as Real - c.y;
                 let r2 = dx * dx + dy * dy;
@@ -492,8 +505,9 @@ fn refine_saddle(s: &Plane, p0: Vec2, sw: Real, rad: Real) -> Option<Vec2> {
                 }
                 let wgt = (-r2 * inv2s2).exp();
                 let f = Vector6::new(dx * dx, dx * dy, dy * dy, dx, dy, 1.0);
+                let lit = 1.0 + g.x * (x as Real - p0.x) + g.y * (y as Real - p0.y);
                 ata += f * f.transpose() * wgt;
-                atb += f * (wgt * s.at(x as usize, y as usize) as Real);
+                atb += f * (wgt * s.at(x as usize, y as usize) as Real / lit);
             }
         }
         let q = ata.cholesky()?.solve(&atb);
@@ -612,8 +626,14 @@ impl<'a> Grower<'a> {
         for (di, dj) in STEPS {
             let a = (t.0 - di, t.1 - dj);
             let b = (t.0 - 2 * di, t.1 - 2 * dj);
+            let c = (t.0 - 3 * di, t.1 - 3 * dj);
             if let (Some(pa), Some(pb)) = (self.pos(a), self.pos(b)) {
-                let p = pa * 2.0 - pb;
+                // Perspective shrinks or stretches the steps along a line about geometrically.
+                let ratio = self.pos(c).map_or(1.0, |pc| {
+                    let r = (pa - pb).norm() / (pb - pc).norm().max(1e-9);
+                    r.clamp(0.5, 2.0)
+                });
+                let p = pa + (pa - pb) * ratio;
                 sum += p;
                 n += 1.0;
                 spacing = spacing.min((pa - pb).norm());
@@ -732,6 +752,61 @@ impl Grid {
     fn count(&self) -> usize {
         self.cells.iter().filter(|c| c.is_some()).count()
     }
+
+    fn fits_within(&self, board: &Board) -> bool {
+        (self.na <= board.rows && self.nb <= board.cols)
+            || (self.na <= board.cols && self.nb <= board.rows)
+    }
+
+    /// Drops sparse boundary rows and columns while the grid is larger than the board: a stray
+    /// corner-like feature just outside the board (a junction at its edge) adds a line of one or
+    /// two cells, a real board line is (nearly) full.
+    fn trimmed(mut self, board: &Board) -> Self {
+        while !self.fits_within(board) && self.na > 1 && self.nb > 1 {
+            let (na, nb) = (self.na, self.nb);
+            let row = |a: usize| {
+                (0..nb)
+                    .filter(|&b| self.cells[a * nb + b].is_some())
+                    .count()
+            };
+            let col = |b: usize| {
+                (0..na)
+                    .filter(|&a| self.cells[a * nb + b].is_some())
+                    .count()
+            };
+            // (count, length, which): 0 first row, 1 last row, 2 first column, 3 last column.
+            let lines = [
+                (row(0), nb, 0),
+                (row(na - 1), nb, 1),
+                (col(0), na, 2),
+                (col(nb - 1), na, 3),
+            ];
+            let Some(&(count, len, which)) =
+                lines.iter().min_by(|x, y| (x.0 * y.1).cmp(&(y.0 * x.1)))
+            else {
+                break;
+            };
+            if 2 * count >= len {
+                break;
+            }
+            let keep = |a: usize, b: usize| match which {
+                0 => a > 0,
+                1 => a + 1 < na,
+                2 => b > 0,
+                _ => b + 1 < nb,
+            };
+            self.cells = (0..na * nb)
+                .filter(|&k| keep(k / nb, k % nb))
+                .map(|k| self.cells[k])
+                .collect();
+            if which < 2 {
+                self.na -= 1;
+            } else {
+                self.nb -= 1;
+            }
+        }
+        self
+    }
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -779,7 +854,7 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
         for &k in m.values() {
             tried[k] = true;
         }
-        let g = Grid::from_map(&m);
+        let g = Grid::from_map(&m).trimmed(board);
         let full = g.count() == g.na * g.nb;
         let fits = (g.na == board.rows && g.nb == board.cols)
             || (g.na == board.cols && g.nb == board.rows);
@@ -833,7 +908,8 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
             }
             let sw = (0.2 * near).clamp(1.0, 4.0);
             let rad = (2.5 * sw).min(0.6 * near);
-            pts[a * g.nb + b] = refine_saddle(&smooth, p, sw, rad).unwrap_or(p);
+            let lit = illumination_gradient(&smooth, &raw_pts, g.na, g.nb, a, b);
+            pts[a * g.nb + b] = refine_saddle_lit(&smooth, p, sw, rad, lit).unwrap_or(p);
         }
     }
     dists.sort_by(f64::total_cmp);
@@ -872,6 +948,80 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
         spacing_px,
         min_contrast: opts.min_contrast,
     })
+}
+
+/// The relative illumination gradient (1/px) at grid corner (a, b), from the grey levels of its
+/// four squares: with brightness = illumination x albedo and the illumination linear across the
+/// corner, the two bright squares give its slope along one diagonal and the two dark ones along
+/// the other.
+fn illumination_gradient(
+    s: &Plane,
+    pts: &[Option<Vec2>],
+    na: usize,
+    nb: usize,
+    a: usize,
+    b: usize,
+) -> Vec2 {
+    let at = |i: usize, j: usize| pts[i * nb + j];
+    let Some(p) = at(a, b) else {
+        return Vec2::zeros();
+    };
+    // Local grid steps, central where possible.
+    let step = |prev: Option<Vec2>, next: Option<Vec2>| match (prev, next) {
+        (Some(u), Some(v)) => Some((v - u) * 0.5),
+        (None, Some(v)) => Some(v - p),
+        (Some(u), None) => Some(p - u),
+        (None, None) => None,
+    };
+    let vr = step(
+        a.checked_sub(1).and_then(|i| at(i, b)),
+        (a + 1 < na).then(|| at(a + 1, b)).flatten(),
+    );
+    let vc = step(
+        b.checked_sub(1).and_then(|j| at(a, j)),
+        (b + 1 < nb).then(|| at(a, b + 1)).flatten(),
+    );
+    let (Some(vr), Some(vc)) = (vr, vc) else {
+        return Vec2::zeros();
+    };
+    let rad = (0.12 * vr.norm().min(vc.norm())).clamp(1.0, 4.0);
+    let mean = |q: Vec2| {
+        let (mut acc, mut n) = (0.0, 0.0);
+        let ri = rad.ceil() as i32;
+        for dy in -ri..=ri {
+            for dx in -ri..=ri {
+                if ((dx * dx + dy * dy) as Real) <= rad * rad {
+                    acc += s.sample(q.x + dx as Real, q.y + dy as Real);
+                    n += 1.0;
+                }
+            }
+        }
+        acc / n
+    };
+    // Squares on the diagonals: (+row +col, -row -col) and (+row -col, -row +col).
+    let q = [
+        p + (vr + vc) * 0.5,
+        p - (vr + vc) * 0.5,
+        p + (vr - vc) * 0.5,
+        p - (vr - vc) * 0.5,
+    ];
+    let v: Vec<Real> = q.iter().map(|&x| mean(x)).collect();
+    if v.iter().any(|&x| x.is_nan() || x <= 1.0) {
+        return Vec2::zeros();
+    }
+    // ln(I1 / I2) = g . (q1 - q2) on each diagonal.
+    let (d1, d2) = (q[0] - q[1], q[2] - q[3]);
+    let (l1, l2) = ((v[0] / v[1]).ln(), (v[2] / v[3]).ln());
+    let det = d1.x * d2.y - d1.y * d2.x;
+    if det.abs() < 1e-9 {
+        return Vec2::zeros();
+    }
+    let g = Vec2::new((l1 * d2.y - l2 * d1.y) / det, (d1.x * l2 - d2.x * l1) / det);
+    if g.norm() < 0.02 {
+        g
+    } else {
+        Vec2::zeros()
+    }
 }
 
 /// Median edge blur (px, sigma) of the image: at the midpoint of each grid edge the smoothed image's
