@@ -1,9 +1,13 @@
 //! Calibration: the calibration file format, in-air stereo calibration from checkerboards
-//! (Zhang's method) and the CPAM baseline (and, as they land, UMMR and MBSC).
+//! (Zhang's method), the CPAM baseline, UMMR and MBSC.
 
 pub mod cpam;
+pub mod evolution;
 pub mod file;
 pub mod lm;
+pub mod mbsc;
+pub mod polish;
+pub mod ummr;
 pub mod zhang;
 
 pub use file::{CalibrationFile, CalibrationFileError};
