@@ -163,8 +163,15 @@ fn cpam_on_single_plane_views_holds_the_principal_point_and_triangulates_the_pla
             });
         }
     }
-    let (c, model) =
-        calibrate_cpam(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
+    let (c, model) = calibrate_cpam(
+        &board,
+        &v,
+        (640, 480),
+        (640, 480),
+        &ZhangOptions::default(),
+        None,
+    )
+    .unwrap();
     assert!(c.principal_point_fixed);
     assert!(model.stack.interfaces.is_empty());
     // Corners of the views triangulate to a board of the right size.
@@ -213,4 +220,52 @@ fn outputs_load_back_through_the_importers() {
         serde_json::from_str(&std::fs::read_to_string(&files.report).unwrap()).unwrap();
     assert!(report["rms_px"].as_f64().unwrap() < 1e-6);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn cpam_on_fronto_parallel_views_needs_and_holds_initial_cameras() {
+    // A board on a flat plate square to the cameras: the focal length is undetermined.
+    let truth = rig();
+    let board = board();
+    let mut rng = Rng::new(41);
+    let mut v = Vec::new();
+    while v.len() < 8 {
+        let rot = Rotation3::from_axis_angle(&nalgebra::Vector3::z_axis(), rng.range(-0.5, 0.5));
+        let c =
+            nalgebra::Vector3::new(30.0 + rng.range(-50.0, 50.0), rng.range(-40.0, 40.0), 380.0);
+        let p = Pose {
+            rot,
+            t: c - rot * nalgebra::Vector3::new(80.0, 50.0, 0.0),
+        };
+        let l = render::truth(&truth.left, &board, &p);
+        let r = render::truth(&truth.right, &board, &p.in_right(&truth));
+        let ok = |pts: &[Vec2]| {
+            pts.iter()
+                .all(|q| q.x > 10.0 && q.y > 10.0 && q.x < 630.0 && q.y < 470.0)
+        };
+        if ok(&l) && ok(&r) {
+            v.push(StereoView {
+                left: Some(l),
+                right: Some(r),
+            });
+        }
+    }
+    let opts = ZhangOptions::default();
+    assert!(calibrate_cpam(&board, &v, (640, 480), (640, 480), &opts, None).is_err());
+    let (c, model) =
+        calibrate_cpam(&board, &v, (640, 480), (640, 480), &opts, Some(&truth)).unwrap();
+    assert!(c.focal_fixed && c.principal_point_fixed);
+    assert_eq!(c.rig.left.fx, truth.left.fx);
+    assert!(c.rms_px < 1e-3, "rms {}", c.rms_px);
+    let l = v[0].left.as_ref().unwrap();
+    let r = v[0].right.as_ref().unwrap();
+    let p0 = model
+        .reconstruct(&[l[0].x, l[0].y, r[0].x, r[0].y])
+        .unwrap()
+        .point;
+    let p8 = model
+        .reconstruct(&[l[8].x, l[8].y, r[8].x, r[8].y])
+        .unwrap()
+        .point;
+    assert!(((p8 - p0).norm() - 160.0).abs() < 0.5);
 }

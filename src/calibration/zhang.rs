@@ -35,8 +35,10 @@ pub struct ZhangOptions {
     pub fix_k3: bool,
     /// Keep p1 and p2 at zero.
     pub fix_tangential: bool,
-    /// Keep the principal point at the image centre.
+    /// Keep the principal point at the image centre (or at the initial cameras', when given).
     pub fix_principal_point: bool,
+    /// Keep the focal lengths at the initial cameras' (only with initial cameras).
+    pub fix_focal: bool,
 }
 
 /// One stereo view: the corners (board order, [`Corners::points`]) found in each image, if any.
@@ -121,6 +123,8 @@ pub struct MonoCalibration {
     /// Board poses `X_cam = R X_board + t` per view, as rotation vector and translation.
     pub poses: Vec<([Real; 3], [Real; 3])>,
     pub principal_point_fixed: bool,
+    /// The focal lengths were held at the initial camera's (views that cannot determine them).
+    pub focal_fixed: bool,
 }
 
 /// A stereo calibration with its quality figures.
@@ -142,6 +146,8 @@ pub struct StereoCalibration {
     /// The principal points were held at the image centres (single-plane views, see the module
     /// documentation).
     pub principal_point_fixed: bool,
+    /// The focal lengths were held at the initial cameras' (fronto-parallel single-plane views).
+    pub focal_fixed: bool,
 }
 
 // ------------------------------------------------------------------------------------------------
@@ -508,7 +514,13 @@ struct Solved {
     iterations: usize,
 }
 
-fn fixed_mask(n: usize, cams: &[usize], opts: &ZhangOptions, fix_pp: bool) -> Vec<bool> {
+fn fixed_mask(
+    n: usize,
+    cams: &[usize],
+    opts: &ZhangOptions,
+    fix_pp: bool,
+    fix_f: bool,
+) -> Vec<bool> {
     let mut fixed = vec![false; n];
     for c in 0..2 {
         if !cams.contains(&c) {
@@ -518,6 +530,10 @@ fn fixed_mask(n: usize, cams: &[usize], opts: &ZhangOptions, fix_pp: bool) -> Ve
             continue;
         }
         let o = c * CAM;
+        if fix_f || opts.fix_focal {
+            fixed[o] = true;
+            fixed[o + 1] = true;
+        }
         if fix_pp || opts.fix_principal_point {
             fixed[o + 2] = true;
             fixed[o + 3] = true;
@@ -556,7 +572,24 @@ pub fn calibrate_camera(
     size: (u32, u32),
     opts: &ZhangOptions,
 ) -> Result<MonoCalibration, ZhangError> {
-    calibrate_camera_named(board, views, size, opts, "the")
+    calibrate_camera_named(board, views, size, opts, "the", None)
+}
+
+/// Like [`calibrate_camera`], starting from `initial` instead of the closed form.
+pub fn calibrate_camera_from(
+    board: &Board,
+    views: &[Option<Vec<Vec2>>],
+    initial: &Camera,
+    opts: &ZhangOptions,
+) -> Result<MonoCalibration, ZhangError> {
+    calibrate_camera_named(
+        board,
+        views,
+        (initial.width, initial.height),
+        opts,
+        "the",
+        Some(initial),
+    )
 }
 
 fn calibrate_camera_named(
@@ -565,6 +598,7 @@ fn calibrate_camera_named(
     size: (u32, u32),
     opts: &ZhangOptions,
     camera: &'static str,
+    initial: Option<&Camera>,
 ) -> Result<MonoCalibration, ZhangError> {
     let sv: Vec<StereoView> = views
         .iter()
@@ -594,13 +628,26 @@ fn calibrate_camera_named(
             })?;
         hs.push(h);
     }
-    let (k, fix_pp) = match closed_form_intrinsics(&hs, size, opts.fix_principal_point) {
-        Ok(k) if k[(0, 0)] > 0.0 && k[(1, 1)] > 0.0 => (k, opts.fix_principal_point),
-        _ => (
-            closed_form_intrinsics(&hs, size, true)
-                .map_err(|reason| ZhangError::Degenerate { camera, reason })?,
-            true,
-        ),
+    // Start: the initial camera if given, else the closed form; views that do not determine the
+    // principal point (one plane) hold it at the centre, views that do not determine the focal
+    // length either (one fronto-parallel plane) hold both at the initial camera's.
+    let positive = |k: &Matrix3<Real>| k[(0, 0)] > 0.0 && k[(1, 1)] > 0.0;
+    let (k, fix_pp, fix_f) = if let Some(c) = initial {
+        (c.k(), opts.fix_principal_point, opts.fix_focal)
+    } else {
+        match closed_form_intrinsics(&hs, size, opts.fix_principal_point) {
+            Ok(k) if positive(&k) => (k, opts.fix_principal_point, false),
+            _ => match closed_form_intrinsics(&hs, size, true) {
+                Ok(k) if positive(&k) => (k, true, false),
+                Ok(_) => {
+                    return Err(ZhangError::Degenerate {
+                        camera,
+                        reason: "the closed-form focal length is not positive".into(),
+                    })
+                }
+                Err(reason) => return Err(ZhangError::Degenerate { camera, reason }),
+            },
+        }
     };
     let cam0 = Camera {
         width: size.0,
@@ -609,7 +656,7 @@ fn calibrate_camera_named(
         fy: k[(1, 1)],
         cx: k[(0, 2)],
         cy: k[(1, 2)],
-        distortion: Distortion::default(),
+        distortion: initial.map(|c| c.distortion).unwrap_or_default(),
     };
     let obs: Vec<[Option<&[Vec2]>; 2]> = views.iter().map(|v| [v.as_deref(), None]).collect();
     let prob = Problem::new(board, obs, [size, size]);
@@ -624,7 +671,7 @@ fn calibrate_camera_named(
         p[o..o + 3].copy_from_slice(r.scaled_axis().as_slice());
         p[o + 3..o + 6].copy_from_slice(t.as_slice());
     }
-    let mut fixed = fixed_mask(p.len(), &[0], opts, fix_pp);
+    let mut fixed = fixed_mask(p.len(), &[0], opts, fix_pp, fix_f);
     fixed[STEREO..VIEW0].iter_mut().for_each(|f| *f = true);
     for i in 0..views.len() {
         if views[i].is_none() {
@@ -652,6 +699,7 @@ fn calibrate_camera_named(
         std: CameraStd::from_slice(&s.std[..CAM]),
         poses,
         principal_point_fixed: fix_pp,
+        focal_fixed: fix_f,
     })
 }
 
@@ -663,12 +711,57 @@ pub fn calibrate_stereo(
     right_size: (u32, u32),
     opts: &ZhangOptions,
 ) -> Result<StereoCalibration, ZhangError> {
+    stereo_impl(board, views, [left_size, right_size], opts, None)
+}
+
+/// Like [`calibrate_stereo`], starting both cameras from `initial` (e.g. a nominal or in-air
+/// calibration) instead of the closed form; with [`ZhangOptions::fix_focal`] and
+/// [`ZhangOptions::fix_principal_point`] those stay at the initial values.
+pub fn calibrate_stereo_from(
+    board: &Board,
+    views: &[StereoView],
+    initial: &StereoRig,
+    opts: &ZhangOptions,
+) -> Result<StereoCalibration, ZhangError> {
+    let sizes = [
+        (initial.left.width, initial.left.height),
+        (initial.right.width, initial.right.height),
+    ];
+    stereo_impl(board, views, sizes, opts, Some(initial))
+}
+
+fn stereo_impl(
+    board: &Board,
+    views: &[StereoView],
+    sizes: [(u32, u32); 2],
+    opts: &ZhangOptions,
+    initial: Option<&StereoRig>,
+) -> Result<StereoCalibration, ZhangError> {
+    let [left_size, right_size] = sizes;
     check_counts(board, views)?;
     let lv: Vec<Option<Vec<Vec2>>> = views.iter().map(|v| v.left.clone()).collect();
     let rv: Vec<Option<Vec<Vec2>>> = views.iter().map(|v| v.right.clone()).collect();
     let (ml, mr) = rayon::join(
-        || calibrate_camera_named(board, &lv, left_size, opts, "left"),
-        || calibrate_camera_named(board, &rv, right_size, opts, "right"),
+        || {
+            calibrate_camera_named(
+                board,
+                &lv,
+                left_size,
+                opts,
+                "left",
+                initial.map(|r| &r.left),
+            )
+        },
+        || {
+            calibrate_camera_named(
+                board,
+                &rv,
+                right_size,
+                opts,
+                "right",
+                initial.map(|r| &r.right),
+            )
+        },
     );
     let (ml, mr) = (ml?, mr?);
     let both: Vec<usize> = (0..views.len())
@@ -725,6 +818,7 @@ pub fn calibrate_stereo(
         &[0, 1],
         opts,
         ml.principal_point_fixed || mr.principal_point_fixed,
+        ml.focal_fixed || mr.focal_fixed,
     );
     for (i, v) in views.iter().enumerate() {
         let o = VIEW0 + 6 * i;
@@ -786,6 +880,7 @@ pub fn calibrate_stereo(
         views: views_out,
         iterations: s.iterations,
         principal_point_fixed: ml.principal_point_fixed || mr.principal_point_fixed,
+        focal_fixed: ml.focal_fixed || mr.focal_fixed,
     })
 }
 
@@ -828,6 +923,7 @@ pub fn write_outputs(c: &StereoCalibration, dir: &std::path::Path) -> std::io::R
         "rotation_std_deg": c.rotation_std_deg,
         "translation_std_mm": c.translation_std_mm,
         "principal_point_fixed": c.principal_point_fixed,
+        "focal_fixed": c.focal_fixed,
         "iterations": c.iterations,
         "views": c.views,
     });
@@ -898,10 +994,10 @@ pub fn summary_table(c: &StereoCalibration) -> String {
         c.rms_px,
         c.views.len(),
         c.iterations,
-        if c.principal_point_fixed {
-            "; principal points held at the image centres (single-plane views)"
-        } else {
-            ""
+        match (c.principal_point_fixed, c.focal_fixed) {
+            (_, true) => "; focal lengths and principal points held at the initial cameras'",
+            (true, false) => "; principal points held at the image centres (single-plane views)",
+            _ => "",
         }
     );
     s
