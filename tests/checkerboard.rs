@@ -222,3 +222,52 @@ fn timing() {
     }
     eprintln!("detect {:?}", t.elapsed() / 5);
 }
+
+// ------------------------------------------------------------------------------------------------
+// On the simulator's images (its own renderer: vignetting, illumination gradient, refraction).
+
+#[path = "support/simulated.rs"]
+mod simulated;
+
+fn simulated_rms(design: &str, scene: gelstereo::sim::Scene, n: usize) -> (f64, usize, usize) {
+    let (cfg, frames) = simulated::frames(design, scene, n, 3);
+    let board = simulated::board(&cfg);
+    let (mut sq, mut count, mut found) = (0.0, 0, 0);
+    for f in &frames {
+        let (l, r) = detect_stereo(&f.left, &f.right, &board, &DetectOptions::default());
+        let mut turned = Vec::new();
+        for (res, left) in [(l, true), (r, false)] {
+            let Ok(c) = res else { continue };
+            let (s, m, t) = simulated::errors(&c.points, &simulated::exact(&f.truth, &board, left));
+            assert_eq!(m, board.len());
+            sq += s;
+            count += m;
+            found += 1;
+            turned.push(t);
+        }
+        // Both images of a pair name the same physical corner alike.
+        assert!(
+            turned.windows(2).all(|w| w[0] == w[1]),
+            "left and right disagree"
+        );
+    }
+    ((sq / count.max(1) as f64).sqrt(), found, 2 * frames.len())
+}
+
+#[test]
+fn simulated_in_air_corners_are_within_0_05_px_of_the_truth() {
+    for design in ["tip", "palm2"] {
+        let (rms, found, n) = simulated_rms(design, gelstereo::sim::Scene::Air, 8);
+        eprintln!("{design} air: corner RMS {rms:.4} px, {found} of {n} images");
+        assert!(rms < 0.05, "{design}: corner RMS {rms} px");
+        assert!(found + 2 >= n, "{design}: only {found} of {n} images");
+    }
+}
+
+#[test]
+fn simulated_boards_pressed_on_the_gel_are_found_through_the_refraction() {
+    let (rms, found, n) = simulated_rms("tip", gelstereo::sim::Scene::Checkerboard, 8);
+    eprintln!("tip through the gel: corner RMS {rms:.4} px, {found} of {n} images");
+    assert!(rms < 0.05, "corner RMS {rms} px");
+    assert!(found + 3 >= n, "only {found} of {n} images");
+}

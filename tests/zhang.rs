@@ -269,3 +269,172 @@ fn cpam_on_fronto_parallel_views_needs_and_holds_initial_cameras() {
         .point;
     assert!(((p8 - p0).norm() - 160.0).abs() < 0.5);
 }
+
+// ------------------------------------------------------------------------------------------------
+// On the simulator's recordings.
+
+#[path = "support/simulated.rs"]
+mod simulated;
+
+use gelstereo::calibration::zhang::StereoCalibration;
+use gelstereo::sim::Scene;
+
+fn simulated_calibration(design: &str, scene: Scene, n: usize) -> (StereoRig, StereoCalibration) {
+    use rayon::prelude::*;
+    let (cfg, frames) = simulated::frames(design, scene, n, 1);
+    let board = simulated::board(&cfg);
+    let views: Vec<StereoView> = frames
+        .par_iter()
+        .map(|f| {
+            let (l, r) = detect_stereo(&f.left, &f.right, &board, &DetectOptions::default());
+            StereoView::from_detections(l.ok().as_ref(), r.ok().as_ref())
+        })
+        .collect();
+    let size = (cfg.rig.left.width, cfg.rig.left.height);
+    let c = if scene == Scene::Air {
+        calibrate_stereo(&board, &views, size, size, &ZhangOptions::default())
+    } else {
+        calibrate_cpam(
+            &board,
+            &views,
+            size,
+            size,
+            &ZhangOptions::default(),
+            Some(&cfg.rig),
+        )
+        .map(|(c, _)| c)
+    }
+    .expect("calibration");
+    (cfg.rig, c)
+}
+
+/// (max relative focal error, max principal point error px, translation error mm, rotation
+/// error degrees).
+fn rig_errors(est: &StereoRig, truth: &StereoRig) -> (f64, f64, f64, f64) {
+    let mut f: f64 = 0.0;
+    let mut c: f64 = 0.0;
+    for (e, t) in [(&est.left, &truth.left), (&est.right, &truth.right)] {
+        f = f
+            .max(((e.fx - t.fx) / t.fx).abs())
+            .max(((e.fy - t.fy) / t.fy).abs());
+        c = c.max((e.cx - t.cx).abs()).max((e.cy - t.cy).abs());
+    }
+    (
+        f,
+        c,
+        (est.translation - truth.translation).norm(),
+        rotation_error_deg(&est.rotation, &truth.rotation),
+    )
+}
+
+#[test]
+fn twenty_simulated_in_air_views_meet_the_targets() {
+    // Palm2.0's board: 9 x 7 inner corners of 2 mm.
+    let (truth, c) = simulated_calibration("palm2", Scene::Air, 20);
+    let (f, pp, t, r) = rig_errors(&c.rig, &truth);
+    eprintln!(
+        "palm2 air: focal {:.4}%, principal point {pp:.3} px, T {t:.4} mm, R {r:.5} deg, rms {:.4} px",
+        100.0 * f,
+        c.rms_px
+    );
+    assert!(f < 1e-3, "focal length off by {f}");
+    assert!(pp < 0.5, "principal point off by {pp} px");
+    assert!(t < 0.05, "translation off by {t} mm");
+    assert!(r < 0.01, "rotation off by {r} deg");
+}
+
+#[test]
+fn twenty_simulated_in_air_views_of_the_small_tip_board() {
+    // The Tip's 7 x 5 corners give a rotation standard deviation of about 0.01 degrees, so only
+    // the intrinsics and translation are held to the targets; the rotation to its uncertainty.
+    let (truth, c) = simulated_calibration("tip", Scene::Air, 20);
+    let (f, pp, t, r) = rig_errors(&c.rig, &truth);
+    let r_std = c.rotation_std_deg.iter().map(|s| s * s).sum::<f64>().sqrt();
+    eprintln!(
+        "tip air: focal {:.4}%, principal point {pp:.3} px, T {t:.4} mm, R {r:.5} deg (std {r_std:.5}), rms {:.4} px",
+        100.0 * f,
+        c.rms_px
+    );
+    assert!(f < 1e-3 && pp < 0.5 && t < 0.05, "{f} {pp} {t}");
+    assert!(r < 3.0 * r_std, "rotation off by {r} deg, std {r_std}");
+}
+
+#[test]
+fn cpam_from_simulated_views_through_the_gel() {
+    let (_, c) = simulated_calibration("tip", Scene::Checkerboard, 15);
+    // The Tip's plate is square to the cameras: one fronto-parallel plane.
+    assert!(c.focal_fixed);
+    assert!(c.rms_px < 0.05, "rms {}", c.rms_px);
+}
+
+// ------------------------------------------------------------------------------------------------
+// The command line.
+
+fn gelstereo(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_gelstereo"))
+        .args(args)
+        .output()
+        .expect("run gelstereo")
+}
+
+#[test]
+fn calibrate_stereo_on_a_simulated_recording_writes_loadable_files() {
+    let dir = std::env::temp_dir().join(format!("gelstereo-cal-cli-{}", std::process::id()));
+    let rec = dir.join("air");
+    let out = dir.join("cal");
+    let rec_s = rec.to_string_lossy().to_string();
+    let out_s = out.to_string_lossy().to_string();
+    let o = gelstereo(&[
+        "simulate", "-c", "palm2", "--scene", "air", "--frames", "12", "--out", &rec_s, "--force",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = gelstereo(&["calibrate", "stereo", &rec_s, "--out", &out_s]);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(text.contains("RMS reprojection error"), "{text}");
+    assert!(text.contains("corners in both images of 12"), "{text}");
+    let rig = gelstereo::config::import::load_opencv(&out.join("stereo.yaml"), None, 1.0).unwrap();
+    let truth = gelstereo::config::SensorConfig::builtin("palm2")
+        .unwrap()
+        .rig;
+    let (f, pp, t, _) = rig_errors(&rig, &truth);
+    assert!(f < 2e-3 && pp < 1.0 && t < 0.1, "{f} {pp} {t}");
+    for name in ["left.yaml", "right.yaml", "calibration.json"] {
+        assert!(out.join(name).exists(), "{name}");
+    }
+    // Bad input is a usage error (exit code 2).
+    let o = gelstereo(&[
+        "calibrate",
+        "stereo",
+        &rec_s,
+        "--out",
+        &out_s,
+        "--board",
+        "9x7",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let missing = dir.join("nothing").to_string_lossy().to_string();
+    let o = gelstereo(&["calibrate", "stereo", &missing, "--out", &out_s]);
+    assert_eq!(o.status.code(), Some(2));
+    // A board the views do not show: every view rejected, the calibration fails (exit code 1).
+    let o = gelstereo(&[
+        "calibrate",
+        "stereo",
+        &rec_s,
+        "--out",
+        &out_s,
+        "--board",
+        "5x4x2",
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

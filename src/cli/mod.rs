@@ -2,6 +2,7 @@
 //! the binary's edge, so errors are `anyhow` here, carrying an exit code: 2 for bad input the user
 //! must fix (configuration, arguments), 1 for a failure while working.
 
+mod calibrate;
 mod pixels;
 mod simulate;
 
@@ -48,6 +49,9 @@ pub enum Command {
     Info(pixels::InfoArgs),
     /// Render a simulated sensor scene (rest, press, checkerboard, air, probe) into a recording.
     Simulate(simulate::SimulateArgs),
+    /// Camera calibration from checkerboard recordings (`calibrate stereo`).
+    #[command(subcommand)]
+    Calibrate(calibrate::CalibrateCommand),
 }
 
 /// An error with the exit code it should produce.
@@ -143,6 +147,7 @@ pub fn main() -> ExitCode {
         Command::Project(a) => pixels::project(a),
         Command::Info(a) => pixels::info(a),
         Command::Simulate(a) => simulate::simulate(a),
+        Command::Calibrate(c) => calibrate::calibrate(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

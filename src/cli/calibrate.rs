@@ -1,0 +1,309 @@
+//! `calibrate stereo`: checkerboard corners in every frame of a recording, then Zhang's stereo
+//! calibration; writes `left.yaml`, `right.yaml` (ROS camera_info), `stereo.yaml` (OpenCV, the file
+//! a sensor configuration imports) and `calibration.json` (quality figures).
+
+use super::{CliResult, Failure};
+use crate::calibration::cpam::{calibrate_cpam, cpam_model};
+use crate::calibration::zhang::{
+    calibrate_stereo, summary_table, write_outputs, StereoCalibration, StereoView, ZhangOptions,
+};
+use crate::detect::checkerboard::{detect_stereo, Board, Corners, DetectError, DetectOptions};
+use crate::geometry::{Real, StereoRig, Vec2};
+use crate::recording::{FrameTruth, Recording};
+use anyhow::anyhow;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rayon::prelude::*;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand, Debug)]
+pub enum CalibrateCommand {
+    /// In-air stereo calibration (Zhang's method) from checkerboard views; with --cpam, the CPAM
+    /// baseline from views through the gel.
+    Stereo(StereoArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct StereoArgs {
+    /// The recording directory.
+    pub recording: PathBuf,
+    /// Inner corners and square size, COLSxROWSxSQUARE (mm), e.g. 9x6x20 (default: the board of
+    /// the recording's configuration, whose `cols x rows` count squares).
+    #[arg(long)]
+    pub board: Option<Board>,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The views are through the gel (board pressed on the sensor): the result is the CPAM
+    /// baseline, refraction absorbed into the cameras, for plain triangulation.
+    #[arg(long)]
+    pub cpam: bool,
+    /// Keep k3 at zero.
+    #[arg(long)]
+    pub fix_k3: bool,
+    /// Keep p1 and p2 at zero.
+    #[arg(long)]
+    pub fix_tangential: bool,
+    /// Keep the principal points at the image centres.
+    #[arg(long)]
+    pub fix_principal_point: bool,
+    /// Reject views whose edges are blurred more than this (px, Gaussian sigma).
+    #[arg(long, default_value_t = 3.0)]
+    pub max_blur: Real,
+    /// Use only every n-th frame.
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+}
+
+pub fn calibrate(cmd: CalibrateCommand) -> CliResult {
+    match cmd {
+        CalibrateCommand::Stereo(a) => stereo(a),
+    }
+}
+
+/// One frame's detections.
+struct FrameResult {
+    index: usize,
+    left: Result<Corners, DetectError>,
+    right: Result<Corners, DetectError>,
+}
+
+fn board_of(a: &StereoArgs, rec: &Recording) -> CliResult<Board> {
+    if let Some(b) = a.board {
+        return Ok(b);
+    }
+    let spec = rec.config_ref().board.ok_or_else(|| {
+        Failure::usage(anyhow!(
+            "{}: the recording's configuration names no board; give --board COLSxROWSxSQUARE",
+            a.recording.display()
+        ))
+    })?;
+    Board::new(
+        (spec.cols as usize).saturating_sub(1),
+        (spec.rows as usize).saturating_sub(1),
+        spec.square,
+    )
+    .map_err(Failure::usage)
+}
+
+fn stereo(a: StereoArgs) -> CliResult {
+    if a.every == 0 {
+        return Err(Failure::usage(anyhow!("--every must be at least 1")));
+    }
+    if !(a.max_blur > 0.0 && a.max_blur.is_finite()) {
+        return Err(Failure::usage(anyhow!("--max-blur must be positive")));
+    }
+    let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
+    let board = board_of(&a, &rec)?;
+    let size = rec.image_size();
+    let size = (size.width, size.height);
+    let indices: Vec<usize> = (0..rec.len()).step_by(a.every).collect();
+    if indices.is_empty() {
+        return Err(Failure::usage(anyhow!(
+            "{}: the recording has no frames",
+            a.recording.display()
+        )));
+    }
+    let opts = DetectOptions {
+        max_blur_px: a.max_blur,
+        ..DetectOptions::default()
+    };
+
+    let bar = if std::io::stderr().is_terminal() {
+        ProgressBar::with_draw_target(Some(indices.len() as u64), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({eta})") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(format!("corners {board}"));
+    let results: Vec<Result<FrameResult, crate::recording::RecordingError>> = indices
+        .par_iter()
+        .map(|&i| {
+            let f = rec.frame(i)?;
+            let (left, right) = detect_stereo(&f.left, &f.right, &board, &opts);
+            bar.inc(1);
+            Ok(FrameResult {
+                index: i,
+                left,
+                right,
+            })
+        })
+        .collect();
+    bar.finish_and_clear();
+    let frames = results
+        .into_iter()
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(Failure::usage)?;
+
+    let views: Vec<StereoView> = frames
+        .iter()
+        .map(|f| StereoView::from_detections(f.left.as_ref().ok(), f.right.as_ref().ok()))
+        .collect();
+    let count = |l: bool, r: bool| {
+        views
+            .iter()
+            .filter(|v| v.left.is_some() == l && v.right.is_some() == r)
+            .count()
+    };
+    println!(
+        "{}: {} frames, board {board} ({} inner corners): corners in both images of {}, left only \
+         {}, right only {}, neither {}",
+        a.recording.display(),
+        frames.len(),
+        board.len(),
+        count(true, true),
+        count(true, false),
+        count(false, true),
+        count(false, false),
+    );
+    for f in &frames {
+        for (side, r) in [("left", &f.left), ("right", &f.right)] {
+            if let Err(e) = r {
+                println!("  rejected frame {} {side}: {e}", f.index);
+            }
+        }
+    }
+    let zopts = ZhangOptions {
+        fix_k3: a.fix_k3,
+        fix_tangential: a.fix_tangential,
+        fix_principal_point: a.fix_principal_point,
+        fix_focal: false,
+    };
+    let calib = if a.cpam {
+        // Views on a fronto-parallel plate cannot determine the focal lengths: those then stay at
+        // the configuration's in-air cameras.
+        let initial = rec.config_ref().rig;
+        calibrate_cpam(&board, &views, size, size, &zopts, Some(&initial)).map(|(c, _)| c)
+    } else {
+        calibrate_stereo(&board, &views, size, size, &zopts)
+    }
+    .map_err(|e| anyhow!("calibration failed: {e}"))?;
+    let files = write_outputs(&calib, &a.out)?;
+    println!();
+    print!("{}", summary_table(&calib));
+    truth_report(&rec, &frames, &calib, a.cpam);
+    println!(
+        "\nwrote {}, {}, {}, {}",
+        files.left.display(),
+        files.right.display(),
+        files.stereo.display(),
+        files.report.display()
+    );
+    if a.cpam {
+        println!(
+            "CPAM baseline: triangulate with {} and no refracting layers",
+            files.stereo.display()
+        );
+    }
+    Ok(())
+}
+
+/// The simulator's exact projection of corner (row, col) in one camera.
+fn exact(t: &FrameTruth, row: usize, col: usize, left: bool) -> Option<Vec2> {
+    t.corners
+        .iter()
+        .find(|q| q.row as usize == row && q.col as usize == col)
+        .and_then(|q| if left { q.left } else { q.right })
+}
+
+/// For simulated recordings: corner accuracy against the truth, the calibrated rig against the
+/// recording's cameras, and how well plain triangulation with the result reconstructs the corners
+/// (the CPAM comparison, for through-gel views).
+fn truth_report(rec: &Recording, frames: &[FrameResult], calib: &StereoCalibration, cpam: bool) {
+    let mut sq = 0.0;
+    let mut n = 0usize;
+    let mut rec_err = Vec::new();
+    let model = cpam_model(calib);
+    for f in frames {
+        let Some(t) = rec.truth(f.index).ok().flatten() else {
+            continue;
+        };
+        if t.corners.is_empty() {
+            continue;
+        }
+        // Symmetric boards may be ordered half a turn from the simulator's indices.
+        let mut turned = [false, false];
+        for (s, (res, left)) in [(&f.left, true), (&f.right, false)].into_iter().enumerate() {
+            let Ok(c) = res else { continue };
+            let err = |rev: bool| {
+                let (mut e, mut m) = (0.0, 0);
+                for (k, p) in c.points.iter().enumerate() {
+                    let j = if rev { c.points.len() - 1 - k } else { k };
+                    if let Some(q) = exact(&t, j / c.cols, j % c.cols, left) {
+                        e += (p - q).norm_squared();
+                        m += 1;
+                    }
+                }
+                (e, m)
+            };
+            let (a, b) = (err(false), err(true));
+            turned[s] = b.0 < a.0;
+            let (e, m) = if turned[s] { b } else { a };
+            sq += e;
+            n += m;
+        }
+        if let (Ok(l), Ok(r)) = (&f.left, &f.right) {
+            for (k, (pl, pr)) in l.points.iter().zip(&r.points).enumerate() {
+                let j = if turned[0] { l.points.len() - 1 - k } else { k };
+                let truth_pos = t
+                    .corners
+                    .iter()
+                    .find(|q| q.row as usize == j / l.cols && q.col as usize == j % l.cols)
+                    .map(|q| q.position);
+                let got = model.reconstruct(&[pl.x, pl.y, pr.x, pr.y]);
+                if let (Some(x), Some(p)) = (truth_pos, got) {
+                    rec_err.push((p.point - x).norm());
+                }
+            }
+        }
+    }
+    if n == 0 {
+        return;
+    }
+    println!("\nagainst the simulator's truth:");
+    println!(
+        "  corner RMS error {:.4} px over {n} corners",
+        (sq / n as Real).sqrt()
+    );
+    rig_errors(&calib.rig, &rec.config_ref().rig, cpam);
+    if !rec_err.is_empty() {
+        let mean = rec_err.iter().sum::<Real>() / rec_err.len() as Real;
+        println!(
+            "  plain triangulation of the corners with this calibration: mean error {mean:.4} mm \
+             over {} corners{}",
+            rec_err.len(),
+            if cpam { " (CPAM)" } else { "" }
+        );
+    }
+}
+
+fn rig_errors(est: &StereoRig, truth: &StereoRig, cpam: bool) {
+    let label = if cpam {
+        "vs the configuration's in-air cameras (CPAM absorbs refraction, so these differ)"
+    } else {
+        "vs the true cameras"
+    };
+    println!("  {label}:");
+    for (name, e, t) in [
+        ("left", &est.left, &truth.left),
+        ("right", &est.right, &truth.right),
+    ] {
+        println!(
+            "    {name:<5} fx {:+.4}%  fy {:+.4}%  cx {:+.3} px  cy {:+.3} px",
+            100.0 * (e.fx - t.fx) / t.fx,
+            100.0 * (e.fy - t.fy) / t.fy,
+            e.cx - t.cx,
+            e.cy - t.cy
+        );
+    }
+    let dr = nalgebra::Rotation3::from_matrix_unchecked(est.rotation.transpose() * truth.rotation)
+        .angle()
+        .to_degrees();
+    println!(
+        "    stereo translation error {:.4} mm, rotation error {:.5} deg",
+        (est.translation - truth.translation).norm(),
+        dr
+    );
+}
