@@ -12,8 +12,9 @@
 mod render;
 
 use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions};
-use gelstereo::detect::checkerboard::{detect, DetectOptions};
+use gelstereo::detect::checkerboard::{detect, detect_stereo, Board, DetectOptions};
 use gelstereo::geometry::{Camera, Rng, StereoRig, Vec2};
+use image::GrayImage;
 use nalgebra::Rotation3;
 use render::*;
 use serde_json::json;
@@ -74,6 +75,95 @@ pub fn calib_errors(est: &StereoRig, truth: &StereoRig) -> serde_json::Value {
     })
 }
 
+type Views = (
+    StereoRig,
+    Board,
+    Vec<(GrayImage, GrayImage)>,
+    Vec<serde_json::Value>,
+    Vec<[String; 2]>,
+);
+
+/// Views rendered by the test renderer and written as PNGs into `out`.
+fn rendered(out: &std::path::Path, n: usize, seed: u64, noise: f64) -> Views {
+    let truth = rig();
+    let board = board();
+    let mut rng = Rng::new(seed);
+    let poses: Vec<Pose> = (0..n)
+        .map(|_| random_pose(&truth, &board, &mut rng, 15.0))
+        .collect();
+    let mut images = Vec::new();
+    let mut views_truth = Vec::new();
+    let mut files = Vec::new();
+    for (i, p) in poses.iter().enumerate() {
+        let pr = p.in_right(&truth);
+        let l = render(&truth.left, &board, p, noise, 0.0, &mut rng);
+        let r = render(&truth.right, &board, &pr, noise, 0.0, &mut rng);
+        let names = [
+            format!("view_{i:02}_left.png"),
+            format!("view_{i:02}_right.png"),
+        ];
+        for (img, name) in [(&l, &names[0]), (&r, &names[1])] {
+            img.save(out.join(name)).expect("write PNG");
+        }
+        files.push(names);
+        views_truth.push(json!({
+            "left": pts_json(&render::truth(&truth.left, &board, p)),
+            "right": pts_json(&render::truth(&truth.right, &board, &pr)),
+        }));
+        images.push((l, r));
+    }
+    (truth, board, images, views_truth, files)
+}
+
+/// The frames of a simulated recording (layout `pair`), its true cameras and exact corners.
+fn from_recording(dir: &std::path::Path) -> Views {
+    use gelstereo::recording::Recording;
+    let rec = Recording::open(dir).expect("recording");
+    let cfg = rec.config();
+    let spec = cfg
+        .board
+        .expect("the recording's configuration has a board");
+    let board =
+        Board::new(spec.cols as usize - 1, spec.rows as usize - 1, spec.square).expect("board");
+    let mut images = Vec::new();
+    let mut views_truth = Vec::new();
+    let mut files = Vec::new();
+    for i in 0..rec.len() {
+        let f = rec.frame(i).expect("frame");
+        let t = rec.truth(i).expect("truth").expect("simulated recording");
+        let side = |left: bool| {
+            let pts: Vec<[f64; 2]> = (0..board.len())
+                .map(|k| {
+                    t.corners
+                        .iter()
+                        .find(|q| {
+                            q.row as usize == k / board.cols && q.col as usize == k % board.cols
+                        })
+                        .and_then(|q| if left { q.left } else { q.right })
+                        .map_or([f64::NAN, f64::NAN], |p| [p.x, p.y])
+                })
+                .collect();
+            json!(pts)
+        };
+        views_truth.push(json!({ "left": side(true), "right": side(false) }));
+        let paths = rec.frame_files(i);
+        let name = |k: usize| {
+            paths
+                .get(k)
+                .map(|p| {
+                    std::fs::canonicalize(p)
+                        .unwrap_or(p.clone())
+                        .display()
+                        .to_string()
+                })
+                .expect("pair layout")
+        };
+        files.push([name(0), name(1)]);
+        images.push((f.left, f.right));
+    }
+    (cfg.rig, board, images, views_truth, files)
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let out: PathBuf = arg(&args, "--out", PathBuf::from("target/checkerboard-bench"));
@@ -83,34 +173,24 @@ fn main() {
     let reps: usize = arg(&args, "--reps", 5);
     std::fs::create_dir_all(&out).expect("output directory");
 
-    let truth = rig();
-    let board = board();
-    let mut rng = Rng::new(seed);
-    let poses: Vec<Pose> = (0..n)
-        .map(|_| random_pose(&truth, &board, &mut rng, 15.0))
-        .collect();
-    let mut images = Vec::new();
-    let mut views_truth = Vec::new();
-    for (i, p) in poses.iter().enumerate() {
-        let pr = p.in_right(&truth);
-        let l = render(&truth.left, &board, p, noise, 0.0, &mut rng);
-        let r = render(&truth.right, &board, &pr, noise, 0.0, &mut rng);
-        for (img, side) in [(&l, "left"), (&r, "right")] {
-            img.save(out.join(format!("view_{i:02}_{side}.png")))
-                .expect("write PNG");
-        }
-        views_truth.push(json!({
-            "left": pts_json(&render::truth(&truth.left, &board, p)),
-            "right": pts_json(&render::truth(&truth.right, &board, &pr)),
-        }));
-        images.push((l, r));
-    }
+    let recording: Option<PathBuf> = args
+        .iter()
+        .position(|a| a == "--recording")
+        .and_then(|i| args.get(i + 1))
+        .map(PathBuf::from);
+    let (truth, board, images, views_truth, files) = match &recording {
+        Some(dir) => from_recording(dir),
+        None => rendered(&out, n, seed, noise),
+    };
+    let n = images.len();
+    let size = (truth.left.width, truth.left.height);
     let truth_doc = json!({
         "board": { "cols": board.cols, "rows": board.rows, "square_mm": board.square },
         "rig": rig_json(&truth),
         "noise_sigma": noise,
+        "source": recording.as_ref().map_or("benches/checkerboard.rs renderer".to_string(), |d| d.display().to_string()),
         "views": views_truth,
-        "files": (0..n).map(|i| [format!("view_{i:02}_left.png"), format!("view_{i:02}_right.png")]).collect::<Vec<_>>(),
+        "files": files,
     });
     std::fs::write(
         out.join("truth.json"),
@@ -127,26 +207,37 @@ fn main() {
     let mut views = Vec::new();
     for (i, (l, r)) in images.iter().enumerate() {
         let mut got = [None, None];
-        for (s, img) in [l, r].into_iter().enumerate() {
+        // Time one image at a time on one thread; keep the pair's detections (which agree on
+        // the ordering of symmetric boards).
+        for img in [l, r] {
             let mut t = Vec::new();
-            let mut res = None;
             for _ in 0..reps {
                 let t0 = Instant::now();
-                res = Some(detect(img, &board, &opts));
+                let _ = std::hint::black_box(detect(img, &board, &opts));
                 t.push(t0.elapsed().as_secs_f64());
             }
             times.push(median(t));
-            if let Some(Ok(c)) = res {
+        }
+        let (dl, dr) = detect_stereo(l, r, &board, &opts);
+        for (s, res) in [dl, dr].into_iter().enumerate() {
+            if let Ok(c) = res {
                 let key = if s == 0 { "left" } else { "right" };
                 let tr = &views_truth[i][key];
-                for (k, p) in c.points.iter().enumerate() {
-                    let q = Vec2::new(
-                        tr[k][0].as_f64().unwrap_or(0.0),
-                        tr[k][1].as_f64().unwrap_or(0.0),
-                    );
-                    sq += (p - q).norm_squared();
-                    count += 1;
-                }
+                let q = |k: usize| {
+                    Vec2::new(
+                        tr[k][0].as_f64().unwrap_or(f64::NAN),
+                        tr[k][1].as_f64().unwrap_or(f64::NAN),
+                    )
+                };
+                // Symmetric boards: the ordering (as is or half a turn) that fits the truth's.
+                let m = c.points.len();
+                let err = |rev: bool| -> f64 {
+                    (0..m)
+                        .map(|k| (c.points[k] - q(if rev { m - 1 - k } else { k })).norm_squared())
+                        .sum()
+                };
+                sq += err(false).min(err(true));
+                count += m;
                 found += 1;
                 got[s] = Some(c.points);
             }
@@ -165,8 +256,8 @@ fn main() {
         calib = Some(calibrate_stereo(
             &board,
             &views,
-            (640, 480),
-            (640, 480),
+            size,
+            size,
             &ZhangOptions::default(),
         ));
         t.push(t0.elapsed().as_secs_f64());
