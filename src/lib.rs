@@ -19,6 +19,7 @@
 pub mod calibration;
 pub mod cli;
 pub mod config;
+pub mod detect;
 pub mod geometry;
 pub mod recording;
 pub mod sensor;
