@@ -19,5 +19,7 @@
 pub mod calibration;
 pub mod cli;
 pub mod config;
+pub mod detect;
 pub mod geometry;
 pub mod sensor;
+pub mod track;

@@ -1,0 +1,790 @@
+//! The marker detector: sub-pixel centres of dark round markers on a bright, unevenly lit gel.
+//!
+//! A [`Detector`] is built once for an image size ([`Detector::new`]) and owns all its scratch
+//! buffers; [`Detector::detect`] then runs the steps below on each frame, allocating nothing once
+//! its buffers have grown to the frame's content (they are sized for a few thousand markers up
+//! front), and writes [`Blob`]s into a vector the caller owns and reuses.
+//!
+//! # Steps
+//! 1. **Background.** The brightest 2 x 2 mean in each block of `block` x `block` pixels. A block
+//!    is wider than a marker, so it always sees bare gel; the 2 x 2 mean keeps sensor noise from
+//!    lifting the maximum. A block that a marker (or a shadow) covers entirely is darker than its
+//!    neighbours and is raised to the median of its 3 x 3 neighbourhood.
+//! 2. **Threshold.** A pixel belongs to a marker when it is darker than `(1 - threshold)` times the
+//!    background there, the background interpolated bilinearly between block centres. Vignetting
+//!    and uneven light scale the gel and the paint alike, so a relative threshold holds across the
+//!    image. Blocks darker than `min_background` (the housing around the gel) detect nothing.
+//! 3. **Runs.** Each row is scanned for runs of member pixels; 16-pixel chunks without any are
+//!    skipped in one vectorised test. Each run sums its pixels' weights `w = threshold - value`
+//!    (the darkness beyond the threshold, which falls continuously to zero at the blob's edge, so a
+//!    pixel entering or leaving the blob through noise moves the centre by almost nothing) and
+//!    their first and second moments.
+//! 4. **Components.** Runs of consecutive rows that touch (8-connectivity) are joined by
+//!    union-find; each component's moments are the sums of its runs'.
+//! 5. **Blobs and filters.** The centre is the weighted centroid. A component is kept when its
+//!    area, its contrast (`1 - darkest / background`), its elongation (from the second moments of
+//!    its pixel set) and its fill (area over the area of the ellipse with the same moments) are in
+//!    range, and it does not touch the image border (a cut blob's centroid is biased).
+//! 6. **Refinement.** The thresholded centroid of step 5 is slightly pulled towards pixel centres
+//!    (the weights are not linear in how much of an edge pixel the paint covers). A few passes of
+//!    a windowed centroid of the relative darkness remove that; see [`Detector::refine`].
+//!
+//! Obliquely seen markers near the rim have a centroid that is not the projection of their centre;
+//! that bias depends on the sensor's geometry and is corrected after identification
+//! ([`crate::track::bias`]).
+
+use image::GrayImage;
+
+/// Scale of the fixed-point thresholds and weights (8 fractional bits).
+const FIX: f32 = 256.0;
+/// Pixels scanned per chunk in the fast skip of bright stretches.
+const CHUNK: usize = 16;
+/// A block is repaired when it is darker than this fraction of its brightest 4-neighbour.
+const REPAIR_FRACTION: f32 = 0.8;
+/// Run capacity reserved up front: enough for a few thousand markers of typical size.
+const RESERVED_RUNS: usize = 1 << 15;
+/// Blob capacity reserved up front.
+const RESERVED_BLOBS: usize = 1 << 12;
+
+/// Detector settings. Defaults suit markers of a few to about fifteen pixels across on 8-bit
+/// frames of a well-lit gel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DetectorParams {
+    /// Background block size (pixels); must exceed the largest marker's diameter.
+    pub block: usize,
+    /// Relative darkness for a pixel to belong to a marker: darker than `(1 - threshold)` x
+    /// background.
+    pub threshold: f32,
+    /// Blocks whose background is darker than this grey level detect nothing (the housing).
+    pub min_background: u8,
+    /// Least peak contrast `1 - darkest / background` of a marker.
+    pub min_contrast: f32,
+    /// Pixel count of a marker's blob.
+    pub min_area: u32,
+    pub max_area: u32,
+    /// Largest ratio of the blob's ellipse axes (obliquely seen markers near the rim are
+    /// elongated; two merged markers more so).
+    pub max_elongation: f64,
+    /// Least ratio of the pixel count to the area of the ellipse with the blob's second moments
+    /// (1 for a filled ellipse; irregular or hollow shapes fall below).
+    pub min_fill: f64,
+    /// Refinement passes (step 6); 0 keeps the thresholded centroid of step 5.
+    pub refine_passes: u32,
+    /// How far the refinement window reaches beyond the blob's ellipse (pixels).
+    pub refine_margin: f64,
+}
+
+impl Default for DetectorParams {
+    fn default() -> Self {
+        Self {
+            block: 16,
+            threshold: 0.35,
+            min_background: 40,
+            min_contrast: 0.45,
+            min_area: 8,
+            max_area: 1500,
+            max_elongation: 3.5,
+            min_fill: 0.7,
+            refine_passes: 1,
+            refine_margin: 1.0,
+        }
+    }
+}
+
+/// Why a detector cannot be built or run.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum DetectError {
+    #[error("the detector was built for {expected_w}x{expected_h} images, got {got_w}x{got_h}")]
+    Size {
+        expected_w: u32,
+        expected_h: u32,
+        got_w: u32,
+        got_h: u32,
+    },
+    #[error("image size {w}x{h} is too small (at least {min}x{min})")]
+    TooSmall { w: u32, h: u32, min: u32 },
+    #[error("detector parameter `{name}`: {reason}")]
+    Param {
+        name: &'static str,
+        reason: &'static str,
+    },
+    #[error("a {format} frame of {w}x{h} needs {expected} bytes, got {got}")]
+    FrameBytes {
+        format: &'static str,
+        w: u32,
+        h: u32,
+        expected: usize,
+        got: usize,
+    },
+}
+
+/// One detected marker blob.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Blob {
+    /// Weighted centroid (raw pixels).
+    pub x: f64,
+    pub y: f64,
+    /// Pixels in the blob.
+    pub area: u32,
+    /// Total weight (grey levels beyond the threshold, summed over the blob).
+    pub mass: f64,
+    /// Peak contrast `1 - darkest / background`.
+    pub contrast: f32,
+    /// Second central moments of the blob's pixel set: `[xx, xy, yy]` (pixels^2).
+    pub cov: [f64; 3],
+    /// Bounding box `[x0, y0, x1, y1]`, inclusive.
+    pub bbox: [u16; 4],
+}
+
+impl Blob {
+    /// The centre as a vector.
+    pub fn center(&self) -> crate::geometry::Vec2 {
+        crate::geometry::Vec2::new(self.x, self.y)
+    }
+
+    /// Semi-axes of the ellipse with the blob's second moments (a >= b) and the angle of the major
+    /// axis (radians, from +u towards +v). A filled ellipse's own semi-axes.
+    pub fn ellipse(&self) -> (f64, f64, f64) {
+        let [a, b, c] = self.cov;
+        let (l1, l2) = eigen2(a, b, c);
+        let angle = 0.5 * (2.0 * b).atan2(a - c);
+        (2.0 * l1.max(0.0).sqrt(), 2.0 * l2.max(0.0).sqrt(), angle)
+    }
+}
+
+/// Eigenvalues (descending) of the symmetric 2 x 2 matrix [[a, b], [b, c]].
+fn eigen2(a: f64, b: f64, c: f64) -> (f64, f64) {
+    let m = 0.5 * (a + c);
+    let d = (0.25 * (a - c) * (a - c) + b * b).sqrt();
+    (m + d, m - d)
+}
+
+/// A run of member pixels in one row, with the sums of its weights.
+#[derive(Clone, Copy, Debug, Default)]
+struct Run {
+    y: u32,
+    x0: u32,
+    /// One past the last pixel.
+    x1: u32,
+    sw: u64,
+    swx: u64,
+    swxx: u64,
+    vmin: u8,
+}
+
+/// Moments of one component.
+#[derive(Clone, Copy, Debug, Default)]
+struct Acc {
+    n: u64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+    sw: f64,
+    swx: f64,
+    swy: f64,
+    vmin: u8,
+    x0: u32,
+    y0: u32,
+    x1: u32,
+    y1: u32,
+}
+
+/// The marker detector for one image size. See the module documentation for the steps.
+#[derive(Clone, Debug)]
+pub struct Detector {
+    width: usize,
+    height: usize,
+    params: DetectorParams,
+    /// Background grid size (blocks across and down).
+    gw: usize,
+    gh: usize,
+    /// Block centres along x and y.
+    cx: Vec<f32>,
+    cy: Vec<f32>,
+    /// Horizontal interpolation segments: (first x, one past last x, left block).
+    segments: Vec<(usize, usize, usize)>,
+    /// Background per block (grey levels), and its repaired copy.
+    bg_raw: Vec<f32>,
+    bg: Vec<f32>,
+    /// Membership threshold per block, fixed point.
+    thr_grid: Vec<f32>,
+    /// Scratch: sums of two rows; the threshold of the current row (fixed point); the vertically
+    /// interpolated block thresholds of the current row.
+    pair: Vec<u16>,
+    thr_row: Vec<u16>,
+    gv: Vec<f32>,
+    runs: Vec<Run>,
+    parent: Vec<u32>,
+    slot: Vec<u32>,
+    accs: Vec<Acc>,
+}
+
+impl Detector {
+    /// A detector for `width` x `height` frames.
+    pub fn new(width: u32, height: u32, params: DetectorParams) -> Result<Self, DetectError> {
+        check_params(&params)?;
+        let min = 2 * params.block as u32;
+        if width < min || height < min {
+            return Err(DetectError::TooSmall {
+                w: width,
+                h: height,
+                min,
+            });
+        }
+        let (w, h, b) = (width as usize, height as usize, params.block);
+        let gw = w.div_ceil(b);
+        let gh = h.div_ceil(b);
+        let centres = |n: usize, len: usize| -> Vec<f32> {
+            (0..n)
+                .map(|i| {
+                    let lo = i * b;
+                    let hi = ((i + 1) * b).min(len);
+                    0.5 * (lo + hi - 1) as f32
+                })
+                .collect()
+        };
+        let cx = centres(gw, w);
+        let cy = centres(gh, h);
+        // Segment k covers the x between block centres k and k + 1 (the first from x = 0, the
+        // last to the right edge, where the values are clamped).
+        let mut segments = Vec::with_capacity(gw);
+        let mut start = 0;
+        for k in 0..gw - 1 {
+            let end = (cx[k + 1].ceil() as usize).min(w);
+            segments.push((start, end, k));
+            start = end;
+        }
+        segments.push((start, w, gw - 2));
+        Ok(Self {
+            width: w,
+            height: h,
+            params,
+            gw,
+            gh,
+            cx,
+            cy,
+            segments,
+            bg_raw: vec![0.0; gw * gh],
+            bg: vec![0.0; gw * gh],
+            thr_grid: vec![0.0; gw * gh],
+            pair: vec![0; w],
+            thr_row: vec![0; w],
+            gv: vec![0.0; gw],
+            runs: Vec::with_capacity(RESERVED_RUNS),
+            parent: Vec::with_capacity(RESERVED_RUNS),
+            slot: Vec::with_capacity(RESERVED_RUNS),
+            accs: Vec::with_capacity(RESERVED_BLOBS),
+        })
+    }
+
+    pub fn params(&self) -> &DetectorParams {
+        &self.params
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width as u32
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height as u32
+    }
+
+    /// The background (grey level) at a pixel, as the last [`detect`](Self::detect) estimated it.
+    pub fn background_at(&self, x: f64, y: f64) -> f32 {
+        let (k, fx) = locate(&self.cx, x as f32);
+        let (j, fy) = locate(&self.cy, y as f32);
+        let g = |j: usize, k: usize| self.bg[j * self.gw + k];
+        let top = g(j, k) + (g(j, k + 1) - g(j, k)) * fx;
+        let bot = g(j + 1, k) + (g(j + 1, k + 1) - g(j + 1, k)) * fx;
+        top + (bot - top) * fy
+    }
+
+    /// Finds the markers of one frame. `out` is cleared and filled, in raster order of the blobs'
+    /// first pixels.
+    pub fn detect(&mut self, image: &GrayImage, out: &mut Vec<Blob>) -> Result<(), DetectError> {
+        if image.width() as usize != self.width || image.height() as usize != self.height {
+            return Err(DetectError::Size {
+                expected_w: self.width as u32,
+                expected_h: self.height as u32,
+                got_w: image.width(),
+                got_h: image.height(),
+            });
+        }
+        out.clear();
+        let px: &[u8] = image.as_raw();
+        self.background(px);
+        self.runs_and_components(px);
+        self.blobs(out);
+        if self.params.refine_passes > 0 {
+            for b in out.iter_mut() {
+                self.refine(px, b);
+            }
+        }
+        Ok(())
+    }
+
+    /// Step 6: the centroid of the relative darkness `1 - value / background` (linear in the paint's
+    /// coverage of a pixel, so anti-aliased edges count exactly, and free of the lighting's
+    /// gradient) over a window: the blob's ellipse grown by `refine_margin`, centred on the current
+    /// estimate, with a soft edge one pixel wide. The window is symmetric about the estimate, so a
+    /// background level that is slightly off adds weight evenly on both sides and moves nothing;
+    /// each pass recentres it.
+    fn refine(&self, px: &[u8], blob: &mut Blob) {
+        let p = &self.params;
+        let (a, b, angle) = blob.ellipse();
+        let (big_a, big_b) = (a + p.refine_margin, b + p.refine_margin);
+        let (s, c) = angle.sin_cos();
+        let (ia, ib) = (1.0 / (big_a * big_a), 1.0 / (big_b * big_b));
+        let (qxx, qxy, qyy) = (
+            (c * c * ia + s * s * ib) as f32,
+            (c * s * (ia - ib)) as f32,
+            (s * s * ia + c * c * ib) as f32,
+        );
+        let edge = big_b as f32;
+        let outer = (1.0 + 0.5 / edge).powi(2);
+        let reach = big_a + 1.0;
+        let w = self.width;
+        let (mut cx, mut cy) = (blob.x, blob.y);
+        let b0 = self.background_at(cx, cy).max(1.0);
+        let gx = 0.5 * (self.background_at(cx + 1.0, cy) - self.background_at(cx - 1.0, cy));
+        let gy = 0.5 * (self.background_at(cx, cy + 1.0) - self.background_at(cx, cy - 1.0));
+        let (bx, by) = (cx, cy);
+        for _ in 0..p.refine_passes {
+            let x0 = (cx - reach).floor().max(0.0) as usize;
+            let x1 = ((cx + reach).ceil() as usize).min(w - 1);
+            let y0 = (cy - reach).floor().max(0.0) as usize;
+            let y1 = ((cy + reach).ceil() as usize).min(self.height - 1);
+            let (mut sw, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32);
+            for y in y0..=y1 {
+                let dy = (y as f64 - cy) as f32;
+                let gdy = (y as f64 - by) as f32 * gy;
+                let row = &px[y * w..(y + 1) * w];
+                for (x, &v) in row.iter().enumerate().take(x1 + 1).skip(x0) {
+                    let dx = (x as f64 - cx) as f32;
+                    let r2 = qxx * dx * dx + 2.0 * qxy * dx * dy + qyy * dy * dy;
+                    if r2 >= outer {
+                        continue;
+                    }
+                    let m = ((1.0 - r2.sqrt()) * edge + 0.5).clamp(0.0, 1.0);
+                    let bg = b0 + gx * (x as f64 - bx) as f32 + gdy;
+                    let wgt = m * (1.0 - v as f32 / bg);
+                    sw += wgt;
+                    sx += wgt * dx;
+                    sy += wgt * dy;
+                }
+            }
+            if sw.is_nan() || sw <= 0.0 {
+                return;
+            }
+            cx += (sx / sw) as f64;
+            cy += (sy / sw) as f64;
+        }
+        if (cx - blob.x).abs() < 1.0 && (cy - blob.y).abs() < 1.0 {
+            blob.x = cx;
+            blob.y = cy;
+        }
+    }
+
+    /// Step 1 and the threshold grid of step 2.
+    fn background(&mut self, px: &[u8]) {
+        let (w, h, b) = (self.width, self.height, self.params.block);
+        for j in 0..self.gh {
+            let y_lo = j * b;
+            let y_hi = ((j + 1) * b).min(h);
+            let cells = &mut self.bg_raw[j * self.gw..(j + 1) * self.gw];
+            cells.iter_mut().for_each(|c| *c = 0.0);
+            let mut y = y_lo;
+            while y < y_hi {
+                let y2 = (y + 1).min(y_hi - 1);
+                let (ra, rb) = (&px[y * w..(y + 1) * w], &px[y2 * w..(y2 + 1) * w]);
+                for ((s, &a), &c) in self.pair.iter_mut().zip(ra).zip(rb) {
+                    *s = a as u16 + c as u16;
+                }
+                for (i, cell) in cells.iter_mut().enumerate() {
+                    let x_hi = ((i + 1) * b).min(w);
+                    let seg = &self.pair[i * b..x_hi];
+                    let mut m = 0u16;
+                    for q in seg.chunks(2) {
+                        let s = q[0] + q[q.len() - 1];
+                        m = m.max(s);
+                    }
+                    *cell = cell.max(m as f32);
+                }
+                y += 2;
+            }
+            cells.iter_mut().for_each(|c| *c *= 0.25);
+        }
+        // Repair blocks a marker or a shadow covered: darker than their brightest 4-neighbour by
+        // more than a vignetting gradient gives, raised to their 3 x 3 median.
+        let (gw, gh) = (self.gw, self.gh);
+        self.bg.copy_from_slice(&self.bg_raw);
+        for j in 0..gh {
+            for i in 0..gw {
+                let v = self.bg_raw[j * gw + i];
+                let mut m4 = 0.0f32;
+                for (dj, di) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                    let (jj, ii) = (j as i64 + dj, i as i64 + di);
+                    if jj >= 0 && ii >= 0 && (jj as usize) < gh && (ii as usize) < gw {
+                        m4 = m4.max(self.bg_raw[jj as usize * gw + ii as usize]);
+                    }
+                }
+                if v < REPAIR_FRACTION * m4 {
+                    let mut nb = [0.0f32; 9];
+                    let mut n = 0;
+                    for jj in j.saturating_sub(1)..(j + 2).min(gh) {
+                        for ii in i.saturating_sub(1)..(i + 2).min(gw) {
+                            nb[n] = self.bg_raw[jj * gw + ii];
+                            n += 1;
+                        }
+                    }
+                    let nb = &mut nb[..n];
+                    nb.sort_unstable_by(f32::total_cmp);
+                    self.bg[j * gw + i] = v.max(nb[n / 2]);
+                }
+            }
+        }
+        let keep = (1.0 - self.params.threshold) * FIX;
+        let min_bg = self.params.min_background as f32;
+        for (t, &g) in self.thr_grid.iter_mut().zip(&self.bg) {
+            *t = if g >= min_bg { g * keep } else { 0.0 };
+        }
+    }
+
+    /// The fixed-point threshold of row `y` into `thr_row`.
+    fn threshold_row(&mut self, y: usize) {
+        let (j, fy) = locate(&self.cy, y as f32);
+        let gw = self.gw;
+        let (top, bot) = (
+            &self.thr_grid[j * gw..(j + 1) * gw],
+            &self.thr_grid[(j + 1) * gw..],
+        );
+        for ((g, &t), &b) in self.gv.iter_mut().zip(top).zip(bot) {
+            *g = t + (b - t) * fy;
+        }
+        for &(x0, x1, k) in &self.segments {
+            let (c0, c1) = (self.cx[k], self.cx[k + 1]);
+            let (g0, dg) = (self.gv[k], self.gv[k + 1] - self.gv[k]);
+            let inv = 1.0 / (c1 - c0);
+            for (i, t) in self.thr_row[x0..x1].iter_mut().enumerate() {
+                let f = (((x0 + i) as f32 - c0) * inv).clamp(0.0, 1.0);
+                *t = (g0 + dg * f) as u16;
+            }
+        }
+    }
+
+    /// Steps 2-4: member runs of every row, joined into components.
+    fn runs_and_components(&mut self, px: &[u8]) {
+        let w = self.width;
+        self.runs.clear();
+        self.parent.clear();
+        let mut prev = 0..0;
+        for y in 0..self.height {
+            self.threshold_row(y);
+            let row = &px[y * w..(y + 1) * w];
+            let first = self.runs.len();
+            let mut open: Option<Run> = None;
+            let mut x = 0;
+            while x < w {
+                let end = (x + CHUNK).min(w);
+                if open.is_none() && !any_dark(&row[x..end], &self.thr_row[x..end]) {
+                    x = end;
+                    continue;
+                }
+                for (xx, (&v, &t)) in row[x..end]
+                    .iter()
+                    .zip(&self.thr_row[x..end])
+                    .enumerate()
+                    .map(|(i, q)| (x + i, q))
+                {
+                    let t = t as u32;
+                    let p = (v as u32) << 8;
+                    if p < t {
+                        let wgt = (t - p) as u64;
+                        let r = open.get_or_insert(Run {
+                            y: y as u32,
+                            x0: xx as u32,
+                            x1: xx as u32,
+                            vmin: u8::MAX,
+                            ..Run::default()
+                        });
+                        r.x1 = xx as u32 + 1;
+                        r.sw += wgt;
+                        r.swx += wgt * xx as u64;
+                        r.swxx += wgt * (xx * xx) as u64;
+                        r.vmin = r.vmin.min(v);
+                    } else if let Some(r) = open.take() {
+                        self.runs.push(r);
+                    }
+                }
+                x = end;
+            }
+            if let Some(r) = open.take() {
+                self.runs.push(r);
+            }
+            let cur = first..self.runs.len();
+            for i in cur.clone() {
+                self.parent.push(i as u32);
+            }
+            // Join with the previous row's runs that touch (8-connectivity), by a merge walk.
+            let (mut a, mut c) = (prev.start, cur.start);
+            while a < prev.end && c < cur.end {
+                let (ra, rc) = (&self.runs[a], &self.runs[c]);
+                if ra.x0 <= rc.x1 && rc.x0 <= ra.x1 {
+                    union(&mut self.parent, a as u32, c as u32);
+                }
+                if ra.x1 < rc.x1 {
+                    a += 1;
+                } else {
+                    c += 1;
+                }
+            }
+            prev = cur;
+        }
+    }
+
+    /// Step 5: component moments, centres and filters.
+    fn blobs(&mut self, out: &mut Vec<Blob>) {
+        self.accs.clear();
+        self.slot.clear();
+        self.slot.resize(self.runs.len(), u32::MAX);
+        for i in 0..self.runs.len() {
+            let root = find(&mut self.parent, i as u32) as usize;
+            let r = self.runs[i];
+            if self.slot[root] == u32::MAX {
+                self.slot[root] = self.accs.len() as u32;
+                self.accs.push(Acc {
+                    vmin: u8::MAX,
+                    x0: u32::MAX,
+                    y0: u32::MAX,
+                    ..Acc::default()
+                });
+            }
+            let a = &mut self.accs[self.slot[root] as usize];
+            let n = (r.x1 - r.x0) as u64;
+            let (x0, x1, y) = (r.x0 as u64, r.x1 as u64, r.y as f64);
+            // Sums of x and x^2 over x0..x1 in closed form.
+            let sx = (n * (x0 + x1 - 1)) as f64 * 0.5;
+            let sq = |m: u64| m * (m + 1) * (2 * m + 1) / 6;
+            let sxx = (sq(x1 - 1) - if x0 > 0 { sq(x0 - 1) } else { 0 }) as f64;
+            a.n += n;
+            a.sx += sx;
+            a.sy += y * n as f64;
+            a.sxx += sxx;
+            a.sxy += y * sx;
+            a.syy += y * y * n as f64;
+            let sw = r.sw as f64;
+            a.sw += sw;
+            a.swx += r.swx as f64;
+            a.swy += y * sw;
+            a.vmin = a.vmin.min(r.vmin);
+            a.x0 = a.x0.min(r.x0);
+            a.x1 = a.x1.max(r.x1 - 1);
+            a.y0 = a.y0.min(r.y);
+            a.y1 = a.y1.max(r.y);
+        }
+        let p = self.params;
+        let (wmax, hmax) = (self.width as u32 - 1, self.height as u32 - 1);
+        for i in 0..self.accs.len() {
+            let a = self.accs[i];
+            if a.n < p.min_area as u64 || a.n > p.max_area as u64 || a.sw <= 0.0 {
+                continue;
+            }
+            if a.x0 == 0 || a.y0 == 0 || a.x1 >= wmax || a.y1 >= hmax {
+                continue;
+            }
+            let n = a.n as f64;
+            let (mx, my) = (a.sx / n, a.sy / n);
+            let cov = [
+                a.sxx / n - mx * mx,
+                a.sxy / n - mx * my,
+                a.syy / n - my * my,
+            ];
+            let (l1, l2) = eigen2(cov[0], cov[1], cov[2]);
+            // A one-pixel-wide blob has l2 = 0; the pixel's own extent (1/12) keeps it finite.
+            let (l1, l2) = (l1 + 1.0 / 12.0, l2 + 1.0 / 12.0);
+            if l1 > p.max_elongation * p.max_elongation * l2 {
+                continue;
+            }
+            let fill = n / (4.0 * std::f64::consts::PI * (l1 * l2).sqrt());
+            if fill < p.min_fill {
+                continue;
+            }
+            let (x, y) = (a.swx / a.sw, a.swy / a.sw);
+            let bg = self.background_at(x, y);
+            let contrast = 1.0 - a.vmin as f32 / bg.max(1.0);
+            if contrast < p.min_contrast {
+                continue;
+            }
+            out.push(Blob {
+                x,
+                y,
+                area: a.n as u32,
+                mass: a.sw / FIX as f64,
+                contrast,
+                cov,
+                bbox: [a.x0 as u16, a.y0 as u16, a.x1 as u16, a.y1 as u16],
+            });
+        }
+    }
+}
+
+fn check_params(p: &DetectorParams) -> Result<(), DetectError> {
+    let bad = |name, reason| Err(DetectError::Param { name, reason });
+    if !(4..=256).contains(&p.block) {
+        return bad("block", "must be 4 to 256 pixels");
+    }
+    if !(p.threshold > 0.0 && p.threshold < 1.0) {
+        return bad("threshold", "must lie strictly between 0 and 1");
+    }
+    if !(0.0..1.0).contains(&p.min_contrast) {
+        return bad("min_contrast", "must lie in [0, 1)");
+    }
+    if p.min_area == 0 || p.min_area > p.max_area {
+        return bad("min_area", "must be positive and at most max_area");
+    }
+    if p.max_elongation.is_nan() || p.max_elongation < 1.0 {
+        return bad("max_elongation", "must be at least 1");
+    }
+    if !(0.0..=1.0).contains(&p.min_fill) {
+        return bad("min_fill", "must lie in [0, 1]");
+    }
+    if !(0.0..=16.0).contains(&p.refine_margin) {
+        return bad("refine_margin", "must lie in [0, 16] pixels");
+    }
+    Ok(())
+}
+
+/// The interval of block centres holding `t` and the fraction along it, clamped at the ends.
+#[inline]
+fn locate(centres: &[f32], t: f32) -> (usize, f32) {
+    let n = centres.len();
+    let step = if n > 1 { centres[1] - centres[0] } else { 1.0 };
+    let k = (((t - centres[0]) / step).floor().max(0.0) as usize).min(n - 2);
+    let f = ((t - centres[k]) / (centres[k + 1] - centres[k])).clamp(0.0, 1.0);
+    (k, f)
+}
+
+/// True if any pixel of the chunk is below its threshold (vectorised: no early exit).
+#[inline]
+fn any_dark(px: &[u8], thr: &[u16]) -> bool {
+    px.iter()
+        .zip(thr)
+        .fold(0u8, |acc, (&p, &t)| acc | ((((p as u16) << 8) < t) as u8))
+        != 0
+}
+
+fn find(parent: &mut [u32], mut i: u32) -> u32 {
+    let mut root = i;
+    while parent[root as usize] != root {
+        root = parent[root as usize];
+    }
+    while parent[i as usize] != root {
+        let next = parent[i as usize];
+        parent[i as usize] = root;
+        i = next;
+    }
+    root
+}
+
+/// Joins two sets; the root is always the smaller index, so a component's root is its first run.
+fn union(parent: &mut [u32], a: u32, b: u32) {
+    let (ra, rb) = (find(parent, a), find(parent, b));
+    if ra != rb {
+        let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+        parent[hi as usize] = lo;
+    }
+}
+
+/// Grey from packed 8-bit RGB (ITU-R BT.601 luma, in integers). `out` is reshaped when its size
+/// differs (which allocates); otherwise it is overwritten in place.
+pub fn gray_from_rgb(
+    rgb: &[u8],
+    width: u32,
+    height: u32,
+    out: &mut GrayImage,
+) -> Result<(), DetectError> {
+    let n = width as usize * height as usize;
+    if rgb.len() != 3 * n {
+        return Err(DetectError::FrameBytes {
+            format: "RGB",
+            w: width,
+            h: height,
+            expected: 3 * n,
+            got: rgb.len(),
+        });
+    }
+    reshape(out, width, height);
+    for (g, p) in out.iter_mut().zip(rgb.chunks_exact(3)) {
+        *g = ((77 * p[0] as u32 + 150 * p[1] as u32 + 29 * p[2] as u32 + 128) >> 8) as u8;
+    }
+    Ok(())
+}
+
+/// Grey from packed YUYV 4:2:2 (V4L2 `YUYV`): the luma bytes.
+pub fn gray_from_yuyv(
+    yuyv: &[u8],
+    width: u32,
+    height: u32,
+    out: &mut GrayImage,
+) -> Result<(), DetectError> {
+    let n = width as usize * height as usize;
+    if yuyv.len() != 2 * n || width % 2 != 0 {
+        return Err(DetectError::FrameBytes {
+            format: "YUYV (even width)",
+            w: width,
+            h: height,
+            expected: 2 * n,
+            got: yuyv.len(),
+        });
+    }
+    reshape(out, width, height);
+    for (g, p) in out.iter_mut().zip(yuyv.chunks_exact(2)) {
+        *g = p[0];
+    }
+    Ok(())
+}
+
+fn reshape(img: &mut GrayImage, width: u32, height: u32) {
+    if img.width() != width || img.height() != height {
+        *img = GrayImage::new(width, height);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn union_find_keeps_the_smallest_index_as_root() {
+        let mut p: Vec<u32> = (0..6).collect();
+        union(&mut p, 4, 2);
+        union(&mut p, 5, 4);
+        union(&mut p, 1, 5);
+        assert_eq!(find(&mut p, 5), 1);
+        assert_eq!(find(&mut p, 2), 1);
+        assert_eq!(find(&mut p, 3), 3);
+    }
+
+    #[test]
+    fn locate_clamps_outside_the_centres() {
+        let c = [7.5f32, 23.5, 39.5];
+        assert_eq!(locate(&c, 0.0), (0, 0.0));
+        assert_eq!(locate(&c, 60.0), (1, 1.0));
+        let (k, f) = locate(&c, 31.5);
+        assert_eq!(k, 1);
+        assert!((f - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn converters_check_sizes_and_take_luma() {
+        let mut g = GrayImage::new(1, 1);
+        gray_from_rgb(&[255, 255, 255, 0, 0, 0], 2, 1, &mut g).unwrap();
+        assert_eq!(g.as_raw(), &vec![255, 0]);
+        gray_from_yuyv(&[10, 128, 20, 128], 2, 1, &mut g).unwrap();
+        assert_eq!(g.as_raw(), &vec![10, 20]);
+        assert!(gray_from_rgb(&[0; 5], 2, 1, &mut g).is_err());
+        assert!(gray_from_yuyv(&[0; 6], 3, 1, &mut g).is_err());
+    }
+}
