@@ -11,23 +11,29 @@
 //!    lifting the maximum. A block that a marker (or a shadow) covers entirely is darker than its
 //!    neighbours and is raised to the median of its 3 x 3 neighbourhood.
 //! 2. **Threshold.** A pixel belongs to a marker when it is darker than `(1 - threshold)` times the
-//!    background there, the background interpolated bilinearly between block centres. Vignetting
-//!    and uneven light scale the gel and the paint alike, so a relative threshold holds across the
-//!    image. Blocks darker than `min_background` (the housing around the gel) detect nothing.
-//! 3. **Runs.** Each row is scanned for runs of member pixels; 16-pixel chunks without any are
-//!    skipped in one vectorised test. Each run sums its pixels' weights `w = threshold - value`
-//!    (the darkness beyond the threshold, which falls continuously to zero at the blob's edge, so a
-//!    pixel entering or leaving the blob through noise moves the centre by almost nothing) and
-//!    their first and second moments.
+//!    background there. Vignetting and uneven light scale the gel and the paint alike, so a
+//!    relative threshold holds across the image. The background is interpolated bilinearly
+//!    between block centres, once per row and 16-pixel chunk (a grey level or two from the
+//!    per-pixel value: the pixel set only seeds step 6). Blocks darker than `min_background` (the
+//!    housing around the gel) detect nothing.
+//! 3. **Runs.** Each chunk of a row is compared with its threshold in one vector instruction; a
+//!    chunk without members costs nothing more, and the runs of the others are read off the
+//!    comparison's byte mask.
 //! 4. **Components.** Runs of consecutive rows that touch (8-connectivity) are joined by
-//!    union-find; each component's moments are the sums of its runs'.
-//! 5. **Blobs and filters.** The centre is the weighted centroid. A component is kept when its
-//!    area, its contrast (`1 - darkest / background`), its elongation (from the second moments of
-//!    its pixel set) and its fill (area over the area of the ellipse with the same moments) are in
-//!    range, and it does not touch the image border (a cut blob's centroid is biased).
-//! 6. **Refinement.** The thresholded centroid of step 5 is slightly pulled towards pixel centres
-//!    (the weights are not linear in how much of an edge pixel the paint covers). A few passes of
-//!    a windowed centroid of the relative darkness remove that; see [`Detector::refine`].
+//!    union-find; each component's pixel count and first and second moments are sums over its
+//!    runs in closed form.
+//! 5. **Filters.** A component is kept when its area, its contrast (`1 - darkest / background`),
+//!    its elongation (from its second moments) and its fill (area over the area of the ellipse with
+//!    the same moments) are in range, and it does not touch the image border (a marker cut by the
+//!    frame has no unbiased centre).
+//! 6. **Centre.** The centroid of the pixel set is within a few tenths of a pixel; the centre is
+//!    then the centroid of the relative darkness `1 - value / background` over a window: the
+//!    blob's ellipse grown by `refine_margin`, centred on the estimate, with a soft edge. Relative
+//!    darkness is linear in how much of a pixel the paint covers, so anti-aliased edge pixels
+//!    count exactly, and it does not lean towards the brighter side of a lighting gradient. The
+//!    window is symmetric about the estimate, so a slightly wrong background adds weight evenly on
+//!    both sides. On simulated frames this takes the centre error from about 0.045 px (a
+//!    thresholded centroid) to about 0.01 px.
 //!
 //! Obliquely seen markers near the rim have a centroid that is not the projection of their centre;
 //! that bias depends on the sensor's geometry and is corrected after identification
@@ -35,10 +41,10 @@
 
 use image::GrayImage;
 
-/// Scale of the fixed-point thresholds and weights (8 fractional bits).
-const FIX: f32 = 256.0;
-/// Pixels scanned per chunk in the fast skip of bright stretches.
+/// Pixels tested at once in the scan for member pixels.
 const CHUNK: usize = 16;
+/// Lanes of the refinement's inner loop (two SSE vectors of f32).
+const LANES: usize = 8;
 /// A block is repaired when it is darker than this fraction of its brightest 4-neighbour.
 const REPAIR_FRACTION: f32 = 0.8;
 /// Run capacity reserved up front: enough for a few thousand markers of typical size.
@@ -68,7 +74,7 @@ pub struct DetectorParams {
     /// Least ratio of the pixel count to the area of the ellipse with the blob's second moments
     /// (1 for a filled ellipse; irregular or hollow shapes fall below).
     pub min_fill: f64,
-    /// Refinement passes (step 6); 0 keeps the thresholded centroid of step 5.
+    /// Passes of the windowed centroid (step 6); 0 keeps the centroid of the pixel set.
     pub refine_passes: u32,
     /// How far the refinement window reaches beyond the blob's ellipse (pixels).
     pub refine_margin: f64,
@@ -121,13 +127,11 @@ pub enum DetectError {
 /// One detected marker blob.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Blob {
-    /// Weighted centroid (raw pixels).
+    /// Centre (raw pixels).
     pub x: f64,
     pub y: f64,
     /// Pixels in the blob.
     pub area: u32,
-    /// Total weight (grey levels beyond the threshold, summed over the blob).
-    pub mass: f64,
     /// Peak contrast `1 - darkest / background`.
     pub contrast: f32,
     /// Second central moments of the blob's pixel set: `[xx, xy, yy]` (pixels^2).
@@ -166,9 +170,6 @@ struct Run {
     x0: u32,
     /// One past the last pixel.
     x1: u32,
-    sw: u64,
-    swx: u64,
-    swxx: u64,
     vmin: u8,
 }
 
@@ -181,9 +182,6 @@ struct Acc {
     sxx: f64,
     sxy: f64,
     syy: f64,
-    sw: f64,
-    swx: f64,
-    swy: f64,
     vmin: u8,
     x0: u32,
     y0: u32,
@@ -203,17 +201,18 @@ pub struct Detector {
     /// Block centres along x and y.
     cx: Vec<f32>,
     cy: Vec<f32>,
-    /// Horizontal interpolation segments: (first x, one past last x, left block).
-    segments: Vec<(usize, usize, usize)>,
+
     /// Background per block (grey levels), and its repaired copy.
     bg_raw: Vec<f32>,
     bg: Vec<f32>,
-    /// Membership threshold per block, fixed point.
+    /// Membership threshold per block (grey levels).
     thr_grid: Vec<f32>,
-    /// Scratch: sums of two rows; the threshold of the current row (fixed point); the vertically
-    /// interpolated block thresholds of the current row.
-    pair: Vec<u16>,
-    thr_row: Vec<u16>,
+    /// Scratch: sums of two rows; the block thresholds interpolated to the current row.
+    pair: Vec<i16>,
+    quad: Vec<i16>,
+    colmax: Vec<i16>,
+    /// Per chunk of the scan: the block interval and fraction of its centre column.
+    chunk_at: Vec<(usize, f32)>,
     gv: Vec<f32>,
     runs: Vec<Run>,
     parent: Vec<u32>,
@@ -247,16 +246,12 @@ impl Detector {
         };
         let cx = centres(gw, w);
         let cy = centres(gh, h);
-        // Segment k covers the x between block centres k and k + 1 (the first from x = 0, the
-        // last to the right edge, where the values are clamped).
-        let mut segments = Vec::with_capacity(gw);
-        let mut start = 0;
-        for k in 0..gw - 1 {
-            let end = (cx[k + 1].ceil() as usize).min(w);
-            segments.push((start, end, k));
-            start = end;
-        }
-        segments.push((start, w, gw - 2));
+        let chunk_at = (0..w.div_ceil(CHUNK))
+            .map(|c| {
+                let mid = (c * CHUNK) as f32 + 0.5 * ((CHUNK.min(w - c * CHUNK)) as f32 - 1.0);
+                locate(&cx, mid)
+            })
+            .collect();
         Ok(Self {
             width: w,
             height: h,
@@ -265,12 +260,13 @@ impl Detector {
             gh,
             cx,
             cy,
-            segments,
             bg_raw: vec![0.0; gw * gh],
             bg: vec![0.0; gw * gh],
             thr_grid: vec![0.0; gw * gh],
             pair: vec![0; w],
-            thr_row: vec![0; w],
+            quad: vec![0; w],
+            colmax: vec![0; gw],
+            chunk_at,
             gv: vec![0.0; gw],
             runs: Vec::with_capacity(RESERVED_RUNS),
             parent: Vec::with_capacity(RESERVED_RUNS),
@@ -325,55 +321,84 @@ impl Detector {
         Ok(())
     }
 
-    /// Step 6: the centroid of the relative darkness `1 - value / background` (linear in the paint's
-    /// coverage of a pixel, so anti-aliased edges count exactly, and free of the lighting's
-    /// gradient) over a window: the blob's ellipse grown by `refine_margin`, centred on the current
-    /// estimate, with a soft edge one pixel wide. The window is symmetric about the estimate, so a
-    /// background level that is slightly off adds weight evenly on both sides and moves nothing;
-    /// each pass recentres it.
+    /// Step 6: the windowed centroid of the relative darkness (module documentation); each pass
+    /// recentres the window on the last estimate.
+    #[inline(never)]
     fn refine(&self, px: &[u8], blob: &mut Blob) {
         let p = &self.params;
-        let (a, b, angle) = blob.ellipse();
-        let (big_a, big_b) = (a + p.refine_margin, b + p.refine_margin);
-        let (s, c) = angle.sin_cos();
+        // The blob's axes from its second moments, without trigonometry.
+        let [a, b, c] = blob.cov;
+        let (l1, l2) = eigen2(a, b, c);
+        let (ex, ey) = if b.abs() > 1e-12 {
+            let (x, y) = (l1 - c, b);
+            let n = (x * x + y * y).sqrt();
+            (x / n, y / n)
+        } else if a >= c {
+            (1.0, 0.0)
+        } else {
+            (0.0, 1.0)
+        };
+        let big_a = 2.0 * l1.max(0.0).sqrt() + p.refine_margin;
+        let big_b = 2.0 * l2.max(0.0).sqrt() + p.refine_margin;
         let (ia, ib) = (1.0 / (big_a * big_a), 1.0 / (big_b * big_b));
         let (qxx, qxy, qyy) = (
-            (c * c * ia + s * s * ib) as f32,
-            (c * s * (ia - ib)) as f32,
-            (s * s * ia + c * c * ib) as f32,
+            ia * ex * ex + ib * ey * ey,
+            (ia - ib) * ex * ey,
+            ia * ey * ey + ib * ex * ex,
         );
-        let edge = big_b as f32;
-        let outer = (1.0 + 0.5 / edge).powi(2);
-        let reach = big_a + 1.0;
-        let w = self.width;
-        let (mut cx, mut cy) = (blob.x, blob.y);
-        let b0 = self.background_at(cx, cy).max(1.0);
-        let gx = 0.5 * (self.background_at(cx + 1.0, cy) - self.background_at(cx - 1.0, cy));
-        let gy = 0.5 * (self.background_at(cx, cy + 1.0) - self.background_at(cx, cy - 1.0));
-        let (bx, by) = (cx, cy);
+        // Soft edge on the squared normalised radius r2: near r = 1, (1 - r) ~ (1 - r2) / 2, so
+        // the window falls from 1 to 0 over about one pixel of the minor axis; it is 0 from
+        // r2 = 1 + 1 / B outwards, which also zeroes the corners of the window's bounding box.
+        let half_edge = 0.5 * big_b as f32;
+        let outer = 1.0 + 1.0 / big_b;
+        let det = qxx * qyy - qxy * qxy;
+        let (hx, hy) = ((outer * qyy / det).sqrt(), (outer * qxx / det).sqrt());
+        let (qxx, qxy2, qyy) = (qxx as f32, 2.0 * qxy as f32, qyy as f32);
+        let (w, h) = (self.width, self.height);
+        let (bx, by) = (blob.x, blob.y);
+        let (b0, gx, gy) = self.background_gradient(bx, by);
+        // 1 / background, to first order in the offset from the blob (the gradient over a window
+        // is a few per cent at most).
+        let ib0 = 1.0 / b0.max(1.0);
+        let (igx, igy) = (-gx * ib0 * ib0, -gy * ib0 * ib0);
+        let (mut cx, mut cy) = (bx, by);
         for _ in 0..p.refine_passes {
-            let x0 = (cx - reach).floor().max(0.0) as usize;
-            let x1 = ((cx + reach).ceil() as usize).min(w - 1);
-            let y0 = (cy - reach).floor().max(0.0) as usize;
-            let y1 = ((cy + reach).ceil() as usize).min(self.height - 1);
+            let x_lo = ceil_index(cx - hx);
+            let x_hi = floor_index(cx + hx).min(w - 1);
+            let y_lo = ceil_index(cy - hy);
+            let y_hi = floor_index(cy + hy).min(h - 1);
+            if x_lo > x_hi || y_lo > y_hi {
+                return;
+            }
+            // Whole lane blocks, shifted left where the row would end first (pixels outside the
+            // window weigh nothing).
+            let len = ((x_hi - x_lo + 1).div_ceil(LANES) * LANES).min(w);
+            let xs = x_lo.min(w - len);
+            let dx0 = (xs as f64 - cx) as f32;
+            let ibg_x = ib0 + igx * (xs as f64 - bx) as f32;
             let (mut sw, mut sx, mut sy) = (0.0f32, 0.0f32, 0.0f32);
-            for y in y0..=y1 {
+            for y in y_lo..=y_hi {
                 let dy = (y as f64 - cy) as f32;
-                let gdy = (y as f64 - by) as f32 * gy;
-                let row = &px[y * w..(y + 1) * w];
-                for (x, &v) in row.iter().enumerate().take(x1 + 1).skip(x0) {
-                    let dx = (x as f64 - cx) as f32;
-                    let r2 = qxx * dx * dx + 2.0 * qxy * dx * dy + qyy * dy * dy;
-                    if r2 >= outer {
-                        continue;
+                let row = &px[y * w + xs..y * w + xs + len];
+                let ibg0 = ibg_x + igy * (y as f64 - by) as f32;
+                let (qa, qb) = (qxy2 * dy, qyy * dy * dy);
+                let (mut rw, mut rx) = ([0.0f32; LANES], [0.0f32; LANES]);
+                for (blk, chunk) in row.chunks_exact(LANES).enumerate() {
+                    let base = (blk * LANES) as f32;
+                    for l in 0..LANES {
+                        let fi = base + l as f32;
+                        let dx = dx0 + fi;
+                        let r2 = (qxx * dx + qa) * dx + qb;
+                        let m = ((1.0 - r2) * half_edge + 0.5).clamp(0.0, 1.0);
+                        let wgt = m * (1.0 - chunk[l] as f32 * (ibg0 + igx * fi));
+                        rw[l] += wgt;
+                        rx[l] += wgt * dx;
                     }
-                    let m = ((1.0 - r2.sqrt()) * edge + 0.5).clamp(0.0, 1.0);
-                    let bg = b0 + gx * (x as f64 - bx) as f32 + gdy;
-                    let wgt = m * (1.0 - v as f32 / bg);
-                    sw += wgt;
-                    sx += wgt * dx;
-                    sy += wgt * dy;
                 }
+                let (rw, rx) = (rw.iter().sum::<f32>(), rx.iter().sum::<f32>());
+                sw += rw;
+                sx += rx;
+                sy += rw * dy;
             }
             if sw.is_nan() || sw <= 0.0 {
                 return;
@@ -387,7 +412,25 @@ impl Detector {
         }
     }
 
+    /// The background at a pixel and its gradient (grey levels per pixel), from the bilinear
+    /// patch of the block grid.
+    fn background_gradient(&self, x: f64, y: f64) -> (f32, f32, f32) {
+        let (k, fx) = locate(&self.cx, x as f32);
+        let (j, fy) = locate(&self.cy, y as f32);
+        let g = |j: usize, k: usize| self.bg[j * self.gw + k];
+        let (g00, g01, g10, g11) = (g(j, k), g(j, k + 1), g(j + 1, k), g(j + 1, k + 1));
+        let top = g00 + (g01 - g00) * fx;
+        let bot = g10 + (g11 - g10) * fx;
+        let v = top + (bot - top) * fy;
+        // Zero slope where the position is clamped outside the block centres.
+        let inside = |f: f32| if f > 0.0 && f < 1.0 { 1.0 } else { 0.0 };
+        let dx = ((g01 - g00) * (1.0 - fy) + (g11 - g10) * fy) / (self.cx[k + 1] - self.cx[k]);
+        let dy = (bot - top) / (self.cy[j + 1] - self.cy[j]);
+        (v, dx * inside(fx), dy * inside(fy))
+    }
+
     /// Step 1 and the threshold grid of step 2.
+    #[inline(never)]
     fn background(&mut self, px: &[u8]) {
         let (w, h, b) = (self.width, self.height, self.params.block);
         for j in 0..self.gh {
@@ -395,24 +438,28 @@ impl Detector {
             let y_hi = ((j + 1) * b).min(h);
             let cells = &mut self.bg_raw[j * self.gw..(j + 1) * self.gw];
             cells.iter_mut().for_each(|c| *c = 0.0);
+            self.colmax.iter_mut().for_each(|c| *c = 0);
             let mut y = y_lo;
             while y < y_hi {
                 let y2 = (y + 1).min(y_hi - 1);
                 let (ra, rb) = (&px[y * w..(y + 1) * w], &px[y2 * w..(y2 + 1) * w]);
                 for ((s, &a), &c) in self.pair.iter_mut().zip(ra).zip(rb) {
-                    *s = a as u16 + c as u16;
+                    *s = a as i16 + c as i16;
                 }
-                for (i, cell) in cells.iter_mut().enumerate() {
-                    let x_hi = ((i + 1) * b).min(w);
-                    let seg = &self.pair[i * b..x_hi];
-                    let mut m = 0u16;
-                    for q in seg.chunks(2) {
-                        let s = q[0] + q[q.len() - 1];
-                        m = m.max(s);
-                    }
-                    *cell = cell.max(m as f32);
+                // Sums of 2 x 2 pixels (every horizontal offset), in i16 so the maximum is one
+                // instruction per eight on baseline x86-64.
+                for (q, s) in self.quad.iter_mut().zip(self.pair.windows(2)) {
+                    *q = s[0] + s[1];
+                }
+                self.quad[w - 1] = 2 * self.pair[w - 1];
+                for (i, m) in self.colmax.iter_mut().enumerate() {
+                    let seg = &self.quad[i * b..((i + 1) * b).min(w)];
+                    *m = seg.iter().fold(*m, |m, &q| m.max(q));
                 }
                 y += 2;
+            }
+            for (c, &m) in cells.iter_mut().zip(&self.colmax) {
+                *c = m as f32;
             }
             cells.iter_mut().for_each(|c| *c *= 0.25);
         }
@@ -445,83 +492,62 @@ impl Detector {
                 }
             }
         }
-        let keep = (1.0 - self.params.threshold) * FIX;
+        let keep = 1.0 - self.params.threshold;
         let min_bg = self.params.min_background as f32;
         for (t, &g) in self.thr_grid.iter_mut().zip(&self.bg) {
             *t = if g >= min_bg { g * keep } else { 0.0 };
         }
     }
 
-    /// The fixed-point threshold of row `y` into `thr_row`.
-    fn threshold_row(&mut self, y: usize) {
-        let (j, fy) = locate(&self.cy, y as f32);
-        let gw = self.gw;
-        let (top, bot) = (
-            &self.thr_grid[j * gw..(j + 1) * gw],
-            &self.thr_grid[(j + 1) * gw..],
-        );
-        for ((g, &t), &b) in self.gv.iter_mut().zip(top).zip(bot) {
-            *g = t + (b - t) * fy;
-        }
-        for &(x0, x1, k) in &self.segments {
-            let (c0, c1) = (self.cx[k], self.cx[k + 1]);
-            let (g0, dg) = (self.gv[k], self.gv[k + 1] - self.gv[k]);
-            let inv = 1.0 / (c1 - c0);
-            for (i, t) in self.thr_row[x0..x1].iter_mut().enumerate() {
-                let f = (((x0 + i) as f32 - c0) * inv).clamp(0.0, 1.0);
-                *t = (g0 + dg * f) as u16;
-            }
-        }
-    }
-
     /// Steps 2-4: member runs of every row, joined into components.
+    #[inline(never)]
     fn runs_and_components(&mut self, px: &[u8]) {
-        let w = self.width;
+        let (w, gw) = (self.width, self.gw);
         self.runs.clear();
         self.parent.clear();
         let mut prev = 0..0;
         for y in 0..self.height {
-            self.threshold_row(y);
+            let (j, fy) = locate(&self.cy, y as f32);
+            let (top, bot) = (
+                &self.thr_grid[j * gw..(j + 1) * gw],
+                &self.thr_grid[(j + 1) * gw..(j + 2) * gw],
+            );
+            for ((g, &t), &b) in self.gv.iter_mut().zip(top).zip(bot) {
+                *g = t + (b - t) * fy;
+            }
             let row = &px[y * w..(y + 1) * w];
             let first = self.runs.len();
-            let mut open: Option<Run> = None;
-            let mut x = 0;
-            while x < w {
-                let end = (x + CHUNK).min(w);
-                if open.is_none() && !any_dark(&row[x..end], &self.thr_row[x..end]) {
-                    x = end;
-                    continue;
-                }
-                for (xx, (&v, &t)) in row[x..end]
-                    .iter()
-                    .zip(&self.thr_row[x..end])
-                    .enumerate()
-                    .map(|(i, q)| (x + i, q))
-                {
-                    let t = t as u32;
-                    let p = (v as u32) << 8;
-                    if p < t {
-                        let wgt = (t - p) as u64;
-                        let r = open.get_or_insert(Run {
-                            y: y as u32,
-                            x0: xx as u32,
-                            x1: xx as u32,
-                            vmin: u8::MAX,
-                            ..Run::default()
-                        });
-                        r.x1 = xx as u32 + 1;
-                        r.sw += wgt;
-                        r.swx += wgt * xx as u64;
-                        r.swxx += wgt * (xx * xx) as u64;
-                        r.vmin = r.vmin.min(v);
-                    } else if let Some(r) = open.take() {
-                        self.runs.push(r);
+            // The run still open at the end of the last chunk: (first x, darkest value so far).
+            let mut open: Option<u32> = None;
+            for (c, pc) in row.chunks(CHUNK).enumerate() {
+                let (k, f) = self.chunk_at[c];
+                let t = (self.gv[k] + (self.gv[k + 1] - self.gv[k]) * f) as u8;
+                let mut m = below_mask(pc, t);
+                let xc = (c * CHUNK) as u32;
+                let len = pc.len() as u32;
+                if let Some(x0) = open {
+                    // Continue the open run through the chunk's leading members.
+                    let n = ((!m).trailing_zeros() / 8).min(len);
+                    if n == len {
+                        continue;
                     }
+                    self.runs.push(run(row, y, x0, xc + n));
+                    open = None;
+                    m &= !((1u128 << (8 * n)) - 1);
                 }
-                x = end;
+                while m != 0 {
+                    let s = m.trailing_zeros() / 8;
+                    let e = s + (!(m >> (8 * s))).trailing_zeros() / 8;
+                    if e >= len {
+                        open = Some(xc + s);
+                        break;
+                    }
+                    self.runs.push(run(row, y, xc + s, xc + e));
+                    m &= !((1u128 << (8 * e)) - 1);
+                }
             }
-            if let Some(r) = open.take() {
-                self.runs.push(r);
+            if let Some(x0) = open {
+                self.runs.push(run(row, y, x0, w as u32));
             }
             let cur = first..self.runs.len();
             for i in cur.clone() {
@@ -544,7 +570,8 @@ impl Detector {
         }
     }
 
-    /// Step 5: component moments, centres and filters.
+    /// Steps 4-5: component moments, seed centres and filters.
+    #[inline(never)]
     fn blobs(&mut self, out: &mut Vec<Blob>) {
         self.accs.clear();
         self.slot.clear();
@@ -574,10 +601,6 @@ impl Detector {
             a.sxx += sxx;
             a.sxy += y * sx;
             a.syy += y * y * n as f64;
-            let sw = r.sw as f64;
-            a.sw += sw;
-            a.swx += r.swx as f64;
-            a.swy += y * sw;
             a.vmin = a.vmin.min(r.vmin);
             a.x0 = a.x0.min(r.x0);
             a.x1 = a.x1.max(r.x1 - 1);
@@ -588,7 +611,7 @@ impl Detector {
         let (wmax, hmax) = (self.width as u32 - 1, self.height as u32 - 1);
         for i in 0..self.accs.len() {
             let a = self.accs[i];
-            if a.n < p.min_area as u64 || a.n > p.max_area as u64 || a.sw <= 0.0 {
+            if a.n < p.min_area as u64 || a.n > p.max_area as u64 {
                 continue;
             }
             if a.x0 == 0 || a.y0 == 0 || a.x1 >= wmax || a.y1 >= hmax {
@@ -611,7 +634,7 @@ impl Detector {
             if fill < p.min_fill {
                 continue;
             }
-            let (x, y) = (a.swx / a.sw, a.swy / a.sw);
+            let (x, y) = (mx, my);
             let bg = self.background_at(x, y);
             let contrast = 1.0 - a.vmin as f32 / bg.max(1.0);
             if contrast < p.min_contrast {
@@ -621,7 +644,6 @@ impl Detector {
                 x,
                 y,
                 area: a.n as u32,
-                mass: a.sw / FIX as f64,
                 contrast,
                 cov,
                 bbox: [a.x0 as u16, a.y0 as u16, a.x1 as u16, a.y1 as u16],
@@ -661,18 +683,61 @@ fn check_params(p: &DetectorParams) -> Result<(), DetectError> {
 fn locate(centres: &[f32], t: f32) -> (usize, f32) {
     let n = centres.len();
     let step = if n > 1 { centres[1] - centres[0] } else { 1.0 };
-    let k = (((t - centres[0]) / step).floor().max(0.0) as usize).min(n - 2);
+    let k = (((t - centres[0]) / step).max(0.0) as usize).min(n - 2);
     let f = ((t - centres[k]) / (centres[k + 1] - centres[k])).clamp(0.0, 1.0);
     (k, f)
 }
 
-/// True if any pixel of the chunk is below its threshold (vectorised: no early exit).
+/// Byte i is 0xFF where pixel i of a chunk is below `t`, else 0: one compare on a full chunk
+/// (a byte mask, since baseline x86-64 builds it in a register, where a bit mask takes dozens of
+/// instructions). Bytes past a short chunk's end are 0.
 #[inline]
-fn any_dark(px: &[u8], thr: &[u16]) -> bool {
-    px.iter()
-        .zip(thr)
-        .fold(0u8, |acc, (&p, &t)| acc | ((((p as u16) << 8) < t) as u8))
-        != 0
+fn below_mask(px: &[u8], t: u8) -> u128 {
+    let mut b = [0u8; CHUNK];
+    if let Ok(p) = <&[u8; CHUNK]>::try_from(px) {
+        for (m, &v) in b.iter_mut().zip(p) {
+            *m = if v < t { 0xFF } else { 0 };
+        }
+    } else {
+        for (m, &v) in b.iter_mut().zip(px) {
+            *m = if v < t { 0xFF } else { 0 };
+        }
+    }
+    u128::from_le_bytes(b)
+}
+
+/// A run of row `y` over `x0..x1`, with its darkest value.
+#[inline]
+fn run(row: &[u8], y: usize, x0: u32, x1: u32) -> Run {
+    let vmin = row[x0 as usize..x1 as usize]
+        .iter()
+        .fold(u8::MAX, |m, &v| m.min(v));
+    Run {
+        y: y as u32,
+        x0,
+        x1,
+        vmin,
+    }
+}
+
+/// `ceil(t)` as an index, 0 for negative `t` (a cast, not the libm call baseline x86-64 makes).
+#[inline]
+fn ceil_index(t: f64) -> usize {
+    if t <= 0.0 {
+        return 0;
+    }
+    let f = t as usize;
+    f + ((f as f64) < t) as usize
+}
+
+/// `floor(t)` as an index, 0 for negative `t`.
+#[inline]
+fn floor_index(t: f64) -> usize {
+    if t <= 0.0 {
+        0
+    } else {
+        t as usize
+    }
 }
 
 fn find(parent: &mut [u32], mut i: u32) -> u32 {
