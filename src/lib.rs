@@ -21,5 +21,7 @@ pub mod cli;
 pub mod config;
 pub mod detect;
 pub mod geometry;
+pub mod recording;
 pub mod sensor;
+pub mod sim;
 pub mod track;
