@@ -24,3 +24,4 @@ pub mod geometry;
 pub mod recording;
 pub mod sensor;
 pub mod sim;
+pub mod track;
