@@ -275,25 +275,29 @@ pub fn calibrate(
             .map(|s| s.point)
     };
 
+    // The paper's terms: reconstructed minus layout distance for every pair of key markers.
+    let pair_residuals = |m: &StereoModel, out: &mut Vec<f64>| {
+        let pts: Vec<Option<Vec3>> = keys.iter().map(|&i| reconstruct(m, i)).collect();
+        for a in 0..keys.len() {
+            for b in a + 1..keys.len() {
+                let dq = (prep.layout[keys[a]] - prep.layout[keys[b]]).norm();
+                out.push(match (pts[a], pts[b]) {
+                    (Some(pa), Some(pb)) => (pa - pb).norm() - dq,
+                    _ => MISS_PENALTY,
+                });
+            }
+        }
+    };
+
     let objective = |x: &[f64]| -> f64 {
         let Some((m, v)) = model_at(x) else {
             return f64::INFINITY;
         };
         match method {
             Method::Paper => {
-                let pts: Vec<Option<Vec3>> = keys.iter().map(|&i| reconstruct(&m, i)).collect();
-                let (mut sum, mut count) = (0.0, 0usize);
-                for a in 0..keys.len() {
-                    for b in a + 1..keys.len() {
-                        let dq = (prep.layout[keys[a]] - prep.layout[keys[b]]).norm();
-                        sum += match (pts[a], pts[b]) {
-                            (Some(pa), Some(pb)) => ((pa - pb).norm() - dq).abs(),
-                            _ => MISS_PENALTY,
-                        };
-                        count += 1;
-                    }
-                }
-                sum / count.max(1) as f64
+                let mut r = Vec::new();
+                pair_residuals(&m, &mut r);
+                r.iter().map(|x| x.abs()).sum::<f64>() / r.len().max(1) as f64
             }
             Method::Absolute => {
                 let Ok(s_pose) = cfg.design.s_pose(&v) else {
@@ -322,16 +326,7 @@ pub fn calibrate(
         };
         match method {
             Method::Paper => {
-                let pts: Vec<Option<Vec3>> = keys.iter().map(|&i| reconstruct(&m, i)).collect();
-                for a in 0..keys.len() {
-                    for b in a + 1..keys.len() {
-                        let dq = (prep.layout[keys[a]] - prep.layout[keys[b]]).norm();
-                        out.push(match (pts[a], pts[b]) {
-                            (Some(pa), Some(pb)) => (pa - pb).norm() - dq,
-                            _ => MISS_PENALTY,
-                        });
-                    }
-                }
+                pair_residuals(&m, out);
                 true
             }
             Method::Absolute => {
