@@ -2,6 +2,7 @@
 //! the binary's edge, so errors are `anyhow` here, carrying an exit code: 2 for bad input the user
 //! must fix (configuration, arguments), 1 for a failure while working.
 
+mod detect;
 mod pixels;
 mod simulate;
 
@@ -46,6 +47,9 @@ pub enum Command {
     Project(pixels::ProjectArgs),
     /// Summarise a sensor configuration: cameras, layers, values, markers, calibration bounds.
     Info(pixels::InfoArgs),
+    /// Detect, identify and track the markers of a recording: `frame,id,ul,vl,ur,vr` CSV and
+    /// optional overlay images.
+    Detect(detect::DetectArgs),
     /// Render a simulated sensor scene (rest, press, checkerboard, air, probe) into a recording.
     Simulate(simulate::SimulateArgs),
 }
@@ -143,6 +147,7 @@ pub fn main() -> ExitCode {
         Command::Project(a) => pixels::project(a),
         Command::Info(a) => pixels::info(a),
         Command::Simulate(a) => simulate::simulate(a),
+        Command::Detect(a) => detect::detect(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -702,26 +702,39 @@ fn refine(
     score(view, blobs, blob_of_ref, pred, scale, warp.t)
 }
 
-/// Where marker `j` should be given its matched layout neighbours (not itself): the affine map
-/// they fit, applied to its layout position; a similarity where they lie along a line (a column
-/// of neighbours on one side determines no shear across it); `None` with fewer than two.
+/// Where marker `j` should be given its matched layout neighbours (not itself).
 fn local_prediction(
     view: &ReferenceView,
     blobs: &[Vec2],
     blob_of_ref: &[Option<usize>],
     j: usize,
 ) -> Option<Vec2> {
+    local_map(&view.pos, &view.neighbours[j], j, |k| {
+        blob_of_ref[k].map(|i| blobs[i])
+    })
+}
+
+/// The position of marker `j` that its neighbours imply: the affine map taking the neighbours'
+/// `layout` positions to their observed positions (`observed(k)`, `None` if not observed),
+/// applied to `layout[j]`; a similarity where they lie along a line (a column of neighbours on
+/// one side determines no shear across it); `None` with fewer than two observed.
+pub(crate) fn local_map(
+    layout: &[Vec2],
+    neighbours: &[u32; NEIGHBOURS],
+    j: usize,
+    observed: impl Fn(usize) -> Option<Vec2>,
+) -> Option<Vec2> {
     let mut src = [Vec2::zeros(); NEIGHBOURS];
     let mut dst = [Vec2::zeros(); NEIGHBOURS];
     let mut k = 0;
-    for &nb in &view.neighbours[j] {
+    for &nb in neighbours {
         let nb = nb as usize;
         if nb == j {
             continue;
         }
-        if let Some(i) = blob_of_ref[nb] {
-            src[k] = view.pos[nb] - view.pos[j];
-            dst[k] = blobs[i];
+        if let Some(q) = observed(nb) {
+            src[k] = layout[nb] - layout[j];
+            dst[k] = q;
             k += 1;
         }
     }

@@ -1,0 +1,373 @@
+//! `detect`: markers of a recording, detected, identified and tracked, as CSV and overlay images.
+
+use super::{CliResult, Failure, SensorArgs};
+use crate::detect::markers::{Blob, Detector, DetectorParams};
+use crate::geometry::{Side, Vec2};
+use crate::recording::{FrameTruth, Recording};
+use crate::track::{
+    Identifier, IdentifyParams, RimBias, TrackState, TrackedMarker, Tracker, TrackerParams,
+};
+use anyhow::{anyhow, Context};
+use image::{GrayImage, Rgb, RgbImage};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+pub struct DetectArgs {
+    /// Sensor configuration: a TOML file or a built-in design name (default: the one the
+    /// recording carries).
+    #[arg(long, short = 'c')]
+    pub config: Option<String>,
+    /// Calibration file to apply over the configuration's nominal values.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// Output CSV `frame,id,ul,vl,ur,vr` (default: standard output). A marker found in one image
+    /// only has empty fields for the other.
+    #[arg(long, short = 'o')]
+    pub output: Option<PathBuf>,
+    /// Write an overlay PNG per frame into this directory: blobs (red: not identified), ids, and
+    /// left/right matches.
+    #[arg(long)]
+    pub overlay: Option<PathBuf>,
+    /// Report raw blob centroids, without the model's rim-bias correction.
+    #[arg(long)]
+    pub no_bias_correction: bool,
+    /// Recording directory.
+    pub recording: PathBuf,
+}
+
+/// Ground-truth tallies, when the recording has truth.
+#[derive(Default)]
+struct TruthTally {
+    frames: usize,
+    right: usize,
+    wrong: usize,
+    missing: usize,
+    sum_sq: f64,
+}
+
+/// A tracked centre this far from its marker's true projection is counted wrong (pixels).
+const WRONG_PX: f64 = 1.0;
+/// Markers this close to the frame are not expected to be found (pixels).
+const BORDER_PX: f64 = 8.0;
+
+pub fn detect(args: DetectArgs) -> CliResult {
+    let rec = Recording::open(&args.recording).map_err(Failure::usage)?;
+    let (cfg, values) = match &args.config {
+        Some(c) => {
+            let sa = SensorArgs {
+                config: c.clone(),
+                calibration: args.calibration.clone(),
+            };
+            let cfg = sa.load_config()?;
+            let v = sa.values(&cfg)?;
+            (cfg, v)
+        }
+        None => {
+            let cfg = rec.config();
+            let sa = SensorArgs {
+                config: String::new(),
+                calibration: args.calibration.clone(),
+            };
+            let v = sa.values(&cfg)?;
+            (cfg, v)
+        }
+    };
+    let model = cfg.model_at(&values).map_err(|e| {
+        Failure::usage(anyhow!(
+            "the calibrated values do not give a valid sensor: {e}"
+        ))
+    })?;
+    let size = rec.image_size();
+    let cam = model.camera(Side::Left);
+    if (cam.width, cam.height) != (size.width, size.height) {
+        return Err(Failure::usage(anyhow!(
+            "the recording's images are {}x{} but the configuration's cameras are {}x{}",
+            size.width,
+            size.height,
+            cam.width,
+            cam.height
+        )));
+    }
+    let identifier = Identifier::new(&cfg, &model, &values, IdentifyParams::default())
+        .map_err(Failure::usage)?;
+    let bias = if args.no_bias_correction {
+        RimBias::none()
+    } else {
+        RimBias::new(&cfg, &model, &values).map_err(Failure::usage)?
+    };
+    let mut tracker = Tracker::new(identifier, bias, TrackerParams::default());
+    let mut detector = Detector::new(size.width, size.height, DetectorParams::default())
+        .map_err(Failure::usage)?;
+    if let Some(dir) = &args.overlay {
+        check_overlay_dir(dir)?;
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create", dir.display()))?;
+    }
+    let mut out: Box<dyn Write> = match &args.output {
+        Some(p) => Box::new(BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("{}: cannot create", p.display()))?,
+        )),
+        None => Box::new(BufWriter::new(std::io::stdout().lock())),
+    };
+    writeln!(out, "frame,id,ul,vl,ur,vr")?;
+    let (mut bl, mut br): (Vec<Blob>, Vec<Blob>) = (Vec::new(), Vec::new());
+    let mut detect_s = 0.0;
+    let (mut pairs, mut reidentified, mut failed) = (0usize, 0usize, 0usize);
+    let mut tally = TruthTally::default();
+    for i in 0..rec.len() {
+        let frame = rec.frame(i)?;
+        let t = Instant::now();
+        detector.detect(&frame.left, &mut bl)?;
+        detector.detect(&frame.right, &mut br)?;
+        detect_s += t.elapsed().as_secs_f64();
+        let markers = match tracker.update(&bl, &br) {
+            Ok(_) => tracker.markers(),
+            Err(e) => {
+                tracing::warn!("frame {i}: {e}");
+                failed += 1;
+                continue;
+            }
+        };
+        if tracker.report().reidentified {
+            reidentified += 1;
+        }
+        for m in markers {
+            if m.left.is_none() && m.right.is_none() {
+                continue;
+            }
+            let f = |p: Option<Vec2>, c: usize| p.map_or(String::new(), |p| format!("{:.4}", p[c]));
+            writeln!(
+                out,
+                "{i},{},{},{},{},{}",
+                m.id,
+                f(m.left, 0),
+                f(m.left, 1),
+                f(m.right, 0),
+                f(m.right, 1)
+            )?;
+            pairs += m.pixel_pair().is_some() as usize;
+        }
+        if let Some(truth) = rec.truth(i)? {
+            tally_truth(&mut tally, &truth, markers, size.width, size.height);
+        }
+        if let Some(dir) = &args.overlay {
+            let img = overlay(&frame.left, &frame.right, &bl, &br, &tracker, markers);
+            let path = dir.join(format!("{i:06}.png"));
+            img.save(&path)
+                .with_context(|| format!("{}: cannot write", path.display()))?;
+        }
+    }
+    out.flush()?;
+    let n = rec.len().max(1) as f64;
+    eprintln!(
+        "{} frames: {:.1} markers per frame in both images, {} identifications, {} frames \
+         failed; detection {:.3} ms per image",
+        rec.len(),
+        pairs as f64 / n,
+        reidentified,
+        failed,
+        detect_s * 1e3 / (2.0 * n)
+    );
+    if tally.frames > 0 {
+        eprintln!(
+            "against the truth: {} centres within {WRONG_PX} px of their marker (RMS {:.4} px), \
+             {} farther, {} markers in view not found",
+            tally.right,
+            (tally.sum_sq / tally.right.max(1) as f64).sqrt(),
+            tally.wrong,
+            tally.missing
+        );
+    }
+    if failed == rec.len() && failed > 0 {
+        return Err(Failure::from(anyhow!(
+            "no frame could be identified: is this the right configuration?"
+        )));
+    }
+    Ok(())
+}
+
+fn tally_truth(t: &mut TruthTally, truth: &FrameTruth, markers: &[TrackedMarker], w: u32, h: u32) {
+    t.frames += 1;
+    let inside = |p: &Vec2| {
+        p.x >= BORDER_PX
+            && p.y >= BORDER_PX
+            && p.x <= w as f64 - 1.0 - BORDER_PX
+            && p.y <= h as f64 - 1.0 - BORDER_PX
+    };
+    for m in &truth.markers {
+        let Some(tm) = markers.get(m.id as usize) else {
+            continue;
+        };
+        for (want, got) in [(m.left, tm.left), (m.right, tm.right)] {
+            match (want, got) {
+                (Some(a), Some(b)) => {
+                    let e = (a - b).norm();
+                    if e <= WRONG_PX {
+                        t.right += 1;
+                        t.sum_sq += e * e;
+                    } else {
+                        t.wrong += 1;
+                    }
+                }
+                (Some(a), None) if inside(&a) => t.missing += 1,
+                _ => {}
+            }
+        }
+    }
+}
+
+/// A colour per id (hashed hues, avoiding red), the same in both images.
+fn id_colour(id: u32) -> Rgb<u8> {
+    let hash = (id as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+    let h = 0.7 + (hash as f64 / (1u64 << 24) as f64) * 4.6;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as u32 {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    let s = |v: f64| (60.0 + 195.0 * v) as u8;
+    Rgb([s(r), s(g), s(b)])
+}
+
+const RED: Rgb<u8> = Rgb([255, 0, 0]);
+
+/// 3 x 5 digits, one row of three bits per entry, top row first.
+const DIGITS: [[u8; 5]; 10] = [
+    [7, 5, 5, 5, 7],
+    [2, 6, 2, 2, 7],
+    [7, 1, 7, 4, 7],
+    [7, 1, 7, 1, 7],
+    [5, 5, 7, 1, 1],
+    [7, 4, 7, 1, 7],
+    [7, 4, 7, 5, 7],
+    [7, 1, 1, 1, 1],
+    [7, 5, 7, 5, 7],
+    [7, 5, 7, 1, 7],
+];
+
+fn put(img: &mut RgbImage, x: i64, y: i64, c: Rgb<u8>) {
+    if x >= 0 && y >= 0 && (x as u32) < img.width() && (y as u32) < img.height() {
+        img.put_pixel(x as u32, y as u32, c);
+    }
+}
+
+fn text(img: &mut RgbImage, x: i64, y: i64, s: &str, c: Rgb<u8>) {
+    for (k, ch) in s.chars().enumerate() {
+        let Some(d) = ch.to_digit(10) else { continue };
+        for (row, bits) in DIGITS[d as usize].iter().enumerate() {
+            for col in 0..3 {
+                if bits >> (2 - col) & 1 == 1 {
+                    put(img, x + 4 * k as i64 + col, y + row as i64, c);
+                }
+            }
+        }
+    }
+}
+
+fn line(img: &mut RgbImage, a: Vec2, b: Vec2, c: Rgb<u8>) {
+    let n = (b - a).abs().max().ceil().max(1.0) as usize;
+    for k in 0..=n {
+        let p = a + (b - a) * (k as f64 / n as f64);
+        put(img, p.x.round() as i64, p.y.round() as i64, c);
+    }
+}
+
+fn ellipse(img: &mut RgbImage, b: &Blob, dx: f64, c: Rgb<u8>) {
+    let (a, bb, angle) = b.ellipse();
+    let (s, co) = angle.sin_cos();
+    let steps = ((a + bb) * 4.0).max(16.0) as usize;
+    for k in 0..steps {
+        let t = std::f64::consts::TAU * k as f64 / steps as f64;
+        let (u, v) = ((a + 1.0) * t.cos(), (bb + 1.0) * t.sin());
+        let p = Vec2::new(b.x + dx + u * co - v * s, b.y + u * s + v * co);
+        put(img, p.x.round() as i64, p.y.round() as i64, c);
+    }
+}
+
+/// Left and right images side by side, dimmed, with every blob's outline (red where no marker
+/// was identified), each marker's centre and id in its colour, a red x with the id where a marker
+/// in view was lost, and a line between the two images' centres of every 16th marker.
+fn overlay(
+    left: &GrayImage,
+    right: &GrayImage,
+    bl: &[Blob],
+    br: &[Blob],
+    tracker: &Tracker,
+    markers: &[TrackedMarker],
+) -> RgbImage {
+    let (w, h) = (left.width(), left.height());
+    let mut img = RgbImage::new(2 * w, h);
+    for (k, src) in [left, right].into_iter().enumerate() {
+        for (x, y, p) in src.enumerate_pixels() {
+            let v = (p[0] as u32 * 3 / 4) as u8;
+            img.put_pixel(x + k as u32 * w, y, Rgb([v, v, v]));
+        }
+    }
+    for (k, (blobs, side)) in [(bl, Side::Left), (br, Side::Right)]
+        .into_iter()
+        .enumerate()
+    {
+        let dx = (k as u32 * w) as f64;
+        let mut identified = vec![None; blobs.len()];
+        for m in markers {
+            if let Some(i) = tracker.blob_of(m.id, side) {
+                if let Some(slot) = identified.get_mut(i) {
+                    *slot = Some(m.id);
+                }
+            }
+        }
+        for (b, id) in blobs.iter().zip(&identified) {
+            ellipse(&mut img, b, dx, id.map_or(RED, id_colour));
+        }
+        for m in markers {
+            let (p, state) = match side {
+                Side::Left => (m.left, m.left_state),
+                Side::Right => (m.right, m.right_state),
+            };
+            let (Some(p), TrackState::Tracked) = (p, state) else {
+                // A marker lost in this image: a red x where its neighbours put it.
+                if let Some((q, TrackState::Missing(_))) = tracker.estimate(m.id, side) {
+                    if q.x >= 0.0 && q.y >= 0.0 && q.x < w as f64 && q.y < h as f64 {
+                        let (x, y) = ((q.x + dx).round() as i64, q.y.round() as i64);
+                        for d in -2..=2 {
+                            put(&mut img, x + d, y + d, RED);
+                            put(&mut img, x + d, y - d, RED);
+                        }
+                        text(&mut img, x + 3, y - 9, &m.id.to_string(), RED);
+                    }
+                }
+                continue;
+            };
+            let c = id_colour(m.id);
+            let (x, y) = ((p.x + dx).round() as i64, p.y.round() as i64);
+            for d in -1..=1 {
+                put(&mut img, x + d, y, c);
+                put(&mut img, x, y + d, c);
+            }
+            text(&mut img, x + 3, y - 9, &m.id.to_string(), c);
+        }
+    }
+    for m in markers.iter().filter(|m| m.id % 16 == 0) {
+        if let (Some(l), Some(r)) = (m.left, m.right) {
+            line(&mut img, l, r + Vec2::new(w as f64, 0.0), id_colour(m.id));
+        }
+    }
+    img
+}
+
+/// Checks that an overlay directory argument is usable before a long run (exit code 2 if not).
+fn check_overlay_dir(dir: &Path) -> CliResult {
+    if dir.exists() && !dir.is_dir() {
+        return Err(Failure::usage(anyhow!(
+            "{}: exists and is not a directory",
+            dir.display()
+        )));
+    }
+    Ok(())
+}
