@@ -2,6 +2,7 @@
 //! the binary's edge, so errors are `anyhow` here, carrying an exit code: 2 for bad input the user
 //! must fix (configuration, arguments), 1 for a failure while working.
 
+mod calibrate;
 mod detect;
 mod pixels;
 mod simulate;
@@ -52,6 +53,9 @@ pub enum Command {
     Detect(detect::DetectArgs),
     /// Render a simulated sensor scene (rest, press, checkerboard, air, probe) into a recording.
     Simulate(simulate::SimulateArgs),
+    /// Camera calibration from checkerboard recordings (`calibrate stereo`).
+    #[command(subcommand)]
+    Calibrate(calibrate::CalibrateCommand),
 }
 
 /// An error with the exit code it should produce.
@@ -128,6 +132,21 @@ fn init_logging(filter: &str) {
         .try_init();
 }
 
+/// The error and its causes, leaving out a cause whose text the message already contains (our
+/// error types write their source into their own message).
+fn error_text(e: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in e.chain() {
+        let c = cause.to_string();
+        if text.is_empty() {
+            text = c;
+        } else if !text.contains(&c) {
+            text = format!("{text}: {c}");
+        }
+    }
+    text
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
@@ -148,11 +167,12 @@ pub fn main() -> ExitCode {
         Command::Info(a) => pixels::info(a),
         Command::Simulate(a) => simulate::simulate(a),
         Command::Detect(a) => detect::detect(a),
+        Command::Calibrate(c) => calibrate::calibrate(c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(f) => {
-            eprintln!("error: {:#}", f.error);
+            eprintln!("error: {}", error_text(&f.error));
             ExitCode::from(f.code)
         }
     }

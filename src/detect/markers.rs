@@ -37,7 +37,7 @@
 //!
 //! Obliquely seen markers near the rim have a centroid that is not the projection of their centre;
 //! that bias depends on the sensor's geometry and is corrected after identification
-//! ([`crate::track::bias`]).
+//! (`crate::track::bias`, in progress).
 
 use image::GrayImage;
 

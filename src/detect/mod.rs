@@ -5,6 +5,7 @@
 //!   once warm; it writes sub-pixel marker centres ([`markers::Blob`]) into a caller-owned vector.
 //!   Converters from RGB and YUYV frames to grey live there too.
 //! - [`probe`]: the evaluation probe's single dark dot, in both images.
+//! - [`checkerboard`]: checkerboard inner corners, for in-air and through-gel calibration.
 //!
 //! Identification of markers (which reference marker each blob is) and frame-to-frame tracking
 //! are in [`crate::track`].
@@ -13,5 +14,6 @@
 //! Raw (distorted) pixels, (0, 0) the centre of the top-left pixel, u right, v down; centres are
 //! f64. Images are [`image::GrayImage`] (8-bit, row-major, no padding).
 
+pub mod checkerboard;
 pub mod markers;
 pub mod probe;
