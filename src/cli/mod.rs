@@ -3,6 +3,7 @@
 //! must fix (configuration, arguments), 1 for a failure while working.
 
 mod calibrate;
+mod detect;
 mod pixels;
 mod simulate;
 
@@ -47,6 +48,9 @@ pub enum Command {
     Project(pixels::ProjectArgs),
     /// Summarise a sensor configuration: cameras, layers, values, markers, calibration bounds.
     Info(pixels::InfoArgs),
+    /// Detect, identify and track the markers of a recording: `frame,id,ul,vl,ur,vr` CSV and
+    /// optional overlay images.
+    Detect(detect::DetectArgs),
     /// Render a simulated sensor scene (rest, press, checkerboard, air, probe) into a recording.
     Simulate(simulate::SimulateArgs),
     /// Camera calibration from checkerboard recordings (`calibrate stereo`).
@@ -162,6 +166,7 @@ pub fn main() -> ExitCode {
         Command::Project(a) => pixels::project(a),
         Command::Info(a) => pixels::info(a),
         Command::Simulate(a) => simulate::simulate(a),
+        Command::Detect(a) => detect::detect(a),
         Command::Calibrate(c) => calibrate::calibrate(c),
     };
     match result {
