@@ -1,49 +1,352 @@
-//! The marker detector on synthetic images with exact centres.
+//! The marker detector: sub-pixel centres on synthetic images with exact centres, the targets on
+//! simulated rest frames of all four designs (recall, false detections, centre error, with and
+//! without the rim-bias correction), robustness to uneven light, no allocation per frame, input
+//! checks, and the `gelstereo detect` command.
 
 mod synth;
 
-use gelstereo::detect::markers::{Blob, Detector, DetectorParams};
-use synth::{marker_field, render, Light};
+use gelstereo::detect::markers::{Blob, DetectError, Detector, DetectorParams};
+use gelstereo::geometry::{Side, Vec2};
+use gelstereo::track::RimBias;
+use image::GrayImage;
+use std::cell::Cell;
+use synth::{marker_field, render, Ellipse, Light};
 
-/// Nearest blob to each truth centre within `gate` px: (errors of matched, unmatched truths, blobs matched to nothing).
-fn score(truth: &[synth::Ellipse], blobs: &[Blob], gate: f64) -> (Vec<f64>, usize, usize) {
-    let mut used = vec![false; blobs.len()];
-    let mut errs = Vec::new();
-    let mut missed = 0;
-    for t in truth {
-        let best = blobs
-            .iter()
-            .enumerate()
-            .map(|(i, b)| (i, ((b.x - t.x).powi(2) + (b.y - t.y).powi(2)).sqrt()))
-            .min_by(|a, b| a.1.total_cmp(&b.1));
-        match best {
-            Some((i, d)) if d < gate => {
-                used[i] = true;
-                errs.push(d);
+/// Target: RMS centre error against the exact projections (px).
+const RMS_TARGET_PX: f64 = 0.05;
+/// Target: fraction of the markers wholly in view that are found.
+const RECALL_TARGET: f64 = 0.995;
+/// A blob is a marker's if its centre is this close to the marker's exact projection (px).
+const MATCH_PX: f64 = 2.0;
+/// On the synthetic fields (exact coverage, noise 2) the error is well under the target.
+const SYNTHETIC_RMS_PX: f64 = 0.02;
+
+// --- A counting allocator, per thread, to show that `detect` allocates nothing once warm. ----
+
+struct Counting;
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+unsafe impl std::alloc::GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, size: usize) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        unsafe { std::alloc::System.realloc(ptr, layout, size) }
+    }
+}
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(|c| c.get())
+}
+
+// --- Scoring. ----------------------------------------------------------------------------------
+
+/// Truth and blobs matched one to one: (matched (truth index, blob index, error), truths left,
+/// blobs left).
+type Matching = (Vec<(usize, usize, f64)>, Vec<usize>, Vec<usize>);
+
+/// Nearest blob to each truth within `MATCH_PX`, one to one, closest pairs first.
+fn match_points(truth: &[Vec2], blobs: &[Vec2]) -> Matching {
+    let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+    for (t, p) in truth.iter().enumerate() {
+        for (b, q) in blobs.iter().enumerate() {
+            let d = (p - q).norm();
+            if d < MATCH_PX {
+                pairs.push((d, t, b));
             }
-            _ => missed += 1,
         }
     }
-    (errs, missed, used.iter().filter(|u| !**u).count())
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (mut tu, mut bu) = (vec![false; truth.len()], vec![false; blobs.len()]);
+    let mut out = Vec::new();
+    for (d, t, b) in pairs {
+        if !tu[t] && !bu[b] {
+            tu[t] = true;
+            bu[b] = true;
+            out.push((t, b, d));
+        }
+    }
+    let tl = (0..truth.len()).filter(|&i| !tu[i]).collect();
+    let bl = (0..blobs.len()).filter(|&i| !bu[i]).collect();
+    (out, tl, bl)
 }
 
-fn rms(v: &[f64]) -> f64 {
-    (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt()
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (mut s, mut n) = (0.0, 0usize);
+    for e in v {
+        s += e * e;
+        n += 1;
+    }
+    (s / n.max(1) as f64).sqrt()
 }
+
+fn centres(blobs: &[Blob]) -> Vec<Vec2> {
+    blobs.iter().map(Blob::center).collect()
+}
+
+// --- Synthetic images. -------------------------------------------------------------------------
 
 #[test]
-fn synthetic_field_is_found_with_subpixel_centres() {
+fn synthetic_fields_are_found_with_subpixel_centres() {
     for (r_lo, r_hi, stretch) in [(3.0, 4.0, 1.0), (4.0, 6.0, 1.3), (5.0, 7.0, 2.0)] {
         let truth = marker_field(640, 480, 18.0, r_lo, r_hi, stretch, 1);
         let img = render(640, 480, &Light::default(), &truth, 2.0, 7);
         let mut det = Detector::new(640, 480, DetectorParams::default()).unwrap();
         let mut blobs = Vec::new();
         det.detect(&img, &mut blobs).unwrap();
-        let (errs, missed, false_pos) = score(&truth, &blobs, 2.0);
-        let e = rms(&errs);
-        println!("r {r_lo}-{r_hi} stretch {stretch}: {} truths, missed {missed}, false {false_pos}, rms {e:.4}", truth.len());
-        assert_eq!(missed, 0);
-        assert_eq!(false_pos, 0);
-        assert!(e < 0.05, "rms {e}");
+        let t: Vec<Vec2> = truth.iter().map(|e| Vec2::new(e.x, e.y)).collect();
+        let (m, missed, extra) = match_points(&t, &centres(&blobs));
+        let e = rms(m.iter().map(|x| x.2));
+        println!("radius {r_lo}-{r_hi}, stretch {stretch}: {} markers, missed {}, extra {}, RMS {e:.4} px", t.len(), missed.len(), extra.len());
+        assert!(missed.is_empty() && extra.is_empty());
+        assert!(e < SYNTHETIC_RMS_PX, "RMS {e}");
     }
+}
+
+#[test]
+fn strong_vignetting_a_gradient_and_dim_light_do_not_matter() {
+    let truth = marker_field(640, 480, 20.0, 3.5, 5.0, 1.2, 3);
+    let t: Vec<Vec2> = truth.iter().map(|e| Vec2::new(e.x, e.y)).collect();
+    for light in [
+        // Corners at a sixth of the centre's brightness.
+        Light {
+            level: 240.0,
+            vignette: 0.9,
+            gradient: [0.2, -0.15],
+        },
+        // A dim image: the gel at 70 grey levels in the middle, 40 in the corners.
+        Light {
+            level: 70.0,
+            vignette: 0.3,
+            gradient: [0.0, 0.2],
+        },
+    ] {
+        let img = render(640, 480, &light, &truth, 2.0, 11);
+        let mut det = Detector::new(640, 480, DetectorParams::default()).unwrap();
+        let mut blobs = Vec::new();
+        det.detect(&img, &mut blobs).unwrap();
+        let (m, missed, extra) = match_points(&t, &centres(&blobs));
+        let e = rms(m.iter().map(|x| x.2));
+        println!(
+            "{light:?}: missed {}, extra {}, RMS {e:.4} px",
+            missed.len(),
+            extra.len()
+        );
+        assert!(missed.is_empty() && extra.is_empty());
+        assert!(e < 2.0 * SYNTHETIC_RMS_PX, "RMS {e}");
+    }
+}
+
+#[test]
+fn shapes_that_are_not_markers_are_rejected() {
+    let mut shapes = vec![
+        Ellipse::disk(100.0, 100.0, 4.0),
+        // Too small, too long, too big.
+        Ellipse::disk(200.0, 100.0, 1.0),
+        Ellipse {
+            x: 300.0,
+            y: 100.0,
+            a: 14.0,
+            b: 2.0,
+            angle: 0.3,
+            albedo: 0.16,
+        },
+        Ellipse::disk(450.0, 300.0, 30.0),
+        // Too faint.
+        Ellipse {
+            albedo: 0.8,
+            ..Ellipse::disk(100.0, 300.0, 4.0)
+        },
+        // Cut by the frame.
+        Ellipse::disk(2.0, 240.0, 4.0),
+    ];
+    shapes.push(Ellipse::disk(600.0, 400.0, 5.0));
+    let img = render(640, 480, &Light::default(), &shapes, 2.0, 5);
+    let mut det = Detector::new(640, 480, DetectorParams::default()).unwrap();
+    let mut blobs = Vec::new();
+    det.detect(&img, &mut blobs).unwrap();
+    let found: Vec<(i64, i64)> = blobs
+        .iter()
+        .map(|b| (b.x.round() as i64, b.y.round() as i64))
+        .collect();
+    assert_eq!(found, vec![(100, 100), (600, 400)]);
+}
+
+#[test]
+fn detect_allocates_nothing_once_warm() {
+    let truth = marker_field(640, 480, 17.0, 3.5, 4.5, 1.2, 9);
+    let img = render(640, 480, &Light::default(), &truth, 2.0, 4);
+    let mut det = Detector::new(640, 480, DetectorParams::default()).unwrap();
+    let mut blobs = Vec::with_capacity(2048);
+    det.detect(&img, &mut blobs).unwrap();
+    let before = allocations();
+    for _ in 0..5 {
+        det.detect(&img, &mut blobs).unwrap();
+    }
+    assert_eq!(allocations() - before, 0, "allocations in 5 warm frames");
+    assert!(blobs.len() > 900);
+}
+
+#[test]
+fn bad_sizes_and_parameters_are_errors() {
+    let mut det = Detector::new(64, 48, DetectorParams::default()).unwrap();
+    let mut blobs = Vec::new();
+    let err = det.detect(&GrayImage::new(65, 48), &mut blobs).unwrap_err();
+    assert!(matches!(err, DetectError::Size { got_w: 65, .. }), "{err}");
+    assert!(Detector::new(20, 20, DetectorParams::default()).is_err());
+    for p in [
+        DetectorParams {
+            threshold: 1.5,
+            ..Default::default()
+        },
+        DetectorParams {
+            min_area: 0,
+            ..Default::default()
+        },
+        DetectorParams {
+            block: 2,
+            ..Default::default()
+        },
+        DetectorParams {
+            max_elongation: 0.5,
+            ..Default::default()
+        },
+    ] {
+        let e = Detector::new(640, 480, p).unwrap_err();
+        assert!(e.to_string().contains("parameter"), "{e}");
+    }
+}
+
+// --- Simulated rest frames: the targets. ------------------------------------------------------
+
+/// Per design: recall over the markers wholly in view, false detections, RMS error raw and with
+/// the rim-bias correction, and RMS in the outer third of the field (where the bias is).
+#[test]
+fn simulated_rest_frames_of_all_four_designs_meet_the_targets() {
+    for design in ["tip", "palm2", "palm1", "biotip"] {
+        let cfg = synth::config(design);
+        let (sim, frame) = synth::rest_frame(&cfg, None, 21);
+        let model = &sim.sensor.model;
+        let bias = RimBias::new(&cfg, model, &sim.sensor.values).unwrap();
+        let (w, h) = (frame.left.width(), frame.left.height());
+        let mut det = Detector::new(w, h, DetectorParams::default()).unwrap();
+        let mut blobs = Vec::new();
+        for side in [Side::Left, Side::Right] {
+            let img = if side == Side::Left {
+                &frame.left
+            } else {
+                &frame.right
+            };
+            det.detect(img, &mut blobs).unwrap();
+            let every = synth::all_marker_pixels(&sim, &frame.truth, side);
+            let pts: Vec<Vec2> = every.iter().map(|x| x.1).collect();
+            let (m, left_over, extra) = match_points(&pts, &centres(&blobs));
+            let in_view = pts.iter().filter(|p| synth::fully_in_view(p, w, h)).count();
+            let missed = left_over
+                .iter()
+                .filter(|&&t| synth::fully_in_view(&pts[t], w, h))
+                .count();
+            let recall = 1.0 - missed as f64 / in_view as f64;
+            let raw = rms(m.iter().map(|x| x.2));
+            let corrected = rms(m.iter().map(|&(t, b, _)| {
+                (bias.correct(every[t].0, side, blobs[b].center()) - pts[t]).norm()
+            }));
+            // The outer third: the matched markers farthest from the image centre.
+            let centre = Vec2::new(w as f64 / 2.0, h as f64 / 2.0);
+            let mut radii: Vec<f64> = m.iter().map(|x| (pts[x.0] - centre).norm()).collect();
+            radii.sort_by(f64::total_cmp);
+            let cut = radii[radii.len() * 2 / 3];
+            let outer = |t: usize| (pts[t] - centre).norm() >= cut;
+            let raw_outer = rms(m.iter().filter(|x| outer(x.0)).map(|x| x.2));
+            let cor_outer = rms(m.iter().filter(|x| outer(x.0)).map(|&(t, b, _)| {
+                (bias.correct(every[t].0, side, blobs[b].center()) - pts[t]).norm()
+            }));
+            println!(
+                "{design} {side:?}: {} blobs, {in_view} markers wholly in view, recall {:.4}, {} false; \
+                 RMS {raw:.4} px raw, {corrected:.4} corrected; outer third {raw_outer:.4} raw, {cor_outer:.4} corrected",
+                blobs.len(), recall, extra.len()
+            );
+            assert!(
+                recall >= RECALL_TARGET,
+                "{design} {side:?}: recall {recall}"
+            );
+            assert!(
+                extra.is_empty(),
+                "{design} {side:?}: false detections at {:?}",
+                extra.iter().map(|&b| blobs[b].center()).collect::<Vec<_>>()
+            );
+            assert!(raw <= RMS_TARGET_PX && corrected <= RMS_TARGET_PX);
+            // The correction must not make things worse (it is a few thousandths of a pixel).
+            assert!(
+                corrected <= raw + 0.002,
+                "{design} {side:?}: {corrected} vs {raw}"
+            );
+        }
+    }
+}
+
+// --- The command. ------------------------------------------------------------------------------
+
+#[test]
+fn gelstereo_detect_writes_ids_csv_and_overlays() {
+    let dir = std::env::temp_dir().join(format!("gelstereo-detect-{}", std::process::id()));
+    let rec = dir.join("rec");
+    let bin = env!("CARGO_BIN_EXE_gelstereo");
+    let st = std::process::Command::new(bin)
+        .args([
+            "simulate", "--config", "palm1", "--scene", "rest", "--frames", "2", "--force", "--out",
+        ])
+        .arg(&rec)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let csv = dir.join("markers.csv");
+    let ov = dir.join("overlay");
+    let out = std::process::Command::new(bin)
+        .args(["detect", "--config", "palm1"])
+        .arg(&rec)
+        .arg("--output")
+        .arg(&csv)
+        .arg("--overlay")
+        .arg(&ov)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("against the truth"), "{err}");
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("frame,id,ul,vl,ur,vr"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.iter().all(|r| r.len() == 6));
+    let both = rows
+        .iter()
+        .filter(|r| r[0] == "0" && r.iter().all(|f| !f.is_empty()))
+        .count();
+    assert!(both >= 380, "{both} markers in both images in frame 0");
+    for f in ["000000.png", "000001.png"] {
+        let img = image::open(ov.join(f)).unwrap();
+        assert_eq!((img.width(), img.height()), (1280, 480));
+    }
+    // Bad input: a directory that is no recording, and a configuration of another image size.
+    let bad = std::process::Command::new(bin)
+        .args(["detect"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert_eq!(
+        bad.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -15,7 +15,8 @@
 //!    relative threshold holds across the image. The background is interpolated bilinearly
 //!    between block centres, once per row and 16-pixel chunk (a grey level or two from the
 //!    per-pixel value: the pixel set only seeds step 6). Blocks darker than `min_background` (the
-//!    housing around the gel) detect nothing.
+//!    housing around the gel) detect nothing, and a blob that reaches one is dropped (it may be
+//!    cut there).
 //! 3. **Runs.** Each chunk of a row is compared with its threshold in one vector instruction; a
 //!    chunk without members costs nothing more, and the runs of the others are read off the
 //!    comparison's byte mask.
@@ -85,7 +86,7 @@ impl Default for DetectorParams {
         Self {
             block: 16,
             threshold: 0.35,
-            min_background: 40,
+            min_background: 24,
             min_contrast: 0.45,
             min_area: 8,
             max_area: 1500,
@@ -412,6 +413,20 @@ impl Detector {
         }
     }
 
+    /// True if the blob's box, grown by a pixel, reaches a block too dark to detect in: the blob
+    /// may be cut there.
+    fn touches_dark_block(&self, a: &Acc) -> bool {
+        let b = self.params.block;
+        let min_bg = self.params.min_background as f32;
+        let (x0, y0) = (
+            (a.x0 as usize).saturating_sub(1) / b,
+            (a.y0 as usize).saturating_sub(1) / b,
+        );
+        let x1 = ((a.x1 as usize + 1) / b).min(self.gw - 1);
+        let y1 = ((a.y1 as usize + 1) / b).min(self.gh - 1);
+        (y0..=y1).any(|j| (x0..=x1).any(|i| self.bg[j * self.gw + i] < min_bg))
+    }
+
     /// The background at a pixel and its gradient (grey levels per pixel), from the bilinear
     /// patch of the block grid.
     fn background_gradient(&self, x: f64, y: f64) -> (f32, f32, f32) {
@@ -615,6 +630,9 @@ impl Detector {
                 continue;
             }
             if a.x0 == 0 || a.y0 == 0 || a.x1 >= wmax || a.y1 >= hmax {
+                continue;
+            }
+            if self.touches_dark_block(&a) {
                 continue;
             }
             let n = a.n as f64;

@@ -196,7 +196,15 @@ impl ReferenceView {
 /// Gauss-Newton on the ray's miss distance). `None` if no ray of the camera reaches the point.
 pub fn project_any(model: &StereoModel, side: Side, x: &Vec3) -> Option<Vec2> {
     if let Some(n) = model.project_normalised(side, x) {
-        return Some(model.camera(side).distort(n));
+        let cam = model.camera(side);
+        let p = cam.distort(n);
+        // Beyond the radius where the lens polynomial folds over, a point far outside the field
+        // would land back inside the image: keep only pixels that undistort to where they came
+        // from.
+        return cam
+            .undistort(p.x, p.y)
+            .filter(|m| (m - n).norm() < 1e-6 * (1.0 + n.norm()))
+            .map(|_| p);
     }
     let miss = |u: Real, v: Real| -> Option<Vec3> {
         let r = model.back_project(side, u, v)?;

@@ -155,3 +155,91 @@ pub fn marker_field(
     }
     out
 }
+
+// ---------------------------------------------------------------------------------------------
+// Simulated frames (the simulator's renderer, with exact truth).
+
+use gelstereo::config::SensorConfig;
+use gelstereo::geometry::{Side, Vec2};
+use gelstereo::recording::FrameTruth;
+use gelstereo::sensor::Values;
+use gelstereo::sim::{RenderOptions, Scene, SimConfig, SimFrame, Simulation};
+use gelstereo::track::identify::project_any;
+
+/// A marker whose centre is at least this far inside the frame is wholly in view (the largest
+/// dots of the four designs are under 6 px in semi-axis).
+pub const FULLY_IN_VIEW_PX: f64 = 8.0;
+
+pub fn config(design: &str) -> SensorConfig {
+    SensorConfig::builtin(design).expect("built-in design")
+}
+
+/// A simulation of `scene` at the simulator's default rendering (noise 2 grey levels).
+pub fn simulation(
+    cfg: &SensorConfig,
+    scene: Scene,
+    frames: usize,
+    seed: u64,
+    perturb: bool,
+    fast: bool,
+) -> Simulation {
+    let sc = SimConfig {
+        scene,
+        frames: Some(frames),
+        seed,
+        perturb,
+        perturb_margin: 0.0,
+        render: RenderOptions {
+            fast,
+            ..RenderOptions::default()
+        },
+        ..SimConfig::default()
+    };
+    Simulation::new(cfg, sc).expect("simulation")
+}
+
+/// One rest frame of a sensor whose true values are `values` (the configuration's nominal ones
+/// when `None`).
+pub fn rest_frame(
+    cfg: &SensorConfig,
+    values: Option<&Values>,
+    seed: u64,
+) -> (Simulation, SimFrame) {
+    let mut c = cfg.clone();
+    if let Some(v) = values {
+        c.values = v.clone();
+    }
+    let sim = simulation(&c, Scene::Rest, 1, seed, false, false);
+    let f = sim.render(0).expect("frame 0");
+    (sim, f)
+}
+
+pub fn truth_px(m: &gelstereo::recording::MarkerTruth, side: Side) -> Option<Vec2> {
+    match side {
+        Side::Left => m.left,
+        Side::Right => m.right,
+    }
+}
+
+pub fn fully_in_view(p: &Vec2, w: u32, h: u32) -> bool {
+    p.x >= FULLY_IN_VIEW_PX
+        && p.y >= FULLY_IN_VIEW_PX
+        && p.x <= w as f64 - 1.0 - FULLY_IN_VIEW_PX
+        && p.y <= h as f64 - 1.0 - FULLY_IN_VIEW_PX
+}
+
+/// Every marker's centre in one image of a simulated frame: the truth's, and where the truth has
+/// none (its forward projection did not converge, which happens for a few BioTip markers) the
+/// projection found by search with the true model. Used to tell a false detection from a marker
+/// the truth file omits.
+pub fn all_marker_pixels(sim: &Simulation, truth: &FrameTruth, side: Side) -> Vec<(u32, Vec2)> {
+    truth
+        .markers
+        .iter()
+        .filter_map(|m| {
+            truth_px(m, side)
+                .or_else(|| project_any(&sim.sensor.model, side, &m.position))
+                .map(|p| (m.id, p))
+        })
+        .collect()
+}
