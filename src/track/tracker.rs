@@ -3,11 +3,13 @@
 //! [`Tracker::update`] takes the blobs of a stereo frame and returns every marker's centre in each
 //! image where it was found this frame (rim bias removed). Each image is tracked on its own:
 //!
-//! 1. **Prediction.** A tracked marker is expected at its last position plus its last step
-//!    (constant velocity); a missing one where its neighbours carry it (below).
-//! 2. **Confident matches.** The nearest blob within a gate of half the marker's rest spacing,
-//!    taken only if clearly nearer than the second nearest (ratio test) and if no other marker's
-//!    prediction is nearer to that blob (mutual nearest); closest pairs first, one to one.
+//! 1. **Prediction.** A tracked marker is expected at its last position plus half its last step
+//!    (a damped constant velocity); a missing one where its neighbours carry it (below).
+//! 2. **Confident matches.** The nearest blob within a tight gate (0.3 of the marker's rest
+//!    spacing), taken only if clearly nearer than the second nearest (ratio test) and if no other
+//!    marker's prediction is nearer to that blob (mutual nearest); closest pairs first, one to
+//!    one. A marker whose motion the prediction missed by more than the gate is left to step 4:
+//!    for a wrong match here the prediction must be off by most of a pitch.
 //! 3. **Local consistency.** A match whose step differs from the median step of its matched
 //!    neighbours in the layout by more than a fraction of the spacing is undone: that is what an
 //!    id swap looks like.
@@ -18,8 +20,10 @@
 //!    out of view is re-acquired where its neighbours say it is.
 //!    Throughout, a blob is only taken for a marker if its area is within a factor of the
 //!    marker's rest area: a marker merged with a shadow or a neighbour is not measured.
-//! 5. **Loss.** When fewer than `lost_fraction` of the markers identified at start-up are tracked
-//!    in an image, both images are identified again from scratch ([`Tracker::reidentify`]).
+//! 5. **Loss.** When fewer than `lost_fraction` of the markers identified at start-up are found
+//!    where predicted in an image (step 2), or the consistency check undid more than
+//!    `lost_rejected` of those matches, the pattern jumped further than the gates reach: both
+//!    images are identified again from scratch ([`Tracker::reidentify`]).
 //!
 //! After the first frame nothing is allocated per frame.
 
@@ -41,11 +45,16 @@ pub struct TrackerParams {
     pub ratio: Real,
     /// Largest difference between a marker's step and its neighbours' median step.
     pub consistency: Real,
-    /// Fraction of the last step carried into the prediction.
+    /// Fraction of the last step carried into the prediction (half: a press that stops or turns
+    /// from one frame to the next is then never more than half a step off).
     pub velocity: Real,
     /// Identify again when fewer than this fraction of the markers identified at start-up are
-    /// tracked in an image.
+    /// found where predicted (step 2) in an image (a press moves fewer; a jump of the whole
+    /// pattern, most)...
     pub lost_fraction: Real,
+    /// ...or when the consistency check undoes more than this fraction of an image's matches
+    /// (the pattern jumped: the nearest blobs are a random neighbour's).
+    pub lost_rejected: Real,
     /// Recovery rounds per frame (each reaches at most one ring further).
     pub recovery_rounds: usize,
     /// A blob whose area differs from the marker's rest area by more than this factor either way
@@ -56,17 +65,22 @@ pub struct TrackerParams {
 impl Default for TrackerParams {
     fn default() -> Self {
         Self {
-            gate: 0.5,
+            gate: 0.3,
             recovery_gate: 0.35,
             ratio: 0.7,
             consistency: 0.35,
-            velocity: 1.0,
+            velocity: 0.5,
             lost_fraction: 0.4,
+            lost_rejected: 0.15,
             recovery_rounds: 6,
             max_area_ratio: 2.0,
         }
     }
 }
+
+/// Sweeps that carry unmatched markers along with their neighbours (each reaches a ring deeper
+/// into a hole).
+const HOLE_SWEEPS: usize = 12;
 
 /// A marker's status in one image.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -104,6 +118,8 @@ impl TrackedMarker {
 pub struct UpdateReport {
     /// Markers found in each image.
     pub tracked: [usize; 2],
+    /// Of those, found where the prediction put them (step 2) and kept by step 3.
+    pub confident: [usize; 2],
     /// Matches undone by the consistency check.
     pub rejected: [usize; 2],
     /// True if this frame was identified from scratch.
@@ -135,6 +151,8 @@ struct SideTracker {
     pred_grid: PointGrid,
     centres: Vec<Vec2>,
     steps: Vec<Real>,
+    known: Vec<bool>,
+    fresh: Vec<usize>,
 }
 
 impl SideTracker {
@@ -162,6 +180,8 @@ impl SideTracker {
             pred_grid: PointGrid::new(view.width, view.height, view.pitch),
             centres: Vec::new(),
             steps: Vec::new(),
+            known: Vec::with_capacity(n),
+            fresh: Vec::with_capacity(n),
         }
     }
 
@@ -206,13 +226,13 @@ impl SideTracker {
         r <= 0.0 || (a <= p.max_area_ratio * r && a * p.max_area_ratio >= r)
     }
 
-    /// One frame; returns (found, rejected).
+    /// One frame; returns (found, confident, rejected).
     fn update(
         &mut self,
         view: &ReferenceView,
         blobs: &[Blob],
         p: &TrackerParams,
-    ) -> (usize, usize) {
+    ) -> (usize, usize, usize) {
         let n = self.rest.len();
         self.centres.clear();
         self.centres.extend(blobs.iter().map(Blob::center));
@@ -276,6 +296,7 @@ impl SideTracker {
                 rejected += 1;
             }
         }
+        let confident = self.blob_of.iter().filter(|b| b.is_some()).count();
         // 4. Recovery through the neighbours' rest-to-now maps.
         for _ in 0..p.recovery_rounds {
             self.pairs.clear();
@@ -300,6 +321,36 @@ impl SideTracker {
                 self.pairs.push((d, j, i));
             }
             if self.commit_pairs() == 0 {
+                break;
+            }
+        }
+        // Markers still unmatched follow their neighbours, ring by ring into a hole, so a marker
+        // is looked for where it should be when it reappears.
+        self.known.clear();
+        self.known.extend(self.blob_of.iter().map(Option::is_some));
+        for _ in 0..HOLE_SWEEPS {
+            let mut changed = false;
+            for j in 0..n {
+                if self.known[j] {
+                    continue;
+                }
+                let q = local_map(&self.rest, &view.neighbours[j], j, |k| {
+                    match self.blob_of[k] {
+                        Some(b) => Some(self.centres[b]),
+                        None => self.known[k].then(|| self.pred[k]),
+                    }
+                });
+                if let Some(q) = q {
+                    self.pred[j] = q;
+                    self.fresh.push(j);
+                    changed = true;
+                }
+            }
+            for &j in &self.fresh {
+                self.known[j] = true;
+            }
+            self.fresh.clear();
+            if !changed {
                 break;
             }
         }
@@ -328,7 +379,7 @@ impl SideTracker {
                 }
             }
         }
-        (found, rejected)
+        (found, confident, rejected)
     }
 
     /// Accepts the collected pairs closest first, one to one; returns how many.
@@ -434,6 +485,7 @@ impl Tracker {
         self.started = true;
         self.report = UpdateReport {
             tracked: [ident.left.matched, ident.right.matched],
+            confident: [ident.left.matched, ident.right.matched],
             rejected: [0, 0],
             reidentified: true,
         };
@@ -455,13 +507,16 @@ impl Tracker {
         let mut report = UpdateReport::default();
         for (k, blobs) in [left, right].into_iter().enumerate() {
             let view = &self.identifier.views[k];
-            let (found, rejected) = self.sides[k].update(view, blobs, &self.params);
+            let (found, confident, rejected) = self.sides[k].update(view, blobs, &self.params);
             report.tracked[k] = found;
+            report.confident[k] = confident;
             report.rejected[k] = rejected;
         }
         let lost = (0..2).any(|k| {
             let s = &self.sides[k];
-            (report.tracked[k] as Real) < self.params.lost_fraction * s.identified as Real
+            let (confident, rejected) = (report.confident[k] as Real, report.rejected[k] as Real);
+            confident < self.params.lost_fraction * s.identified as Real
+                || rejected > self.params.lost_rejected * (confident + rejected)
         });
         if lost {
             return self.reidentify(left, right);
