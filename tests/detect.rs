@@ -293,6 +293,49 @@ fn simulated_rest_frames_of_all_four_designs_meet_the_targets() {
     }
 }
 
+// --- The probe dot. ----------------------------------------------------------------------------
+
+/// Pressed, the probe dot's centroid is a little off the image of its centre (module docs of
+/// `detect::probe`); unpressed it is as good as a marker's.
+const PROBE_RMS_PX: f64 = 0.2;
+const PROBE_UNPRESSED_PX: f64 = 0.05;
+
+#[test]
+fn the_probe_dot_is_found_in_both_images_of_every_probe_frame() {
+    use gelstereo::detect::probe::ProbeDetector;
+    use gelstereo::sim::Scene;
+    for design in ["tip", "palm2", "palm1", "biotip"] {
+        let cfg = synth::config(design);
+        let sim = synth::simulation(&cfg, Scene::Probe, 8, 5, false, false);
+        let mut det = ProbeDetector::with_defaults(640, 480).unwrap();
+        let (mut errs, mut unpressed) = (Vec::new(), 0.0f64);
+        for i in 0..sim.len() {
+            let f = sim.render(i).unwrap();
+            let p = f.truth.probe.clone().unwrap();
+            let pair = det
+                .find_pair(&f.left, &f.right)
+                .unwrap()
+                .expect("dot in both images");
+            for (b, t) in [(pair.left, p.left), (pair.right, p.right)] {
+                let e = (b.center() - t.unwrap()).norm();
+                if p.depth_mm == 0.0 {
+                    unpressed = unpressed.max(e);
+                }
+                errs.push(e);
+            }
+        }
+        let r = rms(errs.iter().copied());
+        println!(
+            "{design}: {} dots, RMS {r:.4} px, worst unpressed {unpressed:.4} px",
+            errs.len()
+        );
+        assert!(
+            r < PROBE_RMS_PX && unpressed < PROBE_UNPRESSED_PX,
+            "{design}"
+        );
+    }
+}
+
 // --- The command. ------------------------------------------------------------------------------
 
 #[test]
