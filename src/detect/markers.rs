@@ -6,7 +6,8 @@
 //! front), and writes [`Blob`]s into a vector the caller owns and reuses.
 //!
 //! # Steps
-//! 1. **Background.** The brightest 2 x 2 mean in each block of `block` x `block` pixels. A block
+//! 1. **Background.** The brightest 2 x 2 mean in each block of `block` x `block` pixels (in every
+//!    other pair of rows). A block
 //!    is wider than a marker, so it always sees bare gel; the 2 x 2 mean keeps sensor noise from
 //!    lifting the maximum. A block that a marker (or a shadow) covers entirely is darker than its
 //!    neighbours and is raised to the median of its 3 x 3 neighbourhood.
@@ -44,8 +45,12 @@ use image::GrayImage;
 
 /// Pixels tested at once in the scan for member pixels.
 const CHUNK: usize = 16;
-/// Lanes of the refinement's inner loop (two SSE vectors of f32).
-const LANES: usize = 8;
+/// Lanes of the refinement's inner loop (one SSE vector of f32; wider wastes more on the edges
+/// of windows about a dozen pixels wide).
+const LANES: usize = 4;
+/// Rows between the starts of the row pairs the background samples (every other pair: a block
+/// still sees bare gel in several of them, at half the cost).
+const BACKGROUND_ROW_STEP: usize = 4;
 /// A block is repaired when it is darker than this fraction of its brightest 4-neighbour.
 const REPAIR_FRACTION: f32 = 0.8;
 /// Run capacity reserved up front: enough for a few thousand markers of typical size.
@@ -212,8 +217,10 @@ pub struct Detector {
     pair: Vec<i16>,
     quad: Vec<i16>,
     colmax: Vec<i16>,
-    /// Per chunk of the scan: the block interval and fraction of its centre column.
+    /// Per chunk of the scan: the block interval and fraction of its centre column; its
+    /// threshold in the current row.
     chunk_at: Vec<(usize, f32)>,
+    chunk_thr: Vec<u8>,
     gv: Vec<f32>,
     runs: Vec<Run>,
     parent: Vec<u32>,
@@ -247,7 +254,7 @@ impl Detector {
         };
         let cx = centres(gw, w);
         let cy = centres(gh, h);
-        let chunk_at = (0..w.div_ceil(CHUNK))
+        let chunk_at: Vec<(usize, f32)> = (0..w.div_ceil(CHUNK))
             .map(|c| {
                 let mid = (c * CHUNK) as f32 + 0.5 * ((CHUNK.min(w - c * CHUNK)) as f32 - 1.0);
                 locate(&cx, mid)
@@ -267,6 +274,7 @@ impl Detector {
             pair: vec![0; w],
             quad: vec![0; w],
             colmax: vec![0; gw],
+            chunk_thr: vec![0; chunk_at.len()],
             chunk_at,
             gv: vec![0.0; gw],
             runs: Vec::with_capacity(RESERVED_RUNS),
@@ -471,7 +479,7 @@ impl Detector {
                     let seg = &self.quad[i * b..((i + 1) * b).min(w)];
                     *m = seg.iter().fold(*m, |m, &q| m.max(q));
                 }
-                y += 2;
+                y += BACKGROUND_ROW_STEP;
             }
             for (c, &m) in cells.iter_mut().zip(&self.colmax) {
                 *c = m as f32;
@@ -534,9 +542,10 @@ impl Detector {
             let first = self.runs.len();
             // The run still open at the end of the last chunk: (first x, darkest value so far).
             let mut open: Option<u32> = None;
-            for (c, pc) in row.chunks(CHUNK).enumerate() {
-                let (k, f) = self.chunk_at[c];
-                let t = (self.gv[k] + (self.gv[k + 1] - self.gv[k]) * f) as u8;
+            for (t, &(k, f)) in self.chunk_thr.iter_mut().zip(&self.chunk_at) {
+                *t = (self.gv[k] + (self.gv[k + 1] - self.gv[k]) * f) as u8;
+            }
+            for (c, (pc, &t)) in row.chunks(CHUNK).zip(&self.chunk_thr).enumerate() {
                 let mut m = below_mask(pc, t);
                 let xc = (c * CHUNK) as u32;
                 let len = pc.len() as u32;
