@@ -21,9 +21,10 @@
 //! rig's `X_left = R X_right + T`.
 
 use super::lm::{self, LmOptions};
-use crate::detect::checkerboard::{Board, Corners};
+use crate::detect::checkerboard::{refine_with_camera, Board, Corners, DetectOptions};
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
 use crate::geometry::math::{Real, Vec2, Vec3};
+use image::GrayImage;
 use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, UnitQuaternion};
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -55,7 +56,34 @@ impl StereoView {
             right: right.map(|c| c.points.clone()),
         }
     }
+
+    /// The view's corners refined again in its images with the lenses of a calibration `rig`
+    /// ([`refine_with_camera`]: the saddle fit in undistorted coordinates, where a strongly
+    /// distorted lens no longer bends the edges across the window). Calibrating again on the
+    /// refined views, once or twice, is what [`REFINE_ROUNDS`] counts.
+    pub fn refined(
+        &self,
+        board: &Board,
+        left: &GrayImage,
+        right: &GrayImage,
+        rig: &StereoRig,
+        opts: &DetectOptions,
+    ) -> Self {
+        let side = |pts: &Option<Vec<Vec2>>, img: &GrayImage, cam: &Camera| {
+            pts.as_ref()
+                .map(|p| refine_with_camera(img, p, board, cam, opts))
+        };
+        Self {
+            left: side(&self.left, left, &rig.left),
+            right: side(&self.right, right, &rig.right),
+        }
+    }
 }
+
+/// Rounds of corner refinement with the calibrated lenses and recalibration after the first
+/// calibration ([`StereoView::refined`]); the second round moves the corners by far less than
+/// their noise, so more do not pay.
+pub const REFINE_ROUNDS: usize = 2;
 
 /// Why a calibration cannot be made.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]

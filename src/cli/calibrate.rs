@@ -6,6 +6,7 @@ use super::{CliResult, Failure};
 use crate::calibration::cpam::{calibrate_cpam, cpam_model};
 use crate::calibration::zhang::{
     calibrate_stereo, summary_table, write_outputs, StereoCalibration, StereoView, ZhangOptions,
+    REFINE_ROUNDS,
 };
 use crate::detect::checkerboard::{detect_stereo, Board, Corners, DetectError, DetectOptions};
 use crate::geometry::{Real, StereoRig, Vec2};
@@ -145,7 +146,7 @@ fn stereo(a: StereoArgs) -> CliResult {
         })
         .collect();
     bar.finish_and_clear();
-    let frames = results
+    let mut frames = results
         .into_iter()
         .collect::<Result<Vec<_>, _>>()
         .map_err(Failure::usage)?;
@@ -193,6 +194,13 @@ fn stereo(a: StereoArgs) -> CliResult {
         calibrate_stereo(&board, &views, size, size, &zopts)
     }
     .map_err(|e| anyhow!("calibration failed: {e}"))?;
+    // In air, the lenses just calibrated straighten the board's edges for a second look at the
+    // corners (through the gel the edges are not straight lines, so CPAM keeps the detections).
+    let calib = if a.cpam {
+        calib
+    } else {
+        refine_rounds(&rec, &board, &mut frames, views, calib, size, &zopts, &opts)?
+    };
     let files = write_outputs(&calib, &a.out)?;
     println!();
     print!("{}", summary_table(&calib));
@@ -211,6 +219,43 @@ fn stereo(a: StereoArgs) -> CliResult {
         );
     }
     Ok(())
+}
+
+/// [`REFINE_ROUNDS`] times: every frame's corners refined with the calibrated lenses (the frames
+/// read again), then the calibration repeated; `frames` get the refined corners.
+#[allow(clippy::too_many_arguments)]
+fn refine_rounds(
+    rec: &Recording,
+    board: &Board,
+    frames: &mut [FrameResult],
+    mut views: Vec<StereoView>,
+    mut calib: StereoCalibration,
+    size: (u32, u32),
+    zopts: &ZhangOptions,
+    opts: &DetectOptions,
+) -> CliResult<StereoCalibration> {
+    for _ in 0..REFINE_ROUNDS {
+        let rig = calib.rig;
+        views = frames
+            .par_iter()
+            .zip(&views)
+            .map(|(f, v)| {
+                let img = rec.frame(f.index)?;
+                Ok(v.refined(board, &img.left, &img.right, &rig, opts))
+            })
+            .collect::<Result<Vec<_>, crate::recording::RecordingError>>()
+            .map_err(Failure::usage)?;
+        calib = calibrate_stereo(board, &views, size, size, zopts)
+            .map_err(|e| anyhow!("calibration with refined corners failed: {e}"))?;
+    }
+    for (f, v) in frames.iter_mut().zip(&views) {
+        for (res, pts) in [(&mut f.left, &v.left), (&mut f.right, &v.right)] {
+            if let (Ok(c), Some(p)) = (res, pts) {
+                c.points.clone_from(p);
+            }
+        }
+    }
+    Ok(calib)
 }
 
 /// The simulator's exact projection of corner (row, col) in one camera.

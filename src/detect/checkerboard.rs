@@ -20,6 +20,8 @@
 //!    exactly there whatever the angle between the edges and however blurred: the fixed point is
 //!    unbiased. The window adapts to the local grid spacing.
 //! 5. The squares between corners must alternate dark and bright, else the grid is rejected.
+//! 6. Optionally, once a first calibration knows the lens, [`refine_with_camera`] repeats step 4
+//!    with the window's samples at their undistorted positions (straight edges).
 //!
 //! # Ordering rule
 //! Corners are returned row-major: index `r * cols + c`, with columns along the board's x axis and
@@ -38,6 +40,7 @@
 //!   nearly parallel), so both images name the same physical corner alike.
 
 use crate::geometry::math::{Real, Vec2, Vec3};
+use crate::geometry::Camera;
 use image::GrayImage;
 use nalgebra::{Matrix6, Vector6};
 use std::collections::HashMap;
@@ -906,8 +909,7 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
                     }
                 }
             }
-            let sw = (0.2 * near).clamp(1.0, 4.0);
-            let rad = (2.5 * sw).min(0.6 * near);
+            let (sw, rad) = refine_window(near);
             let lit = illumination_gradient(&smooth, &raw_pts, g.na, g.nb, a, b);
             pts[a * g.nb + b] = refine_saddle_lit(&smooth, p, sw, rad, lit).unwrap_or(p);
         }
@@ -948,6 +950,124 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
         spacing_px,
         min_contrast: opts.min_contrast,
     })
+}
+
+/// The refinement's Gaussian weight (sigma) and window radius (px) for a corner whose nearest
+/// neighbour is `near` px away: wide enough to average noise, short of the neighbouring corners.
+fn refine_window(near: Real) -> (Real, Real) {
+    let sw = (0.2 * near).clamp(1.0, 4.0);
+    (sw, (2.5 * sw).min(0.6 * near))
+}
+
+/// Refines detected corners again once the camera's lens is known (a first calibration from the
+/// detected corners): the saddle fit of step 4 on the window's samples placed at their
+/// undistorted positions, where the board's edges are straight lines. In raw pixels a strongly
+/// distorted lens bends the edges across the window, which breaks the X-junction's point
+/// symmetry and shifts the fixed point; undistorted, only perspective remains, which keeps it.
+/// `points` are one image's corners of a `board` in board order ([`Corners::points`]), found in
+/// `img`; corners whose refit fails keep their position, and a list of the wrong length is
+/// returned as it is.
+pub fn refine_with_camera(
+    img: &GrayImage,
+    points: &[Vec2],
+    board: &Board,
+    camera: &Camera,
+    opts: &DetectOptions,
+) -> Vec<Vec2> {
+    let (rows, cols) = (board.rows, board.cols);
+    let mut out = points.to_vec();
+    if points.len() != rows * cols {
+        return out;
+    }
+    let smooth = Plane::from_gray(img).blur(opts.smoothing_px);
+    let known: Vec<Option<Vec2>> = points.iter().map(|&p| Some(p)).collect();
+    for a in 0..rows {
+        for b in 0..cols {
+            let p = points[a * cols + b];
+            let mut near = Real::MAX;
+            for (da, db) in STEPS {
+                let (aa, bb) = (a as i32 + da, b as i32 + db);
+                if aa >= 0 && bb >= 0 && (aa as usize) < rows && (bb as usize) < cols {
+                    near = near.min((points[aa as usize * cols + bb as usize] - p).norm());
+                }
+            }
+            let (sw, rad) = refine_window(near);
+            let lit = illumination_gradient(&smooth, &known, rows, cols, a, b);
+            if let Some(q) = refine_saddle_undistorted(&smooth, camera, p, sw, rad, lit) {
+                out[a * cols + b] = q;
+            }
+        }
+    }
+    out
+}
+
+/// [`refine_saddle_lit`] with the samples at their undistorted pixel positions
+/// (`fx x + cx`, `fy y + cy` of the undistorted normalised coordinates); the weights and window
+/// are in those units. Returns the raw pixel of the fixed point.
+fn refine_saddle_undistorted(
+    s: &Plane,
+    cam: &Camera,
+    p0: Vec2,
+    sw: Real,
+    rad: Real,
+    g: Vec2,
+) -> Option<Vec2> {
+    let to_ideal = |u: Real, v: Real| {
+        cam.undistort(u, v)
+            .map(|n| Vec2::new(cam.fx * n.x + cam.cx, cam.fy * n.y + cam.cy))
+    };
+    let c0 = to_ideal(p0.x, p0.y)?;
+    // A raw box that holds the undistorted window: the lenses here scale it by well under 1.3.
+    let ri = (1.3 * rad).ceil() as isize + 2;
+    let (px, py) = (p0.x.round() as isize, p0.y.round() as isize);
+    let (x0, x1) = ((px - ri).max(0), (px + ri).min(s.w as isize - 1));
+    let (y0, y1) = ((py - ri).max(0), (py + ri).min(s.h as isize - 1));
+    if x1 - x0 < ri || y1 - y0 < ri {
+        return None;
+    }
+    let mut samples = Vec::with_capacity(((x1 - x0 + 1) * (y1 - y0 + 1)) as usize);
+    for y in y0..=y1 {
+        for x in x0..=x1 {
+            let (xr, yr) = (x as Real, y as Real);
+            if let Some(q) = to_ideal(xr, yr) {
+                let lit = 1.0 + g.x * (xr - p0.x) + g.y * (yr - p0.y);
+                samples.push((q, s.at(x as usize, y as usize) as Real / lit));
+            }
+        }
+    }
+    let inv2s2 = 1.0 / (2.0 * sw * sw);
+    let mut c = c0;
+    for _ in 0..12 {
+        let mut ata = Matrix6::<Real>::zeros();
+        let mut atb = Vector6::<Real>::zeros();
+        for &(q, v) in &samples {
+            let (dx, dy) = (q.x - c.x, q.y - c.y);
+            let r2 = dx * dx + dy * dy;
+            if r2 > rad * rad {
+                continue;
+            }
+            let wgt = (-r2 * inv2s2).exp();
+            let f = Vector6::new(dx * dx, dx * dy, dy * dy, dx, dy, 1.0);
+            ata += f * f.transpose() * wgt;
+            atb += f * (wgt * v);
+        }
+        let q = ata.cholesky()?.solve(&atb);
+        let (a, b, cc, d, e) = (q[0], q[1], q[2], q[3], q[4]);
+        let det = 4.0 * a * cc - b * b;
+        if det >= 0.0 || !det.is_finite() {
+            return None;
+        }
+        let ox = -(2.0 * cc * d - b * e) / det;
+        let oy = -(2.0 * a * e - b * d) / det;
+        c += Vec2::new(ox, oy);
+        if (c - c0).norm() > rad.max(2.0) {
+            return None;
+        }
+        if ox.abs().max(oy.abs()) < 1e-4 {
+            break;
+        }
+    }
+    Some(cam.distort(Vec2::new((c.x - cam.cx) / cam.fx, (c.y - cam.cy) / cam.fy)))
 }
 
 /// The relative illumination gradient (1/px) at grid corner (a, b), from the grey levels of its
