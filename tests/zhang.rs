@@ -276,23 +276,71 @@ fn cpam_on_fronto_parallel_views_needs_and_holds_initial_cameras() {
 #[path = "support/simulated.rs"]
 mod simulated;
 
-use gelstereo::calibration::zhang::StereoCalibration;
+use gelstereo::calibration::zhang::{StereoCalibration, REFINE_ROUNDS};
 use gelstereo::sim::Scene;
 
 fn simulated_calibration(design: &str, scene: Scene, n: usize) -> (StereoRig, StereoCalibration) {
+    simulated_calibration_seeded(design, scene, n, 1)
+}
+
+/// In air, as `gelstereo calibrate stereo` does: calibrated, then the corners refined with the
+/// calibrated lenses and calibrated again, `REFINE_ROUNDS` times.
+fn simulated_calibration_seeded(
+    design: &str,
+    scene: Scene,
+    n: usize,
+    seed: u64,
+) -> (StereoRig, StereoCalibration) {
     use rayon::prelude::*;
-    let (cfg, frames) = simulated::frames(design, scene, n, 1);
+    let (cfg, frames) = simulated::frames(design, scene, n, seed);
     let board = simulated::board(&cfg);
-    let views: Vec<StereoView> = frames
+    let opts = DetectOptions::default();
+    let mut views: Vec<StereoView> = frames
         .par_iter()
         .map(|f| {
-            let (l, r) = detect_stereo(&f.left, &f.right, &board, &DetectOptions::default());
+            let (l, r) = detect_stereo(&f.left, &f.right, &board, &opts);
             StereoView::from_detections(l.ok().as_ref(), r.ok().as_ref())
         })
         .collect();
     let size = (cfg.rig.left.width, cfg.rig.left.height);
+    // Corner RMS against the exact projections.
+    let rms = |views: &[StereoView]| {
+        let (mut sq, mut m) = (0.0, 0);
+        for (v, f) in views.iter().zip(&frames) {
+            for (left, pts) in [(true, &v.left), (false, &v.right)] {
+                if let Some(p) = pts {
+                    let (s, k, _) = simulated::errors(p, &simulated::exact(&f.truth, &board, left));
+                    sq += s;
+                    m += k;
+                }
+            }
+        }
+        (sq / m.max(1) as f64).sqrt()
+    };
     let c = if scene == Scene::Air {
-        calibrate_stereo(&board, &views, size, size, &ZhangOptions::default())
+        let zo = ZhangOptions::default();
+        let detected = rms(&views);
+        let mut c = calibrate_stereo(&board, &views, size, size, &zo);
+        for _ in 0..REFINE_ROUNDS {
+            let Ok(rig) = c.as_ref().map(|c| c.rig) else {
+                break;
+            };
+            views = frames
+                .par_iter()
+                .zip(&views)
+                .map(|(f, v)| v.refined(&board, &f.left, &f.right, &rig, &opts))
+                .collect();
+            c = calibrate_stereo(&board, &views, size, size, &zo);
+        }
+        let refined = rms(&views);
+        eprintln!(
+            "{design} seed {seed}: corner RMS {detected:.4} px detected, {refined:.4} px refined"
+        );
+        assert!(
+            refined <= detected && refined < 0.05,
+            "{design} seed {seed}: refined corner RMS {refined} px, detected {detected} px"
+        );
+        c
     } else {
         calibrate_cpam(
             &board,
@@ -327,36 +375,56 @@ fn rig_errors(est: &StereoRig, truth: &StereoRig) -> (f64, f64, f64, f64) {
     )
 }
 
-#[test]
-fn twenty_simulated_in_air_views_meet_the_targets() {
-    // Palm2.0's board: 9 x 7 inner corners of 2 mm.
-    let (truth, c) = simulated_calibration("palm2", Scene::Air, 20);
+/// Issue 5's targets on 20 simulated in-air views: focal lengths within 0.1%, principal points
+/// within 0.5 px, stereo translation within 0.05 mm and rotation within 0.01 degree.
+/// With `rotation_target`, the rotation too; else only within three of its standard deviations.
+fn assert_in_air_targets(design: &str, seed: u64, rotation_target: bool) {
+    let (truth, c) = simulated_calibration_seeded(design, Scene::Air, 20, seed);
     let (f, pp, t, r) = rig_errors(&c.rig, &truth);
+    let r_std = c.rotation_std_deg.iter().map(|s| s * s).sum::<f64>().sqrt();
+    let both = c
+        .views
+        .iter()
+        .filter(|v| v.rms_left_px.is_some() && v.rms_right_px.is_some())
+        .count();
     eprintln!(
-        "palm2 air: focal {:.4}%, principal point {pp:.3} px, T {t:.4} mm, R {r:.5} deg, rms {:.4} px",
+        "{design} air seed {seed}: {both} views in both, focal {:.4}%, principal point {pp:.3} px, T {t:.4} mm, R {r:.5} deg (std {r_std:.5}), rms {:.4} px",
         100.0 * f,
         c.rms_px
     );
-    assert!(f < 1e-3, "focal length off by {f}");
-    assert!(pp < 0.5, "principal point off by {pp} px");
-    assert!(t < 0.05, "translation off by {t} mm");
-    assert!(r < 0.01, "rotation off by {r} deg");
+    assert!(f < 1e-3, "{design} seed {seed}: focal length off by {f}");
+    assert!(
+        pp < 0.5,
+        "{design} seed {seed}: principal point off by {pp} px"
+    );
+    assert!(t < 0.05, "{design} seed {seed}: translation off by {t} mm");
+    if rotation_target {
+        assert!(r < 0.01, "{design} seed {seed}: rotation off by {r} deg");
+    } else {
+        assert!(
+            r < 3.0 * r_std,
+            "{design} seed {seed}: rotation off by {r} deg, std {r_std}"
+        );
+    }
+    assert!(c.rms_px < 0.05, "{design} seed {seed}: rms {} px", c.rms_px);
+}
+
+#[test]
+fn twenty_simulated_in_air_views_meet_the_targets() {
+    // Palm2.0's board: 9 x 7 inner corners of 2 mm.
+    for seed in [1, 2] {
+        assert_in_air_targets("palm2", seed, true);
+    }
 }
 
 #[test]
 fn twenty_simulated_in_air_views_of_the_small_tip_board() {
-    // The Tip's 7 x 5 corners give a rotation standard deviation of about 0.01 degrees, so only
-    // the intrinsics and translation are held to the targets; the rotation to its uncertainty.
-    let (truth, c) = simulated_calibration("tip", Scene::Air, 20);
-    let (f, pp, t, r) = rig_errors(&c.rig, &truth);
-    let r_std = c.rotation_std_deg.iter().map(|s| s * s).sum::<f64>().sqrt();
-    eprintln!(
-        "tip air: focal {:.4}%, principal point {pp:.3} px, T {t:.4} mm, R {r:.5} deg (std {r_std:.5}), rms {:.4} px",
-        100.0 * f,
-        c.rms_px
-    );
-    assert!(f < 1e-3 && pp < 0.5 && t < 0.05, "{f} {pp} {t}");
-    assert!(r < 3.0 * r_std, "rotation off by {r} deg, std {r_std}");
+    // The Tip's 7 x 5 corners of 1.5 mm give a rotation standard deviation of about 0.01 degrees
+    // even with the refined corners and the wider poses, so the rotation is held to its
+    // uncertainty only (BENCHMARKS.md, issue 5).
+    for seed in [1, 2] {
+        assert_in_air_targets("tip", seed, false);
+    }
 }
 
 #[test]

@@ -589,16 +589,19 @@ impl Simulation {
             let spin = rng.range(0.0, std::f64::consts::TAU);
             let pose = if in_air {
                 // A person waving the board in front of the cameras: filling much of the image,
-                // tilted by 10 to 40 degrees about a random in-plane axis.
+                // its centre up to 30% of the image off-centre (views towards the edges, where the
+                // distortion shows, decouple it from the stereo rotation: with centres within
+                // 12.5%, the Tip's 7 x 5 board gave the rotation to only 0.013 degrees), tilted by
+                // 10 to 40 degrees about a random in-plane axis.
                 let frac = rng.range(0.55, 0.85);
                 let diag =
                     (board.width() + 2.0 * board.border).hypot(board.height() + 2.0 * board.border);
                 let z = cam.fx * diag / (frac * cam.width.min(cam.height) as Real * 1.3);
                 let off = Vec3::new(
-                    rng.range(-0.25, 0.25) * z * cam.width as Real / cam.fx,
-                    rng.range(-0.25, 0.25) * z * cam.height as Real / cam.fy,
+                    rng.range(-0.3, 0.3) * z * cam.width as Real / cam.fx,
+                    rng.range(-0.3, 0.3) * z * cam.height as Real / cam.fy,
                     0.0,
-                ) * 0.5;
+                );
                 let tilt_axis = rng.range(0.0, std::f64::consts::TAU);
                 let tilt = rng.range(10.0f64, 40.0).to_radians();
                 let rot = Rot3::from_axis_angle(
