@@ -22,6 +22,10 @@ pub struct ParameterEstimate {
     pub upper: f64,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub std: Option<f64>,
+    /// The parameter's value in other solutions that fit the data about as well (an ambiguity
+    /// the standard deviation, which describes one basin, does not show).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub alternatives: Vec<f64>,
 }
 
 /// A calibration result as stored on disk.
@@ -94,8 +98,20 @@ impl CalibrationFile {
                 lower: q.lower,
                 upper: q.upper,
                 std: std.map(|s| s[i]),
+                alternatives: Vec::new(),
             })
             .collect();
+        self
+    }
+
+    /// Records other solutions (parameter vectors in the order of `parameters`) that fit as well.
+    pub fn with_alternatives(mut self, alternatives: &[Vec<f64>]) -> Self {
+        for (i, p) in self.parameters.iter_mut().enumerate() {
+            p.alternatives = alternatives
+                .iter()
+                .filter_map(|a| a.get(i).copied())
+                .collect();
+        }
         self
     }
 

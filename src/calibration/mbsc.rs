@@ -62,6 +62,8 @@ pub struct MbscOptions {
     pub layout_nuisance: bool,
     /// Weak prior towards the nominal values (ours only).
     pub prior: bool,
+    /// Look for other minima along the weak direction and report them (ours only).
+    pub ambiguity_search: bool,
 }
 
 impl Default for MbscOptions {
@@ -77,6 +79,7 @@ impl Default for MbscOptions {
             lm: LmOptions::default(),
             layout_nuisance: false,
             prior: false,
+            ambiguity_search: true,
         }
     }
 }
@@ -90,12 +93,43 @@ pub struct Outcome {
     /// The free parameters (design ones first, then any nuisance ones), values and deviations.
     pub parameterisation: Parameterisation,
     pub x: Vec<f64>,
+    /// Local standard deviations (the basin of `x`); see also `alternatives`.
     pub std: Vec<f64>,
+    /// Other solutions that fit the data about as well as `x`, best first: the data cannot choose
+    /// between them, whatever the local deviations say.
+    pub alternatives: Vec<Alternative>,
     pub residuals: BTreeMap<String, f64>,
     pub markers_used: usize,
     pub generations: usize,
     pub evaluations: usize,
     pub seconds: f64,
+}
+
+/// A second minimum of the calibration's cost within [`AMBIGUITY_CHI2`] of the best.
+#[derive(Clone, Debug)]
+pub struct Alternative {
+    pub x: Vec<f64>,
+    pub values: Values,
+    /// Its cost above the best, in units of the noise variance (chi-square).
+    pub delta_chi2: f64,
+}
+
+/// A minimum within this chi-square of the best (three standard deviations for one degree of
+/// freedom) fits the data as well.
+pub const AMBIGUITY_CHI2: f64 = 9.0;
+
+impl Outcome {
+    /// Per parameter, the largest distance from `x` to an alternative solution (0 without any).
+    pub fn ambiguity(&self) -> Vec<f64> {
+        (0..self.x.len())
+            .map(|k| {
+                self.alternatives
+                    .iter()
+                    .map(|a| (a.x[k] - self.x[k]).abs())
+                    .fold(0.0, f64::max)
+            })
+            .collect()
+    }
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -377,7 +411,37 @@ pub fn calibrate(
         let m = first.residuals.saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
     }
-    let lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+    let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+    // The global search ranks basins by 3D distances, the polish by reprojection: look along the
+    // weak direction for other floors of the reprojection cost, take the lowest and report the
+    // rest.
+    let mut alternatives = Vec::new();
+    let mut search_evaluations = 0;
+    if method == Method::Absolute && lm.cost.is_finite() && opts.ambiguity_search {
+        let (mut others, spent) = polish::other_minima(
+            |x, o| residuals_of(x, o, noise),
+            &lm,
+            &lo,
+            &hi,
+            &opts.lm,
+            AMBIGUITY_CHI2,
+        );
+        search_evaluations = spent;
+        if others.first().is_some_and(|o| o.cost < lm.cost) {
+            let better = others.remove(0);
+            others.push(std::mem::replace(&mut lm, better));
+            others.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        }
+        let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
+        alternatives = others
+            .into_iter()
+            .map(|o| Alternative {
+                values: params.apply(&cfg.values, &o.x),
+                delta_chi2: (o.cost - lm.cost) / sigma2,
+                x: o.x,
+            })
+            .collect();
+    }
     let x = if lm.cost.is_finite() {
         lm.x.clone()
     } else {
@@ -414,13 +478,14 @@ pub fn calibrate(
         parameterisation: params,
         x,
         std: lm.std,
+        alternatives,
         residuals,
         markers_used: match method {
             Method::Paper => keys.len(),
             Method::Absolute => n,
         },
         generations: de.generations,
-        evaluations: de.evaluations + lm.evaluations,
+        evaluations: de.evaluations + lm.evaluations + search_evaluations,
         seconds: start.elapsed().as_secs_f64(),
     })
 }

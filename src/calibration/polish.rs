@@ -123,6 +123,87 @@ where
     }
 }
 
+/// Steps along the least-determined direction, as fractions of the bound intervals, from which
+/// [`other_minima`] starts a polish.
+const VALLEY_STEPS: [f64; 6] = [-0.35, -0.2, -0.1, 0.1, 0.2, 0.35];
+
+/// Other minima of the same residuals that fit about as well as `best`, best first.
+///
+/// The covariance at a minimum describes its own basin only. A valley with two floors (Palm1.0's
+/// two indices seen from the rest markers is one) has a second solution many local deviations
+/// away that fits the data as well, and a result that reported only the local deviations would
+/// be silently wrong. So a polish is started at steps either way along the least-determined
+/// direction (the smallest eigenvector of J^T J in bound-scaled units) and each distinct minimum
+/// within `max_delta_chi2` (in units of the noise variance, cost / (m - n)) of `best` is returned.
+/// One with a lower cost than `best` is a better answer: the caller should take it. Also returns
+/// the number of residual evaluations spent.
+pub fn other_minima<R>(
+    r: R,
+    best: &LmResult,
+    lower: &[f64],
+    upper: &[f64],
+    opts: &LmOptions,
+    max_delta_chi2: f64,
+) -> (Vec<LmResult>, usize)
+where
+    R: Fn(&[f64], &mut Vec<f64>) -> bool + Sync,
+{
+    let n = best.x.len();
+    let m = best.residuals;
+    let mut r0 = Vec::new();
+    if n == 0 || m <= n || !best.cost.is_finite() || !r(&best.x, &mut r0) {
+        return (Vec::new(), 1);
+    }
+    let scale: Vec<f64> = (0..n)
+        .map(|i| (upper[i] - lower[i]).abs().max(1e-12))
+        .collect();
+    let Some(j) = jacobian(&r, &best.x, &r0, &scale, opts.fd_step, lower, upper) else {
+        return (Vec::new(), 1 + n);
+    };
+    let js = j * DMatrix::from_diagonal(&DVector::from_column_slice(&scale));
+    let eig = nalgebra::SymmetricEigen::new(js.transpose() * &js);
+    let weakest = eig.eigenvalues.imin();
+    let dir: Vec<f64> = (0..n)
+        .map(|i| eig.eigenvectors[(i, weakest)] * scale[i])
+        .collect();
+    let sigma2 = best.cost / (m - n) as f64;
+    let limit = best.cost + max_delta_chi2 * sigma2;
+    // Distinct: some parameter differs by more than three of its local deviations (or, where
+    // those are not finite, by a thousandth of its bound interval).
+    let distinct = |a: &[f64], b: &[f64]| {
+        (0..n).any(|i| {
+            let tol = if best.std[i].is_finite() {
+                (3.0 * best.std[i]).max(1e-9 * scale[i])
+            } else {
+                1e-3 * scale[i]
+            };
+            (a[i] - b[i]).abs() > tol
+        })
+    };
+    let runs: Vec<LmResult> = VALLEY_STEPS
+        .par_iter()
+        .map(|t| {
+            let x0: Vec<f64> = (0..n)
+                .map(|i| (best.x[i] + t * dir[i]).clamp(lower[i], upper[i]))
+                .collect();
+            minimise(&r, &x0, lower, upper, opts)
+        })
+        .collect();
+    let evaluations = 1 + n + runs.iter().map(|r| r.evaluations).sum::<usize>();
+    let mut found: Vec<LmResult> = runs
+        .into_iter()
+        .filter(|res| res.cost.is_finite() && res.cost <= limit && distinct(&res.x, &best.x))
+        .collect();
+    found.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    let mut out: Vec<LmResult> = Vec::new();
+    for f in found {
+        if out.iter().all(|o| distinct(&o.x, &f.x)) {
+            out.push(f);
+        }
+    }
+    (out, evaluations)
+}
+
 fn jacobian<R>(
     r: &R,
     x: &[f64],
@@ -225,6 +306,42 @@ mod tests {
                 .all(|s| s.is_finite() && *s > 0.0 && *s < 0.01),
             "{:?}",
             res.std
+        );
+    }
+
+    #[test]
+    fn a_second_floor_of_the_valley_is_found() {
+        // r = (x0^2 - 1, 10 (x1 - x0)): minima at (1, 1) and (-1, -1), equally deep, with the
+        // weak direction along the diagonal.
+        let noise = [1e-3, -2e-3, 1.5e-3, -0.5e-3];
+        let r = |x: &[f64], out: &mut Vec<f64>| {
+            out.clear();
+            for e in noise {
+                out.push(x[0] * x[0] - 1.0 + e);
+                out.push(10.0 * (x[1] - x[0]) + e);
+            }
+            true
+        };
+        let (lo, hi) = ([-3.0; 2], [3.0; 2]);
+        let best = minimise(r, &[0.8, 0.9], &lo, &hi, &LmOptions::default());
+        assert!((best.x[0] - 1.0).abs() < 1e-2, "{:?}", best.x);
+        let (others, _) = other_minima(r, &best, &lo, &hi, &LmOptions::default(), 9.0);
+        assert_eq!(others.len(), 1, "{others:?}");
+        assert!((others[0].x[0] + 1.0).abs() < 1e-2, "{:?}", others[0].x);
+        // A valley with one floor has no other minimum.
+        let one = |x: &[f64], out: &mut Vec<f64>| {
+            out.clear();
+            for e in noise {
+                out.push(x[0] - 1.0 + e);
+                out.push(10.0 * (x[1] - x[0]) + e);
+            }
+            true
+        };
+        let best = minimise(one, &[0.8, 0.9], &lo, &hi, &LmOptions::default());
+        assert!(
+            other_minima(one, &best, &lo, &hi, &LmOptions::default(), 9.0)
+                .0
+                .is_empty()
         );
     }
 

@@ -483,6 +483,7 @@ pub fn calibrate_joint(
         parameterisation: params,
         x,
         std: lm.std,
+        alternatives: Vec::new(),
         residuals,
         markers_used: views.iter().map(|v| v.grid.len()).sum::<usize>() + rest.len(),
         generations: de.generations,

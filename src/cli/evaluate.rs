@@ -188,6 +188,13 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
                 let o = run_mbsc(&cfg, obs, m, a.seed)?;
                 eprintln!("{}: {:.2} s", m.name(), o.seconds);
                 models.push((m.name().into(), model_at(&cfg, &o.values, m.name())?));
+                // A second solution that fits the rest markers as well gets its own row: the
+                // probe shows which of the two the sensor is, which the markers could not.
+                for (k, alt) in o.alternatives.iter().enumerate() {
+                    let name = format!("{}-alt{}", m.name(), k + 1);
+                    let model = model_at(&cfg, &alt.values, &name)?;
+                    models.push((name, model));
+                }
             }
         }
         None => notes.push("mbsc-paper, mbsc skipped: no --rest".into()),

@@ -135,7 +135,13 @@ pub fn check_gate(o: &Outcome, gate: &QualityGate) -> Result<(), String> {
 /// The calibration file of a self-calibration.
 pub fn to_file(cfg: &SensorConfig, o: &Outcome) -> CalibrationFile {
     let mut f = CalibrationFile::new(&cfg.id, o.method, o.values.clone())
-        .with_parameters(&o.parameterisation, Some(&o.std));
+        .with_parameters(&o.parameterisation, Some(&o.std))
+        .with_alternatives(
+            &o.alternatives
+                .iter()
+                .map(|a| a.x.clone())
+                .collect::<Vec<_>>(),
+        );
     f.residuals = o.residuals.clone();
     f.markers_used = o.markers_used;
     f
@@ -181,6 +187,81 @@ pub fn nominal(cfg: &SensorConfig) -> Active {
             created: SystemTime::now(),
         },
     }
+}
+
+/// Where the rest markers fit other solutions as well as the best ([`Outcome::alternatives`]),
+/// takes the one nearest `reference` (the last good calibration: the sensor has not changed its
+/// indices since), in units of each parameter's bound interval. Without a reference the best
+/// fit stays, with a warning; either way the choice is logged.
+pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome {
+    if o.alternatives.is_empty() {
+        return o;
+    }
+    let names: Vec<String> = o.parameterisation.names().map(String::from).collect();
+    let describe = |x: &[f64]| -> String {
+        names
+            .iter()
+            .zip(x)
+            .map(|(n, v)| format!("{n} {v:.4}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let Some(reference) = reference else {
+        tracing::warn!(
+            "self-calibration is ambiguous: {} other solution(s) fit the rest markers as well \
+             (first: {}); keeping the best fit ({}). A calibration from a checkerboard \
+             recording (`gelstereo calibrate ummr --rest`), saved as the last good file, decides it",
+            o.alternatives.len(),
+            describe(&o.alternatives[0].x),
+            describe(&o.x)
+        );
+        return o;
+    };
+    let distance = |x: &[f64]| -> f64 {
+        o.parameterisation
+            .params
+            .iter()
+            .zip(x)
+            .map(|(p, v)| {
+                let r = reference.get_or(&p.name, *v);
+                ((v - r) / (p.upper - p.lower).max(1e-12)).powi(2)
+            })
+            .sum()
+    };
+    let nearest = o
+        .alternatives
+        .iter()
+        .enumerate()
+        .map(|(k, a)| (k, distance(&a.x)))
+        .min_by(|a, b| a.1.total_cmp(&b.1));
+    match nearest {
+        Some((k, d)) if d < distance(&o.x) => {
+            let alt = o.alternatives.remove(k);
+            tracing::warn!(
+                "self-calibration is ambiguous: taking the solution nearest the last good \
+                 calibration ({}) over the best fit ({}, chi-square {:.1} lower)",
+                describe(&alt.x),
+                describe(&o.x),
+                alt.delta_chi2
+            );
+            let old_x = std::mem::replace(&mut o.x, alt.x);
+            let old_values = std::mem::replace(&mut o.values, alt.values);
+            o.alternatives.insert(
+                0,
+                crate::calibration::mbsc::Alternative {
+                    x: old_x,
+                    values: old_values,
+                    delta_chi2: -alt.delta_chi2,
+                },
+            );
+        }
+        _ => tracing::info!(
+            "self-calibration is ambiguous; the best fit ({}) is also the solution nearest the \
+             last good calibration",
+            describe(&o.x)
+        ),
+    }
+    o
 }
 
 /// The last good calibration file, if there is a usable one.

@@ -476,6 +476,12 @@ fn fresh(
 ) -> Result<(Active, Outcome), String> {
     let s = &cfg.sensor;
     let o = calibrate::self_calibrate(s, obs)?;
+    let o = if o.alternatives.is_empty() {
+        o
+    } else {
+        let reference = calibrate::last_good(s, &cfg.calibration_file).ok();
+        calibrate::resolve_ambiguity(o, reference.as_ref().map(|a| &a.values))
+    };
     calibrate::check_gate(&o, &cfg.gate)
         .map_err(|e| format!("the quality gate rejects it: {e}"))?;
     let a = calibrate::active(

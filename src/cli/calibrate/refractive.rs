@@ -221,18 +221,33 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
         "{:<10} {:>11} {:>11} {:>11} {:>11}  note\n",
         "parameter", "value", "lower", "upper", "std"
     );
+    let ambiguity = o.ambiguity();
     for (k, p) in o.parameterisation.params.iter().enumerate() {
         let std = o.std.get(k).copied().unwrap_or(f64::INFINITY);
         let width = p.upper - p.lower;
         let at_bound =
             (o.x[k] - p.lower).abs() < 1e-3 * width || (p.upper - o.x[k]).abs() < 1e-3 * width;
         let undetermined = !std.is_finite() || std > 0.25 * width;
-        let note = match (at_bound, undetermined) {
-            (true, true) => "at a bound; not determined by the data",
-            (true, false) => "at a bound",
-            (false, true) => "not determined by the data",
-            (false, false) => "",
+        // Another solution further than three local deviations: the std alone would mislead.
+        let ambiguous = ambiguity[k] > 3.0 * std && ambiguity[k] > 1e-6 * width;
+        let mut note = match (at_bound, undetermined) {
+            (true, true) => "at a bound; not determined by the data".to_string(),
+            (true, false) => "at a bound".to_string(),
+            (false, true) => "not determined by the data".to_string(),
+            (false, false) => String::new(),
         };
+        if ambiguous {
+            if !note.is_empty() {
+                note += "; ";
+            }
+            note += &format!("ambiguous: another solution {:+.5} away", {
+                let a = &o.alternatives;
+                a.iter()
+                    .map(|a| a.x[k] - o.x[k])
+                    .max_by(|x, y| x.abs().total_cmp(&y.abs()))
+                    .unwrap_or(0.0)
+            });
+        }
         let std = if !std.is_finite() {
             "inf".into()
         } else if std < 1e-3 {
@@ -245,6 +260,22 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
             p.name, o.x[k], p.lower, p.upper, std
         );
     }
+    for a in &o.alternatives {
+        s += &format!(
+            "\nanother solution fits the data as well (chi-square {:+.1} from the best): ",
+            a.delta_chi2
+        );
+        let vals: Vec<String> = o
+            .parameterisation
+            .params
+            .iter()
+            .zip(&a.x)
+            .map(|(p, v)| format!("{} {v:.5}", p.name))
+            .collect();
+        s += &vals.join(", ");
+        s += "\n  the rest markers cannot tell these apart; a checkerboard recording \
+              (`calibrate ummr --rest`) can\n";
+    }
     s += "\nresiduals:\n";
     for (k, v) in &o.residuals {
         s += &format!("  {k:<28} {v:.6}\n");
@@ -255,7 +286,13 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
 /// Writes an outcome as the calibration file (atomically, keeping the last good one).
 pub(crate) fn write_calibration(cfg: &SensorConfig, o: &Outcome, path: &Path) -> CliResult {
     let mut f = CalibrationFile::new(&cfg.id, o.method, o.values.clone())
-        .with_parameters(&o.parameterisation, Some(&o.std));
+        .with_parameters(&o.parameterisation, Some(&o.std))
+        .with_alternatives(
+            &o.alternatives
+                .iter()
+                .map(|a| a.x.clone())
+                .collect::<Vec<_>>(),
+        );
     f.residuals = o.residuals.clone();
     f.markers_used = o.markers_used;
     f.write_atomic(path)?;

@@ -1,0 +1,166 @@
+//! Self-calibration that cannot choose: on Palm1.0 the rest markers fit two (mu1, mu2) pairs
+//! equally well, many local standard deviations apart. The result must say so (a second solution
+//! next to the local deviations), and one of the two reported solutions must be the truth.
+
+use gelstereo::calibration::mbsc::{self, MbscOptions, Method, Observation};
+use gelstereo::config::SensorConfig;
+use gelstereo::geometry::{Rng, Vec2};
+use gelstereo::sensor::{PaperDesign, Values};
+
+mod common;
+use common::*;
+
+/// Rest observations of the markers of a sensor at `truth`: exact projections, the detector's
+/// noise averaged over the rest frames.
+fn observations(cfg: &SensorConfig, truth: &Values, seed: u64) -> Vec<Observation> {
+    let model = cfg.model_at(truth).unwrap();
+    let mut rng = Rng::new(seed);
+    cfg.markers_at(truth)
+        .unwrap()
+        .iter()
+        .filter_map(|m| {
+            let (l, r) = model.project_pair(&m.position);
+            let (l, r) = (l?, r?);
+            let mean = |rng: &mut Rng, p: Vec2| {
+                (0..REST_FRAMES).map(|_| noisy(rng, p)).sum::<Vec2>() / REST_FRAMES as f64
+            };
+            Some(Observation {
+                id: m.id,
+                left: mean(&mut rng, l),
+                right: mean(&mut rng, r),
+            })
+        })
+        .collect()
+}
+
+/// The perturbed Palm1.0 of `gelstereo simulate --config palm1 --perturb --seed 1`, whose
+/// rendered rest recording first showed the two floors.
+fn palm1_truth(cfg: &SensorConfig) -> Values {
+    let mut v = cfg.values.clone();
+    for (k, x) in [
+        ("mu1", 1.4663334518919422),
+        ("mu2", 1.4151810798075604),
+        ("d_x", 8.85495974687927),
+        ("d_y", 0.058894353293339585),
+        ("d_z", 23.40698168809172),
+    ] {
+        v.set(k, x);
+    }
+    v
+}
+
+#[test]
+fn palm1_reports_the_second_solution_and_one_of_the_two_is_the_truth() {
+    let cfg = SensorConfig::builtin("palm1").unwrap();
+    let truth = palm1_truth(&cfg);
+    let pts = probe_points(&cfg, &truth, PaperDesign::Palm1, 1);
+    let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
+    for seed in [1, 2] {
+        let obs = observations(&cfg, &truth, seed);
+        let o = mbsc::calibrate(
+            &cfg,
+            &obs,
+            Method::Absolute,
+            &MbscOptions::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        let names: Vec<&str> = o.parameterisation.names().collect();
+        let k1 = names.iter().position(|n| *n == "mu1").unwrap();
+        let true_mu1 = truth.get("mu1").unwrap();
+        let mut solutions = vec![(o.x[k1], o.values.clone())];
+        solutions.extend(o.alternatives.iter().map(|a| (a.x[k1], a.values.clone())));
+        let line: Vec<String> = solutions
+            .iter()
+            .map(|(m, v)| {
+                format!(
+                    "mu1 {m:.4} MEDE {:.4}",
+                    mede(&cfg.model_at(v).unwrap(), &pts)
+                )
+            })
+            .collect();
+        eprintln!(
+            "seed {seed}: oracle {oracle:.4}; local std mu1 {:.4}; solutions: {}",
+            o.std[k1],
+            line.join(", ")
+        );
+        assert!(
+            !o.alternatives.is_empty(),
+            "seed {seed}: no second solution reported"
+        );
+        let a = &o.alternatives[0];
+        assert!(a.delta_chi2 < 9.0, "{}", a.delta_chi2);
+        // The two floors are far apart in units of the local deviation: the std alone misleads.
+        assert!(
+            (a.x[k1] - o.x[k1]).abs() > 5.0 * o.std[k1],
+            "seed {seed}: {} vs {} (std {})",
+            a.x[k1],
+            o.x[k1],
+            o.std[k1]
+        );
+        // One of the reported solutions is the truth's basin and reconstructs like the oracle.
+        let (m, v) = solutions
+            .iter()
+            .min_by(|a, b| (a.0 - true_mu1).abs().total_cmp(&(b.0 - true_mu1).abs()))
+            .unwrap();
+        assert!((m - true_mu1).abs() < 0.01, "seed {seed}: mu1 {m}");
+        let e = mede(&cfg.model_at(v).unwrap(), &pts);
+        assert!(e <= 1.15 * oracle, "seed {seed}: {e} vs oracle {oracle}");
+    }
+}
+
+#[test]
+fn a_well_determined_calibration_reports_no_second_solution() {
+    for design in [PaperDesign::Biotip, PaperDesign::Tip] {
+        let cfg = SensorConfig::builtin(design.name()).unwrap();
+        let (_, obs) = true_sensor(&cfg, 1);
+        let o = mbsc::calibrate(
+            &cfg,
+            &obs,
+            Method::Absolute,
+            &MbscOptions::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        assert!(
+            o.alternatives.is_empty(),
+            "{design:?}: {:?}",
+            o.alternatives
+                .iter()
+                .map(|a| (&a.x, a.delta_chi2))
+                .collect::<Vec<_>>()
+        );
+    }
+}
+
+#[test]
+fn the_daemon_takes_the_solution_nearest_its_last_good_calibration() {
+    use gelstereo::pipeline::calibrate::resolve_ambiguity;
+    let cfg = SensorConfig::builtin("palm1").unwrap();
+    let truth = palm1_truth(&cfg);
+    let obs = observations(&cfg, &truth, 1);
+    let o = mbsc::calibrate(
+        &cfg,
+        &obs,
+        Method::Absolute,
+        &MbscOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert!(!o.alternatives.is_empty());
+    let k1 = o.parameterisation.names().position(|n| n == "mu1").unwrap();
+    let true_mu1 = truth.get("mu1").unwrap();
+    let mut candidates: Vec<f64> = vec![o.x[k1]];
+    candidates.extend(o.alternatives.iter().map(|a| a.x[k1]));
+    let count = candidates.len();
+    // A last good calibration near the truth (an earlier UMMR, say) picks the truth's floor...
+    let mut near = truth.clone();
+    near.set("mu1", true_mu1 + 0.003);
+    let r = resolve_ambiguity(o.clone(), Some(&near));
+    assert!((r.x[k1] - true_mu1).abs() < 0.01, "{}", r.x[k1]);
+    assert_eq!(r.alternatives.len() + 1, count, "no solution is lost");
+    assert_eq!(r.values.get("mu1").unwrap(), r.x[k1]);
+    // ...and without one the best fit stays.
+    let r = resolve_ambiguity(o.clone(), None);
+    assert_eq!(r.x, o.x);
+}
