@@ -413,8 +413,10 @@ pub fn calibrate(
     }
     let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
     // The global search ranks basins by 3D distances, the polish by reprojection: look along the
-    // weak direction for other floors of the reprojection cost, take the lowest and report the
-    // rest.
+    // weak direction for other floors of the reprojection cost and report them. One that fits
+    // clearly better (by more than the ambiguity band) replaces the search's basin; within the
+    // band the data cannot choose and the search's basin stays, so the answer does not flip with
+    // the noise of the last few hundredths of a pixel.
     let mut alternatives = Vec::new();
     let mut search_evaluations = 0;
     if method == Method::Absolute && lm.cost.is_finite() && opts.ambiguity_search {
@@ -427,7 +429,11 @@ pub fn calibrate(
             AMBIGUITY_CHI2,
         );
         search_evaluations = spent;
-        if others.first().is_some_and(|o| o.cost < lm.cost) {
+        let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
+        if others
+            .first()
+            .is_some_and(|o| o.cost < lm.cost - AMBIGUITY_CHI2 * sigma2)
+        {
             let better = others.remove(0);
             others.push(std::mem::replace(&mut lm, better));
             others.sort_by(|a, b| a.cost.total_cmp(&b.cost));
