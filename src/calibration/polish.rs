@@ -125,7 +125,10 @@ where
 
 /// Steps along the least-determined direction, as fractions of the bound intervals, from which
 /// [`other_minima`] starts a polish.
-const VALLEY_STEPS: [f64; 6] = [-0.35, -0.2, -0.1, 0.1, 0.2, 0.35];
+const VALLEY_STEPS: [f64; 4] = [-0.3, -0.12, 0.12, 0.3];
+
+/// Iterations of each search polish before a start that is far from fitting is given up.
+const SCOUT_ITERATIONS: usize = 6;
 
 /// Other minima of the same residuals that fit about as well as `best`, best first.
 ///
@@ -180,16 +183,37 @@ where
             (a[i] - b[i]).abs() > tol
         })
     };
-    let runs: Vec<LmResult> = VALLEY_STEPS
+    // A few iterations show whether a start is heading for a floor that could fit; only those
+    // are polished to the bottom (the cost of the search is mostly here, every evaluation being
+    // a full reprojection).
+    let scout = LmOptions {
+        max_iterations: SCOUT_ITERATIONS,
+        ..opts.clone()
+    };
+    let promising = best.cost + 4.0 * max_delta_chi2 * sigma2;
+    let runs: Vec<(LmResult, usize)> = VALLEY_STEPS
         .par_iter()
         .map(|t| {
             let x0: Vec<f64> = (0..n)
                 .map(|i| (best.x[i] + t * dir[i]).clamp(lower[i], upper[i]))
                 .collect();
-            minimise(&r, &x0, lower, upper, opts)
+            let first = minimise(&r, &x0, lower, upper, &scout);
+            if first.cost.is_finite()
+                && first.cost <= promising
+                && first.iterations >= SCOUT_ITERATIONS
+            {
+                let spent = first.evaluations;
+                let last = minimise(&r, &first.x, lower, upper, opts);
+                let e = spent + last.evaluations;
+                (last, e)
+            } else {
+                let e = first.evaluations;
+                (first, e)
+            }
         })
         .collect();
-    let evaluations = 1 + n + runs.iter().map(|r| r.evaluations).sum::<usize>();
+    let evaluations = 1 + n + runs.iter().map(|r| r.1).sum::<usize>();
+    let runs: Vec<LmResult> = runs.into_iter().map(|r| r.0).collect();
     let mut found: Vec<LmResult> = runs
         .into_iter()
         .filter(|res| res.cost.is_finite() && res.cost <= limit && distinct(&res.x, &best.x))
