@@ -2,6 +2,7 @@
 //! layer stack, and the refractive stereo model (back- and forward projection). Pure math: no I/O.
 
 pub mod camera;
+pub mod deviation;
 pub mod math;
 pub mod stereo;
 pub mod surface;

@@ -8,6 +8,7 @@
 //! dome's base meets the upper half only. Shapes that are not one quadric (a fingertip shell of a
 //! cylinder capped by a sphere) are several clipped patches of one surface.
 
+use super::deviation::{Radial, ShellDeviation, WorldDeviation};
 use super::math::{Iso3, Mat3, Ray, Real, Vec3, F2, T_MIN};
 use serde::{Deserialize, Serialize};
 
@@ -365,6 +366,16 @@ pub struct Surface {
     pose: Iso3,
     patches: Vec<Patch>,
     world: Vec<WorldPatch>,
+    /// A shape deviation of a one-patch dome ([`Surface::with_deviation`]); `None` costs one
+    /// branch per intersection.
+    deviation: Option<Box<WorldDeviation>>,
+}
+
+/// Why a deviation cannot be attached to a surface.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum DeviationError {
+    #[error("shape deviations need a surface of one sphere or ellipsoid patch")]
+    NotADome,
 }
 
 impl Surface {
@@ -379,7 +390,45 @@ impl Surface {
             pose,
             patches,
             world,
+            deviation: None,
         }
+    }
+
+    /// The surface with a low-order shape deviation about its centre ([`super::deviation`]),
+    /// the harmonics written in the surface's local frame. Only a one-patch sphere or central
+    /// quadric (an ellipsoid) can carry one; the design patch's clips still decide where the
+    /// surface exists (tested on the design hit, from which Newton's method starts).
+    pub fn with_deviation(mut self, deviation: ShellDeviation) -> Result<Self, DeviationError> {
+        let [patch] = self.world.as_slice() else {
+            return Err(DeviationError::NotADome);
+        };
+        let (center, radial) = match patch.prim {
+            WorldPrim::Sphere { center, radius } => (center, Radial::Sphere(radius)),
+            WorldPrim::Quadric(q) => {
+                // The centre of a central quadric solves A c = -b; inside it q(c) < 0.
+                let a_inv = q.a.try_inverse().ok_or(DeviationError::NotADome)?;
+                let center = -(a_inv * q.b);
+                let k = -q.value(&center);
+                let positive = q.a.symmetric_eigenvalues().iter().all(|&e| e > 0.0);
+                if !(positive && k > 0.0) {
+                    return Err(DeviationError::NotADome);
+                }
+                (center, Radial::Quadric { a: q.a, k })
+            }
+            WorldPrim::Plane { .. } => return Err(DeviationError::NotADome),
+        };
+        self.deviation = Some(Box::new(WorldDeviation {
+            center,
+            rot: *self.pose.rotation.to_rotation_matrix().matrix(),
+            radial,
+            deviation,
+        }));
+        Ok(self)
+    }
+
+    /// The shape deviation, if any.
+    pub fn deviation(&self) -> Option<&ShellDeviation> {
+        self.deviation.as_deref().map(|d| &d.deviation)
     }
 
     pub fn pose(&self) -> &Iso3 {
@@ -421,6 +470,9 @@ impl Surface {
                 best?
             }
         };
+        if let Some(dev) = &self.deviation {
+            return Self::deviated_hit(dev, ray, t);
+        }
         let point = ray.at(t);
         // Unit normal along the gradient. Planes and spheres know theirs without a square root.
         let (mut n, grad_norm) = match self.world[k].prim {
@@ -452,6 +504,31 @@ impl Surface {
         })
     }
 
+    /// The deviated surface's hit, refined from the design surface's at `t0`, with the exact
+    /// normal of the deviated shape.
+    #[cold]
+    fn deviated_hit(dev: &WorldDeviation, ray: &Ray, t0: Real) -> Option<Hit> {
+        let (t, grad) = dev.refine(&ray.origin, &ray.dir, t0)?;
+        let gn = grad.norm();
+        if gn == 0.0 || !gn.is_finite() {
+            return None;
+        }
+        let mut n = grad / gn;
+        let mut sign = 1.0;
+        if n.dot(&ray.dir) < 0.0 {
+            n = -n;
+            sign = -1.0;
+        }
+        Some(Hit {
+            t,
+            point: ray.at(t),
+            normal: n,
+            grad_norm: gn,
+            patch: 0,
+            sign,
+        })
+    }
+
     /// [`intersect`](Self::intersect) for the two rays of a pair at once, in lanes, for a surface
     /// of one sphere or quadric patch (the curved designs); the same roots, branch choice and
     /// normal as [`intersect`](Self::intersect) up to rounding.
@@ -460,6 +537,9 @@ impl Surface {
         let [patch] = self.world.as_slice() else {
             return LaneHit::Unsupported;
         };
+        if self.deviation.is_some() {
+            return LaneHit::Unsupported;
+        }
         // a t^2 + 2 b t + c = 0, as `WorldPatch::roots`.
         let (a, b, c) = match patch.prim {
             WorldPrim::Plane { .. } => return LaneHit::Unsupported,
@@ -547,17 +627,25 @@ impl Surface {
     /// Derivative of the oriented unit normal with respect to the hit point (left frame),
     /// `(I - n n^T) * sign * H / |grad f|`: zero for planes.
     pub fn normal_derivative(&self, hit: &Hit) -> Mat3 {
-        let hw = match self.world[hit.patch].prim {
-            WorldPrim::Plane { .. } => return Mat3::zeros(),
-            WorldPrim::Sphere { .. } => 2.0 * Mat3::identity(),
-            WorldPrim::Quadric(q) => 2.0 * q.a,
+        let hw = if let Some(dev) = &self.deviation {
+            dev.hessian(&hit.point)
+        } else {
+            match self.world[hit.patch].prim {
+                WorldPrim::Plane { .. } => return Mat3::zeros(),
+                WorldPrim::Sphere { .. } => 2.0 * Mat3::identity(),
+                WorldPrim::Quadric(q) => 2.0 * q.a,
+            }
         };
         let n = hit.normal;
         (Mat3::identity() - n * n.transpose()) * hw * (hit.sign / hit.grad_norm)
     }
 
-    /// The implicit function's value at a left-frame point (the nearest patch's), for tests.
+    /// The implicit function's value at a left-frame point (the nearest patch's; for a deviated
+    /// dome, the radial distance from the deviated shape), for tests.
     pub fn value(&self, p: &Vec3) -> Real {
+        if let Some(dev) = &self.deviation {
+            return dev.implicit(p).0;
+        }
         let pl = self.pose.inverse_transform_point(&(*p).into()).coords;
         self.patches
             .iter()
@@ -651,5 +739,174 @@ mod tests {
             .unwrap();
         assert_eq!(side.patch, 0);
         assert!((side.point.x - 8.0).abs() < 1e-12);
+    }
+
+    /// A dome posed like a shell over the cameras, for the deviation tests.
+    fn domes() -> Vec<Surface> {
+        let pose = Iso3::from_parts(
+            nalgebra::Translation3::new(0.4, -0.3, 20.0),
+            nalgebra::UnitQuaternion::from_euler_angles(0.02, -0.03, 0.1),
+        );
+        let hemi = Clip::HalfSpace {
+            normal: -Vec3::z(),
+            offset: 0.0,
+        };
+        vec![
+            Surface::new(
+                pose,
+                vec![Patch::new(Primitive::Sphere {
+                    center: Vec3::zeros(),
+                    radius: 12.0,
+                })
+                .clipped(hemi)],
+            ),
+            Surface::new(
+                pose,
+                vec![
+                    Patch::new(Primitive::Quadric(Quadric::ellipsoid(13.5, 10.5, 11.5)))
+                        .clipped(hemi),
+                ],
+            ),
+        ]
+    }
+
+    fn some_deviation(rng: &mut Rng, rms: Real) -> ShellDeviation {
+        ShellDeviation::new(std::array::from_fn(|_| rng.normal() * rms / 12f64.sqrt()))
+    }
+
+    fn ray_dirs(rng: &mut Rng, n: usize) -> Vec<Vec3> {
+        (0..n)
+            .map(|_| Vec3::new(rng.range(-0.2, 0.2), rng.range(-0.2, 0.2), 1.0).normalize())
+            .collect()
+    }
+
+    #[test]
+    fn zero_deviation_reproduces_the_design_surface() {
+        let mut rng = Rng::new(11);
+        for design in domes() {
+            let zero = design
+                .clone()
+                .with_deviation(ShellDeviation::default())
+                .unwrap();
+            for d in ray_dirs(&mut rng, 500) {
+                let ray = Ray::new(Vec3::new(rng.range(-1.0, 1.0), 0.0, 0.0), d);
+                let a = design.intersect(&ray).unwrap();
+                let b = zero.intersect(&ray).unwrap();
+                assert!(
+                    (a.point - b.point).norm() < 1e-12,
+                    "{}",
+                    (a.point - b.point).norm()
+                );
+                assert!((a.normal - b.normal).norm() < 1e-12);
+                // The normal's derivative agrees too (the derivative tracer's input).
+                let (da, db) = (design.normal_derivative(&a), zero.normal_derivative(&b));
+                assert!((da - db).amax() < 1e-8, "{}", (da - db).amax());
+            }
+        }
+    }
+
+    #[test]
+    fn a_ray_through_the_centre_along_the_axis_meets_a_zonal_deviation_square_on() {
+        // Zonal terms (m = 0) change the radius symmetrically about the axis: the pole's normal
+        // stays radial, so a ray along the axis through the centre is not deflected.
+        let s = Surface::new(
+            Iso3::translation(0.0, 0.0, 20.0),
+            vec![Patch::new(Primitive::Sphere {
+                center: Vec3::zeros(),
+                radius: 10.0,
+            })
+            .clipped(Clip::HalfSpace {
+                normal: -Vec3::z(),
+                offset: 0.0,
+            })],
+        );
+        let mut c = [0.0; 12];
+        c[2] = 0.03;
+        c[8] = -0.02;
+        let dev = s.with_deviation(ShellDeviation::new(c)).unwrap();
+        let ray = Ray::new(Vec3::new(0.0, 0.0, 1.0), Vec3::z());
+        let hit = dev.intersect(&ray).unwrap();
+        // Y20(pole) = sqrt(5), Y30(pole) = sqrt(7) in the mean-square-1 normalisation.
+        let want = 30.0 + 0.03 * 5f64.sqrt() - 0.02 * 7f64.sqrt();
+        assert!(
+            (hit.point.z - want).abs() < 1e-12,
+            "{} vs {want}",
+            hit.point.z
+        );
+        assert!(hit.point.xy().norm() < 1e-12);
+        let out = crate::geometry::trace::refract(&ray.dir, &hit.normal, 1.0 / 1.5).unwrap();
+        assert!((out - Vec3::z()).norm() < 1e-12, "{out:?}");
+    }
+
+    #[test]
+    fn hits_along_radii_are_at_the_deviated_radius() {
+        // Closed form: along a radius from the centre the surface is at rho(w) + delta(w).
+        let mut rng = Rng::new(5);
+        let s = &domes()[1];
+        let dev = some_deviation(&mut rng, 0.05);
+        let d = s.clone().with_deviation(dev).unwrap();
+        let centre = s.pose().translation.vector;
+        let rot = s.pose().rotation;
+        for dir in ray_dirs(&mut rng, 200) {
+            let hit = d.intersect(&Ray::new(centre, dir)).unwrap();
+            let wl = rot.inverse() * dir;
+            let rho = 1.0
+                / ((wl.x / 13.5).powi(2) + (wl.y / 10.5).powi(2) + (wl.z / 11.5).powi(2)).sqrt();
+            let want = rho + dev.eval(&wl).0;
+            assert!((hit.t - want).abs() < 1e-10, "{} vs {want}", hit.t);
+        }
+    }
+
+    #[test]
+    fn snell_holds_with_the_deviated_normal() {
+        let mut rng = Rng::new(8);
+        for design in domes() {
+            let dev = some_deviation(&mut rng, 0.05);
+            let s = design.clone().with_deviation(dev).unwrap();
+            let centre = design.pose().translation.vector;
+            let rot = design.pose().rotation;
+            // The surface point along a local direction, from the deviation's values only (no
+            // gradients): tangents by differences of this map check the analytic normal.
+            let surf = |wl: Vec3| -> Vec3 {
+                let wl = wl.normalize();
+                let hit = design.intersect(&Ray::new(centre, rot * wl)).unwrap();
+                centre + (rot * wl) * (hit.t + dev.eval(&wl).0)
+            };
+            for d in ray_dirs(&mut rng, 300) {
+                let ray = Ray::new(Vec3::new(rng.range(-1.0, 1.0), 0.0, 0.0), d);
+                let hit = s.intersect(&ray).unwrap();
+                assert!(s.value(&hit.point).abs() < 1e-10);
+                let wl = rot.inverse() * (hit.point - centre).normalize();
+                let (e1, e2) = crate::sim::sensor::tangent_basis(&wl);
+                let h = 1e-6;
+                for e in [e1, e2] {
+                    let t = surf(wl + e * h) - surf(wl - e * h);
+                    let cos = t.normalize().dot(&hit.normal);
+                    assert!(cos.abs() < 1e-6, "normal not perpendicular: {cos}");
+                }
+                let (n1, n2) = (1.0, 1.49);
+                let out = crate::geometry::trace::refract(&d, &hit.normal, n1 / n2).unwrap();
+                let (s1, s2) = (d.cross(&hit.normal).norm(), out.cross(&hit.normal).norm());
+                assert!((n1 * s1 - n2 * s2).abs() < 1e-12);
+                assert!(d.cross(&hit.normal).dot(&out).abs() < 1e-12, "not coplanar");
+            }
+        }
+    }
+
+    #[test]
+    fn deviations_need_one_dome_patch() {
+        let plane = Surface::new(
+            Iso3::identity(),
+            vec![Patch::new(Primitive::Plane { offset: 5.0 })],
+        );
+        assert_eq!(
+            plane.with_deviation(ShellDeviation::default()),
+            Err(DeviationError::NotADome)
+        );
+        let cyl = Surface::new(
+            Iso3::identity(),
+            vec![Patch::new(Primitive::Quadric(Quadric::cylinder_z(5.0)))],
+        );
+        assert!(cyl.with_deviation(ShellDeviation::default()).is_err());
     }
 }
