@@ -110,6 +110,54 @@ struct RawCalibration {
     bounds: Option<BTreeMap<String, [Real; 2]>>,
     ummr_weights: Option<[Real; 2]>,
     board: Option<BoardSpec>,
+    /// Shape-deviation terms of the curved refracting surfaces for MBSC to estimate.
+    shell_deviation: Option<RawShellDeviation>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawShellDeviation {
+    /// Bound (mm) on every coefficient: each lies in [-bound, bound].
+    bound: Real,
+    /// Indices of the refracting surfaces (0-based); default: every sphere and ellipsoid.
+    surfaces: Option<Vec<usize>>,
+    /// Also the contact surface's deviation, which moves the markers (default: true when the
+    /// contact is a sphere or ellipsoid).
+    contact: Option<bool>,
+}
+
+/// Low-order shape-deviation terms ([`crate::geometry::deviation`]) that MBSC estimates with the
+/// other parameters: twelve per listed surface, each in `[-bound, bound]` mm, nominal 0.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShellDeviationSpec {
+    pub surfaces: Vec<usize>,
+    pub bound: Real,
+    /// Also the contact surface's terms (`devc_k`): the markers sit on it, so its deviation
+    /// moves them off the design layout.
+    pub contact: bool,
+}
+
+impl ShellDeviationSpec {
+    /// The deviation parameters, surface by surface, term by term.
+    pub fn parameters(&self) -> Vec<Parameter> {
+        use crate::geometry::deviation::TERMS;
+        use crate::sensor::design::{contact_value_name, deviation_value_name};
+        let p = |name| Parameter {
+            name,
+            lower: -self.bound,
+            upper: self.bound,
+        };
+        let mut out: Vec<Parameter> = self
+            .surfaces
+            .iter()
+            .flat_map(|&i| (0..TERMS).map(move |k| deviation_value_name(i, k)))
+            .map(p)
+            .collect();
+        if self.contact {
+            out.extend((0..TERMS).map(|k| p(contact_value_name(k))));
+        }
+        out
+    }
 }
 
 /// A checkerboard: `cols x rows` squares of `square` mm (so (cols-1) x (rows-1) inner corners).
@@ -139,6 +187,8 @@ pub struct SensorConfig {
     pub parameterisation: Parameterisation,
     pub ummr_weights: (Real, Real),
     pub board: Option<BoardSpec>,
+    /// Shape-deviation terms for MBSC (`[calibration] shell_deviation`), off when `None`.
+    pub shell_deviation: Option<ShellDeviationSpec>,
 }
 
 /// Tolerance on the orthonormality of a rotation matrix given in a file.
@@ -192,6 +242,34 @@ impl SensorConfig {
             }
         }
         Self::load(p)
+    }
+
+    /// The refracting surfaces that can carry a shape deviation (spheres and ellipsoids).
+    pub fn curved_surfaces(&self) -> Vec<usize> {
+        curved_surfaces(&self.design)
+    }
+
+    /// Turns shape-deviation terms on for every curved refracting surface with coefficient
+    /// bound `bound` mm (the `--shell-deviation` flag of `calibrate mbsc`).
+    pub fn enable_shell_deviation(&mut self, bound: Real) -> Result<(), ConfigError> {
+        let surfaces = self.curved_surfaces();
+        if surfaces.is_empty() || !(bound > 0.0 && bound.is_finite()) {
+            return Err(ConfigError::invalid(
+                self.path.clone(),
+                "--shell-deviation",
+                if surfaces.is_empty() {
+                    "the design has no curved (sphere or ellipsoid) refracting surface".to_string()
+                } else {
+                    format!("bound {bound} must be positive and finite (mm)")
+                },
+            ));
+        }
+        self.shell_deviation = Some(ShellDeviationSpec {
+            surfaces,
+            bound,
+            contact: contact_is_dome(&self.design),
+        });
+        Ok(())
     }
 
     /// The refractive stereo model at some geometry values.
@@ -401,6 +479,45 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         }
     }
 
+    let shell_deviation = raw.calibration.shell_deviation.map(|d| {
+        let curved = curved_surfaces(&design);
+        if !(d.bound > 0.0 && d.bound.is_finite()) {
+            problems.push(Problem::new(
+                "calibration.shell_deviation.bound",
+                format!("{} must be positive and finite (mm)", d.bound),
+            ));
+        }
+        let surfaces = d.surfaces.unwrap_or_else(|| curved.clone());
+        for &i in &surfaces {
+            if !curved.contains(&i) {
+                problems.push(Problem::new(
+                    "calibration.shell_deviation.surfaces",
+                    format!(
+                        "surface {i} is not a sphere or ellipsoid refracting surface (curved ones: {curved:?})"
+                    ),
+                ));
+            }
+        }
+        if surfaces.is_empty() {
+            problems.push(Problem::new(
+                "calibration.shell_deviation.surfaces",
+                "no curved (sphere or ellipsoid) refracting surface to deviate",
+            ));
+        }
+        let dome = contact_is_dome(&design);
+        if d.contact == Some(true) && !dome {
+            problems.push(Problem::new(
+                "calibration.shell_deviation.contact",
+                "the contact surface is not a sphere or ellipsoid",
+            ));
+        }
+        ShellDeviationSpec {
+            surfaces,
+            bound: d.bound,
+            contact: d.contact.unwrap_or(dome),
+        }
+    });
+
     let reference_markers = if problems.is_empty() {
         match raw.markers.generate(&design, &values) {
             Ok(m) if m.is_empty() => {
@@ -451,6 +568,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         parameterisation,
         ummr_weights,
         board: raw.calibration.board,
+        shell_deviation,
     })
 }
 
@@ -471,6 +589,28 @@ fn any_marker_visible(
         let (l, r) = model.project_pair(&p);
         l.is_some() && r.is_some()
     })
+}
+
+fn curved_surfaces(design: &Design) -> Vec<usize> {
+    design
+        .surfaces
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| {
+            matches!(
+                s.shape,
+                ShapeSpec::Sphere { .. } | ShapeSpec::Ellipsoid { .. }
+            )
+        })
+        .map(|(i, _)| i)
+        .collect()
+}
+
+fn contact_is_dome(design: &Design) -> bool {
+    matches!(
+        design.contact,
+        ShapeSpec::Sphere { .. } | ShapeSpec::Ellipsoid { .. }
+    )
 }
 
 fn reorder_like(p: Parameterisation, canonical: &Parameterisation) -> Parameterisation {

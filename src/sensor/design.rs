@@ -3,8 +3,9 @@
 
 use super::shape::{Num, ShapeError, ShapeSpec};
 use super::values::{Values, ValuesError};
+use crate::geometry::deviation::{ShellDeviation, TERMS};
 use crate::geometry::math::{Iso3, Mat3, Real, Vec3};
-use crate::geometry::surface::Surface;
+use crate::geometry::surface::{DeviationError, Surface};
 use crate::geometry::trace::{Interface, LayerStack};
 use nalgebra::{Rotation3, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
@@ -55,6 +56,12 @@ pub enum DesignError {
     },
     #[error("contact surface: {0}")]
     Contact(ShapeError),
+    #[error("surface {index} ({name}) has shape-deviation values (`dev{index}_*`): {source}")]
+    Deviation {
+        index: usize,
+        name: String,
+        source: DeviationError,
+    },
     #[error("refractive index {name} = {value} must be at least 1")]
     Index { name: String, value: Real },
     #[error("the {what} ({x}, {y}) has length {len} >= 1; it must lie inside the unit disk")]
@@ -119,6 +126,15 @@ impl Design {
     pub fn stack(&self, v: &Values) -> Result<LayerStack, DesignError> {
         let pose = self.s_pose(v)?;
         let mut interfaces = Vec::with_capacity(self.surfaces.len());
+        // One range lookup decides whether any surface is deviated, so that stacks without
+        // deviation values (the usual case) do not format and look up term names.
+        let any_deviation =
+            v.0.range::<str, _>((
+                std::ops::Bound::Included(DEVIATION_PREFIX),
+                std::ops::Bound::Unbounded,
+            ))
+            .next()
+            .is_some_and(|(k, _)| k.starts_with(DEVIATION_PREFIX));
         for (index, s) in self.surfaces.iter().enumerate() {
             let mu = s.medium.resolve(v)?;
             if !(mu >= 1.0 && mu.is_finite()) {
@@ -127,7 +143,7 @@ impl Design {
                     value: mu,
                 });
             }
-            let surface = s
+            let mut surface = s
                 .shape
                 .build(&pose, v)
                 .map_err(|source| DesignError::Shape {
@@ -135,6 +151,18 @@ impl Design {
                     name: s.name.clone(),
                     source,
                 })?;
+            if any_deviation {
+                if let Some(d) = deviation_of(v, index) {
+                    surface =
+                        surface
+                            .with_deviation(d)
+                            .map_err(|source| DesignError::Deviation {
+                                index,
+                                name: s.name.clone(),
+                                source,
+                            })?;
+                }
+            }
             interfaces.push(Interface { surface, mu });
         }
         Ok(LayerStack::new(interfaces))
@@ -180,6 +208,34 @@ impl Design {
             .filter(|n| seen.insert(n.clone()))
             .collect()
     }
+}
+
+/// Prefix of the geometry values that hold shape-deviation coefficients.
+pub const DEVIATION_PREFIX: &str = "dev";
+
+/// Name of the geometry value holding term `term` (0..12, the order of
+/// [`crate::geometry::deviation::basis`]) of refracting surface `surface`'s shape deviation (mm).
+pub fn deviation_value_name(surface: usize, term: usize) -> String {
+    format!("{DEVIATION_PREFIX}{surface}_{term}")
+}
+
+/// Name of the geometry value holding term `term` of the contact (marker) surface's deviation:
+/// it moves the markers, not any ray, so only MBSC's layout reads it.
+pub fn contact_value_name(term: usize) -> String {
+    format!("{DEVIATION_PREFIX}c_{term}")
+}
+
+/// The deviation of surface `index` if any of its terms is among the values (absent terms are 0).
+pub fn deviation_of(v: &Values, index: usize) -> Option<ShellDeviation> {
+    let mut c = [0.0; TERMS];
+    let mut any = false;
+    for (k, ck) in c.iter_mut().enumerate() {
+        if let Some(x) = v.0.get(&deviation_value_name(index, k)) {
+            *ck = *x;
+            any = true;
+        }
+    }
+    any.then_some(ShellDeviation::new(c))
 }
 
 fn pose_from_axes(x: Vec3, y: Vec3, z: Vec3, origin: Vec3) -> Iso3 {
