@@ -16,9 +16,10 @@
 use super::evolution::{self, DeOptions};
 use super::polish::{self, LmOptions};
 use crate::config::SensorConfig;
+use crate::geometry::deviation::{basis, TERMS};
 use crate::geometry::math::{Iso3, Rot3};
 use crate::geometry::{Side, StereoModel, Vec2, Vec3};
-use crate::sensor::design::FrameKind;
+use crate::sensor::design::{contact_value_name, FrameKind, DEVIATION_PREFIX};
 use crate::sensor::params::{Parameter, Parameterisation};
 use crate::sensor::shape::ShapeSpec;
 use crate::sensor::Values;
@@ -131,6 +132,16 @@ fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
     }
 }
 
+/// The centre of a dome-shaped contact surface in {S}, about which its deviation is written.
+fn contact_centre(cfg: &SensorConfig) -> Option<Vec3> {
+    match &cfg.design.contact {
+        ShapeSpec::Sphere { center, .. } | ShapeSpec::Ellipsoid { center, .. } => {
+            Some(Vec3::from(*center))
+        }
+        _ => None,
+    }
+}
+
 /// The layout's placement in {S} from nuisance values (identity where absent).
 fn layout_pose(v: &Values) -> Iso3 {
     let r = Rot3::from_euler_angles(
@@ -239,6 +250,132 @@ const MIN_NOISE_PX: f64 = 0.002;
 const MISS_PENALTY: f64 = 10.0;
 const MIN_MARKERS: usize = 12;
 
+/// A deviation term whose standard deviation exceeds this fraction of its bound is undetermined:
+/// its prior (as wide as the bound) holds it, not the data.
+pub const UNDETERMINED_FRACTION: f64 = 0.5;
+
+struct ShellStage {
+    params: Parameterisation,
+    x: Vec<f64>,
+    std: Vec<f64>,
+    cost: f64,
+    residuals: usize,
+    /// Deviation terms kept (0 when the criterion rejected them all).
+    kept: usize,
+}
+
+/// The bundle adjustment with shape-deviation terms added to the design's parameters (`x0` their
+/// solution without them). The differential evolution does not search them: they are small
+/// corrections that the polish finds from zero, and twelve per surface would make the global
+/// search far slower. Each term has a prior of zero mean as wide as its bound, so a term the
+/// markers cannot see stays at zero with a standard deviation near the bound; such terms (above
+/// [`UNDETERMINED_FRACTION`] of it) are then held at zero and reported with an infinite
+/// deviation, and the adjustment is repeated without them, so that they cannot add noise.
+fn shell_stage(
+    params: &Parameterisation,
+    x0: &[f64],
+    cost0: f64,
+    std0: &[f64],
+    dev: &[Parameter],
+    residuals: impl Fn(&Parameterisation, &[f64], &mut Vec<f64>) -> bool + Sync,
+    lm: &LmOptions,
+) -> ShellStage {
+    let run = |free: &[bool], start: &[f64]| {
+        let p = Parameterisation {
+            params: params
+                .params
+                .iter()
+                .cloned()
+                .chain(
+                    dev.iter()
+                        .zip(free)
+                        .filter(|(_, &f)| f)
+                        .map(|(d, _)| d.clone()),
+                )
+                .collect(),
+        };
+        let r = polish::minimise(
+            |x, o| residuals(&p, x, o),
+            start,
+            &p.lower(),
+            &p.upper(),
+            lm,
+        );
+        (p, r)
+    };
+    let all = vec![true; dev.len()];
+    let start: Vec<f64> = x0.iter().copied().chain(dev.iter().map(|_| 0.0)).collect();
+    let (_, first) = run(&all, &start);
+    let nd = params.len();
+    let free: Vec<bool> = dev
+        .iter()
+        .enumerate()
+        .map(|(k, d)| first.std[nd + k] <= UNDETERMINED_FRACTION * d.upper)
+        .collect();
+    let (fin, kept_x) = if free.iter().all(|&f| f) {
+        (first.clone(), first.x.clone())
+    } else {
+        let restart: Vec<f64> = first.x[..nd]
+            .iter()
+            .copied()
+            .chain(
+                dev.iter()
+                    .enumerate()
+                    .filter(|(k, _)| free[*k])
+                    .map(|(k, _)| first.x[nd + k]),
+            )
+            .collect();
+        let (_, r) = run(&free, &restart);
+        let x = r.x.clone();
+        (r, x)
+    };
+    // Keep the terms only if they explain more than chance would (Akaike's criterion: the drop in
+    // the sum of squares exceeds two noise variances per term). Without deviations the terms fit
+    // only noise, and this returns the design solution unchanged: they cannot make it worse.
+    let k = free.iter().filter(|&&f| f).count();
+    let sigma2 = fin.cost / (fin.residuals.saturating_sub(nd + k).max(1)) as f64;
+    if !(fin.cost.is_finite() && cost0 - fin.cost > 2.0 * k as f64 * sigma2) {
+        return ShellStage {
+            params: Parameterisation {
+                params: params.params.iter().chain(dev).cloned().collect(),
+            },
+            x: x0.iter().copied().chain(dev.iter().map(|_| 0.0)).collect(),
+            std: std0
+                .iter()
+                .copied()
+                .chain(dev.iter().map(|_| f64::INFINITY))
+                .collect(),
+            cost: cost0,
+            residuals: fin.residuals,
+            kept: 0,
+        };
+    }
+    // Report every term: the free ones as estimated, the held ones at zero, deviation infinite.
+    let mut x = kept_x[..nd].to_vec();
+    let mut std = fin.std[..nd].to_vec();
+    let mut j = nd;
+    for f in &free {
+        if *f {
+            x.push(kept_x[j]);
+            std.push(fin.std[j]);
+            j += 1;
+        } else {
+            x.push(0.0);
+            std.push(f64::INFINITY);
+        }
+    }
+    ShellStage {
+        params: Parameterisation {
+            params: params.params.iter().chain(dev).cloned().collect(),
+        },
+        x,
+        std,
+        cost: fin.cost,
+        residuals: fin.residuals,
+        kept: k,
+    }
+}
+
 /// Runs a marker-based self-calibration on one rest frame's observations.
 pub fn calibrate(
     cfg: &SensorConfig,
@@ -265,13 +402,43 @@ pub fn calibrate(
         params.params.extend(nuisance_parameters(cfg));
     }
     let keys = key_markers(&prep.layout, opts.key_markers);
+    // With contact-deviation terms, each marker's layout position moves along its direction from
+    // the contact's centre by the deviation there: the harmonics at each marker, once.
+    let contact_basis: Option<Vec<(Vec3, [f64; TERMS])>> = match (&cfg.shell_deviation, method) {
+        (Some(spec), Method::Absolute) if spec.contact => contact_centre(cfg).map(|c| {
+            prep.layout
+                .iter()
+                .map(|q| {
+                    let w = (q - c).normalize();
+                    (w, basis(&w).0)
+                })
+                .collect()
+        }),
+        _ => None,
+    };
+    let contact_names: Vec<String> = (0..TERMS).map(contact_value_name).collect();
+    let layout_at = |v: &Values, i: usize| -> Vec3 {
+        let q = prep.layout[i];
+        let Some(b) = &contact_basis else {
+            return q;
+        };
+        let (w, y) = &b[i];
+        let delta: f64 = contact_names
+            .iter()
+            .zip(y)
+            .map(|(n, yk)| v.get_or(n, 0.0) * yk)
+            .sum();
+        q + w * delta
+    };
     let (lo, hi) = (params.lower(), params.upper());
-    // The model at a parameter vector, sharing the cameras' undistortion tables.
-    let model_at = |x: &[f64]| -> Option<(StereoModel, Values)> {
+    // The model at a parameter vector of some parameterisation, sharing the cameras'
+    // undistortion tables.
+    let model_with = |params: &Parameterisation, x: &[f64]| -> Option<(StereoModel, Values)> {
         let v = params.apply(&cfg.values, x);
         let stack = cfg.design.stack(&v).ok()?;
         Some((base.with_stack(stack), v))
     };
+    let model_at = |x: &[f64]| model_with(&params, x);
     let reconstruct = |m: &StereoModel, i: usize| {
         m.reconstruct_undistorted(prep.left[i], prep.right[i])
             .map(|s| s.point)
@@ -309,7 +476,7 @@ pub fn calibrate(
                 let sum: f64 = keys
                     .iter()
                     .map(|&i| {
-                        let predicted = pose.transform_point(&prep.layout[i].into()).coords;
+                        let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
                         reconstruct(&m, i).map_or(MISS_PENALTY, |p| (p - predicted).norm())
                     })
                     .sum();
@@ -321,9 +488,15 @@ pub fn calibrate(
 
     // Local polish on a smooth least-squares form of the objective.
     // `noise` weighs the prior; infinite means no prior (before the noise is estimated).
-    let residuals_of = |x: &[f64], out: &mut Vec<f64>, noise: f64| -> bool {
+    // `dev_noise` weighs the prior of shape-deviation terms (always on: see `shell_stage`).
+    let residuals_with = |params: &Parameterisation,
+                          x: &[f64],
+                          out: &mut Vec<f64>,
+                          noise: f64,
+                          dev_noise: f64|
+     -> bool {
         out.clear();
-        let Some((m, v)) = model_at(x) else {
+        let Some((m, v)) = model_with(params, x) else {
             return false;
         };
         match method {
@@ -343,14 +516,19 @@ pub fn calibrate(
                 for (k, p) in params.params.iter().enumerate() {
                     let nominal = cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper));
                     let sigma = 0.5 * (p.upper - p.lower);
-                    out.push(if noise.is_finite() {
-                        (x[k] - nominal) / sigma * noise
+                    let w = if p.name.starts_with(DEVIATION_PREFIX) {
+                        dev_noise
+                    } else {
+                        noise
+                    };
+                    out.push(if w.is_finite() {
+                        (x[k] - nominal) / sigma * w
                     } else {
                         0.0
                     });
                 }
                 for i in 0..n {
-                    let predicted = pose.transform_point(&prep.layout[i].into()).coords;
+                    let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
                     let (l, r) = prep.raw[i];
                     for (side, px) in [(Side::Left, l), (Side::Right, r)] {
                         match m.project_normalised(side, &predicted) {
@@ -370,6 +548,9 @@ pub fn calibrate(
             }
         }
     };
+    let residuals_of = |x: &[f64], out: &mut Vec<f64>, noise: f64| {
+        residuals_with(&params, x, out, noise, f64::NAN)
+    };
     let mut noise = f64::INFINITY;
     if method == Method::Absolute && opts.prior {
         // The pixel noise, from the reprojection residuals of a first polish without the prior.
@@ -383,15 +564,63 @@ pub fn calibrate(
     } else {
         de.x.clone()
     };
+    let (mut lm_cost, mut lm_residuals, mut std) = (lm.cost, lm.residuals, lm.std.clone());
+    let mut shell_kept = None;
+    // Shape-deviation terms: a second bundle adjustment from the design solution, with all terms
+    // free, then again with the undetermined ones held at zero.
+    let (params, x) = match (&cfg.shell_deviation, method) {
+        (Some(spec), Method::Absolute) if lm.cost.is_finite() => {
+            let m = lm.residuals.saturating_sub(params.len()).max(1);
+            let dev_noise = (lm.cost / m as f64).sqrt().max(MIN_NOISE_PX);
+            let stage = shell_stage(
+                &params,
+                &x,
+                lm.cost,
+                &lm.std,
+                &spec.parameters(),
+                |p, x, o| residuals_with(p, x, o, noise, dev_noise),
+                &opts.lm,
+            );
+            lm_cost = stage.cost;
+            lm_residuals = stage.residuals;
+            std = stage.std;
+            shell_kept = Some(stage.kept);
+            (stage.params, stage.x)
+        }
+        _ => (params.clone(), x),
+    };
+    let objective = |x: &[f64]| -> f64 {
+        let Some((m, v)) = model_with(&params, x) else {
+            return f64::INFINITY;
+        };
+        let Ok(s_pose) = cfg.design.s_pose(&v) else {
+            return f64::INFINITY;
+        };
+        if method == Method::Paper {
+            return objective(x);
+        }
+        let pose = s_pose * layout_pose(&v);
+        keys.iter()
+            .map(|&i| {
+                let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
+                reconstruct(&m, i).map_or(MISS_PENALTY, |p| (p - predicted).norm())
+            })
+            .sum::<f64>()
+            / keys.len() as f64
+    };
+    let model_at = |x: &[f64]| model_with(&params, x);
     let values = params.apply(&cfg.values, &x);
 
     let mut residuals = BTreeMap::new();
     residuals.insert("objective_de".into(), de.f);
     residuals.insert("objective".into(), objective(&x));
-    if method == Method::Absolute && lm.residuals > 0 {
+    if let Some(k) = shell_kept {
+        residuals.insert("shell_terms_kept".into(), k as f64);
+    }
+    if method == Method::Absolute && lm_residuals > 0 {
         residuals.insert(
             "reprojection_rms_px".into(),
-            (lm.cost / lm.residuals as f64).sqrt(),
+            (lm_cost / lm_residuals as f64).sqrt(),
         );
     }
     // The mean 3D distance between reconstructed and predicted markers, for every method.
@@ -401,7 +630,7 @@ pub fn calibrate(
             let (mut sum, mut cnt) = (0.0, 0);
             for i in 0..n {
                 if let Some(p) = reconstruct(&m, i) {
-                    sum += (p - pose.transform_point(&prep.layout[i].into()).coords).norm();
+                    sum += (p - pose.transform_point(&layout_at(&v, i).into()).coords).norm();
                     cnt += 1;
                 }
             }
@@ -413,7 +642,7 @@ pub fn calibrate(
         values,
         parameterisation: params,
         x,
-        std: lm.std,
+        std,
         residuals,
         markers_used: match method {
             Method::Paper => keys.len(),

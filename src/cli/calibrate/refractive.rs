@@ -64,6 +64,11 @@ pub struct MbscArgs {
     /// Calibration file to write (the previous one is kept as `<name>.prev`).
     #[arg(long, default_value = "calib.json")]
     pub out: PathBuf,
+    /// Also estimate low-order shape deviations (spherical harmonics of degrees 2 and 3) of every
+    /// curved refracting surface, each coefficient within +-BOUND mm (ours only; overrides the
+    /// configuration's `[calibration] shell_deviation`).
+    #[arg(long, value_name = "BOUND")]
+    pub shell_deviation: Option<crate::geometry::Real>,
 }
 
 /// The configuration named on the command line, or the one the recording carries.
@@ -284,7 +289,16 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
 pub fn mbsc(a: MbscArgs) -> CliResult {
     let method = parse_method(&a.method)?;
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
-    let (cfg, values) = config_for(&a.config, &a.calibration, &rec)?;
+    let (mut cfg, values) = config_for(&a.config, &a.calibration, &rec)?;
+    if let Some(bound) = a.shell_deviation {
+        if method != Method::Absolute {
+            return Err(Failure::usage(anyhow!(
+                "--shell-deviation needs --method ours (the bundle adjustment estimates them)"
+            )));
+        }
+        cfg.enable_shell_deviation(bound)
+            .map_err(|e| Failure::usage(anyhow!(e)))?;
+    }
     let obs = rest_observations(&rec, &cfg, &values, a.frames)?;
     let o = run_mbsc(&cfg, &obs, method, a.seed)?;
     print!("{}", outcome_table(&o));
