@@ -249,9 +249,16 @@ impl SensorConfig {
         curved_surfaces(&self.design)
     }
 
-    /// Turns shape-deviation terms on for every curved refracting surface with coefficient
-    /// bound `bound` mm (the `--shell-deviation` flag of `calibrate mbsc`).
+    /// Turns shape-deviation terms on with coefficient bound `bound` mm (the `--shell-deviation`
+    /// flag of `calibrate mbsc`): for the surfaces the configuration's `shell_deviation` lists,
+    /// or else every curved refracting surface and a dome-shaped contact.
     pub fn enable_shell_deviation(&mut self, bound: Real) -> Result<(), ConfigError> {
+        if let Some(spec) = &mut self.shell_deviation {
+            if bound > 0.0 && bound.is_finite() {
+                spec.bound = bound;
+                return Ok(());
+            }
+        }
         let surfaces = self.curved_surfaces();
         if surfaces.is_empty() || !(bound > 0.0 && bound.is_finite()) {
             return Err(ConfigError::invalid(

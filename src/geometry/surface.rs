@@ -798,8 +798,14 @@ mod tests {
                     (a.point - b.point).norm()
                 );
                 assert!((a.normal - b.normal).norm() < 1e-12);
-                // The normal's derivative agrees too (the derivative tracer's input).
-                let (da, db) = (design.normal_derivative(&a), zero.normal_derivative(&b));
+                // The normal's derivative along the surface agrees too (the derivative tracer
+                // moves the hit only tangentially; off the surface the two implicit functions'
+                // level sets differ).
+                let tangential = Mat3::identity() - a.normal * a.normal.transpose();
+                let (da, db) = (
+                    design.normal_derivative(&a) * tangential,
+                    zero.normal_derivative(&b) * tangential,
+                );
                 assert!((da - db).amax() < 1e-8, "{}", (da - db).amax());
             }
         }
