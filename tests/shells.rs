@@ -216,7 +216,7 @@ fn run_with(design: PaperDesign, rms: f64, seed: u64, surfaces: Option<(Vec<usiz
         seconds: [without.seconds, with.seconds],
     };
     eprintln!(
-        "{design:?} rms {rms} seed {seed}: MEDE oracle {:.4} without terms {:.4} ({:.2}x) with terms {:.4} ({:.2}x) mm; {}/{} terms determined; {:.2} s / {:.2} s",
+        "{design:?} rms {rms} seed {seed}: MEDE oracle {:.4} without terms {:.4} ({:.2}x) with terms {:.4} ({:.2}x) mm; {}/{} terms kept; {:.2} s / {:.2} s",
         r.oracle, r.without, r.without / r.oracle, r.with, r.with / r.oracle, r.determined, r.terms, r.seconds[0], r.seconds[1]
     );
     r
