@@ -194,6 +194,10 @@ pub fn nominal(cfg: &SensorConfig) -> Active {
 /// indices since), in units of each parameter's bound interval. Without a reference the best
 /// fit stays, with a warning; either way the choice is logged.
 pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome {
+    // An alternative of another length (the design solution, without shape-deviation terms the
+    // best one carries) cannot stand in for it.
+    let len = o.x.len();
+    o.alternatives.retain(|a| a.x.len() == len);
     if o.alternatives.is_empty() {
         return o;
     }
