@@ -166,3 +166,282 @@ fn a_calibration_file_overrides_the_nominal_values() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("not `tip-sim-0001`"));
 }
+
+/// A recording from `gelstereo simulate` (fast renderer), made once per name.
+fn simulated(name: &str, args: &[&str]) -> PathBuf {
+    let dir = tmp(name);
+    if !dir.join("manifest.json").exists() {
+        let out = run(bin()
+            .args(["simulate", "--fast", "--force", "--out"])
+            .arg(&dir)
+            .args(args));
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    dir
+}
+
+/// A copy of a recording to break.
+fn copy_recording(from: &std::path::Path, name: &str) -> PathBuf {
+    let to = tmp(name);
+    let _ = std::fs::remove_dir_all(&to);
+    for sub in ["", "frames", "truth"] {
+        let dir = from.join(sub);
+        std::fs::create_dir_all(to.join(sub)).unwrap();
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_file() {
+                std::fs::copy(e.path(), to.join(sub).join(e.file_name())).unwrap();
+            }
+        }
+    }
+    to
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Output to a pipe whose reader is already gone, as `... | head` after head has exited.
+fn closed_pipe() -> std::fs::File {
+    use std::os::fd::FromRawFd;
+    let mut fds = [0; 2];
+    // SAFETY: pipe() fills in two new descriptors, each then owned by exactly one File.
+    assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+    let (reader, writer) = unsafe {
+        (
+            std::fs::File::from_raw_fd(fds[0]),
+            std::fs::File::from_raw_fd(fds[1]),
+        )
+    };
+    drop(reader);
+    writer
+}
+
+fn killed_by_sigpipe(status: std::process::ExitStatus) -> bool {
+    use std::os::unix::process::ExitStatusExt;
+    status.signal() == Some(13)
+}
+
+#[test]
+fn a_closed_pipe_ends_the_tools_quietly_like_a_unix_filter() {
+    // `reconstruct ... | head -1`: more output than a pipe holds, the reader gone after a line.
+    let pixels = tmp("many-pixels.csv");
+    let mut text = String::from("ul,vl,ur,vr\n");
+    for k in 0..40_000 {
+        text += &format!("{},200,250,200\n", 300.0 + (k % 50) as f64 * 0.1);
+    }
+    std::fs::write(&pixels, text).unwrap();
+    let mut child = bin()
+        .args(["reconstruct", "-c", "tip"])
+        .arg(&pixels)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    std::io::BufRead::read_line(
+        &mut std::io::BufReader::new(child.stdout.take().unwrap()),
+        &mut first,
+    )
+    .unwrap();
+    assert_eq!(first, "x,y,z,gap\n");
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        killed_by_sigpipe(out.status) && out.stderr.is_empty(),
+        "{:?}: {}",
+        out.status,
+        stderr(&out)
+    );
+    // `... 2>&1 | head` with both streams closed, for tools that print to either.
+    let air = simulated("pipe-air", &["--scene", "air", "--frames", "3"]);
+    let cal = tmp("pipe-cal");
+    let cases: Vec<Vec<std::ffi::OsString>> = vec![
+        vec!["info".into(), "-c".into(), "palm2".into()],
+        vec![
+            "calibrate".into(),
+            "stereo".into(),
+            "--out".into(),
+            cal.into_os_string(),
+            air.clone().into_os_string(),
+        ],
+        vec!["detect".into(), air.into_os_string()],
+    ];
+    for args in cases {
+        let w = closed_pipe();
+        let status = bin()
+            .args(&args)
+            .stdout(w.try_clone().unwrap())
+            .stderr(w)
+            .status()
+            .unwrap();
+        assert!(
+            killed_by_sigpipe(status),
+            "{args:?}: {status:?}, not SIGPIPE"
+        );
+    }
+}
+
+#[test]
+fn detect_exits_2_for_corrupt_frames_truth_and_a_wrong_configuration() {
+    let rest = simulated("detect-rest", &["--scene", "rest", "--frames", "3"]);
+    let good = run(bin().arg("detect").arg(&rest));
+    assert!(good.status.success(), "{}", stderr(&good));
+    type Breaker = fn(&std::path::Path);
+    let cases: [(&str, Breaker, &str); 5] = [
+        (
+            "truncated",
+            |d| {
+                let f = d.join("frames/000001_left.png");
+                let bytes = std::fs::read(&f).unwrap();
+                std::fs::write(&f, &bytes[..bytes.len() / 2]).unwrap();
+            },
+            "frame 1",
+        ),
+        (
+            "random",
+            |d| {
+                let mut rng = gelstereo::geometry::math::Rng::new(5);
+                let bytes: Vec<u8> = (0..4096).map(|_| (rng.uniform() * 256.0) as u8).collect();
+                std::fs::write(d.join("frames/000002_right.png"), bytes).unwrap();
+            },
+            "frame 2",
+        ),
+        (
+            "wrong-size",
+            |d| {
+                image::GrayImage::new(320, 240)
+                    .save(d.join("frames/000000_left.png"))
+                    .unwrap();
+            },
+            "frame 0",
+        ),
+        (
+            "broken-truth",
+            |d| std::fs::write(d.join("truth/000001.json"), "{\"index\": 1, \"mark").unwrap(),
+            "truth of frame 1",
+        ),
+        ("fine", |_| {}, ""),
+    ];
+    for (name, breaker, want) in cases {
+        let d = copy_recording(&rest, &format!("detect-{name}"));
+        breaker(&d);
+        let mut cmd = bin();
+        cmd.arg("detect").arg(&d);
+        if name == "fine" {
+            // Markers found, but never identified with another design's layout.
+            cmd.args(["--config", "palm1"]);
+        }
+        let out = run(&mut cmd);
+        let err = stderr(&out);
+        assert_eq!(out.status.code(), Some(2), "{name}: {err}");
+        let want = if want.is_empty() {
+            "right configuration"
+        } else {
+            want
+        };
+        assert!(err.contains(want), "{name}: {err}");
+        assert!(!err.contains("panicked"), "{name}: {err}");
+    }
+    // A lost truth file is named, not silently left out of the comparison.
+    let d = copy_recording(&rest, "detect-no-truth");
+    std::fs::remove_file(d.join("truth/000002.json")).unwrap();
+    let out = run(bin().arg("detect").arg(&d));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("frame 2") && err.contains("left out of the truth comparison"),
+        "{err}"
+    );
+}
+
+#[test]
+fn simulate_refuses_a_directory_that_is_not_a_recording_without_force() {
+    let dir = tmp("user-files");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("notes.txt"), "mine").unwrap();
+    let args = [
+        "simulate", "--fast", "--scene", "rest", "--frames", "1", "--out",
+    ];
+    let out = run(bin().args(args).arg(&dir));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(stderr(&out).contains("not empty"), "{}", stderr(&out));
+    assert!(!dir.join("manifest.json").exists() && !dir.join("frames").exists());
+    let out = run(bin().args(args).arg(&dir).arg("--force"));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(said.starts_with("wrote 1 frame of scene rest"), "{said}");
+    assert_eq!(
+        std::fs::read_to_string(dir.join("notes.txt")).unwrap(),
+        "mine"
+    );
+}
+
+#[test]
+fn the_default_rest_recording_is_enough_for_the_daemons_start_up() {
+    let daemon: toml::Value =
+        toml::from_str(&std::fs::read_to_string("config/daemon.toml").unwrap()).unwrap();
+    let need = daemon["startup"]["rest_frames"].as_integer().unwrap() as usize;
+    let have = gelstereo::sim::Scene::Rest.default_frames().unwrap();
+    assert!(
+        have >= 3 * need,
+        "rest default {have} frames, start-up takes {need}"
+    );
+    let help = run(bin().args(["simulate", "--help"]));
+    assert!(String::from_utf8_lossy(&help.stdout).contains(&format!("rest {have}")));
+}
+
+#[test]
+fn calibrate_stereo_explains_a_transposed_board_and_its_report_is_not_a_calibration() {
+    let air = simulated(
+        "air",
+        &["--config", "palm2", "--scene", "air", "--frames", "8"],
+    );
+    let out_dir = tmp("air-cal");
+    let out = run(bin()
+        .args(["calibrate", "stereo", "--board", "7x9x2", "--out"])
+        .arg(&out_dir)
+        .arg(&air));
+    let (said, err) = (String::from_utf8_lossy(&out.stdout), stderr(&out));
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("columns and rows swapped"), "{err}");
+    // The corners are compared with the truth turned a quarter, so the error is sub-pixel.
+    let rms: f64 = said
+        .split("corner RMS error ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no corner error in\n{said}"));
+    assert!(rms < 0.5, "corner RMS {rms} px\n{said}");
+    // The report is not a calibration file: the error says which file to use instead.
+    let out = run(bin()
+        .args(["info", "-c", "palm2", "--calibration"])
+        .arg(out_dir.join("calibration.json")));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("stereo.yaml"), "{}", stderr(&out));
+    // An optional --board is not shown as required in the usage of an error.
+    let out = run(bin()
+        .args(["calibrate", "stereo", "--board", "7x9x2"])
+        .arg(&air));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("Usage: gelstereo calibrate stereo [OPTIONS] --out <DIR>"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+#[test]
+fn info_prints_a_built_in_configuration_that_loads_as_a_file() {
+    let out = run(bin().args(["info", "--config", "palm2", "--toml"]));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(text, std::fs::read_to_string("config/palm2.toml").unwrap());
+    let file = tmp("my-sensor.toml");
+    std::fs::write(&file, text).unwrap();
+    let out = run(bin().args(["info", "--config"]).arg(&file));
+    assert!(out.status.success(), "{}", stderr(&out));
+}

@@ -67,6 +67,25 @@ pub enum CalibrationFileError {
     },
 }
 
+/// A hint when `text` is the report `calibrate stereo` writes (`calibration.json`), which is easily
+/// taken for a calibration file by its name but holds only quality figures.
+fn stereo_report_hint(text: &str, path: &Path) -> String {
+    let Ok(serde_json::Value::Object(o)) = serde_json::from_str::<serde_json::Value>(text) else {
+        return String::new();
+    };
+    if o.contains_key("format") || !(o.contains_key("rms_px") && o.contains_key("views")) {
+        return String::new();
+    }
+    let stereo = path.with_file_name("stereo.yaml");
+    format!(
+        " (this looks like the quality report of `calibrate stereo`, not a calibration file: \
+         its cameras are in {}, which a sensor configuration imports under [cameras] with \
+         `import = \"opencv\"`; calibration files for --calibration come from `calibrate mbsc` \
+         or `calibrate ummr`)",
+        stereo.display()
+    )
+}
+
 impl CalibrationFile {
     pub fn new(sensor_id: &str, method: &str, values: Values) -> Self {
         Self {
@@ -107,7 +126,7 @@ impl CalibrationFile {
         let f: CalibrationFile =
             serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse {
                 path: path.to_path_buf(),
-                message: e.to_string(),
+                message: format!("{e}{}", stereo_report_hint(&text, path)),
             })?;
         if f.format != FORMAT || f.version == 0 || f.version > VERSION {
             return Err(CalibrationFileError::Parse {

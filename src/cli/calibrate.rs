@@ -8,8 +8,8 @@ use crate::calibration::zhang::{
     calibrate_stereo, summary_table, write_outputs, StereoCalibration, StereoView, ZhangOptions,
 };
 use crate::detect::checkerboard::{detect_stereo, Board, Corners, DetectError, DetectOptions};
-use crate::geometry::{Real, StereoRig, Vec2};
-use crate::recording::{FrameTruth, Recording};
+use crate::geometry::{Real, StereoRig};
+use crate::recording::{CornerTruth, FrameTruth, Recording};
 use anyhow::anyhow;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rayon::prelude::*;
@@ -35,15 +35,17 @@ pub enum CalibrateCommand {
 }
 
 #[derive(clap::Args, Debug)]
+// clap's usage line in an error lists the options given, so `--board` would look required.
+#[command(override_usage = "gelstereo calibrate stereo [OPTIONS] --out <DIR> <RECORDING>")]
 pub struct StereoArgs {
     /// The recording directory.
     pub recording: PathBuf,
     /// Inner corners and square size, COLSxROWSxSQUARE (mm), e.g. 9x6x20 (default: the board of
     /// the recording's configuration, whose `cols x rows` count squares).
-    #[arg(long)]
+    #[arg(long, value_name = "COLSxROWSxSQUARE")]
     pub board: Option<Board>,
     /// Output directory (created if missing).
-    #[arg(long)]
+    #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// The views are through the gel (board pressed on the sensor): the result is the CPAM
     /// baseline, refraction absorbed into the cameras, for plain triangulation.
@@ -74,29 +76,57 @@ pub fn calibrate(cmd: CalibrateCommand) -> CliResult {
     }
 }
 
-/// One frame's detections.
+/// One frame's detections, and its truth if the recording has any.
 struct FrameResult {
     index: usize,
     left: Result<Corners, DetectError>,
     right: Result<Corners, DetectError>,
+    truth: Option<FrameTruth>,
 }
 
+/// The board: `--board`, checked against the recording's configuration, or the configuration's.
 fn board_of(a: &StereoArgs, rec: &Recording) -> CliResult<Board> {
-    if let Some(b) = a.board {
-        return Ok(b);
-    }
-    let spec = rec.config_ref().board.ok_or_else(|| {
-        Failure::usage(anyhow!(
+    let configured = match rec.config_ref().board {
+        Some(spec) => Some(
+            Board::new(
+                (spec.cols as usize).saturating_sub(1),
+                (spec.rows as usize).saturating_sub(1),
+                spec.square,
+            )
+            .map_err(Failure::usage)?,
+        ),
+        None => None,
+    };
+    match (a.board, configured) {
+        (Some(b), Some(c)) if !same_board(&b, &c) => {
+            // A transposed board is the same physical board (its corners are found turned a
+            // quarter), so the calibration is still right; any other difference may be a board
+            // the configuration does not know about. Either way the user should hear of it.
+            if (b.cols, b.rows) == (c.rows, c.cols) && (b.square - c.square).abs() < 1e-9 {
+                tracing::warn!(
+                    "--board {b} is the board of the recording's configuration ({c}) with columns \
+                     and rows swapped (COLS counts the inner corners along a row); the corners \
+                     are found turned a quarter, which the calibration does not mind"
+                );
+            } else {
+                tracing::warn!(
+                    "--board {b} differs from the board of the recording's configuration ({c}, \
+                     its [calibration] board counts squares); using --board {b}"
+                );
+            }
+            Ok(b)
+        }
+        (Some(b), _) => Ok(b),
+        (None, Some(c)) => Ok(c),
+        (None, None) => Err(Failure::usage(anyhow!(
             "{}: the recording's configuration names no board; give --board COLSxROWSxSQUARE",
             a.recording.display()
-        ))
-    })?;
-    Board::new(
-        (spec.cols as usize).saturating_sub(1),
-        (spec.rows as usize).saturating_sub(1),
-        spec.square,
-    )
-    .map_err(Failure::usage)
+        ))),
+    }
+}
+
+fn same_board(a: &Board, b: &Board) -> bool {
+    (a.cols, a.rows) == (b.cols, b.rows) && (a.square - b.square).abs() < 1e-9
 }
 
 fn stereo(a: StereoArgs) -> CliResult {
@@ -135,12 +165,15 @@ fn stereo(a: StereoArgs) -> CliResult {
         .par_iter()
         .map(|&i| {
             let f = rec.frame(i)?;
+            // Read now, so that a broken truth file is reported before the calibration runs.
+            let truth = rec.truth(i)?;
             let (left, right) = detect_stereo(&f.left, &f.right, &board, &opts);
             bar.inc(1);
             Ok(FrameResult {
                 index: i,
                 left,
                 right,
+                truth,
             })
         })
         .collect();
@@ -196,7 +229,7 @@ fn stereo(a: StereoArgs) -> CliResult {
     let files = write_outputs(&calib, &a.out)?;
     println!();
     print!("{}", summary_table(&calib));
-    truth_report(&rec, &frames, &calib, a.cpam);
+    truth_report(&rec, &frames, &calib, &board, a.cpam);
     println!(
         "\nwrote {}, {}, {}, {}",
         files.left.display(),
@@ -213,57 +246,103 @@ fn stereo(a: StereoArgs) -> CliResult {
     Ok(())
 }
 
-/// The simulator's exact projection of corner (row, col) in one camera.
-fn exact(t: &FrameTruth, row: usize, col: usize, left: bool) -> Option<Vec2> {
+/// The simulator's corner of row `row`, column `col`.
+fn truth_corner(t: &FrameTruth, row: usize, col: usize) -> Option<&CornerTruth> {
     t.corners
         .iter()
         .find(|q| q.row as usize == row && q.col as usize == col)
-        .and_then(|q| if left { q.left } else { q.right })
+}
+
+/// The truth's (row, col) of detected corner `k` of a `cols x rows` grid, with the detected grid
+/// turned by `quarter` quarter turns onto the truth's `truth_cols`-wide one; `None` if that turn
+/// does not fit the truth's grid. The detector orders a symmetric board either way round, and a
+/// transposed `--board` finds the board turned a quarter.
+fn truth_cell(
+    k: usize,
+    (cols, rows): (usize, usize),
+    (truth_cols, truth_rows): (usize, usize),
+    quarter: usize,
+) -> Option<(usize, usize)> {
+    let (r, c) = (k / cols, k % cols);
+    let fits = if quarter % 2 == 0 {
+        (cols, rows) == (truth_cols, truth_rows)
+    } else {
+        (cols, rows) == (truth_rows, truth_cols)
+    };
+    if !fits {
+        return None;
+    }
+    Some(match quarter % 4 {
+        0 => (r, c),
+        1 => (c, rows - 1 - r),
+        2 => (rows - 1 - r, cols - 1 - c),
+        _ => (cols - 1 - c, r),
+    })
 }
 
 /// For simulated recordings: corner accuracy against the truth, the calibrated rig against the
 /// recording's cameras, and how well plain triangulation with the result reconstructs the corners
 /// (the CPAM comparison, for through-gel views).
-fn truth_report(rec: &Recording, frames: &[FrameResult], calib: &StereoCalibration, cpam: bool) {
+fn truth_report(
+    rec: &Recording,
+    frames: &[FrameResult],
+    calib: &StereoCalibration,
+    board: &Board,
+    cpam: bool,
+) {
     let mut sq = 0.0;
     let mut n = 0usize;
     let mut rec_err = Vec::new();
+    let mut grid_mismatch = None;
     let model = cpam_model(calib);
     for f in frames {
-        let Some(t) = rec.truth(f.index).ok().flatten() else {
-            continue;
-        };
+        let Some(t) = &f.truth else { continue };
         if t.corners.is_empty() {
             continue;
         }
-        // Symmetric boards may be ordered half a turn from the simulator's indices.
-        let mut turned = [false, false];
+        let truth_grid = (
+            t.corners
+                .iter()
+                .map(|q| q.col as usize + 1)
+                .max()
+                .unwrap_or(0),
+            t.corners
+                .iter()
+                .map(|q| q.row as usize + 1)
+                .max()
+                .unwrap_or(0),
+        );
+        // The turn of the detected grid onto the truth's that fits best, per image.
+        let mut turn = [None, None];
         for (s, (res, left)) in [(&f.left, true), (&f.right, false)].into_iter().enumerate() {
             let Ok(c) = res else { continue };
-            let err = |rev: bool| {
+            let err = |quarter: usize| {
                 let (mut e, mut m) = (0.0, 0);
                 for (k, p) in c.points.iter().enumerate() {
-                    let j = if rev { c.points.len() - 1 - k } else { k };
-                    if let Some(q) = exact(&t, j / c.cols, j % c.cols, left) {
+                    let (row, col) = truth_cell(k, (c.cols, c.rows), truth_grid, quarter)?;
+                    let q =
+                        truth_corner(t, row, col).and_then(|q| if left { q.left } else { q.right });
+                    if let Some(q) = q {
                         e += (p - q).norm_squared();
                         m += 1;
                     }
                 }
-                (e, m)
+                Some((e, m, quarter))
             };
-            let (a, b) = (err(false), err(true));
-            turned[s] = b.0 < a.0;
-            let (e, m) = if turned[s] { b } else { a };
-            sq += e;
-            n += m;
+            let best = (0..4).filter_map(err).min_by(|a, b| a.0.total_cmp(&b.0));
+            match best {
+                Some((e, m, quarter)) => {
+                    turn[s] = Some(quarter);
+                    sq += e;
+                    n += m;
+                }
+                None => grid_mismatch = Some(((c.cols, c.rows), truth_grid)),
+            }
         }
-        if let (Ok(l), Ok(r)) = (&f.left, &f.right) {
+        if let (Ok(l), Ok(r), Some(quarter)) = (&f.left, &f.right, turn[0]) {
             for (k, (pl, pr)) in l.points.iter().zip(&r.points).enumerate() {
-                let j = if turned[0] { l.points.len() - 1 - k } else { k };
-                let truth_pos = t
-                    .corners
-                    .iter()
-                    .find(|q| q.row as usize == j / l.cols && q.col as usize == j % l.cols)
+                let truth_pos = truth_cell(k, (l.cols, l.rows), truth_grid, quarter)
+                    .and_then(|(row, col)| truth_corner(t, row, col))
                     .map(|q| q.position);
                 let got = model.reconstruct(&[pl.x, pl.y, pr.x, pr.y]);
                 if let (Some(x), Some(p)) = (truth_pos, got) {
@@ -271,6 +350,13 @@ fn truth_report(rec: &Recording, frames: &[FrameResult], calib: &StereoCalibrati
                 }
             }
         }
+    }
+    if let Some(((c, r), (tc, tr))) = grid_mismatch {
+        println!(
+            "\nagainst the simulator's truth: board {board} ({c}x{r} inner corners) does not \
+             match the recorded board's {tc}x{tr} inner corners, so corner errors are not \
+             computed for those views"
+        );
     }
     if n == 0 {
         return;

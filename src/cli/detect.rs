@@ -117,8 +117,11 @@ pub fn detect(args: DetectArgs) -> CliResult {
     let mut detect_s = 0.0;
     let (mut pairs, mut reidentified, mut failed) = (0usize, 0usize, 0usize);
     let mut tally = TruthTally::default();
+    let mut no_truth = Vec::new();
     for i in 0..rec.len() {
-        let frame = rec.frame(i)?;
+        // A frame or truth file that is missing, corrupt or of the wrong size is bad input.
+        let frame = rec.frame(i).map_err(Failure::usage)?;
+        let truth = rec.truth(i).map_err(Failure::usage)?;
         let t = Instant::now();
         detector.detect(&frame.left, &mut bl)?;
         detector.detect(&frame.right, &mut br)?;
@@ -128,6 +131,9 @@ pub fn detect(args: DetectArgs) -> CliResult {
             Err(e) => {
                 tracing::warn!("frame {i}: {e}");
                 failed += 1;
+                if truth.is_none() {
+                    no_truth.push(i);
+                }
                 continue;
             }
         };
@@ -150,8 +156,9 @@ pub fn detect(args: DetectArgs) -> CliResult {
             )?;
             pairs += m.pixel_pair().is_some() as usize;
         }
-        if let Some(truth) = rec.truth(i)? {
-            tally_truth(&mut tally, &truth, markers, size.width, size.height);
+        match &truth {
+            Some(t) => tally_truth(&mut tally, t, markers, size.width, size.height),
+            None => no_truth.push(i),
         }
         if let Some(dir) = &args.overlay {
             let img = overlay(i, &frame.left, &frame.right, &bl, &br, &tracker, markers);
@@ -172,6 +179,14 @@ pub fn detect(args: DetectArgs) -> CliResult {
         detect_s * 1e3 / (2.0 * n)
     );
     if tally.frames > 0 {
+        // Truth for some frames only: a truth file was lost, and the comparison would silently
+        // cover fewer frames than the user thinks.
+        for &i in &no_truth {
+            tracing::warn!(
+                "frame {i}: {} is missing: the frame is left out of the truth comparison",
+                crate::recording::truth_path(rec.dir(), i).display()
+            );
+        }
         eprintln!(
             "against the truth: {} centres within {WRONG_PX} px of their marker (RMS {:.4} px), \
              {} farther, {} markers in view not found",
@@ -182,8 +197,15 @@ pub fn detect(args: DetectArgs) -> CliResult {
         );
     }
     if failed == rec.len() && failed > 0 {
-        return Err(Failure::from(anyhow!(
-            "no frame could be identified: is this the right configuration?"
+        // Markers found but never matched to the layout: the configuration does not describe
+        // this sensor, which the user must fix.
+        return Err(Failure::usage(anyhow!(
+            "{}: the markers of no frame could be identified with configuration `{}` ({}): is \
+             this the right configuration? Without --config, detect uses the one the recording \
+             carries",
+            args.recording.display(),
+            cfg.name,
+            cfg.path.display()
         )));
     }
     Ok(())

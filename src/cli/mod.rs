@@ -140,6 +140,26 @@ impl SensorArgs {
     }
 }
 
+/// The configuration's TOML text: the file's, or the built-in one's (the same rule as
+/// [`SensorConfig::load_or_builtin`]: a file of that name wins).
+pub(crate) fn config_text(arg: &str) -> CliResult<String> {
+    let p = std::path::Path::new(arg);
+    if !p.exists() {
+        let text = match arg {
+            "tip" => Some(include_str!("../../config/tip.toml")),
+            "palm2" => Some(include_str!("../../config/palm2.toml")),
+            "palm1" => Some(include_str!("../../config/palm1.toml")),
+            "biotip" => Some(include_str!("../../config/biotip.toml")),
+            _ => None,
+        };
+        if let Some(t) = text {
+            return Ok(t.to_string());
+        }
+    }
+    std::fs::read_to_string(p)
+        .map_err(|e| Failure::usage(anyhow::anyhow!("{}: cannot read: {e}", p.display())))
+}
+
 fn init_logging(filter: &str) {
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| filter.to_string());
     let _ = tracing_subscriber::fmt()
@@ -165,8 +185,26 @@ fn error_text(e: &anyhow::Error) -> String {
     text
 }
 
+/// Sets SIGPIPE back to the default action (terminate quietly) and returns the previous one.
+/// Rust ignores SIGPIPE before `main`, so a write to a closed pipe (`gelstereo reconstruct ... |
+/// head -1`) becomes an EPIPE error, and a panic in `println!`/`eprintln!`; the offline tools are
+/// filters and should end as `cat` does.
+fn default_sigpipe() -> libc::sighandler_t {
+    // SAFETY: signal() with SIG_DFL has no preconditions; this runs before any thread starts.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) }
+}
+
+/// Whether an error comes from writing to a closed pipe (only possible while SIGPIPE is ignored).
+fn broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
+    let inherited_sigpipe = default_sigpipe();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
@@ -178,6 +216,12 @@ pub fn main() -> ExitCode {
             };
         }
     };
+    if matches!(cli.command, Command::Run(_)) {
+        // The daemon keeps SIGPIPE ignored: under systemd a restarted journald closes its stdout
+        // stream, which must not kill it (systemd's IgnoreSIGPIPE has the same intent).
+        // SAFETY: as in default_sigpipe; restores the disposition that was in place at start-up.
+        unsafe { libc::signal(libc::SIGPIPE, inherited_sigpipe) };
+    }
     init_logging(&cli.log);
     let result = match cli.command {
         Command::Reconstruct(a) => pixels::reconstruct(a),
@@ -192,6 +236,8 @@ pub fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader went away (only seen by the daemon, which ignores SIGPIPE): nothing to say.
+        Err(f) if broken_pipe(&f.error) => ExitCode::from(f.code),
         Err(f) => {
             eprintln!("error: {}", error_text(&f.error));
             ExitCode::from(f.code)

@@ -41,6 +41,10 @@ pub struct ProjectArgs {
 pub struct InfoArgs {
     #[command(flatten)]
     pub sensor: SensorArgs,
+    /// Print the configuration's TOML instead of the summary (a built-in design's embedded
+    /// file), as a starting point for a sensor configuration of one's own.
+    #[arg(long, conflicts_with = "calibration")]
+    pub toml: bool,
 }
 
 /// Reads a numeric CSV with `n` columns. The first line is a header unless it parses as numbers.
@@ -58,7 +62,10 @@ pub fn read_csv(path: &Path, n: usize) -> CliResult<Vec<Option<Vec<f64>>>> {
     };
     let mut rows = Vec::new();
     for (i, line) in reader.lines().enumerate() {
-        let line = line.with_context(|| format!("{name}:{}: cannot read", i + 1))?;
+        // Unreadable input (not text, say) is the user's to fix, like a bad row.
+        let line = line
+            .with_context(|| format!("{name}:{}: cannot read", i + 1))
+            .map_err(Failure::usage)?;
         let t = line.trim();
         if t.is_empty() || t.starts_with('#') {
             continue;
@@ -194,6 +201,12 @@ pub fn marker_visibility(model: &StereoModel, markers: &[Vec3]) -> (usize, f64) 
 }
 
 pub fn info(a: InfoArgs) -> CliResult {
+    if a.toml {
+        // Validated first, so that what is printed is a configuration that loads.
+        a.sensor.load_config()?;
+        print!("{}", super::config_text(&a.sensor.config)?);
+        return Ok(());
+    }
     let (cfg, model) = a.sensor.load_model()?;
     let values = a.sensor.values(&cfg)?;
     println!("{} (id {}) from {}", cfg.name, cfg.id, cfg.path.display());

@@ -50,7 +50,8 @@ pub struct SimulateArgs {
     pub config: String,
     #[arg(long, value_enum)]
     pub scene: SceneArg,
-    /// Number of frames (default: rest 5, press 90, checkerboard 15, air 20, probe the full grid).
+    /// Number of frames (default: rest 30, more than the daemon's start-up needs; press 90,
+    /// checkerboard 15, air 20, probe the full grid).
     #[arg(long)]
     pub frames: Option<usize>,
     /// Seed of everything random (same seed, same bytes).
@@ -85,7 +86,8 @@ pub struct SimulateArgs {
     pub fps: f64,
     #[arg(long, value_enum, default_value = "pair")]
     pub layout: LayoutArg,
-    /// Replace a recording already in the output directory.
+    /// Replace a recording already in the output directory, or write into a non-empty directory
+    /// that is not a recording.
     #[arg(long)]
     pub force: bool,
     /// Output recording directory.
@@ -93,29 +95,9 @@ pub struct SimulateArgs {
     pub out: PathBuf,
 }
 
-/// The configuration's TOML text: the file's, or the built-in one's.
-fn config_text(arg: &str) -> CliResult<String> {
-    let p = Path::new(arg);
-    if !p.exists() {
-        let text = match arg {
-            "tip" => Some(include_str!("../../config/tip.toml")),
-            "palm2" => Some(include_str!("../../config/palm2.toml")),
-            "palm1" => Some(include_str!("../../config/palm1.toml")),
-            "biotip" => Some(include_str!("../../config/biotip.toml")),
-            _ => None,
-        };
-        if let Some(t) = text {
-            return Ok(t.to_string());
-        }
-    }
-    std::fs::read_to_string(p)
-        .with_context(|| format!("{}: cannot read", p.display()))
-        .map_err(Failure::usage)
-}
-
 pub fn simulate(a: SimulateArgs) -> CliResult {
     let cfg = SensorConfig::load_or_builtin(&a.config).map_err(Failure::usage)?;
-    let text = config_text(&a.config)?;
+    let text = super::config_text(&a.config)?;
     for (name, v) in [
         ("--noise", a.noise),
         ("--blur", a.blur),
@@ -161,6 +143,7 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         LayoutArg::Pair => Layout::Pair,
         LayoutArg::SideBySide => Layout::SideBySide,
     };
+    check_out_dir(&a.out, a.force)?;
     let mut writer = RecordingWriter::create(&a.out, sim.header(text, layout), a.force)
         .map_err(Failure::usage)?;
     let bar = if std::io::stderr().is_terminal() {
@@ -183,10 +166,41 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
     let n = writer.len();
     let dir = writer.finish()?;
     println!(
-        "wrote {n} frames of scene {} to {}",
+        "wrote {n} frame{} of scene {} to {}",
+        if n == 1 { "" } else { "s" },
         a.scene_name(),
         dir.display()
     );
+    Ok(())
+}
+
+/// Refuses (exit code 2) an output that is a file, or a non-empty directory that is not a
+/// recording, unless `force`: a mistyped `--out .` or `--out ~/data` would otherwise get a
+/// manifest, frames/ and truth/ mixed into the user's files. (A recording there is the
+/// writer's to refuse or replace.)
+fn check_out_dir(dir: &Path, force: bool) -> CliResult {
+    if !dir.exists() {
+        return Ok(());
+    }
+    if !dir.is_dir() {
+        return Err(Failure::usage(anyhow!(
+            "{}: exists and is not a directory",
+            dir.display()
+        )));
+    }
+    if dir.join("manifest.json").exists() || force {
+        return Ok(());
+    }
+    let mut entries = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot read", dir.display()))
+        .map_err(Failure::usage)?;
+    if entries.next().is_some() {
+        return Err(Failure::usage(anyhow!(
+            "{}: is not empty and holds no recording; choose a new or empty directory, or add \
+             --force to write the recording into it",
+            dir.display()
+        )));
+    }
     Ok(())
 }
 

@@ -56,7 +56,9 @@ impl Scene {
     /// Frames a scene has when not told otherwise (`None`: the probe's whole grid).
     pub fn default_frames(self) -> Option<usize> {
         match self {
-            Scene::Rest => Some(5),
+            // More than the daemon's start-up takes (`startup.rest_frames`, 10), so that a
+            // default rest recording can be replayed into `gelstereo run`.
+            Scene::Rest => Some(30),
             Scene::Press => Some(90),
             Scene::Checkerboard => Some(15),
             Scene::Air => Some(20),
