@@ -445,3 +445,18 @@ fn info_prints_a_built_in_configuration_that_loads_as_a_file() {
     let out = run(bin().args(["info", "--config"]).arg(&file));
     assert!(out.status.success(), "{}", stderr(&out));
 }
+
+#[test]
+fn every_method_of_a_full_evaluation_gets_its_own_colour() {
+    let names: Vec<String> = (0..12).map(|k| format!("method{k}")).collect();
+    let data = vec![vec![vec![0.1, 0.2, 0.3]; names.len()]];
+    let svg = gelstereo::eval::svg::box_plot("t", &["g".to_string()], &names, &data);
+    let fills: std::collections::BTreeSet<&str> = svg
+        .split("fill=\"")
+        .skip(1)
+        .filter_map(|s| s.split('"').next())
+        // Method colours are #RRGGBB; the caption's grey is a short #RGB.
+        .filter(|c| c.starts_with('#') && c.len() == 7)
+        .collect();
+    assert_eq!(fills.len(), names.len(), "{fills:?}");
+}

@@ -9,6 +9,38 @@ pub const PALETTE: [&str; 8] = [
     "#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E00", "#F0E442", "#000000",
 ];
 
+/// The colour of the `k`-th method: the palette, then colours of their own (golden-angle hues at
+/// three lightnesses), so that a full evaluation (TTM, CPAM, three UMMRs, two MBSCs, the oracle
+/// and any `--calibration`) never gives two methods the same colour.
+pub fn method_colour(k: usize) -> String {
+    if let Some(c) = PALETTE.get(k) {
+        return c.to_string();
+    }
+    let j = k - PALETTE.len();
+    // Offset from the palette's hues (~200 deg is its blue) so the first extras stand apart.
+    let hue = (20.0 + 137.508 * j as f64) % 360.0;
+    let light = [0.45, 0.30, 0.60][j % 3];
+    let (r, g, b) = hsl_to_rgb(hue, 0.70, light);
+    format!("#{r:02X}{g:02X}{b:02X}")
+}
+
+fn hsl_to_rgb(h: f64, s: f64, l: f64) -> (u8, u8, u8) {
+    let c = (1.0 - (2.0 * l - 1.0).abs()) * s;
+    let hp = h / 60.0;
+    let x = c * (1.0 - (hp % 2.0 - 1.0).abs());
+    let (r, g, b) = match hp as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = l - c / 2.0;
+    let to = |v: f64| ((v + m) * 255.0).round().clamp(0.0, 255.0) as u8;
+    (to(r), to(g), to(b))
+}
+
 /// Quantile of sorted data (linear interpolation).
 pub fn quantile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
@@ -109,7 +141,7 @@ pub fn box_plot(
             let mut v = cell.clone();
             v.sort_by(f64::total_cmp);
             let x = gx - bw * series.len() as f64 / 2.0 + bw * (k as f64 + 0.5);
-            let c = PALETTE[k % PALETTE.len()];
+            let c = method_colour(k);
             let (q05, q25, q50, q75, q95) = (
                 quantile(&v, 0.05),
                 quantile(&v, 0.25),
@@ -152,7 +184,7 @@ pub fn box_plot(
              <text x=\"{}\" y=\"{:.1}\">{}</text>",
             left + pw + 14.0,
             yy - 10.0,
-            PALETTE[k % PALETTE.len()],
+            method_colour(k),
             left + pw + 32.0,
             yy,
             esc(name)
