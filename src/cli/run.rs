@@ -1,5 +1,6 @@
 //! `run`: the daemon. Builds the configuration (file, then command-line overrides), the outputs,
-//! and runs [`crate::pipeline::run`] until SIGINT or SIGTERM, which drain and exit 0. Talks to
+//! and runs [`crate::pipeline::run`] until SIGINT or SIGTERM, which drain and exit 0. A source
+//! that ends (a replay) without a single cloud published exits 1, saying why. Talks to
 //! systemd (`Type=notify`) when `NOTIFY_SOCKET` is set: READY=1, WATCHDOG=1, STATUS=, STOPPING=1.
 //! `devices`: lists Video4Linux cameras.
 
@@ -215,6 +216,19 @@ pub fn run(args: RunArgs) -> CliResult {
         r
     });
     match summary {
+        Ok(s) if s.source_ended && s.frames_published == 0 => {
+            // A robot stack waiting for clouds must see that none will come, and why.
+            let why = s.startup_failure.unwrap_or_else(|| {
+                format!(
+                    "the source ended with the start-up's rest frames ({} frames captured, {} \
+                     skipped)",
+                    s.frames_captured, s.frames_skipped
+                )
+            });
+            Err(Failure::from(anyhow!(
+                "the source ended and no point cloud was published: {why}"
+            )))
+        }
         Ok(s) => {
             eprintln!(
                 "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({:?})",

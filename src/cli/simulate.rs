@@ -80,6 +80,10 @@ pub struct SimulateArgs {
     /// RMS deviation (mm) of curved shells from their design shape (degree 2-3 harmonics).
     #[arg(long, default_value_t = 0.0)]
     pub shell_error: f64,
+    /// Press scene: seconds of rest before the first press (default 0.5), part of --frames, so
+    /// that a daemon replaying the recording starts up on an untouched gel.
+    #[arg(long)]
+    pub lead_in: Option<f64>,
     /// Frame rate (frames per second) for the time stamps.
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
@@ -92,6 +96,9 @@ pub struct SimulateArgs {
     #[arg(long, short = 'o')]
     pub out: PathBuf,
 }
+
+/// Rest before a simulated press recording's first press (s).
+const DEFAULT_LEAD_IN_S: f64 = 0.5;
 
 /// The configuration's TOML text: the file's, or the built-in one's.
 fn config_text(arg: &str) -> CliResult<String> {
@@ -136,6 +143,17 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
     if a.supersample == 0 || a.supersample > 8 {
         return Err(Failure::usage(anyhow!("--supersample must be 1 to 8")));
     }
+    if a.lead_in.is_some() && !matches!(a.scene, SceneArg::Press) {
+        return Err(Failure::usage(anyhow!(
+            "--lead-in applies to --scene press"
+        )));
+    }
+    let lead_in_s = a.lead_in.unwrap_or(DEFAULT_LEAD_IN_S);
+    if !(lead_in_s >= 0.0 && lead_in_s.is_finite()) {
+        return Err(Failure::usage(anyhow!(
+            "--lead-in must be a non-negative number of seconds"
+        )));
+    }
     if a.frames == Some(0) {
         return Err(Failure::usage(anyhow!("--frames must be at least 1")));
     }
@@ -154,6 +172,11 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         },
         frame_rate: a.fps,
         exposure_jitter: a.exposure_jitter,
+        lead_in_s: if matches!(a.scene, SceneArg::Press) {
+            lead_in_s
+        } else {
+            0.0
+        },
         ..SimConfig::default()
     };
     let sim = Simulation::new(&cfg, sim_cfg).map_err(Failure::usage)?;

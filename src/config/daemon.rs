@@ -81,6 +81,8 @@ pub struct RawStartup {
     pub rest_frames: Option<usize>,
     /// Write a calibration that passes the gate to the calibration file.
     pub persist: Option<bool>,
+    /// Seconds to wait for the gel to be still (not in contact) before falling back.
+    pub max_wait_s: Option<f64>,
 }
 
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -205,6 +207,9 @@ pub struct DaemonConfig {
     pub calibration_file: PathBuf,
     pub startup: StartupPolicy,
     pub startup_rest_frames: usize,
+    /// How long the start-up waits for still rest frames when the gel is in contact, before
+    /// it falls back to the last good calibration or the nominal values.
+    pub startup_max_wait: Duration,
     pub persist: bool,
     pub frame_queue: usize,
     pub cloud_queue: usize,
@@ -216,11 +221,52 @@ pub struct DaemonConfig {
 
 /// Default rest frames averaged for a self-calibration.
 pub const STARTUP_REST_FRAMES: usize = 10;
+/// Default wait for a still gel at start-up (s): a hand let go of, a gripper opened.
+pub const STARTUP_MAX_WAIT_S: f64 = 10.0;
 /// Default queue depths: short, so latency stays bounded under overload.
 pub const FRAME_QUEUE: usize = 2;
 pub const CLOUD_QUEUE: usize = 4;
 /// Name of the embedded default configuration in messages.
 pub const EMBEDDED: &str = "<embedded default>";
+
+/// The sensor a `sensor` value names, or why it names none, as one reason for the `sensor`
+/// key: the sensor loader's own errors name a command-line option and their file again, which
+/// inside the daemon configuration's message would be nested and repeated.
+fn sensor_value(arg: &str) -> Result<SensorConfig, String> {
+    let path = Path::new(arg);
+    if !path.exists() {
+        if let Some(c) = SensorConfig::builtin(arg) {
+            return Ok(c);
+        }
+        if !arg.contains(['/', '.']) {
+            return Err(format!(
+                "`{arg}` is neither a built-in sensor (tip, palm2, palm1, biotip) nor a sensor \
+                 configuration file"
+            ));
+        }
+    }
+    SensorConfig::load(path).map_err(|e| match e {
+        ConfigError::Read { file, source } => {
+            format!(
+                "cannot read the sensor configuration {}: {source}",
+                file.display()
+            )
+        }
+        ConfigError::Parse { file, message } => format!(
+            "the sensor configuration {} is not valid: {message}",
+            file.display()
+        ),
+        ConfigError::Invalid { file, problems } => format!(
+            "the sensor configuration {} is invalid: {}",
+            file.display(),
+            problems
+                .iter()
+                .map(|p| format!("{}: {}", p.key, p.reason))
+                .collect::<Vec<_>>()
+                .join("; ")
+        ),
+    })
+}
 
 /// Where a sensor's calibration lives when the configuration does not say:
 /// `$STATE_DIRECTORY/<id>.json` under systemd (`StateDirectory=`), else
@@ -445,10 +491,10 @@ impl DaemonConfig {
                 } else {
                     rel(Path::new(name)).to_string_lossy().into_owned()
                 };
-                match SensorConfig::load_or_builtin(&arg) {
+                match sensor_value(&arg) {
                     Ok(c) => Some(c),
-                    Err(e) => {
-                        p.push(Problem::new("sensor", e.to_string()));
+                    Err(reason) => {
+                        p.push(Problem::new("sensor", reason));
                         None
                     }
                 }
@@ -472,6 +518,13 @@ impl DaemonConfig {
         let startup_rest_frames = raw.startup.rest_frames.unwrap_or(STARTUP_REST_FRAMES);
         if startup_rest_frames == 0 {
             p.push(Problem::new("startup.rest_frames", "must be at least 1"));
+        }
+        let max_wait_s = raw.startup.max_wait_s.unwrap_or(STARTUP_MAX_WAIT_S);
+        if !(max_wait_s.is_finite() && max_wait_s >= 0.0) {
+            p.push(Problem::new(
+                "startup.max_wait_s",
+                format!("{max_wait_s} is not a number of seconds (0 or more)"),
+            ));
         }
         let (frame_queue, cloud_queue) = (
             raw.queues.frames.unwrap_or(FRAME_QUEUE),
@@ -571,6 +624,7 @@ impl DaemonConfig {
                     calibration_file,
                     startup,
                     startup_rest_frames,
+                    startup_max_wait: Duration::from_secs_f64(max_wait_s.clamp(0.0, 1e6)),
                     persist: raw.startup.persist.unwrap_or(true),
                     frame_queue,
                     cloud_queue,
@@ -595,10 +649,7 @@ impl RawDaemonConfig {
     }
 
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse {
-            file: path.to_path_buf(),
-            message: e.to_string().trim_end().to_string(),
-        })
+        toml::from_str(text).map_err(|e| ConfigError::toml(path, text, &e))
     }
 }
 

@@ -155,10 +155,7 @@ impl SensorConfig {
     /// Parses and validates configuration text; `path` names it in messages and anchors relative
     /// paths.
     pub fn from_toml(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        let raw: RawFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            file: path.to_path_buf(),
-            message: e.to_string().trim_end().to_string(),
-        })?;
+        let raw: RawFile = toml::from_str(text).map_err(|e| ConfigError::toml(path, text, &e))?;
         validate(raw, path)
     }
 

@@ -15,7 +15,7 @@ use std::time::SystemTime;
 /// A marker must be found in this fraction of the rest frames to be used.
 const SEEN_FRACTION: f64 = 0.8;
 /// A marker whose centre moves more than this between rest frames (px, RMS) is not at rest.
-const MAX_REST_JITTER_PX: f64 = 0.5;
+pub const MAX_REST_JITTER_PX: f64 = 0.5;
 
 /// The calibration the pipeline reconstructs with: the model and where it came from.
 #[derive(Clone, Debug)]
@@ -52,6 +52,32 @@ pub fn average_rest(frames: &[Vec<Option<PixelPair>>]) -> Vec<Option<PixelPair>>
                 .sum::<f64>()
                 / n;
             (var.sqrt() <= MAX_REST_JITTER_PX).then_some(mean)
+        })
+        .collect()
+}
+
+/// Ids of markers seen in most frames whose centres move more than the rest jitter across
+/// them: markers that are not at rest, which over several markers means the gel is touched.
+pub fn moving_markers(frames: &[Vec<Option<PixelPair>>]) -> Vec<u32> {
+    let steady = average_rest(frames);
+    let seen = seen_in_most(frames);
+    (0..seen.len())
+        .filter(|&id| seen[id].is_some() && steady.get(id).is_none_or(Option::is_none))
+        .map(|id| id as u32)
+        .collect()
+}
+
+/// Per-id pixel pairs of the latest frame that saw each marker, for markers seen in most
+/// frames: a rest shape when there is no still one (the gel stayed in contact), so that every
+/// marker is published and displacements are at least continuous.
+pub fn seen_in_most(frames: &[Vec<Option<PixelPair>>]) -> Vec<Option<PixelPair>> {
+    let ids = frames.iter().map(Vec::len).max().unwrap_or(0);
+    let need = ((frames.len() as f64 * SEEN_FRACTION).ceil() as usize).max(1);
+    (0..ids)
+        .map(|id| {
+            let mut seen = frames.iter().filter_map(|f| f.get(id).copied().flatten());
+            let count = seen.clone().count();
+            (count >= need).then(|| seen.next_back()).flatten()
         })
         .collect()
 }

@@ -1,7 +1,9 @@
 //! An output that logs one line per health snapshot (about once a second), so a daemon without ROS
 //! still shows that it is alive: frame rate, markers, latency, drops, calibration.
 
-use super::output::{CalibrationSource, Health, Level, MarkerCloud, Output, OutputError};
+use super::output::{
+    CalibrationSource, CalibrationStatus, Health, Level, MarkerCloud, Output, OutputError,
+};
 
 /// See the module documentation.
 #[derive(Debug, Default)]
@@ -23,9 +25,10 @@ pub fn health_line(h: &Health, contact: bool) -> String {
         CalibrationSource::LastGood => "last good",
         CalibrationSource::Nominal => "NOMINAL",
     };
+    let residual = residual_text(c);
     format!(
         "{:.1} fps, {}/{} markers{}, latency p50 {:.2} ms p99 {:.2} ms, {} dropped, {} skipped, \
-         calibration {} ({source}, residual {:.4} mm){}",
+         calibration {} ({source}, residual {residual}){}",
         h.frame_rate_hz,
         h.markers_tracked,
         h.markers_total,
@@ -35,13 +38,24 @@ pub fn health_line(h: &Health, contact: bool) -> String {
         h.frames_dropped,
         h.frames_skipped,
         c.method,
-        c.residual,
         if h.recalibrating {
             ", recalibrating"
         } else {
             ""
         },
     )
+}
+
+/// A calibration's residual for a person: "0.0014 mm", or why there is none (nominal values,
+/// or a calibration file without one), never "NaN".
+pub fn residual_text(c: &CalibrationStatus) -> String {
+    if c.residual.is_finite() {
+        format!("{:.4} mm", c.residual)
+    } else if c.source == CalibrationSource::Nominal {
+        "n/a (nominal)".into()
+    } else {
+        "n/a".into()
+    }
 }
 
 impl Output for LogOutput {

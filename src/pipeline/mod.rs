@@ -67,6 +67,10 @@ pub struct Summary {
     pub source_failures: u64,
     pub markers_total: usize,
     pub calibration: CalibrationStatus,
+    /// The run ended because its source did (a recording), not by shutdown.
+    pub source_ended: bool,
+    /// Why nothing was published, when the start-up never finished.
+    pub startup_failure: Option<String>,
 }
 
 /// State the stages share: counters, the calibration status, errors.
@@ -81,6 +85,8 @@ pub(crate) struct Shared {
     source_error: Mutex<Option<String>>,
     calibration: Mutex<CalibrationStatus>,
     calibration_warning: Mutex<Option<String>>,
+    /// Why the start-up never finished (set by the worker when its frames end).
+    startup_failure: Mutex<Option<String>>,
     recalibrating: AtomicBool,
     markers_total: AtomicUsize,
 }
@@ -163,6 +169,7 @@ pub async fn run_with_source(
         source_error: Mutex::new(None),
         calibration: Mutex::new(calibrate::nominal(&cfg.sensor).status),
         calibration_warning: Mutex::new(None),
+        startup_failure: Mutex::new(None),
         recalibrating: AtomicBool::new(false),
         markers_total: AtomicUsize::new(0),
     });
@@ -211,11 +218,17 @@ pub async fn run_with_source(
         // No more commands is no reason to stop.
         std::future::pending::<()>().await
     };
-    tokio::select! {
-        _ = shutdown => tracing::info!("shutting down: draining the pipeline"),
-        _ = done_rx => tracing::info!("the source ended"),
-        _ = forward => {}
-    }
+    let source_ended = tokio::select! {
+        _ = shutdown => {
+            tracing::info!("shutting down: draining the pipeline");
+            false
+        }
+        _ = done_rx => {
+            tracing::info!("the source ended");
+            true
+        }
+        _ = forward => false,
+    };
     stop.store(true, Ordering::Relaxed);
     let joined = tokio::time::timeout(
         DRAIN_DEADLINE,
@@ -242,6 +255,7 @@ pub async fn run_with_source(
     }
     let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
     let calibration = lock(&shared.calibration).clone();
+    let startup_failure = lock(&shared.startup_failure).clone();
     Ok(Summary {
         frames_captured: n(&shared.captured),
         frames_published: n(&shared.published),
@@ -250,6 +264,8 @@ pub async fn run_with_source(
         source_failures: n(&shared.source_failures),
         markers_total: shared.markers_total.load(Ordering::Relaxed),
         calibration,
+        source_ended,
+        startup_failure,
     })
 }
 

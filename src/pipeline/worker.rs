@@ -18,7 +18,7 @@ use crate::track::{Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::Arc;
-use std::time::{Duration, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 
 /// How long the worker waits for a frame before looking at commands again.
 const POLL: Duration = Duration::from_millis(50);
@@ -46,8 +46,17 @@ pub(super) struct Worker {
     blobs: [Vec<Blob>; 2],
     tracker: Tracker,
     active: Active,
-    /// Start-up rest frames; `None` once running.
+    /// Start-up rest frames (a sliding window while the gel is in contact); `None` once running.
     startup: Option<Vec<Vec<Option<PixelPair>>>>,
+    /// When the start-up saw its first frame (its wait for a still gel is bounded from there).
+    startup_began: Option<Instant>,
+    /// Why the start-up is still waiting for still frames (the gel is in contact), if it is.
+    startup_contact: Option<String>,
+    /// Start-up frames taken from the queue, and how many had their markers identified.
+    startup_frames: u64,
+    startup_identified: u64,
+    /// Why the markers were last not identified.
+    identify_error: Option<String>,
     /// Ids published in every cloud (identified at start-up).
     ids: Vec<u32>,
     rest_px: Vec<Option<PixelPair>>,
@@ -90,6 +99,11 @@ impl Worker {
             tracker,
             active: nominal,
             startup: Some(Vec::with_capacity(cfg.startup_rest_frames)),
+            startup_began: None,
+            startup_contact: None,
+            startup_frames: 0,
+            startup_identified: 0,
+            identify_error: None,
             ids: Vec::new(),
             rest_px: vec![None; n],
             rest_pos: vec![None; n],
@@ -116,12 +130,26 @@ impl Worker {
             }
         }
         if let Some(f) = &self.startup {
-            tracing::warn!(
-                "the source ended after {} of the {} rest frames the start-up needs: nothing \
-                 was published",
-                f.len(),
-                self.cfg.startup_rest_frames
-            );
+            let skipped = self.shared.skipped.load(Ordering::Relaxed);
+            let why = if self.startup_frames == 0 {
+                format!("the source gave no readable frames ({skipped} skipped)")
+            } else if self.startup_identified == 0 {
+                format!(
+                    "the markers were never identified in the {} frames received ({})",
+                    self.startup_frames,
+                    self.identify_error.as_deref().unwrap_or("no reason given")
+                )
+            } else if let Some(c) = &self.startup_contact {
+                format!("{c}, and the source ended before the gel was still")
+            } else {
+                format!(
+                    "the source ended after {} of the {} rest frames the start-up needs",
+                    f.len(),
+                    self.cfg.startup_rest_frames
+                )
+            };
+            tracing::warn!("nothing was published: {why}");
+            *lock(&self.shared.startup_failure) = Some(why);
         }
         // A recalibration still running finishes (and writes its file whole) before we go.
         if let Recal::Running { thread, .. } = std::mem::replace(&mut self.recal, Recal::Idle) {
@@ -159,15 +187,19 @@ impl Worker {
                 tracing::debug!("frame {}: markers not identified: {e}", f.seq);
                 self.pairs.iter_mut().for_each(|p| *p = None);
                 if self.startup.is_some() {
+                    self.startup_frames += 1;
+                    self.identify_error = Some(e.to_string());
                     return;
                 }
             }
         }
         if let Some(frames) = self.startup.as_mut() {
+            self.startup_frames += 1;
+            self.startup_identified += 1;
+            self.startup_began.get_or_insert_with(Instant::now);
             frames.push(self.pairs.clone());
             if frames.len() >= self.cfg.startup_rest_frames {
-                let frames = self.startup.take().unwrap_or_default();
-                self.finish_startup(&frames);
+                self.try_finish_startup();
             }
             return;
         }
@@ -240,8 +272,57 @@ impl Worker {
         self.update_rest_positions();
     }
 
-    fn finish_startup(&mut self, frames: &[Vec<Option<PixelPair>>]) {
-        let rest = calibrate::average_rest(frames);
+    /// Finishes the start-up on a full window of frames if the gel is still in it. Markers
+    /// moving between the frames mean a touched gel, which must not be taken as the rest shape
+    /// nor calibrated on: the window slides on, for at most `startup.max_wait_s`, after which
+    /// the start-up falls back without calibrating.
+    fn try_finish_startup(&mut self) {
+        let Some(frames) = self.startup.as_mut() else {
+            return;
+        };
+        let moving = calibrate::moving_markers(frames);
+        if moving.len() < self.cfg.contact.min_markers {
+            if self.startup_contact.take().is_some() {
+                tracing::info!("start-up: the gel is still now");
+            }
+            let frames = self.startup.take().unwrap_or_default();
+            self.finish_startup(&frames, None);
+            return;
+        }
+        let what = format!(
+            "gel appears to be in contact at start-up: {} markers moved more than {} px \
+             across {} frames",
+            moving.len(),
+            calibrate::MAX_REST_JITTER_PX,
+            frames.len()
+        );
+        let waited = self.startup_began.map_or(Duration::ZERO, |t| t.elapsed());
+        let max = self.cfg.startup_max_wait;
+        if waited >= max {
+            let frames = self.startup.take().unwrap_or_default();
+            let why = format!("{what}, still after {:.1} s", waited.as_secs_f64());
+            self.finish_startup(&frames, Some(why));
+            return;
+        }
+        if self.startup_contact.is_none() {
+            tracing::warn!(
+                "{what}: not calibrating on a touched gel; waiting up to {:.1} s for still frames",
+                max.as_secs_f64()
+            );
+        }
+        self.startup_contact = Some(what);
+        // The oldest frame goes: the next full window is the latest frames.
+        frames.remove(0);
+    }
+
+    /// Ends the start-up on `frames`: rest shape, calibration by policy. `in_contact` says the
+    /// gel never came to rest in time: no self-calibration then, the fallbacks instead.
+    fn finish_startup(&mut self, frames: &[Vec<Option<PixelPair>>], in_contact: Option<String>) {
+        let rest = if in_contact.is_some() {
+            calibrate::seen_in_most(frames)
+        } else {
+            calibrate::average_rest(frames)
+        };
         self.ids = (0..rest.len() as u32)
             .filter(|&id| rest[id as usize].is_some())
             .collect();
@@ -273,14 +354,28 @@ impl Worker {
                 }
             }
         };
-        let (active, warning) = match cfg.startup {
-            StartupPolicy::Nominal => {
+        let (active, warning) = match (cfg.startup, in_contact) {
+            (_, Some(why)) => {
+                let why = format!(
+                    "{why}: not calibrating on a touched gel, and displacements are relative to \
+                     the touched shape until ~/reset_reference"
+                );
+                match cfg.startup {
+                    StartupPolicy::Nominal => {
+                        let w = format!("{why}; start-up policy `nominal`: nominal values");
+                        tracing::warn!("{w}");
+                        (calibrate::nominal(s), Some(w))
+                    }
+                    _ => fallback(why),
+                }
+            }
+            (StartupPolicy::Nominal, None) => {
                 let w = "start-up policy `nominal`: using the configuration's nominal values"
                     .to_string();
                 tracing::warn!("{w}");
                 (calibrate::nominal(s), Some(w))
             }
-            StartupPolicy::LastGood => match calibrate::last_good(s, path) {
+            (StartupPolicy::LastGood, None) => match calibrate::last_good(s, path) {
                 Ok(a) => {
                     tracing::info!(
                         "using the calibration {} ({})",
@@ -291,7 +386,7 @@ impl Worker {
                 }
                 Err(e) => fallback(format!("start-up policy `last_good`: {e}")),
             },
-            StartupPolicy::SelfCalibrate => {
+            (StartupPolicy::SelfCalibrate, None) => {
                 let obs = calibrate::observations(&rest);
                 match fresh(&cfg, &obs) {
                     Ok((a, o)) => {

@@ -82,6 +82,9 @@ pub struct SimConfig {
     pub frame_rate: Real,
     /// Relative standard deviation of a per-frame exposure change.
     pub exposure_jitter: Real,
+    /// Seconds of rest frames before a press scene's first press (counted in `frames`): a
+    /// recording a daemon can start up on, as it would on a sensor not yet touched.
+    pub lead_in_s: Real,
 }
 
 impl Default for SimConfig {
@@ -96,6 +99,7 @@ impl Default for SimConfig {
             render: RenderOptions::default(),
             frame_rate: 30.0,
             exposure_jitter: 0.0,
+            lead_in_s: 0.0,
         }
     }
 }
@@ -270,6 +274,7 @@ impl Simulation {
                 "blur_sigma": o.blur_sigma,
                 "exposure": o.exposure,
                 "exposure_jitter": self.config.exposure_jitter,
+                "lead_in_s": self.config.lead_in_s,
                 "supersample": o.supersample,
                 "fast": o.fast,
                 "shell_error_rms_mm": self.sensor.deviation_rms,
@@ -473,7 +478,10 @@ impl Simulation {
                 exposure: 1.0,
             })
         };
-        rest(&mut out);
+        let lead_in = (self.config.lead_in_s.max(0.0) * self.config.frame_rate).round() as usize;
+        for _ in 0..lead_in.max(1) {
+            rest(&mut out);
+        }
         let mut k = 0usize;
         while out.len() < n {
             let indenter = if k % 3 == 2 {
