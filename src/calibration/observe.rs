@@ -33,7 +33,14 @@ pub struct RestMarkers {
     /// Frames whose markers could be identified.
     pub frames_used: usize,
     pub frames: usize,
+    /// Markers whose centres moved more than [`MAX_REST_MOTION_PX`] (RMS) between the frames,
+    /// by id: the gel was not at rest (touched, pressed), and their means are no rest shape.
+    pub moving: Vec<u32>,
 }
+
+/// A rest marker's centres scatter by detection noise only, a few hundredths of a pixel; more
+/// than this (RMS over the frames, both images together) is motion.
+pub const MAX_REST_MOTION_PX: f64 = 0.5;
 
 /// A marker must be found in both images of at least this fraction of the usable frames to be
 /// averaged: one seen rarely is likely a wrong match.
@@ -70,7 +77,8 @@ pub fn rest_markers(
     let mut detector =
         Detector::new(size.width, size.height, DetectorParams::default()).map_err(|e| setup(&e))?;
     let (mut bl, mut br): (Vec<Blob>, Vec<Blob>) = (Vec::new(), Vec::new());
-    let mut sums: BTreeMap<u32, (Vec2, Vec2, usize)> = BTreeMap::new();
+    // Per id: sums of the left and right centres, of their squared norms, and the count.
+    let mut sums: BTreeMap<u32, (Vec2, Vec2, f64, usize)> = BTreeMap::new();
     let mut used = 0;
     let mut last_error = None;
     for i in 0..n {
@@ -91,10 +99,11 @@ pub fn rest_markers(
                     if let (Some(l), Some(r)) = (m.left, m.right) {
                         let e = sums
                             .entry(m.id)
-                            .or_insert((Vec2::zeros(), Vec2::zeros(), 0));
+                            .or_insert((Vec2::zeros(), Vec2::zeros(), 0.0, 0));
                         e.0 += l;
                         e.1 += r;
-                        e.2 += 1;
+                        e.2 += l.norm_squared() + r.norm_squared();
+                        e.3 += 1;
                     }
                 }
             }
@@ -105,19 +114,26 @@ pub fn rest_markers(
         return Err(last_error.unwrap_or(ObserveError::Empty));
     }
     let need = ((used as f64 * MIN_PRESENCE).ceil() as usize).max(1);
+    let mut moving = Vec::new();
     let observations = sums
         .into_iter()
-        .filter(|(_, s)| s.2 >= need)
-        .map(|(id, (l, r, k))| Observation {
-            id,
-            left: l / k as f64,
-            right: r / k as f64,
+        .filter(|(_, s)| s.3 >= need)
+        .map(|(id, (l, r, sq, k))| {
+            let k = k as f64;
+            let (left, right) = (l / k, r / k);
+            // Variance about the mean, summed over the four coordinates.
+            let var = sq / k - left.norm_squared() - right.norm_squared();
+            if var.max(0.0).sqrt() > MAX_REST_MOTION_PX {
+                moving.push(id);
+            }
+            Observation { id, left, right }
         })
         .collect();
     Ok(RestMarkers {
         observations,
         frames_used: used,
         frames: n,
+        moving,
     })
 }
 

@@ -64,6 +64,10 @@ pub struct MbscArgs {
     /// Calibration file to write (the previous one is kept as `<name>.prev`).
     #[arg(long, default_value = "calib.json")]
     pub out: PathBuf,
+    /// Use a recording whose manifest names a scene other than `rest` (pressed markers are
+    /// no rest shape, and bias the calibration).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// The configuration named on the command line, or the one the recording carries.
@@ -145,8 +149,29 @@ pub(crate) fn rest_observations(
         rest.frames_used,
         rest.frames
     );
+    // Markers that move are pressed (or mistracked): their means are no rest shape. Three are
+    // the daemon's default contact threshold; one or two are usually a marker at the rim.
+    if rest.moving.len() >= MOVING_WARN {
+        let ids: Vec<String> = rest.moving.iter().take(8).map(u32::to_string).collect();
+        eprintln!(
+            "warning: {}: {} markers moved more than {} px between frames (ids {}{}): the gel \
+             does not look at rest, and the calibration will be biased",
+            rec.dir().display(),
+            rest.moving.len(),
+            observe::MAX_REST_MOTION_PX,
+            ids.join(", "),
+            if rest.moving.len() > ids.len() {
+                ", ..."
+            } else {
+                ""
+            }
+        );
+    }
     Ok(rest.observations)
 }
+
+/// Moving markers that make a warning: the daemon's default contact threshold.
+const MOVING_WARN: usize = 3;
 
 /// MBSC with a progress bar over the generations.
 pub(crate) fn run_mbsc(
@@ -284,6 +309,21 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
 pub fn mbsc(a: MbscArgs) -> CliResult {
     let method = parse_method(&a.method)?;
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
+    match rec.scene() {
+        Some(scene) if scene != "rest" && !a.force => {
+            return Err(Failure::usage(anyhow!(
+                "{}: the recording's manifest says scene = \"{scene}\": MBSC calibrates on the \
+                 rest shape, so it needs a rest recording (the gel untouched); --force uses this \
+                 one anyway",
+                rec.dir().display()
+            )))
+        }
+        Some(scene) if scene != "rest" => eprintln!(
+            "warning: {}: scene \"{scene}\" is not a rest recording (--force)",
+            rec.dir().display()
+        ),
+        _ => {}
+    }
     let (cfg, values) = config_for(&a.config, &a.calibration, &rec)?;
     let obs = rest_observations(&rec, &cfg, &values, a.frames)?;
     let o = run_mbsc(&cfg, &obs, method, a.seed)?;
