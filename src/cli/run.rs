@@ -6,7 +6,7 @@
 
 use super::{CliResult, Failure};
 use crate::config::daemon::{DaemonConfig, RawDaemonConfig, EMBEDDED};
-use crate::pipeline::log::{health_line, LogOutput};
+use crate::pipeline::log::{health_line, source_text, LogOutput};
 use crate::pipeline::output::{Command, Health, MarkerCloud, Output, OutputError};
 use crate::pipeline::PipelineError;
 use anyhow::anyhow;
@@ -62,6 +62,18 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     };
     match (args.source.as_deref(), &args.dir) {
         (Some("replay"), Some(dir)) => {
+            // The directory came from the command line: say so, not "<embedded default>".
+            if !dir.is_dir() {
+                return Err(Failure::usage(anyhow!(
+                    "--source replay {}: {}",
+                    dir.display(),
+                    if dir.exists() {
+                        "not a directory (a recording is a directory)"
+                    } else {
+                        "no such recording directory"
+                    }
+                )));
+            }
             // Keys of the old kind would be "does not apply"; a new source starts clean.
             raw.source = crate::config::daemon::RawSource {
                 kind: Some("replay".into()),
@@ -231,13 +243,13 @@ pub fn run(args: RunArgs) -> CliResult {
         }
         Ok(s) => {
             eprintln!(
-                "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({:?})",
+                "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({})",
                 s.frames_captured,
                 s.frames_published,
                 s.frames_dropped,
                 s.frames_skipped,
                 s.calibration.method,
-                s.calibration.source
+                source_text(s.calibration.source)
             );
             Ok(())
         }
@@ -379,6 +391,7 @@ mod tests {
                 created: std::time::SystemTime::now(),
             },
             recalibrating: false,
+            starting: false,
         }
     }
 

@@ -20,11 +20,14 @@ impl LogOutput {
 /// One line describing a health snapshot.
 pub fn health_line(h: &Health, contact: bool) -> String {
     let c = &h.calibration;
-    let source = match c.source {
-        CalibrationSource::Fresh => "fresh",
-        CalibrationSource::LastGood => "last good",
-        CalibrationSource::Nominal => "NOMINAL",
-    };
+    let source = source_text(c.source);
+    if h.starting {
+        // No rest shape nor calibration yet: rates, markers and residual would be 0 and NaN.
+        return format!(
+            "{}, {} frames captured, {} dropped, {} skipped",
+            h.message, h.frames_captured, h.frames_dropped, h.frames_skipped
+        );
+    }
     let residual = residual_text(c);
     format!(
         "{:.1} fps, {}/{} markers{}, latency p50 {:.2} ms p99 {:.2} ms, {} dropped, {} skipped, \
@@ -44,6 +47,15 @@ pub fn health_line(h: &Health, contact: bool) -> String {
             ""
         },
     )
+}
+
+/// Where a calibration came from, for a person (the health line and the run's summary).
+pub fn source_text(s: CalibrationSource) -> &'static str {
+    match s {
+        CalibrationSource::Fresh => "fresh",
+        CalibrationSource::LastGood => "last good",
+        CalibrationSource::Nominal => "NOMINAL",
+    }
 }
 
 /// A calibration's residual for a person: "0.0014 mm", or why there is none (nominal values,
@@ -68,6 +80,9 @@ impl Output for LogOutput {
         let line = health_line(h, self.contact);
         match h.level {
             Level::Ok => tracing::info!("{line}"),
+            // A start-up line is its message already.
+            Level::Warn if h.starting => tracing::warn!("{line}"),
+            Level::Error if h.starting => tracing::error!("{line}"),
             Level::Warn => tracing::warn!("{line}: {}", h.message),
             Level::Error => tracing::error!("{line}: {}", h.message),
         }

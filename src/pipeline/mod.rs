@@ -87,6 +87,10 @@ pub(crate) struct Shared {
     calibration_warning: Mutex<Option<String>>,
     /// Why the start-up never finished (set by the worker when its frames end).
     startup_failure: Mutex<Option<String>>,
+    /// What the start-up is doing (collecting rest frames, waiting for a still gel), until it
+    /// has finished; sources that can wait for it do.
+    startup_status: Mutex<Option<String>>,
+    starting: AtomicBool,
     recalibrating: AtomicBool,
     markers_total: AtomicUsize,
 }
@@ -170,6 +174,8 @@ pub async fn run_with_source(
         calibration: Mutex::new(calibrate::nominal(&cfg.sensor).status),
         calibration_warning: Mutex::new(None),
         startup_failure: Mutex::new(None),
+        startup_status: Mutex::new(Some("starting".into())),
+        starting: AtomicBool::new(true),
         recalibrating: AtomicBool::new(false),
         markers_total: AtomicUsize::new(0),
     });
@@ -274,6 +280,7 @@ pub async fn run_with_source(
 fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<Frame>) {
     let mut backoff = Backoff::default();
     let can_wait = source.can_wait();
+    let can_wait_at_startup = source.can_wait_at_startup();
     while !sh.stop.load(Ordering::Relaxed) {
         match source.next() {
             Ok(Next::Frame(f)) => {
@@ -282,6 +289,12 @@ fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<Frame>) {
                     if q.push_wait(f, &sh.stop).is_err() {
                         break;
                     }
+                } else if can_wait_at_startup && sh.starting.load(Ordering::Relaxed) {
+                    let t = Instant::now();
+                    if q.push_wait(f, &sh.stop).is_err() {
+                        break;
+                    }
+                    source.held_back(t.elapsed());
                 } else if q.push(f).is_some() {
                     sh.dropped.fetch_add(1, Ordering::Relaxed);
                 }
@@ -354,8 +367,11 @@ impl Shared {
             .max(1e-3);
         w.latencies.sort_unstable();
         let calibration = lock(&self.calibration).clone();
+        let startup = lock(&self.startup_status).clone();
         let (level, message) = if let Some(e) = lock(&self.source_error).clone() {
             (Level::Error, e)
+        } else if let Some(s) = startup.clone() {
+            (Level::Ok, s)
         } else if let Some(w) = lock(&self.calibration_warning).clone() {
             (Level::Warn, w)
         } else if skipped > w.skipped_at_start {
@@ -381,6 +397,7 @@ impl Shared {
             markers_total: self.markers_total.load(Ordering::Relaxed),
             calibration,
             recalibrating: self.recalibrating.load(Ordering::Relaxed),
+            starting: startup.is_some(),
         };
         w.latencies.clear();
         w.published_at_start = published;

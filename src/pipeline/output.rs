@@ -101,6 +101,9 @@ pub struct Health {
     pub markers_total: usize,
     pub calibration: CalibrationStatus,
     pub recalibrating: bool,
+    /// The start-up has not finished (no rest shape, no calibration yet): `message` says what
+    /// it is doing, and the rates and markers mean nothing yet.
+    pub starting: bool,
 }
 
 /// The answer to a [`Command`], as std_srvs/Trigger's response.

@@ -198,6 +198,13 @@ impl Worker {
             self.startup_identified += 1;
             self.startup_began.get_or_insert_with(Instant::now);
             frames.push(self.pairs.clone());
+            if self.startup_contact.is_none() {
+                *lock(&self.shared.startup_status) = Some(format!(
+                    "calibrating: {} of {} rest frames",
+                    frames.len(),
+                    self.cfg.startup_rest_frames
+                ));
+            }
             if frames.len() >= self.cfg.startup_rest_frames {
                 self.try_finish_startup();
             }
@@ -310,6 +317,8 @@ impl Worker {
                 max.as_secs_f64()
             );
         }
+        *lock(&self.shared.startup_status) =
+            Some(format!("starting: {what}; waiting for still frames"));
         self.startup_contact = Some(what);
         // The oldest frame goes: the next full window is the latest frames.
         frames.remove(0);
@@ -329,6 +338,8 @@ impl Worker {
         self.shared
             .markers_total
             .store(self.ids.len(), Ordering::Relaxed);
+        *lock(&self.shared.startup_status) =
+            Some(format!("calibrating: {} markers at rest", self.ids.len()));
         tracing::info!(
             "start-up: {} markers at rest in {} frames",
             self.ids.len(),
@@ -410,6 +421,9 @@ impl Worker {
         self.rest_px = rest;
         self.set_active(active, warning);
         self.set_rest(self.rest_px.clone());
+        // Sources that held back for the start-up run at their own pace from here.
+        *lock(&self.shared.startup_status) = None;
+        self.shared.starting.store(false, Ordering::Relaxed);
     }
 
     fn poll_commands(&mut self) {

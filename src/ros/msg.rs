@@ -606,6 +606,7 @@ mod tests {
                 created: UNIX_EPOCH + Duration::from_secs(1_700_000_000),
             },
             recalibrating: false,
+            starting: false,
         };
         let a = DiagnosticArray::from_health(&h, "gelstereo: pipeline", now);
         let s = &a.status[0];

@@ -73,6 +73,15 @@ pub trait Source: Send {
     fn can_wait(&self) -> bool {
         false
     }
+    /// Whether the source can wait for the pipeline's start-up (a recording, or the simulator,
+    /// even in real time): the start-up's rest frames must all reach it, or a recording that
+    /// begins with just enough of them is pressed before they are in. Live cameras cannot.
+    fn can_wait_at_startup(&self) -> bool {
+        self.can_wait()
+    }
+    /// The pipeline held the source back this long: a real-time source shifts its schedule by
+    /// it, instead of catching up in a burst that would be dropped.
+    fn held_back(&mut self, _by: std::time::Duration) {}
 }
 
 /// Exponential backoff between reopen attempts: `initial`, doubled each failure up to `max`,

@@ -79,6 +79,16 @@ impl Source for ReplaySource {
         self.pace != Pace::RealTime
     }
 
+    fn held_back(&mut self, by: Duration) {
+        if let Some(s) = self.start.as_mut() {
+            *s += by;
+        }
+    }
+
+    fn can_wait_at_startup(&self) -> bool {
+        true
+    }
+
     fn name(&self) -> String {
         format!("replay {}", self.dir.display())
     }

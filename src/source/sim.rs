@@ -149,6 +149,17 @@ impl Source for SimSource {
         self.name.clone()
     }
 
+    fn held_back(&mut self, by: Duration) {
+        if let Some(s) = self.start.as_mut() {
+            *s += by;
+        }
+    }
+
+    fn can_wait_at_startup(&self) -> bool {
+        // A script's frames exist only when rendered: holding it back loses none of its rest.
+        true
+    }
+
     fn image_size(&self) -> (u32, u32) {
         let cam = self
             .script
