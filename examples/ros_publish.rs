@@ -301,6 +301,7 @@ async fn publish(
                         created: started,
                     },
                     recalibrating: false,
+                    starting: false,
                 };
                 latencies.clear();
                 (last_published, last_health) = (published, Instant::now());
