@@ -1,11 +1,12 @@
 //! `run`: the daemon. Builds the configuration (file, then command-line overrides), the outputs,
-//! and runs [`crate::pipeline::run`] until SIGINT or SIGTERM, which drain and exit 0. Talks to
+//! and runs [`crate::pipeline::run`] until SIGINT or SIGTERM, which drain and exit 0. A source
+//! that ends (a replay) without a single cloud published exits 1, saying why. Talks to
 //! systemd (`Type=notify`) when `NOTIFY_SOCKET` is set: READY=1, WATCHDOG=1, STATUS=, STOPPING=1.
 //! `devices`: lists Video4Linux cameras.
 
 use super::{CliResult, Failure};
 use crate::config::daemon::{DaemonConfig, RawDaemonConfig, EMBEDDED};
-use crate::pipeline::log::{health_line, LogOutput};
+use crate::pipeline::log::{health_line, source_text, LogOutput};
 use crate::pipeline::output::{Command, Health, MarkerCloud, Output, OutputError};
 use crate::pipeline::PipelineError;
 use anyhow::anyhow;
@@ -61,6 +62,18 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     };
     match (args.source.as_deref(), &args.dir) {
         (Some("replay"), Some(dir)) => {
+            // The directory came from the command line: say so, not "<embedded default>".
+            if !dir.is_dir() {
+                return Err(Failure::usage(anyhow!(
+                    "--source replay {}: {}",
+                    dir.display(),
+                    if dir.exists() {
+                        "not a directory (a recording is a directory)"
+                    } else {
+                        "no such recording directory"
+                    }
+                )));
+            }
             // Keys of the old kind would be "does not apply"; a new source starts clean.
             raw.source = crate::config::daemon::RawSource {
                 kind: Some("replay".into()),
@@ -215,15 +228,28 @@ pub fn run(args: RunArgs) -> CliResult {
         r
     });
     match summary {
+        Ok(s) if s.source_ended && s.frames_published == 0 => {
+            // A robot stack waiting for clouds must see that none will come, and why.
+            let why = s.startup_failure.unwrap_or_else(|| {
+                format!(
+                    "the source ended with the start-up's rest frames ({} frames captured, {} \
+                     skipped)",
+                    s.frames_captured, s.frames_skipped
+                )
+            });
+            Err(Failure::from(anyhow!(
+                "the source ended and no point cloud was published: {why}"
+            )))
+        }
         Ok(s) => {
             eprintln!(
-                "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({:?})",
+                "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({})",
                 s.frames_captured,
                 s.frames_published,
                 s.frames_dropped,
                 s.frames_skipped,
                 s.calibration.method,
-                s.calibration.source
+                source_text(s.calibration.source)
             );
             Ok(())
         }
@@ -365,6 +391,7 @@ mod tests {
                 created: std::time::SystemTime::now(),
             },
             recalibrating: false,
+            starting: false,
         }
     }
 

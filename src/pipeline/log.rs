@@ -1,7 +1,9 @@
 //! An output that logs one line per health snapshot (about once a second), so a daemon without ROS
 //! still shows that it is alive: frame rate, markers, latency, drops, calibration.
 
-use super::output::{CalibrationSource, Health, Level, MarkerCloud, Output, OutputError};
+use super::output::{
+    CalibrationSource, CalibrationStatus, Health, Level, MarkerCloud, Output, OutputError,
+};
 
 /// See the module documentation.
 #[derive(Debug, Default)]
@@ -18,14 +20,18 @@ impl LogOutput {
 /// One line describing a health snapshot.
 pub fn health_line(h: &Health, contact: bool) -> String {
     let c = &h.calibration;
-    let source = match c.source {
-        CalibrationSource::Fresh => "fresh",
-        CalibrationSource::LastGood => "last good",
-        CalibrationSource::Nominal => "NOMINAL",
-    };
+    let source = source_text(c.source);
+    if h.starting {
+        // No rest shape nor calibration yet: rates, markers and residual would be 0 and NaN.
+        return format!(
+            "{}, {} frames captured, {} dropped, {} skipped",
+            h.message, h.frames_captured, h.frames_dropped, h.frames_skipped
+        );
+    }
+    let residual = residual_text(c);
     format!(
         "{:.1} fps, {}/{} markers{}, latency p50 {:.2} ms p99 {:.2} ms, {} dropped, {} skipped, \
-         calibration {} ({source}, residual {:.4} mm){}",
+         calibration {} ({source}, residual {residual}){}",
         h.frame_rate_hz,
         h.markers_tracked,
         h.markers_total,
@@ -35,13 +41,33 @@ pub fn health_line(h: &Health, contact: bool) -> String {
         h.frames_dropped,
         h.frames_skipped,
         c.method,
-        c.residual,
         if h.recalibrating {
             ", recalibrating"
         } else {
             ""
         },
     )
+}
+
+/// Where a calibration came from, for a person (the health line and the run's summary).
+pub fn source_text(s: CalibrationSource) -> &'static str {
+    match s {
+        CalibrationSource::Fresh => "fresh",
+        CalibrationSource::LastGood => "last good",
+        CalibrationSource::Nominal => "NOMINAL",
+    }
+}
+
+/// A calibration's residual for a person: "0.0014 mm", or why there is none (nominal values,
+/// or a calibration file without one), never "NaN".
+pub fn residual_text(c: &CalibrationStatus) -> String {
+    if c.residual.is_finite() {
+        format!("{:.4} mm", c.residual)
+    } else if c.source == CalibrationSource::Nominal {
+        "n/a (nominal)".into()
+    } else {
+        "n/a".into()
+    }
 }
 
 impl Output for LogOutput {
@@ -54,6 +80,9 @@ impl Output for LogOutput {
         let line = health_line(h, self.contact);
         match h.level {
             Level::Ok => tracing::info!("{line}"),
+            // A start-up line is its message already.
+            Level::Warn if h.starting => tracing::warn!("{line}"),
+            Level::Error if h.starting => tracing::error!("{line}"),
             Level::Warn => tracing::warn!("{line}: {}", h.message),
             Level::Error => tracing::error!("{line}: {}", h.message),
         }
