@@ -62,6 +62,8 @@ pub struct MbscOptions {
     pub layout_nuisance: bool,
     /// Weak prior towards the nominal values (ours only).
     pub prior: bool,
+    /// The prior's standard deviation as a fraction of each parameter's bound interval.
+    pub prior_width: f64,
 }
 
 impl Default for MbscOptions {
@@ -77,6 +79,7 @@ impl Default for MbscOptions {
             lm: LmOptions::default(),
             layout_nuisance: false,
             prior: false,
+            prior_width: PRIOR_WIDTH,
         }
     }
 }
@@ -109,7 +112,7 @@ pub enum MbscError {
 }
 
 /// Nuisance parameters of the layout placement, by frame and contact shape.
-fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
+pub(crate) fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
     let p = |n: &str, lo: f64, hi: f64| Parameter {
         name: n.to_string(),
         lower: lo,
@@ -132,7 +135,7 @@ fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
 }
 
 /// The layout's placement in {S} from nuisance values (identity where absent).
-fn layout_pose(v: &Values) -> Iso3 {
+pub(crate) fn layout_pose(v: &Values) -> Iso3 {
     let r = Rot3::from_euler_angles(
         v.get_or("layout_rx", 0.0),
         v.get_or("layout_ry", 0.0),
@@ -230,6 +233,14 @@ fn prepare(
         p.layout.push(q);
     }
     Ok(p)
+}
+
+/// Default standard deviation of the weak prior, as a fraction of the bound interval.
+pub const PRIOR_WIDTH: f64 = 0.5;
+
+/// The weak prior's standard deviation for a parameter.
+pub(crate) fn prior_sigma(p: &Parameter, width: f64) -> f64 {
+    width * (p.upper - p.lower)
 }
 
 /// Floor of the pixel noise estimate that weighs the weak prior against reprojection residuals.
@@ -342,7 +353,7 @@ pub fn calibrate(
                 // the bounds, where a pinned parameter would bias the ones that matter.
                 for (k, p) in params.params.iter().enumerate() {
                     let nominal = cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper));
-                    let sigma = 0.5 * (p.upper - p.lower);
+                    let sigma = prior_sigma(p, opts.prior_width);
                     out.push(if noise.is_finite() {
                         (x[k] - nominal) / sigma * noise
                     } else {

@@ -2,6 +2,7 @@
 //! (Zhang's method), the CPAM baseline, UMMR and MBSC.
 
 pub mod cpam;
+pub mod crb;
 pub mod evolution;
 pub mod file;
 pub mod lm;

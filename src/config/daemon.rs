@@ -214,8 +214,10 @@ pub struct DaemonConfig {
     pub ros: RosConfig,
 }
 
-/// Default rest frames averaged for a self-calibration.
-pub const STARTUP_REST_FRAMES: usize = 10;
+/// Default rest frames averaged for a self-calibration: a second at 30 fps, as many as the
+/// simulated source gives. Behind flat layers the information limit of MBSC's weak direction falls
+/// as 1/frames (BENCHMARKS.md, "Self-calibration"), so averaging more frames is worth it.
+pub const STARTUP_REST_FRAMES: usize = 30;
 /// Default queue depths: short, so latency stays bounded under overload.
 pub const FRAME_QUEUE: usize = 2;
 pub const CLOUD_QUEUE: usize = 4;
