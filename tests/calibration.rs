@@ -75,12 +75,14 @@ fn check_curved(design: PaperDesign, seeds: &[u64]) {
 /// denser plate moves the whole gel in depth with almost the same images. Ours measures 1.6-4.2x
 /// the oracle here (the 1.15x target is not met); the paper's MBSC 3.5-12x, better than ours in
 /// one run of six (Tip seed 2: 0.072 against 0.080 mm). Ours' uncertainties show the weak
-/// direction (the plate index and d_xy are poorly determined) rather than hiding it.
+/// direction (the plate index and d_xy are poorly determined) rather than hiding it. The
+/// Cramer-Rao bound of these 16 frames is 1.1-2.4x on Palm2.0 and 2.6-6.7x on Tip (`tests/crb.rs`):
+/// the limit is the information in the rest markers, not the estimator.
 fn check_flat(design: PaperDesign, seeds: &[u64]) {
     for &seed in seeds {
         let r = run(design, seed);
         assert!(
-            r.ours <= 6.0 * r.oracle,
+            r.ours <= 5.0 * r.oracle,
             "{design:?} seed {seed}: ours {} vs oracle {}",
             r.ours,
             r.oracle

@@ -18,6 +18,15 @@ pub fn noisy(rng: &mut Rng, p: Vec2) -> Vec2 {
 
 /// A "true" sensor inside the bounds and its rest-frame marker observations.
 pub fn true_sensor(cfg: &SensorConfig, seed: u64) -> (Values, Vec<Observation>) {
+    true_sensor_frames(cfg, seed, REST_FRAMES)
+}
+
+/// [`true_sensor`] with the detections of `frames` rest frames averaged.
+pub fn true_sensor_frames(
+    cfg: &SensorConfig,
+    seed: u64,
+    frames: usize,
+) -> (Values, Vec<Observation>) {
     let mut rng = Rng::new(seed);
     let x = cfg.parameterisation.sample(&mut rng, 0.15);
     let truth = cfg.parameterisation.apply(&cfg.values, &x);
@@ -30,7 +39,7 @@ pub fn true_sensor(cfg: &SensorConfig, seed: u64) -> (Values, Vec<Observation>) 
             let (l, r) = model.project_pair(&m.position);
             let (l, r) = (l?, r?);
             let mean = |rng: &mut Rng, p: Vec2| {
-                (0..REST_FRAMES).map(|_| noisy(rng, p)).sum::<Vec2>() / REST_FRAMES as f64
+                (0..frames).map(|_| noisy(rng, p)).sum::<Vec2>() / frames as f64
             };
             Some(Observation {
                 id: m.id,

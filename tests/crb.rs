@@ -1,0 +1,140 @@
+//! The information limit of self-calibration on the flat designs, shown rather than claimed: the
+//! Cramer-Rao bound of our MBSC's bundle adjustment, propagated to the MEDE on the fixture's probe
+//! points, against what our MBSC achieves on the same sensors.
+
+mod common;
+use common::*;
+use gelstereo::calibration::crb;
+use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
+use gelstereo::config::SensorConfig;
+use gelstereo::geometry::Rng;
+use gelstereo::sensor::PaperDesign;
+
+/// Rest frames averaged, for the bound's table and for our estimator's runs.
+const FRAMES: [usize; 8] = [1, 4, 16, 30, 64, 256, 1024, 4096];
+const OURS_FRAMES: [usize; 3] = [16, 64, 256];
+/// Parameter draws from the bound's covariance per sensor.
+const DRAWS: usize = 40;
+
+/// One true sensor: the bound's expected MEDE ratio (to the oracle) per entry of FRAMES, and our
+/// MBSC's ratio per entry of OURS_FRAMES.
+struct Row {
+    bound: Vec<f64>,
+    ours: Vec<f64>,
+}
+
+fn row(cfg: &SensorConfig, design: PaperDesign, seed: u64) -> Row {
+    let (truth, obs) = true_sensor(cfg, seed);
+    let x = cfg.parameterisation.to_vector(&truth);
+    let ids: Vec<u32> = obs.iter().map(|o| o.id).collect();
+    let pts = probe_points(cfg, &truth, design, seed);
+    let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
+    // Our MBSC has no layout nuisance by default; the bound is for the same estimator.
+    let b = crb::mbsc_bound(cfg, &x, &ids, false, None).unwrap();
+    let (lo, hi) = (cfg.parameterisation.lower(), cfg.parameterisation.upper());
+    let mut rng = Rng::new(seed ^ 0xC4B);
+    let bound = FRAMES
+        .iter()
+        .map(|&f| {
+            let sigma = PIXEL_NOISE / (f as f64).sqrt();
+            let draws = b.draws(sigma, DRAWS, &mut rng).unwrap();
+            draws
+                .iter()
+                .map(|d| {
+                    // Our estimator stays inside the bounds: so do the draws.
+                    let d: Vec<f64> = (0..d.len()).map(|k| d[k].clamp(lo[k], hi[k])).collect();
+                    let v = cfg.parameterisation.apply(&truth, &d);
+                    mede(&cfg.model_at(&v).unwrap(), &pts) / oracle
+                })
+                .sum::<f64>()
+                / DRAWS as f64
+        })
+        .collect();
+    let ours = OURS_FRAMES
+        .iter()
+        .map(|&f| {
+            let (_, obs) = true_sensor_frames(cfg, seed, f);
+            let o = mbsc::calibrate(
+                cfg,
+                &obs,
+                Method::Absolute,
+                &MbscOptions::default(),
+                |_, _| {},
+            )
+            .unwrap();
+            mede(&cfg.model_at(&o.values).unwrap(), &pts) / oracle
+        })
+        .collect();
+    Row { bound, ours }
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0), |(s, n), x| (s + x, n + 1));
+    s / n as f64
+}
+
+/// The bound explains our MBSC on a flat design at the fixture's 16 frames: there ours is the
+/// maximum-likelihood estimate (Levenberg-Marquardt started from the truth lands where ours does,
+/// or in a second basin of equal cost), its MEDE ratio follows the bound's, and neither reaches
+/// 1.15x. With more frames the bound falls as it should, but ours does not always follow: the
+/// likelihood keeps a second basin along the weak direction and the global search (on 3D marker
+/// distances, not the likelihood) sometimes hands the polish the wrong one (Tip seed 1 at 64 and
+/// 256 frames: 14x). Those runs are printed, not asserted: that gap is open.
+fn check(design: PaperDesign, seeds: &[u64]) -> (Vec<f64>, Vec<f64>) {
+    let cfg = SensorConfig::builtin(design.name()).unwrap();
+    let rows: Vec<Row> = seeds.iter().map(|&s| row(&cfg, design, s)).collect();
+    for (s, r) in seeds.iter().zip(&rows) {
+        eprintln!(
+            "{design:?} seed {s}: bound ratio by frames {FRAMES:?}: {}; ours at {OURS_FRAMES:?}: {}",
+            r.bound.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" "),
+            r.ours.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" "),
+        );
+    }
+    let bound: Vec<f64> = (0..FRAMES.len())
+        .map(|k| mean(rows.iter().map(|r| r.bound[k])))
+        .collect();
+    let ours: Vec<f64> = (0..OURS_FRAMES.len())
+        .map(|k| mean(rows.iter().map(|r| r.ours[k])))
+        .collect();
+    eprintln!(
+        "{design:?} mean over seeds {seeds:?}: bound {}; ours {}",
+        bound
+            .iter()
+            .map(|v| format!("{v:.3}"))
+            .collect::<Vec<_>>()
+            .join(" "),
+        ours.iter()
+            .map(|v| format!("{v:.3}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    // At 16 frames ours agrees with the bound within a factor of 2: the limit there is the
+    // information in the rest markers, not the estimator.
+    let b = bound[FRAMES.iter().position(|&g| g == 16).unwrap()];
+    assert!(
+        ours[0] <= 2.0 * b && ours[0] >= 0.5 * b.max(1.0),
+        "{design:?} 16 frames: ours {} vs bound {b}",
+        ours[0]
+    );
+    // More frames help: the bound's ratio falls with the frames averaged.
+    assert!(
+        bound.windows(2).all(|w| w[1] <= w[0] * 1.02),
+        "{design:?}: {bound:?}"
+    );
+    (bound, ours)
+}
+
+#[test]
+fn the_bound_limits_self_calibration_on_tip() {
+    let (bound, _) = check(PaperDesign::Tip, &[1, 2, 3]);
+    // At the fixture's 16 frames even an efficient estimator is far from 1.15x the oracle, and
+    // still above it at 1024.
+    assert!(bound[2] > 1.5 && bound[6] > 1.15, "{bound:?}");
+}
+
+#[test]
+fn the_bound_limits_self_calibration_on_palm2() {
+    let (bound, _) = check(PaperDesign::Palm2, &[1, 2, 3]);
+    // Palm2.0 needs about 256 frames for 1.15x.
+    assert!(bound[2] > 1.15 && bound[5] <= 1.15, "{bound:?}");
+}
