@@ -225,11 +225,11 @@ mod tests {
         for (a, b) in s1.iter().zip(&s2) {
             assert!(a.is_finite() && (a / b - 2.0).abs() < 1e-6, "{a} {b}");
         }
-        // One marker cannot fix five parameters.
-        let one = mbsc_bound(&cfg, &x, &ids[..1], false, None).unwrap();
-        assert_eq!(one.covariance(0.01).unwrap_err(), CrbError::Singular);
-        // The prior alone makes it regular.
-        let one = mbsc_bound(&cfg, &x, &ids[..1], false, Some(0.5)).unwrap();
-        assert!(one.covariance(0.01).is_ok());
+        // Without markers nothing is determined; the prior alone makes the bound regular.
+        let none = mbsc_bound(&cfg, &x, &[], false, None).unwrap();
+        assert_eq!(none.covariance(0.01).unwrap_err(), CrbError::Singular);
+        let none = mbsc_bound(&cfg, &x, &[], false, Some(0.5)).unwrap();
+        let s = none.std(0.01).unwrap();
+        assert!((s[0] - 0.5 * 0.4).abs() < 1e-9, "{s:?}");
     }
 }
