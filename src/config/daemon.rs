@@ -219,7 +219,10 @@ pub struct DaemonConfig {
     pub ros: RosConfig,
 }
 
-/// Default rest frames averaged for a self-calibration.
+/// Default rest frames averaged for a self-calibration. More help behind flat layers, where the
+/// information limit of MBSC's weak direction falls as 1/frames (BENCHMARKS.md,
+/// "Self-calibration"), but a replayed recording and the simulated source must then begin with
+/// that many still frames.
 pub const STARTUP_REST_FRAMES: usize = 10;
 /// Default wait for a still gel at start-up (s): a hand let go of, a gripper opened.
 pub const STARTUP_MAX_WAIT_S: f64 = 10.0;
