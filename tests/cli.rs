@@ -460,3 +460,27 @@ fn every_method_of_a_full_evaluation_gets_its_own_colour() {
         .collect();
     assert_eq!(fills.len(), names.len(), "{fills:?}");
 }
+
+#[test]
+fn another_sensors_configuration_is_named_in_a_warning() {
+    // A Palm2.0 recording read with the Tip configuration: its markers may be "identified",
+    // wrongly, and the results would mislead without a word.
+    let rec = simulated(
+        "other-sensor",
+        &["--config", "palm2", "--scene", "rest", "--frames", "2"],
+    );
+    let out = run(bin().args(["detect", "--config", "tip"]).arg(&rec));
+    let err = stderr(&out);
+    assert!(
+        err.contains("the recording was made with sensor `palm2-sim-0001`") && err.contains("tip"),
+        "{err}"
+    );
+    assert!(!err.contains("RMS 0.0000 px"), "{err}");
+    // Its own configuration gives no such warning.
+    let own = run(bin().args(["detect", "--config", "palm2"]).arg(&rec));
+    assert!(
+        !stderr(&own).contains("was made with sensor"),
+        "{}",
+        stderr(&own)
+    );
+}

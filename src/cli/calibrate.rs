@@ -20,6 +20,7 @@ use std::path::PathBuf;
 mod refractive;
 pub(crate) use refractive::{
     bar, checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr,
+    warn_if_other_sensor,
 };
 pub use refractive::{MbscArgs, UmmrArgs};
 

@@ -62,6 +62,7 @@ pub fn detect(args: DetectArgs) -> CliResult {
                 calibration: args.calibration.clone(),
             };
             let cfg = sa.load_config()?;
+            super::calibrate::warn_if_other_sensor(&cfg, &rec);
             let v = sa.values(&cfg)?;
             (cfg, v)
         }
@@ -187,14 +188,23 @@ pub fn detect(args: DetectArgs) -> CliResult {
                 crate::recording::truth_path(rec.dir(), i).display()
             );
         }
+        // No centre near its marker: an RMS over none would read as perfect.
+        let rms = if tally.right > 0 {
+            format!("RMS {:.4} px", (tally.sum_sq / tally.right as f64).sqrt())
+        } else {
+            "RMS n/a".to_string()
+        };
         eprintln!(
-            "against the truth: {} centres within {WRONG_PX} px of their marker (RMS {:.4} px), \
+            "against the truth: {} centres within {WRONG_PX} px of their marker ({rms}), \
              {} farther, {} markers in view not found",
-            tally.right,
-            (tally.sum_sq / tally.right.max(1) as f64).sqrt(),
-            tally.wrong,
-            tally.missing
+            tally.right, tally.wrong, tally.missing
         );
+        if tally.right == 0 && tally.wrong > 0 {
+            eprintln!(
+                "warning: no detected centre is near its marker: is this the recording's sensor \
+                 configuration?"
+            );
+        }
     }
     if failed == rec.len() && failed > 0 {
         // Markers found but never matched to the layout: the configuration does not describe

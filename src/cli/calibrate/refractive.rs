@@ -86,11 +86,33 @@ pub(crate) fn config_for(
         calibration: calibration.clone(),
     };
     let cfg = match arg {
-        Some(_) => sa.load_config()?,
+        Some(_) => {
+            let cfg = sa.load_config()?;
+            warn_if_other_sensor(&cfg, rec);
+            cfg
+        }
         None => rec.config(),
     };
     let v = sa.values(&cfg)?;
     Ok((cfg, v))
+}
+
+/// A configuration given on the command line for a recording made with another sensor: the
+/// markers may still be "identified", wrongly, so say it before the results mislead.
+pub(crate) fn warn_if_other_sensor(cfg: &SensorConfig, rec: &Recording) {
+    let own = rec.config();
+    if own.id != cfg.id {
+        eprintln!(
+            "warning: {}: the recording was made with sensor `{}` ({}), not `{}` ({}) as given by \
+             --config; results with another sensor's configuration are meaningless unless it is the \
+             same hardware",
+            rec.dir().display(),
+            own.id,
+            own.name,
+            cfg.id,
+            cfg.name
+        );
+    }
 }
 
 /// A progress bar on a terminal, hidden otherwise (so logs and pipes stay clean).
