@@ -166,8 +166,15 @@ def run(a, r, node, pub, truth, tol):
     def diagnostics():
         name = f"{NODE}: pipeline"
         mine = lambda: [s for d in diags for s in d.status if s.name == name]  # noqa: E731
+        # The first arrays may come from the start-up (nothing published yet): wait for one
+        # from the running pipeline.
+        statuses = mine
+        mine = lambda: [s for s in statuses()  # noqa: E731
+                        if int({kv.key: kv.value for kv in s.values}
+                               .get("frames published", "0")) > 0]
         if not spin_until(node, lambda: bool(mine()), max(a.timeout, 5.0)):
-            raise AssertionError(f"no status named {name!r} in {len(diags)} arrays")
+            raise AssertionError(f"no status named {name!r} from the running pipeline in "
+                                 f"{len(diags)} arrays (last: {statuses()[-1:] or None})")
         s = mine()[-1]
         keys = {kv.key: kv.value for kv in s.values}
         missing = [k for k in DIAG_KEYS if k not in keys]

@@ -29,15 +29,18 @@ out="$tgt/interop"
 rec="$out/palm2-press"
 mkdir -p "$out"
 # palm2 has markers that only one camera sees: lost markers (NaN, is_dense false) get exercised.
-"$tgt/release/gelstereo" simulate --config palm2 --scene press --frames 30 --fast --force --out "$rec" >/dev/null \
+# 45 frames: the 0.5 s rest lead-in (15 frames) for the start-up, then 30 frames of presses.
+"$tgt/release/gelstereo" simulate --config palm2 --scene press --frames 45 --fast --force --out "$rec" >/dev/null \
   || fail "simulate"
 
 # The daemon self-calibrates on the recording's first (rest) frames, then replays it in a loop;
-# 0.5 mm bounds calibration plus detection error on every marker (typical worst is under 0.1 mm).
+# The tolerance bounds calibration plus detection error on every marker of a cloud: typically under
+# 0.1 mm, but a marker at a deep indenter's edge is detected up to about 0.6 mm off (frame 22 of
+# this recording, since presses follow a 0.5 s rest lead-in), hence 1 mm.
 default_publisher="$tgt/release/gelstereo run --source replay --loop {rec} --calibration $out/calibration.json"
 publisher="${INTEROP_PUBLISHER:-$default_publisher}"
 publisher="${publisher//\{rec\}/$rec}"
-tol="${INTEROP_TOLERANCE_MM:-0.5}"
+tol="${INTEROP_TOLERANCE_MM:-1.0}"
 # shellcheck disable=SC2086  # the publisher command line is split into words on purpose
 timeout -k 10 240 "${netns[@]}" "$venv/bin/python" tests/interop/ros_interop.py \
   --recording "$rec" --tolerance-mm "$tol" --timeout 30 -- $publisher \
@@ -51,7 +54,7 @@ timeout -s TERM -k 10 6 "${netns[@]}" "$tgt/release/gelstereo" run --source repl
   --calibration "$out/calibration.json" --record "$out/markers.mcap" 2>/dev/null || rc=$?
 [ "$rc" = 0 ] || [ "$rc" = 124 ] || fail "recording $out/markers.mcap with gelstereo run --record (exit $rc)"
 timeout 120 "$venv/bin/python" tests/interop/check_mcap.py "$out/markers.mcap" --recording "$rec" \
-  --tolerance-mm 0.5 --min-clouds 5 \
+  --tolerance-mm 1.0 --min-clouds 5 \
   || fail "the MCAP file does not read back (tests/interop/check_mcap.py)"
 
 "$venv/bin/python" tests/interop/check_launch.py || fail "launch files (tests/interop/check_launch.py)"
