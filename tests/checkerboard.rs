@@ -260,7 +260,8 @@ fn simulated_in_air_corners_are_within_0_05_px_of_the_truth() {
         let (rms, found, n) = simulated_rms(design, gelstereo::sim::Scene::Air, 8);
         eprintln!("{design} air: corner RMS {rms:.4} px, {found} of {n} images");
         assert!(rms < 0.05, "{design}: corner RMS {rms} px");
-        assert!(found + 2 >= n, "{design}: only {found} of {n} images");
+        // The `air` scene poses the board with a detection margin: every image counts.
+        assert_eq!(found, n, "{design}: only {found} of {n} images");
     }
 }
 

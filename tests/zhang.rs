@@ -392,6 +392,11 @@ fn assert_in_air_targets(design: &str, seed: u64, rotation_target: bool) {
         100.0 * f,
         c.rms_px
     );
+    // The simulator poses the board with a detection margin: no view is lost.
+    assert_eq!(
+        both, 20,
+        "{design} seed {seed}: views detected in both images"
+    );
     assert!(f < 1e-3, "{design} seed {seed}: focal length off by {f}");
     assert!(
         pp < 0.5,
@@ -411,18 +416,19 @@ fn assert_in_air_targets(design: &str, seed: u64, rotation_target: bool) {
 
 #[test]
 fn twenty_simulated_in_air_views_meet_the_targets() {
-    // Palm2.0's board: 9 x 7 inner corners of 2 mm.
-    for seed in [1, 2] {
+    // Palm2.0's board: 9 x 7 inner corners of 2 mm. Rotation errors 0.0023 to 0.0075 degrees,
+    // its std 0.0074 to 0.0077 (BENCHMARKS.md, issue 5).
+    for seed in 1..=4 {
         assert_in_air_targets("palm2", seed, true);
     }
 }
 
 #[test]
 fn twenty_simulated_in_air_views_of_the_small_tip_board() {
-    // The Tip's 7 x 5 corners of 1.5 mm give a rotation standard deviation of about 0.01 degrees
-    // even with the refined corners and the wider poses, so the rotation is held to its
-    // uncertainty only (BENCHMARKS.md, issue 5).
-    for seed in [1, 2] {
+    // The Tip's 7 x 5 corners of 1.5 mm give a rotation standard deviation of about 0.010 degrees
+    // on 20 views (0.0073 on 40, 0.0051 on 80: noise, no bias; 40 views meet 0.01 degrees on
+    // these seeds), so on 20 the rotation is held to its uncertainty only (BENCHMARKS.md, issue 5).
+    for seed in 1..=4 {
         assert_in_air_targets("tip", seed, false);
     }
 }

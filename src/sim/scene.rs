@@ -564,6 +564,74 @@ impl Simulation {
         })
     }
 
+    /// Whether an in-air board pose gives a view the checkerboard detector takes in both images:
+    /// image around the outermost corners for `AIR_MARGIN_SQUARES` squares every way (a board
+    /// cut by the image edge is rejected as partial), and, for a half-turn symmetric board, one
+    /// candidate for corner (0,0) clearly nearer the image's top-left than the other (the
+    /// detector's ordering rule; else it rejects the view as ambiguous).
+    fn air_pose_usable(&self, board: &Board, pose: &Iso3) -> bool {
+        // From the pattern's edge, which is one square beyond the outermost corners.
+        let e = (AIR_MARGIN_SQUARES - 1.0) * board.square;
+        let (w, h) = (board.width(), board.height());
+        let k = 8;
+        let outline = (0..=k).flat_map(|i| {
+            let t = i as Real / k as Real;
+            let (x, y) = (-e + t * (w + 2.0 * e), -e + t * (h + 2.0 * e));
+            [
+                Vec3::new(x, -e, 0.0),
+                Vec3::new(x, h + e, 0.0),
+                Vec3::new(-e, y, 0.0),
+                Vec3::new(w + e, y, 0.0),
+            ]
+        });
+        let project = |p: Vec3| {
+            self.air
+                .project_pair(&pose.transform_point(&p.into()).coords)
+        };
+        if !outline.into_iter().all(|p| {
+            let (l, r) = project(p);
+            l.is_some() && r.is_some()
+        }) {
+            return false;
+        }
+        // Inner corners: cols - 1 by rows - 1; symmetric under a half turn when their sum is even.
+        let (nc, nr) = (board.cols.saturating_sub(1), board.rows.saturating_sub(1));
+        if (nc + nr) % 2 == 1 {
+            return true;
+        }
+        // The candidates for corner (0,0): the grid's two ends (all four corners for a square
+        // grid, which is symmetric under a quarter turn too).
+        let sq = board.square;
+        let at = |c: u32, r: u32| Vec3::new(c as Real * sq, r as Real * sq, 0.0);
+        let mut candidates = vec![at(1, 1), at(nc, nr)];
+        if nc == nr {
+            candidates.extend([at(nc, 1), at(1, nr)]);
+        }
+        for side in 0..2 {
+            let px = |p: Vec3| {
+                let (l, r) = project(p);
+                if side == 0 {
+                    l
+                } else {
+                    r
+                }
+            };
+            let (Some(a), Some(b)) = (px(at(1, 1)), px(at(2, 1))) else {
+                return false;
+            };
+            let spacing = (b - a).norm();
+            let mut d: Vec<Real> = candidates
+                .iter()
+                .filter_map(|c| px(*c).map(|q| q.norm()))
+                .collect();
+            d.sort_by(Real::total_cmp);
+            if d.len() < candidates.len() || d[1] - d[0] < AIR_ORDER_CLEARANCE * spacing {
+                return false;
+            }
+        }
+        true
+    }
+
     fn script_board(&self, rng: &mut Rng, in_air: bool) -> Result<Vec<FrameSpec>, SimError> {
         let board = self.board()?;
         let n = self.frame_count(if in_air { 20 } else { 15 });
@@ -602,7 +670,13 @@ impl Simulation {
                 // its centre up to 30% of the image off-centre (views towards the edges, where the
                 // distortion shows, decouple it from the stereo rotation: with centres within
                 // 12.5%, the Tip's 7 x 5 board gave the rotation to only 0.013 degrees), tilted by
-                // 10 to 40 degrees about a random in-plane axis.
+                // 10 to 40 degrees about a random in-plane axis. Poses the detector would reject
+                // are drawn again (`air_pose_usable`), so every view counts in both cameras.
+                // Wider ranges did not pay on the Tip (measured with a margin of four squares):
+                // tilts of 25 to 55 degrees cost corner accuracy (up to 0.07 px) for no better
+                // rotation, and offsets up to 45% with boards of 35 to 60% gave the same
+                // rotation std (0.013 to 0.017 degrees), the margin in both images keeping the
+                // accepted centres within about 40%.
                 let frac = rng.range(0.55, 0.85);
                 let diag =
                     (board.width() + 2.0 * board.border).hypot(board.height() + 2.0 * board.border);
@@ -658,7 +732,9 @@ impl Simulation {
                 let origin = c - nrm * depth - q * centre_b;
                 Iso3::from_parts(Translation3::from(origin), q)
             };
-            if !self.corners_visible(&board, &pose, in_air) {
+            if !self.corners_visible(&board, &pose, in_air)
+                || (in_air && !self.air_pose_usable(&board, &pose))
+            {
                 continue;
             }
             out.push(FrameSpec {
@@ -768,6 +844,17 @@ impl Simulation {
         Ok(out)
     }
 }
+
+/// Image around an in-air board's outermost corners, in squares: two, the outer squares and the
+/// board's one-square white border, so the whole board is in both images. More costs the views
+/// the image's edges, where `reconstruct` needs the distortion: on Palm2.0 (seed 1, 20 views) the
+/// calibrated rig then reconstructs points in the gel to 0.044 mm with 3 squares and 0.119 mm
+/// with 4, against 0.017 mm with 2, and the rotation's std rises from 0.0075 to 0.0095 degrees.
+const AIR_MARGIN_SQUARES: Real = 2.0;
+
+/// How much nearer the image's top-left (in grid spacings) one candidate for a symmetric board's
+/// corner (0,0) must be than the others; the detector rejects views under one spacing.
+const AIR_ORDER_CLEARANCE: Real = 2.0;
 
 /// Smooth 0 -> 1 ease (cubic).
 fn ease(x: Real) -> Real {
