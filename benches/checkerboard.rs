@@ -4,14 +4,17 @@
 //! renders N stereo views of a 9x6 board (20 mm squares) through a distorted 640x480 stereo pair
 //! with the independent test renderer (`tests/support/render.rs`), writes them as PNGs into DIR
 //! (default `target/checkerboard-bench`) with `truth.json` (rig, board, exact corner projections),
-//! runs our detector and calibration on them, prints a table and writes `ours.json`.
+//! runs our detector and calibration on them, prints a table and writes `ours.json`. The
+//! calibration is `gelstereo calibrate stereo`'s: with `REFINE_ROUNDS` rounds of corner refinement
+//! with the calibrated lenses (timed with it); `ours.json` holds the refined corners, and both the
+//! detector's corner RMS and the refined corners'.
 //! `benches/opencv_checkerboard.py DIR` runs OpenCV on the same PNGs and compares.
 //! Times are medians of several repetitions, since the machine is shared.
 
 #[path = "../tests/support/render.rs"]
 mod render;
 
-use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions};
+use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions, REFINE_ROUNDS};
 use gelstereo::detect::checkerboard::{detect, detect_stereo, Board, DetectOptions};
 use gelstereo::geometry::{Camera, Rng, StereoRig, Vec2};
 use image::GrayImage;
@@ -248,22 +251,67 @@ fn main() {
     let corner_rms = (sq / count.max(1) as f64).sqrt();
     let detect_ms = median(times) * 1e3;
 
-    // Calibration: accuracy and time.
+    // Calibration as `gelstereo calibrate stereo` does it: calibrated, then `REFINE_ROUNDS` times
+    // the corners refined with the calibrated lenses and calibrated again; timed as a whole.
+    let zo = ZhangOptions::default();
+    let calibrate = |views: &[StereoView]| {
+        let mut views = views.to_vec();
+        let mut c = calibrate_stereo(&board, &views, size, size, &zo);
+        for _ in 0..REFINE_ROUNDS {
+            let Ok(rig) = c.as_ref().map(|c| c.rig) else {
+                break;
+            };
+            views = images
+                .iter()
+                .zip(&views)
+                .map(|((l, r), v)| v.refined(&board, l, r, &rig, &opts))
+                .collect();
+            c = calibrate_stereo(&board, &views, size, size, &zo);
+        }
+        (c, views)
+    };
     let mut t = Vec::new();
     let mut calib = None;
     for _ in 0..reps.min(3) {
         let t0 = Instant::now();
-        calib = Some(calibrate_stereo(
-            &board,
-            &views,
-            size,
-            size,
-            &ZhangOptions::default(),
-        ));
+        calib = Some(calibrate(&views));
         t.push(t0.elapsed().as_secs_f64());
     }
     let calib_ms = median(t) * 1e3;
-    let calib = calib.and_then(|c| c.ok());
+    let (calib, views) = calib.expect("at least one repetition");
+    let calib = calib.ok();
+    // One calibration alone on the final corners: what compares with OpenCV's stereoCalibrate,
+    // which refines no corners.
+    let mut t = Vec::new();
+    for _ in 0..reps.min(3) {
+        let t0 = Instant::now();
+        let _ = std::hint::black_box(calibrate_stereo(&board, &views, size, size, &zo));
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    let single_ms = median(t) * 1e3;
+    // The refined corners' error, matched to the truth as the detections were.
+    let (mut sq, mut count) = (0.0, 0usize);
+    for (i, v) in views.iter().enumerate() {
+        for (key, pts) in [("left", &v.left), ("right", &v.right)] {
+            let Some(p) = pts else { continue };
+            let tr = &views_truth[i][key];
+            let q = |k: usize| {
+                Vec2::new(
+                    tr[k][0].as_f64().unwrap_or(f64::NAN),
+                    tr[k][1].as_f64().unwrap_or(f64::NAN),
+                )
+            };
+            let m = p.len();
+            let err = |rev: bool| -> f64 {
+                (0..m)
+                    .map(|k| (p[k] - q(if rev { m - 1 - k } else { k })).norm_squared())
+                    .sum()
+            };
+            sq += err(false).min(err(true));
+            count += m;
+        }
+    }
+    let refined_rms = (sq / count.max(1) as f64).sqrt();
     let errors = calib.as_ref().map(|c| calib_errors(&c.rig, &truth));
     let corners: Vec<serde_json::Value> = views
         .iter()
@@ -280,12 +328,16 @@ fn main() {
         "images": 2 * n,
         "found": found,
         "corner_rms_px": corner_rms,
+        "refined_corner_rms_px": refined_rms,
+        "refine_rounds": REFINE_ROUNDS,
         "detect_ms_per_image": detect_ms,
         "calibration": calib.as_ref().map(|c| json!({
             "rms_px": c.rms_px,
             "rig": rig_json(&c.rig),
             "errors": errors,
+            "rotation_std_deg": c.rotation_std_deg.iter().map(|s| s * s).sum::<f64>().sqrt(),
             "ms": calib_ms,
+            "ms_one_calibration": single_ms,
         })),
     });
     std::fs::write(
@@ -298,9 +350,12 @@ fn main() {
         "gelstereo detect: {found}/{} found, corner RMS {corner_rms:.4} px, {detect_ms:.2} ms/image",
         2 * n
     );
+    println!(
+        "gelstereo refine ({REFINE_ROUNDS} rounds with the calibrated lenses): corner RMS {refined_rms:.4} px"
+    );
     if let (Some(c), Some(e)) = (&calib, &errors) {
         println!(
-            "gelstereo calibrate: rms {:.4} px, f rel err {:.2e}/{:.2e}, c err {:.3}/{:.3} px, T err {:.4} mm, R err {:.5} deg, {calib_ms:.0} ms",
+            "gelstereo calibrate: rms {:.4} px, f rel err {:.2e}/{:.2e}, c err {:.3}/{:.3} px, T err {:.4} mm, R err {:.5} deg (std {:.5}), {calib_ms:.0} ms with the refinement, {single_ms:.0} ms one calibration",
             c.rms_px,
             e["left"]["f_rel"].as_f64().unwrap_or(f64::NAN),
             e["right"]["f_rel"].as_f64().unwrap_or(f64::NAN),
@@ -308,6 +363,7 @@ fn main() {
             e["right"]["c_px"].as_f64().unwrap_or(f64::NAN),
             e["T_mm"].as_f64().unwrap_or(f64::NAN),
             e["R_deg"].as_f64().unwrap_or(f64::NAN),
+            c.rotation_std_deg.iter().map(|s| s * s).sum::<f64>().sqrt(),
         );
     }
 }

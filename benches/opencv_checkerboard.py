@@ -194,6 +194,10 @@ def main():
     print(f"|{'-'*38}|-------|-----------------|--------|----------|--------|")
     print(f"| {'gelstereo':<36} | {o['found']:>2}/{n_img} | {o['corner_rms_px']:>15.4f} |   1.00 |"
           f" {o['detect_ms_per_image']:>8.2f} |   1.00 |")
+    if "refined_corner_rms_px" in o:
+        print(f"| {'gelstereo refined (calibrated lens)':<36} | {o['found']:>2}/{n_img} |"
+              f" {o['refined_corner_rms_px']:>15.4f} |"
+              f" {o['refined_corner_rms_px']/o['corner_rms_px']:>6.2f} |        - |      - |")
     for name, r in results.items():
         print(f"| {name:<36} | {r['found']:>2}/{n_img} | {r['corner_rms_px']:>15.4f} |"
               f" {r['corner_rms_px']/o['corner_rms_px']:>6.2f} | {r['detect_ms_per_image']:>8.2f} |"
@@ -208,11 +212,15 @@ def main():
               f" {e['left']['c_px']:>6.3f} | {e['right']['c_px']:>6.3f} | {e['T_mm']:>6.4f} |"
               f" {e['R_deg']:>7.5f} | {ms:>5.0f} |")
 
-    row("gelstereo -> gelstereo (Zhang + joint LM)", oc["errors"], oc["ms"])
+    row("gelstereo -> gelstereo (Zhang + joint LM, refinement)", oc["errors"], oc["ms"])
     for name, r in results.items():
         row(f"{name} -> OpenCV stereoCalibrate", r["calibration"]["errors"], r["calibration"]["ms"])
     row("gelstereo -> OpenCV stereoCalibrate", on_ours, ms_mine)
     row("exact corners -> OpenCV stereoCalibrate (floor)", floor, ms)
+    if "ms_one_calibration" in oc:
+        print(f"\nOne gelstereo calibration alone on the final corners: {oc['ms_one_calibration']:.0f} ms"
+              f" ({oc['ms_one_calibration']/ms_mine:.1f}x OpenCV's on them); gelstereo's rotation std"
+              f" {oc['rotation_std_deg']:.5f} deg")
     if out_json:
         ours_summary = {k: v for k, v in ours.items() if k != "corners"}
         Path(out_json).write_text(json.dumps(
