@@ -1,37 +1,14 @@
-//! Self-calibration that cannot choose: on Palm1.0 the rest markers fit two (mu1, mu2) pairs
-//! equally well, many local standard deviations apart. The result must say so (a second solution
-//! next to the local deviations), and one of the two reported solutions must be the truth.
+//! Self-calibration that cannot choose: on Palm1.0, and behind the flat plates of Tip and Palm2.0,
+//! the rest markers fit two (mu1, mu2) pairs equally well, many local standard deviations apart.
+//! The result must say so (a second solution next to the local deviations), and one of the
+//! reported solutions must be the truth.
 
-use gelstereo::calibration::mbsc::{self, MbscOptions, Method, Observation};
+use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
 use gelstereo::config::SensorConfig;
-use gelstereo::geometry::{Rng, Vec2};
 use gelstereo::sensor::{PaperDesign, Values};
 
 mod common;
 use common::*;
-
-/// Rest observations of the markers of a sensor at `truth`: exact projections, the detector's
-/// noise averaged over the rest frames.
-fn observations(cfg: &SensorConfig, truth: &Values, seed: u64) -> Vec<Observation> {
-    let model = cfg.model_at(truth).unwrap();
-    let mut rng = Rng::new(seed);
-    cfg.markers_at(truth)
-        .unwrap()
-        .iter()
-        .filter_map(|m| {
-            let (l, r) = model.project_pair(&m.position);
-            let (l, r) = (l?, r?);
-            let mean = |rng: &mut Rng, p: Vec2| {
-                (0..REST_FRAMES).map(|_| noisy(rng, p)).sum::<Vec2>() / REST_FRAMES as f64
-            };
-            Some(Observation {
-                id: m.id,
-                left: mean(&mut rng, l),
-                right: mean(&mut rng, r),
-            })
-        })
-        .collect()
-}
 
 /// The perturbed Palm1.0 of `gelstereo simulate --config palm1 --perturb --seed 1`, whose
 /// rendered rest recording first showed the two floors.
@@ -56,7 +33,7 @@ fn palm1_reports_the_second_solution_and_one_of_the_two_is_the_truth() {
     let pts = probe_points(&cfg, &truth, PaperDesign::Palm1, 1);
     let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
     for seed in [1, 2] {
-        let obs = observations(&cfg, &truth, seed);
+        let obs = rest_observations(&cfg, &truth, seed, REST_FRAMES);
         let o = mbsc::calibrate(
             &cfg,
             &obs,
@@ -111,9 +88,9 @@ fn palm1_reports_the_second_solution_and_one_of_the_two_is_the_truth() {
 
 #[test]
 fn a_well_determined_calibration_reports_no_second_solution() {
-    for design in [PaperDesign::Biotip, PaperDesign::Tip] {
-        let cfg = SensorConfig::builtin(design.name()).unwrap();
-        let (_, obs) = true_sensor(&cfg, 1);
+    let cfg = SensorConfig::builtin("biotip").unwrap();
+    for seed in [1, 2] {
+        let (_, obs) = true_sensor(&cfg, seed);
         let o = mbsc::calibrate(
             &cfg,
             &obs,
@@ -124,7 +101,7 @@ fn a_well_determined_calibration_reports_no_second_solution() {
         .unwrap();
         assert!(
             o.alternatives.is_empty(),
-            "{design:?}: {:?}",
+            "seed {seed}: {:?}",
             o.alternatives
                 .iter()
                 .map(|a| (&a.x, a.delta_chi2))
@@ -133,12 +110,84 @@ fn a_well_determined_calibration_reports_no_second_solution() {
     }
 }
 
+/// Behind a flat plate the plate's and the gel's index trade along a valley with two floors far
+/// apart (Tip seed 1: mu1 1.26 and 1.56), which more rest frames do not separate: at 256 frames
+/// their chi-square still differs by less than 1. The search must reach the far floor, and one of
+/// the reported solutions must reconstruct the probe points near the truth's floor.
+#[test]
+fn flat_designs_report_the_far_floor_of_the_index_valley() {
+    for (design, seed, frames) in [(PaperDesign::Tip, 1, 256), (PaperDesign::Palm2, 3, 16)] {
+        let cfg = SensorConfig::builtin(design.name()).unwrap();
+        let (truth, obs) = true_sensor_frames(&cfg, seed, frames);
+        let pts = probe_points(&cfg, &truth, design, seed);
+        let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
+        let o = mbsc::calibrate(
+            &cfg,
+            &obs,
+            Method::Absolute,
+            &MbscOptions::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        let k1 = o.parameterisation.names().position(|n| n == "mu1").unwrap();
+        let true_mu1 = truth.get("mu1").unwrap();
+        let mut solutions = vec![(o.x[k1], o.values.clone(), 0.0)];
+        solutions.extend(
+            o.alternatives
+                .iter()
+                .map(|a| (a.x[k1], a.values.clone(), a.delta_chi2)),
+        );
+        let ratios: Vec<f64> = solutions
+            .iter()
+            .map(|(_, v, _)| mede(&cfg.model_at(v).unwrap(), &pts) / oracle)
+            .collect();
+        eprintln!(
+            "{design:?} seed {seed}, {frames} frames: true mu1 {true_mu1:.4}; local std {:.4}; \
+             solutions (mu1, chi-square above the best, MEDE / oracle): {:?}",
+            o.std[k1],
+            solutions
+                .iter()
+                .zip(&ratios)
+                .map(|((m, _, c), r)| format!("{m:.4} {c:.2} {r:.2}x"))
+                .collect::<Vec<_>>()
+        );
+        assert!(
+            !o.alternatives.is_empty(),
+            "{design:?} seed {seed}: no second solution"
+        );
+        assert!(o.alternatives.iter().all(|a| a.delta_chi2 < 9.0));
+        // The floors are far apart in units of the local deviation...
+        let far = o
+            .alternatives
+            .iter()
+            .map(|a| (a.x[k1] - o.x[k1]).abs())
+            .fold(0.0, f64::max);
+        assert!(far > 5.0 * o.std[k1], "{far} vs std {}", o.std[k1]);
+        // ...and the one nearest the truth reconstructs like its basin allows.
+        let (k, _) = solutions
+            .iter()
+            .enumerate()
+            .min_by(|a, b| {
+                (a.1 .0 - true_mu1)
+                    .abs()
+                    .total_cmp(&(b.1 .0 - true_mu1).abs())
+            })
+            .unwrap();
+        assert!(
+            (solutions[k].0 - true_mu1).abs() < 0.03,
+            "{}",
+            solutions[k].0
+        );
+        assert!(ratios[k] < 1.5, "{design:?} seed {seed}: {}", ratios[k]);
+    }
+}
+
 #[test]
 fn the_daemon_takes_the_solution_nearest_its_last_good_calibration() {
     use gelstereo::pipeline::calibrate::resolve_ambiguity;
     let cfg = SensorConfig::builtin("palm1").unwrap();
     let truth = palm1_truth(&cfg);
-    let obs = observations(&cfg, &truth, 1);
+    let obs = rest_observations(&cfg, &truth, 1, REST_FRAMES);
     let o = mbsc::calibrate(
         &cfg,
         &obs,

@@ -484,3 +484,98 @@ fn another_sensors_configuration_is_named_in_a_warning() {
         stderr(&own)
     );
 }
+
+#[test]
+fn calibrate_mbsc_near_a_file_takes_that_floor_of_an_ambiguous_fit() {
+    use gelstereo::calibration::CalibrationFile;
+    // Behind Palm2.0's flat plate the rest markers fit two (mu1, mu2) pairs equally well.
+    let rest = simulated(
+        "near-rest",
+        &[
+            "--config",
+            "palm2",
+            "--scene",
+            "rest",
+            "--frames",
+            "8",
+            "--perturb",
+            "--seed",
+            "1",
+        ],
+    );
+    let first = tmp("near-first.json");
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--out"])
+        .arg(&first)
+        .arg(&rest));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        text.contains("another solution fits the data as well"),
+        "{text}"
+    );
+    let a = CalibrationFile::read(&first).unwrap();
+    let mu1 = a.parameters.iter().find(|p| p.name == "mu1").unwrap();
+    let (best, other) = (mu1.value, mu1.alternatives[0]);
+    // A reference at the other floor (an earlier UMMR, say) picks it...
+    let mut reference = a.clone();
+    for p in &reference.parameters {
+        reference.values.set(&p.name, p.alternatives[0]);
+    }
+    let near = tmp("near-reference.json");
+    reference.write_atomic(&near).unwrap();
+    let second = tmp("near-second.json");
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--near"])
+        .arg(&near)
+        .arg("--out")
+        .arg(&second)
+        .arg(&rest));
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("took the solution nearest"),
+        "{}",
+        stderr(&out)
+    );
+    let b = CalibrationFile::read(&second).unwrap();
+    let got = b.values.get("mu1").unwrap();
+    assert!((got - other).abs() < 1e-6, "{got} vs {other} (best {best})");
+    // ...keeping the best fit as the other solution.
+    let mu1 = b.parameters.iter().find(|p| p.name == "mu1").unwrap();
+    assert!((mu1.alternatives[0] - best).abs() < 1e-6);
+    // A missing reference is a usage error, before any calibration.
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--near", "/nonexistent/calib.json"])
+        .arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("/nonexistent/calib.json"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+#[test]
+fn run_names_another_sensors_recording_in_a_warning() {
+    let rec = simulated(
+        "other-sensor-run",
+        &["--config", "palm2", "--scene", "rest", "--frames", "2"],
+    );
+    let out = run(bin()
+        .args([
+            "run",
+            "--no-ros",
+            "--fast",
+            "--sensor",
+            "tip",
+            "--calibration",
+        ])
+        .arg(tmp("other-sensor-run.json"))
+        .args(["--source", "replay"])
+        .arg(&rec));
+    let err = stderr(&out);
+    assert!(
+        err.contains("the recording was made with sensor `palm2-sim-0001`") && err.contains("tip"),
+        "{err}"
+    );
+}

@@ -21,6 +21,9 @@ const DRAWS: usize = 40;
 struct Row {
     bound: Vec<f64>,
     ours: Vec<f64>,
+    /// Of ours and the alternatives it reports, the solution nearest the truth: what choosing
+    /// the floor by other knowledge (the last good calibration, boards) gives.
+    nearest: Vec<f64>,
 }
 
 fn row(cfg: &SensorConfig, design: PaperDesign, seed: u64) -> Row {
@@ -50,7 +53,7 @@ fn row(cfg: &SensorConfig, design: PaperDesign, seed: u64) -> Row {
                 / DRAWS as f64
         })
         .collect();
-    let ours = OURS_FRAMES
+    let runs: Vec<(f64, f64)> = OURS_FRAMES
         .iter()
         .map(|&f| {
             let (_, obs) = true_sensor_frames(cfg, seed, f);
@@ -62,10 +65,29 @@ fn row(cfg: &SensorConfig, design: PaperDesign, seed: u64) -> Row {
                 |_, _| {},
             )
             .unwrap();
-            mede(&cfg.model_at(&o.values).unwrap(), &pts) / oracle
+            let ratio =
+                |v: &gelstereo::sensor::Values| mede(&cfg.model_at(v).unwrap(), &pts) / oracle;
+            let gap = |y: &[f64]| -> f64 {
+                y.iter()
+                    .zip(&x)
+                    .zip(lo.iter().zip(&hi))
+                    .map(|((a, b), (l, h))| ((a - b) / (h - l)).powi(2))
+                    .sum()
+            };
+            let nearest = o
+                .alternatives
+                .iter()
+                .filter(|a| gap(&a.x) < gap(&o.x))
+                .min_by(|a, b| gap(&a.x).total_cmp(&gap(&b.x)))
+                .map_or(o.values.clone(), |a| a.values.clone());
+            (ratio(&o.values), ratio(&nearest))
         })
         .collect();
-    Row { bound, ours }
+    Row {
+        bound,
+        ours: runs.iter().map(|r| r.0).collect(),
+        nearest: runs.iter().map(|r| r.1).collect(),
+    }
 }
 
 fn mean(v: impl Iterator<Item = f64>) -> f64 {
@@ -85,9 +107,11 @@ fn check(design: PaperDesign, seeds: &[u64]) -> (Vec<f64>, Vec<f64>) {
     let rows: Vec<Row> = seeds.iter().map(|&s| row(&cfg, design, s)).collect();
     for (s, r) in seeds.iter().zip(&rows) {
         eprintln!(
-            "{design:?} seed {s}: bound ratio by frames {FRAMES:?}: {}; ours at {OURS_FRAMES:?}: {}",
+            "{design:?} seed {s}: bound ratio by frames {FRAMES:?}: {}; ours at {OURS_FRAMES:?}: {}; \
+             its solution nearest the truth: {}",
             r.bound.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" "),
             r.ours.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" "),
+            r.nearest.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" "),
         );
     }
     let bound: Vec<f64> = (0..FRAMES.len())
@@ -96,14 +120,22 @@ fn check(design: PaperDesign, seeds: &[u64]) -> (Vec<f64>, Vec<f64>) {
     let ours: Vec<f64> = (0..OURS_FRAMES.len())
         .map(|k| mean(rows.iter().map(|r| r.ours[k])))
         .collect();
+    let nearest: Vec<f64> = (0..OURS_FRAMES.len())
+        .map(|k| mean(rows.iter().map(|r| r.nearest[k])))
+        .collect();
     eprintln!(
-        "{design:?} mean over seeds {seeds:?}: bound {}; ours {}",
+        "{design:?} mean over seeds {seeds:?}: bound {}; ours {}; nearest the truth {}",
         bound
             .iter()
             .map(|v| format!("{v:.3}"))
             .collect::<Vec<_>>()
             .join(" "),
         ours.iter()
+            .map(|v| format!("{v:.3}"))
+            .collect::<Vec<_>>()
+            .join(" "),
+        nearest
+            .iter()
             .map(|v| format!("{v:.3}"))
             .collect::<Vec<_>>()
             .join(" ")

@@ -123,6 +123,18 @@ impl CalibrationFile {
         self
     }
 
+    /// The file of a calibration's outcome: its values, parameters with deviations, other
+    /// solutions, residuals and markers used.
+    pub fn from_outcome(sensor_id: &str, o: &crate::calibration::mbsc::Outcome) -> Self {
+        let alternatives: Vec<Vec<f64>> = o.alternatives.iter().map(|a| a.x.clone()).collect();
+        let mut f = Self::new(sensor_id, o.method, o.values.clone())
+            .with_parameters(&o.parameterisation, Some(&o.std))
+            .with_alternatives(&alternatives);
+        f.residuals = o.residuals.clone();
+        f.markers_used = o.markers_used;
+        f
+    }
+
     /// Records other solutions (parameter vectors in the order of `parameters`) that fit as well.
     pub fn with_alternatives(mut self, alternatives: &[Vec<f64>]) -> Self {
         for (i, p) in self.parameters.iter_mut().enumerate() {

@@ -114,6 +114,8 @@ pub struct Outcome {
 pub struct Alternative {
     pub x: Vec<f64>,
     pub values: Values,
+    /// Its own local standard deviations.
+    pub std: Vec<f64>,
     /// Its cost above the best, in units of the noise variance (chi-square).
     pub delta_chi2: f64,
 }
@@ -638,6 +640,7 @@ pub fn calibrate(
                 values: params.apply(&cfg.values, &o.x),
                 delta_chi2: (o.cost - lm.cost) / sigma2,
                 x: o.x,
+                std: o.std,
             })
             .collect();
     }

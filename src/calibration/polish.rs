@@ -123,23 +123,31 @@ where
     }
 }
 
-/// Steps along the least-determined direction, as fractions of the bound intervals, from which
-/// [`other_minima`] starts a polish.
-const VALLEY_STEPS: [f64; 4] = [-0.3, -0.12, 0.12, 0.3];
+/// Points of the profile scan across the pivot parameter's bound interval.
+const PROFILE_POINTS: usize = 6;
 
-/// Iterations of each search polish before a start that is far from fitting is given up.
+/// Iterations of each profile polish: enough to settle the well-determined parameters, which is
+/// all the scan needs to rank the floors.
 const SCOUT_ITERATIONS: usize = 6;
+
+/// Floors of the profile polished to the bottom, lowest first: each is a full polish, the costly
+/// part of the search.
+const MAX_FLOORS: usize = 3;
 
 /// Other minima of the same residuals that fit about as well as `best`, best first.
 ///
 /// The covariance at a minimum describes its own basin only. A valley with two floors (Palm1.0's
-/// two indices seen from the rest markers is one) has a second solution many local deviations
-/// away that fits the data as well, and a result that reported only the local deviations would
-/// be silently wrong. So a polish is started at steps either way along the least-determined
-/// direction (the smallest eigenvector of J^T J in bound-scaled units) and each distinct minimum
-/// within `max_delta_chi2` (in units of the noise variance, cost / (m - n)) of `best` is returned.
-/// One with a lower cost than `best` is a better answer: the caller should take it. Also returns
-/// the number of residual evaluations spent.
+/// two indices seen from the rest markers is one; behind a flat plate, the plate's and the gel's
+/// index trade along a valley with two floors far apart) has a second solution many local
+/// deviations away that fits the data as well, and a result that reported only the local
+/// deviations would be silently wrong. So the valley is scanned: the parameter that moves most
+/// along the least-determined direction (the smallest eigenvector of J^T J in bound-scaled units)
+/// is held at points across its whole bound interval, the others polished briefly from the
+/// valley's tangent (the profile of the cost), and the profile's local minima other than `best`'s
+/// are polished to the bottom with everything free. Each distinct minimum within
+/// `max_delta_chi2` (in units of the noise variance, cost / (m - n)) of `best` is returned. One
+/// with a lower cost than `best` is a better answer: the caller should take it. Also returns the
+/// number of residual evaluations spent.
 pub fn other_minima<R>(
     r: R,
     best: &LmResult,
@@ -166,6 +174,13 @@ where
     let js = j * DMatrix::from_diagonal(&DVector::from_column_slice(&scale));
     let eig = nalgebra::SymmetricEigen::new(js.transpose() * &js);
     let weakest = eig.eigenvalues.imin();
+    let pivot = (0..n)
+        .max_by(|&a, &b| {
+            eig.eigenvectors[(a, weakest)]
+                .abs()
+                .total_cmp(&eig.eigenvectors[(b, weakest)].abs())
+        })
+        .expect("n > 0");
     let dir: Vec<f64> = (0..n)
         .map(|i| eig.eigenvectors[(i, weakest)] * scale[i])
         .collect();
@@ -183,37 +198,73 @@ where
             (a[i] - b[i]).abs() > tol
         })
     };
-    // A few iterations show whether a start is heading for a floor that could fit; only those
-    // are polished to the bottom (the cost of the search is mostly here, every evaluation being
-    // a full reprojection).
     let scout = LmOptions {
         max_iterations: SCOUT_ITERATIONS,
         ..opts.clone()
     };
+    let without = |v: &[f64]| -> Vec<f64> {
+        v.iter()
+            .enumerate()
+            .filter(|(i, _)| *i != pivot)
+            .map(|(_, x)| *x)
+            .collect()
+    };
+    let with = |y: &[f64], held: f64| -> Vec<f64> {
+        let mut x = y.to_vec();
+        x.insert(pivot, held);
+        x
+    };
+    let (lo_p, hi_p) = (lower[pivot], upper[pivot]);
+    let grid: Vec<f64> = (0..PROFILE_POINTS)
+        .map(|g| lo_p + (g as f64 + 0.5) / PROFILE_POINTS as f64 * (hi_p - lo_p))
+        .collect();
+    // The profile: at each held value, the rest polished from the valley's tangent line; then
+    // everything freed, so that each start slides to the floor nearest it.
     let promising = best.cost + 4.0 * max_delta_chi2 * sigma2;
-    let runs: Vec<(LmResult, usize)> = VALLEY_STEPS
+    let starts: Vec<LmResult> = grid
         .par_iter()
-        .map(|t| {
+        .map(|&held| {
+            let t = if dir[pivot].abs() > 0.0 {
+                (held - best.x[pivot]) / dir[pivot]
+            } else {
+                0.0
+            };
             let x0: Vec<f64> = (0..n)
                 .map(|i| (best.x[i] + t * dir[i]).clamp(lower[i], upper[i]))
                 .collect();
-            let first = minimise(&r, &x0, lower, upper, &scout);
-            if first.cost.is_finite()
-                && first.cost <= promising
-                && first.iterations >= SCOUT_ITERATIONS
-            {
-                let spent = first.evaluations;
-                let last = minimise(&r, &first.x, lower, upper, opts);
-                let e = spent + last.evaluations;
-                (last, e)
-            } else {
-                let e = first.evaluations;
-                (first, e)
+            let rest = |y: &[f64], out: &mut Vec<f64>| r(&with(y, held), out);
+            let on = minimise(
+                rest,
+                &without(&x0),
+                &without(lower),
+                &without(upper),
+                &scout,
+            );
+            let free = minimise(&r, &with(&on.x, held), lower, upper, &scout);
+            LmResult {
+                evaluations: on.evaluations + free.evaluations,
+                ..free
             }
         })
         .collect();
-    let evaluations = 1 + n + runs.iter().map(|r| r.1).sum::<usize>();
-    let runs: Vec<LmResult> = runs.into_iter().map(|r| r.0).collect();
+    let mut evaluations = 1 + n + starts.iter().map(|p| p.evaluations).sum::<usize>();
+    // Floors that could fit, lowest first, one per basin.
+    let mut floors: Vec<&LmResult> = starts
+        .iter()
+        .filter(|s| s.cost.is_finite() && s.cost <= promising && distinct(&s.x, &best.x))
+        .collect();
+    floors.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+    let mut picked: Vec<&LmResult> = Vec::new();
+    for f in floors {
+        if picked.len() < MAX_FLOORS && picked.iter().all(|p| distinct(&p.x, &f.x)) {
+            picked.push(f);
+        }
+    }
+    let runs: Vec<LmResult> = picked
+        .par_iter()
+        .map(|s| minimise(&r, &s.x, lower, upper, opts))
+        .collect();
+    evaluations += runs.iter().map(|r| r.evaluations).sum::<usize>();
     let mut found: Vec<LmResult> = runs
         .into_iter()
         .filter(|res| res.cost.is_finite() && res.cost <= limit && distinct(&res.x, &best.x))

@@ -140,6 +140,31 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     DaemonConfig::validate(raw, &path).map_err(Failure::usage)
 }
 
+/// A replayed recording made with another sensor than the configured one: its markers may still
+/// be "identified", wrongly, and the clouds would mislead without a word.
+fn warn_if_other_sensor(cfg: &DaemonConfig) {
+    let crate::config::daemon::SourceConfig::Replay { dir, .. } = &cfg.source else {
+        return;
+    };
+    // An unreadable recording is the source's error to report, with its own context.
+    let Ok(rec) = crate::recording::Recording::open(dir) else {
+        return;
+    };
+    let own = rec.config();
+    if own.id != cfg.sensor.id {
+        tracing::warn!(
+            "{}: the recording was made with sensor `{}` ({}), not `{}` ({}) as configured \
+             (--sensor or the file's `sensor`); clouds from another sensor's configuration are \
+             meaningless unless it is the same hardware",
+            dir.display(),
+            own.id,
+            own.name,
+            cfg.sensor.id,
+            cfg.sensor.name
+        );
+    }
+}
+
 /// Command-line paths are relative to the working directory, not to the configuration file.
 fn absolute(p: &Path) -> PathBuf {
     if p.is_absolute() {
@@ -188,6 +213,7 @@ pub fn build_outputs(
 
 pub fn run(args: RunArgs) -> CliResult {
     let cfg = load_config(&args)?;
+    warn_if_other_sensor(&cfg);
     // clap takes `--ros-args` itself; RosArgs parses whole `--ros-args ...` sections.
     let ros_args: Vec<String> = match &args.ros_args {
         Some(tail) => std::iter::once("--ros-args".to_string())

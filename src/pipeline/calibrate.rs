@@ -158,21 +158,6 @@ pub fn check_gate(o: &Outcome, gate: &QualityGate) -> Result<(), String> {
     Ok(())
 }
 
-/// The calibration file of a self-calibration.
-pub fn to_file(cfg: &SensorConfig, o: &Outcome) -> CalibrationFile {
-    let mut f = CalibrationFile::new(&cfg.id, o.method, o.values.clone())
-        .with_parameters(&o.parameterisation, Some(&o.std))
-        .with_alternatives(
-            &o.alternatives
-                .iter()
-                .map(|a| a.x.clone())
-                .collect::<Vec<_>>(),
-        );
-    f.residuals = o.residuals.clone();
-    f.markers_used = o.markers_used;
-    f
-}
-
 /// The residual the daemon reports for a calibration (mean marker distance, mm).
 pub fn residual_of(residuals: &std::collections::BTreeMap<String, f64>) -> f64 {
     residuals
@@ -276,11 +261,17 @@ pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome 
             );
             let old_x = std::mem::replace(&mut o.x, alt.x);
             let old_values = std::mem::replace(&mut o.values, alt.values);
+            let old_std = std::mem::replace(&mut o.std, alt.std);
+            // The others' chi-square is now counted from the solution taken.
+            for other in &mut o.alternatives {
+                other.delta_chi2 -= alt.delta_chi2;
+            }
             o.alternatives.insert(
                 0,
                 crate::calibration::mbsc::Alternative {
                     x: old_x,
                     values: old_values,
+                    std: old_std,
                     delta_chi2: -alt.delta_chi2,
                 },
             );

@@ -10,6 +10,7 @@ use super::output::{
 use super::queue::{DropQueue, Pop};
 use super::Shared;
 use crate::calibration::mbsc::Outcome;
+use crate::calibration::CalibrationFile;
 use crate::config::daemon::{DaemonConfig, StartupPolicy};
 use crate::detect::markers::{Blob, Detector, DetectorParams};
 use crate::geometry::{PixelPair, Vec3};
@@ -606,7 +607,7 @@ fn fresh(
     if cfg.persist {
         let path = &cfg.calibration_file;
         // A good calibration is used even when it cannot be saved; the next start-up redoes it.
-        match calibrate::to_file(s, &o).write_atomic(path) {
+        match CalibrationFile::from_outcome(&s.id, &o).write_atomic(path) {
             Ok(()) => tracing::info!("calibration saved to {}", path.display()),
             Err(e) => tracing::error!("the calibration is used but not saved: {e}"),
         }

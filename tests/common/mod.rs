@@ -30,9 +30,29 @@ pub fn true_sensor_frames(
     let mut rng = Rng::new(seed);
     let x = cfg.parameterisation.sample(&mut rng, 0.15);
     let truth = cfg.parameterisation.apply(&cfg.values, &x);
-    let model = cfg.model_at(&truth).unwrap();
-    let obs = cfg
-        .markers_at(&truth)
+    let obs = observations_with(cfg, &truth, &mut rng, frames);
+    (truth, obs)
+}
+
+/// Rest observations of the markers of a sensor at `truth`: exact projections, the detector's
+/// noise (from `seed`) averaged over `frames` rest frames.
+pub fn rest_observations(
+    cfg: &SensorConfig,
+    truth: &Values,
+    seed: u64,
+    frames: usize,
+) -> Vec<Observation> {
+    observations_with(cfg, truth, &mut Rng::new(seed), frames)
+}
+
+fn observations_with(
+    cfg: &SensorConfig,
+    truth: &Values,
+    rng: &mut Rng,
+    frames: usize,
+) -> Vec<Observation> {
+    let model = cfg.model_at(truth).unwrap();
+    cfg.markers_at(truth)
         .unwrap()
         .iter()
         .filter_map(|m| {
@@ -43,12 +63,11 @@ pub fn true_sensor_frames(
             };
             Some(Observation {
                 id: m.id,
-                left: mean(&mut rng, l),
-                right: mean(&mut rng, r),
+                left: mean(rng, l),
+                right: mean(rng, r),
             })
         })
-        .collect();
-    (truth, obs)
+        .collect()
 }
 
 /// Probe-like test points pressed into the gel, and their noisy pixels under the true model.

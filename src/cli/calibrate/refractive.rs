@@ -58,6 +58,11 @@ pub struct MbscArgs {
     /// Average the markers over at most this many frames.
     #[arg(long, default_value_t = 64)]
     pub frames: usize,
+    /// Where the rest markers fit several solutions equally well (behind a flat plate, or
+    /// Palm1.0's two indices), take the one nearest this calibration file (an earlier
+    /// `calibrate ummr`, say), as the daemon does with its last good calibration.
+    #[arg(long, value_name = "FILE")]
+    pub near: Option<PathBuf>,
     /// Seed of the differential evolution.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -326,7 +331,8 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
             .collect();
         s += &vals.join(", ");
         s += "\n  the rest markers cannot tell these apart; a checkerboard recording \
-              (`calibrate ummr --rest`) can\n";
+              (`calibrate ummr --rest`) can, and `calibrate mbsc --near <its file>` or the \
+              daemon's last good calibration then takes the nearest\n";
     }
     s += "\nresiduals:\n";
     for (k, v) in &o.residuals {
@@ -337,17 +343,7 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
 
 /// Writes an outcome as the calibration file (atomically, keeping the last good one).
 pub(crate) fn write_calibration(cfg: &SensorConfig, o: &Outcome, path: &Path) -> CliResult {
-    let mut f = CalibrationFile::new(&cfg.id, o.method, o.values.clone())
-        .with_parameters(&o.parameterisation, Some(&o.std))
-        .with_alternatives(
-            &o.alternatives
-                .iter()
-                .map(|a| a.x.clone())
-                .collect::<Vec<_>>(),
-        );
-    f.residuals = o.residuals.clone();
-    f.markers_used = o.markers_used;
-    f.write_atomic(path)?;
+    CalibrationFile::from_outcome(&cfg.id, o).write_atomic(path)?;
     Ok(())
 }
 
@@ -398,8 +394,26 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         cfg.enable_shell_deviation(bound)
             .map_err(|e| Failure::usage(anyhow!(e)))?;
     }
+    // Read before the minutes of calibration, so that a wrong path fails at once.
+    let near = match &a.near {
+        Some(p) => Some(
+            CalibrationFile::read_for(p, &cfg.id)
+                .map_err(|e| Failure::usage(anyhow!("--near: {e}")))?,
+        ),
+        None => None,
+    };
     let obs = rest_observations(&rec, &cfg, &values, a.frames)?;
-    let o = run_mbsc(&cfg, &obs, method, a.seed)?;
+    let mut o = run_mbsc(&cfg, &obs, method, a.seed)?;
+    if let (Some(f), Some(p)) = (&near, &a.near) {
+        let before = o.x.clone();
+        o = crate::pipeline::calibrate::resolve_ambiguity(o, Some(&f.values));
+        if o.x != before {
+            eprintln!(
+                "took the solution nearest {} (the best fit is listed below as another solution)",
+                p.display()
+            );
+        }
+    }
     print!("{}", outcome_table(&o));
     write_calibration(&cfg, &o, &a.out)?;
     println!("\nwrote {}", a.out.display());
