@@ -170,3 +170,49 @@ fn the_bound_limits_self_calibration_on_palm2() {
     // Palm2.0 needs about 256 frames for 1.15x.
     assert!(bound[2] > 1.15 && bound[5] <= 1.15, "{bound:?}");
 }
+
+/// What boards pressed into the gel could add: the gel index (mu2) known to 0.0003, as a prior
+/// on the bound. It lowers the bound on every seed but not to 1.15x on all at 16 frames: the
+/// plate's distance against its index is still left to the markers' angle dependence.
+#[test]
+fn knowing_the_gel_index_leaves_the_plate_distance_to_the_markers() {
+    for design in [PaperDesign::Tip, PaperDesign::Palm2] {
+        let cfg = SensorConfig::builtin(design.name()).unwrap();
+        let (lo, hi) = (cfg.parameterisation.lower(), cfg.parameterisation.upper());
+        let k2 = cfg
+            .parameterisation
+            .names()
+            .position(|n| n == "mu2")
+            .unwrap();
+        let mut worst: f64 = 0.0;
+        for seed in 1..=3u64 {
+            let (truth, obs) = true_sensor(&cfg, seed);
+            let x = cfg.parameterisation.to_vector(&truth);
+            let ids: Vec<u32> = obs.iter().map(|o| o.id).collect();
+            let pts = probe_points(&cfg, &truth, design, seed);
+            let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
+            let ratio = |b: &crb::Bound, frames: usize| {
+                let sigma = PIXEL_NOISE / (frames as f64).sqrt();
+                let mut rng = Rng::new(seed);
+                let draws = b.draws(sigma, DRAWS, &mut rng).unwrap();
+                mean(draws.iter().map(|d| {
+                    let d: Vec<f64> = (0..d.len()).map(|k| d[k].clamp(lo[k], hi[k])).collect();
+                    let v = cfg.parameterisation.apply(&truth, &d);
+                    mede(&cfg.model_at(&v).unwrap(), &pts) / oracle
+                }))
+            };
+            let plain = crb::mbsc_bound(&cfg, &x, &ids, false, None).unwrap();
+            let mut known = plain.clone();
+            known.prior[k2] = 1.0 / (0.0003f64 * 0.0003);
+            let (p16, k16, k64) = (ratio(&plain, 16), ratio(&known, 16), ratio(&known, 64));
+            eprintln!(
+                "{design:?} seed {seed}: bound at 16 frames {p16:.2}x; with mu2 known to 0.0003: \
+                 {k16:.2}x at 16 frames, {k64:.2}x at 64"
+            );
+            assert!(k16 <= p16 * 1.02, "{design:?} seed {seed}: {k16} vs {p16}");
+            assert!(k64 <= k16 * 1.02, "{design:?} seed {seed}: {k64} vs {k16}");
+            worst = worst.max(k16);
+        }
+        assert!(worst > 1.15, "{design:?}: {worst}");
+    }
+}

@@ -152,3 +152,46 @@ fn boards_on_the_contact_plane_pin_the_depth_shift_on_tip() {
         assert!(o.std[k] > 0.005 && o.std[k] < 0.1, "d_xy std {}", o.std[k]);
     }
 }
+
+/// Boards pressed into a flat gel measure the gel's index directly (a wrong one stretches a tilted
+/// board in depth), which the rest markers cannot: jointly they pick the truth's floor of the
+/// (mu1, mu2) valley that the markers alone leave open (`tests/ambiguity.rs`). Measured (seeds
+/// 1-3): Tip 1.02x, 1.62x, 1.09x the oracle, Palm2.0 1.70x, 1.08x, 1.12x, mu2 within 0.004 of the
+/// truth. Short of 1.15x on Tip seed 2 and Palm2.0 seed 1: the plate's distance against its index
+/// is left to the markers, and the reported deviations are too small there (d_xy 0.005 mm for a
+/// 0.03 mm error, mu2 0.0004 for 0.003): the board terms are weighted as if independent.
+#[test]
+fn pressed_boards_with_the_rest_markers_pin_the_gel_index_on_flat_designs() {
+    for (design, tilt, depth) in [
+        (PaperDesign::Tip, 10.0, 2.5),
+        (PaperDesign::Palm2, 8.0, 1.5),
+    ] {
+        let cfg = SensorConfig::builtin(design.name()).unwrap();
+        let square = cfg.board.unwrap().square;
+        for seed in 1..=3u64 {
+            let (truth, obs) = true_sensor(&cfg, seed);
+            let pts = probe_points(&cfg, &truth, design, seed);
+            let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
+            let views = board_views(&cfg, &truth, 20, tilt, depth, seed);
+            let o = ummr::calibrate_joint(
+                &cfg,
+                &views,
+                square,
+                Weights::full(&cfg),
+                &obs,
+                &UmmrOptions::default(),
+                |_, _| {},
+            )
+            .unwrap();
+            let ratio = mede(&cfg.model_at(&o.values).unwrap(), &pts) / oracle;
+            let mu2 = o.values.get("mu2").unwrap() - truth.get("mu2").unwrap();
+            eprintln!(
+                "{design:?} seed {seed}: joint (pressed boards + rest markers) {ratio:.3}x the \
+                 oracle, mu2 off by {mu2:+.5}, {:.2} s",
+                o.seconds
+            );
+            assert!(mu2.abs() < 0.005, "{design:?} seed {seed}: mu2 {mu2}");
+            assert!(ratio < 2.0, "{design:?} seed {seed}: {ratio}");
+        }
+    }
+}
