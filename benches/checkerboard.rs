@@ -123,9 +123,13 @@ fn from_recording(dir: &std::path::Path) -> Views {
     use gelstereo::recording::Recording;
     let rec = Recording::open(dir).expect("recording");
     let cfg = rec.config();
-    let spec = cfg
-        .board
-        .expect("the recording's configuration has a board");
+    // The board the recording was made with, as `gelstereo calibrate stereo` takes it.
+    let spec = if rec.scene() == Some("checkerboard") {
+        cfg.board
+    } else {
+        cfg.air_board
+    }
+    .expect("the recording's configuration has a board");
     let board =
         Board::new(spec.cols as usize - 1, spec.rows as usize - 1, spec.square).expect("board");
     let mut images = Vec::new();

@@ -231,7 +231,7 @@ mod simulated;
 
 fn simulated_rms(design: &str, scene: gelstereo::sim::Scene, n: usize) -> (f64, usize, usize) {
     let (cfg, frames) = simulated::frames(design, scene, n, 3);
-    let board = simulated::board(&cfg);
+    let board = simulated::board(&cfg, scene);
     let (mut sq, mut count, mut found) = (0.0, 0, 0);
     for f in &frames {
         let (l, r) = detect_stereo(&f.left, &f.right, &board, &DetectOptions::default());

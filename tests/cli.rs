@@ -435,6 +435,34 @@ fn calibrate_stereo_explains_a_transposed_board_and_its_report_is_not_a_calibrat
 }
 
 #[test]
+fn calibrate_stereo_defaults_to_the_board_the_recording_was_made_with() {
+    // The Tip's air scene draws its in-air board (11 x 8 inner corners), not the 7 x 5 one
+    // pressed into its gel; without --board the calibration finds the one in the images.
+    let air = simulated(
+        "tip-air",
+        &["--config", "tip", "--scene", "air", "--frames", "6"],
+    );
+    let out = run(bin()
+        .args(["calibrate", "stereo", "--out"])
+        .arg(tmp("tip-air-cal"))
+        .arg(&air));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        said.contains("board 11x8x1.5") && said.contains("corners in both images of 6"),
+        "{said}"
+    );
+    let out = run(bin().args(["info", "-c", "tip"]));
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        said.contains(
+            "8 x 6 squares of 1.5 mm pressed into the gel, 12 x 9 squares of 1.5 mm in air"
+        ),
+        "{said}"
+    );
+}
+
+#[test]
 fn info_prints_a_built_in_configuration_that_loads_as_a_file() {
     let out = run(bin().args(["info", "--config", "palm2", "--toml"]));
     assert!(out.status.success(), "{}", stderr(&out));

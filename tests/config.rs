@@ -53,6 +53,39 @@ fn shipped_configurations_load_with_paper_bounds_and_enough_markers() {
 }
 
 #[test]
+fn the_in_air_board_defaults_to_the_pressed_board_and_is_validated_with_its_key() {
+    // The Tip's own: a board filling the bare cameras' view, larger than the one for its gel.
+    let tip = SensorConfig::from_toml(&tip_text(), Path::new("tip.toml")).unwrap();
+    let (board, air) = (tip.board.unwrap(), tip.air_board.unwrap());
+    assert!(
+        air.cols * air.rows > board.cols * board.rows,
+        "{air:?} vs {board:?}"
+    );
+    // Without the key, the in-air board is the pressed one.
+    let text = tip_text()
+        .lines()
+        .filter(|l| !l.starts_with("air_board"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    let cfg = SensorConfig::from_toml(&text, Path::new("tip.toml")).unwrap();
+    assert_eq!(cfg.air_board, cfg.board);
+    let bad = tip_text().replace(
+        "air_board = { cols = 12, rows = 9, square = 1.5 }",
+        "air_board = { cols = 12, rows = 2, square = 1.5 }",
+    );
+    let e = error_of(&bad);
+    assert!(
+        e.contains("bad.toml") && e.contains("calibration.air_board") && e.contains("3 x 3"),
+        "{e}"
+    );
+    let e = error_of(&tip_text().replace(
+        "air_board = { cols = 12, rows = 9, square = 1.5 }",
+        "air_board = { cols = 12, rows = 9, side = 1.5 }",
+    ));
+    assert!(e.contains("bad.toml") && e.contains("side"), "{e}");
+}
+
+#[test]
 fn an_index_below_one_is_reported_with_its_key() {
     let e = error_of(&tip_text().replace("mu2 = 1.405", "mu2 = 0.9"));
     assert!(

@@ -293,7 +293,7 @@ fn simulated_calibration_seeded(
 ) -> (StereoRig, StereoCalibration) {
     use rayon::prelude::*;
     let (cfg, frames) = simulated::frames(design, scene, n, seed);
-    let board = simulated::board(&cfg);
+    let board = simulated::board(&cfg, scene);
     let opts = DetectOptions::default();
     let mut views: Vec<StereoView> = frames
         .par_iter()
@@ -377,8 +377,7 @@ fn rig_errors(est: &StereoRig, truth: &StereoRig) -> (f64, f64, f64, f64) {
 
 /// Issue 5's targets on 20 simulated in-air views: focal lengths within 0.1%, principal points
 /// within 0.5 px, stereo translation within 0.05 mm and rotation within 0.01 degree.
-/// With `rotation_target`, the rotation too; else only within three of its standard deviations.
-fn assert_in_air_targets(design: &str, seed: u64, rotation_target: bool) {
+fn assert_in_air_targets(design: &str, seed: u64) {
     let (truth, c) = simulated_calibration_seeded(design, Scene::Air, 20, seed);
     let (f, pp, t, r) = rig_errors(&c.rig, &truth);
     let r_std = c.rotation_std_deg.iter().map(|s| s * s).sum::<f64>().sqrt();
@@ -403,14 +402,10 @@ fn assert_in_air_targets(design: &str, seed: u64, rotation_target: bool) {
         "{design} seed {seed}: principal point off by {pp} px"
     );
     assert!(t < 0.05, "{design} seed {seed}: translation off by {t} mm");
-    if rotation_target {
-        assert!(r < 0.01, "{design} seed {seed}: rotation off by {r} deg");
-    } else {
-        assert!(
-            r < 3.0 * r_std,
-            "{design} seed {seed}: rotation off by {r} deg, std {r_std}"
-        );
-    }
+    assert!(
+        r < 0.01,
+        "{design} seed {seed}: rotation off by {r} deg, std {r_std}"
+    );
     assert!(c.rms_px < 0.05, "{design} seed {seed}: rms {} px", c.rms_px);
 }
 
@@ -419,17 +414,17 @@ fn twenty_simulated_in_air_views_meet_the_targets() {
     // Palm2.0's board: 9 x 7 inner corners of 2 mm. Rotation errors 0.0023 to 0.0075 degrees,
     // its std 0.0074 to 0.0077 (BENCHMARKS.md, issue 5).
     for seed in 1..=4 {
-        assert_in_air_targets("palm2", seed, true);
+        assert_in_air_targets("palm2", seed);
     }
 }
 
 #[test]
-fn twenty_simulated_in_air_views_of_the_small_tip_board() {
-    // The Tip's 7 x 5 corners of 1.5 mm give a rotation standard deviation of about 0.010 degrees
-    // on 20 views (0.0073 on 40, 0.0051 on 80: noise, no bias; 40 views meet 0.01 degrees on
-    // these seeds), so on 20 the rotation is held to its uncertainty only (BENCHMARKS.md, issue 5).
+fn twenty_simulated_in_air_views_of_the_tip_meet_the_targets() {
+    // The Tip's in-air board (`air_board`): 11 x 8 inner corners of 1.5 mm. Its 7 x 5 gel board
+    // gave a rotation std of about 0.010 degrees on 20 views, missing 0.01 on 3 of these 4
+    // seeds; this one gives 0.0049 to 0.0058 and errors of 0.0031 to 0.0086 (BENCHMARKS.md).
     for seed in 1..=4 {
-        assert_in_air_targets("tip", seed, false);
+        assert_in_air_targets("tip", seed);
     }
 }
 

@@ -4,6 +4,7 @@
 
 use super::mbsc::Observation;
 use super::ummr::{BoardCorner, BoardView};
+use crate::config::sensor::BoardSpec;
 use crate::config::SensorConfig;
 use crate::detect::checkerboard::{detect_stereo, Board, DetectOptions};
 use crate::detect::markers::{Blob, Detector, DetectorParams};
@@ -147,7 +148,16 @@ pub struct BoardViews {
 
 /// The detection board of a configuration (`cols x rows` squares, so one fewer inner corners).
 pub fn board_of(cfg: &SensorConfig) -> Result<Board, ObserveError> {
-    let spec = cfg.board.ok_or_else(|| {
+    detection_board(cfg.board, "board")
+}
+
+/// The board of a configuration's in-air recordings (`air_board`, else `board`).
+pub fn air_board_of(cfg: &SensorConfig) -> Result<Board, ObserveError> {
+    detection_board(cfg.air_board, "air_board")
+}
+
+fn detection_board(spec: Option<BoardSpec>, key: &str) -> Result<Board, ObserveError> {
+    let spec = spec.ok_or_else(|| {
         ObserveError::Setup(
             "the configuration names no board ([calibration] board = { cols, rows, square })"
                 .into(),
@@ -158,7 +168,7 @@ pub fn board_of(cfg: &SensorConfig) -> Result<Board, ObserveError> {
         (spec.rows as usize).saturating_sub(1),
         spec.square,
     )
-    .map_err(|e| ObserveError::Setup(format!("[calibration] board: {e}")))
+    .map_err(|e| ObserveError::Setup(format!("[calibration] {key}: {e}")))
 }
 
 /// Finds the board in both images of every frame (in parallel); `progress` is called once per

@@ -86,9 +86,21 @@ struct FrameResult {
     truth: Option<FrameTruth>,
 }
 
-/// The board: `--board`, checked against the recording's configuration, or the configuration's.
+/// The board: `--board`, checked against the recording's configuration, or the configuration's:
+/// the board pressed into the gel for a `checkerboard` recording (or `--cpam` on one without a
+/// scene, a real sensor's), else the in-air board (`air_board`, which defaults to `board`).
 fn board_of(a: &StereoArgs, rec: &Recording) -> CliResult<Board> {
-    let configured = match rec.config_ref().board {
+    let cfg = rec.config_ref();
+    let through_gel = match rec.scene() {
+        Some(scene) => scene == "checkerboard",
+        None => a.cpam,
+    };
+    let spec = if through_gel {
+        cfg.board
+    } else {
+        cfg.air_board
+    };
+    let configured = match spec {
         Some(spec) => Some(
             Board::new(
                 (spec.cols as usize).saturating_sub(1),

@@ -123,7 +123,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let ttm_rig = match &a.air {
         Some(dir) => {
             let air = open(dir)?;
-            let board = observe::board_of(&cfg).map_err(Failure::usage)?;
+            let board = observe::air_board_of(&cfg).map_err(Failure::usage)?;
             let found = observe::board_views(&air, &board, || {})
                 .map_err(|e| Failure::usage(anyhow!("{}: {e}", dir.display())))?;
             let c = calibrate_stereo(

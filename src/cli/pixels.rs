@@ -261,5 +261,15 @@ pub fn info(a: InfoArgs) -> CliResult {
         cfg.markers.dot_radius()
     );
     println!("TTM (ignoring refraction) mean error on the markers: {ttm:.3} mm");
+    let board = |b: Option<crate::config::sensor::BoardSpec>| {
+        b.map_or("none".to_string(), |b| {
+            format!("{} x {} squares of {} mm", b.cols, b.rows, b.square)
+        })
+    };
+    println!(
+        "checkerboard: {} pressed into the gel, {} in air",
+        board(cfg.board),
+        board(cfg.air_board)
+    );
     Ok(())
 }

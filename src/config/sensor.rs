@@ -110,6 +110,8 @@ struct RawCalibration {
     bounds: Option<BTreeMap<String, [Real; 2]>>,
     ummr_weights: Option<[Real; 2]>,
     board: Option<BoardSpec>,
+    /// The board for in-air stereo calibration (default: `board`).
+    air_board: Option<BoardSpec>,
     /// Shape-deviation terms of the curved refracting surfaces for MBSC to estimate.
     shell_deviation: Option<RawShellDeviation>,
 }
@@ -187,6 +189,9 @@ pub struct SensorConfig {
     pub parameterisation: Parameterisation,
     pub ummr_weights: (Real, Real),
     pub board: Option<BoardSpec>,
+    /// The board of in-air stereo calibration (`[calibration] air_board`, else `board`): held in
+    /// front of the bare cameras rather than pressed into the gel, it can fill their view.
+    pub air_board: Option<BoardSpec>,
     /// Shape-deviation terms for MBSC (`[calibration] shell_deviation`), off when `None`.
     pub shell_deviation: Option<ShellDeviationSpec>,
 }
@@ -474,12 +479,17 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         .map(|[a, b]| (a, b))
         .or(design_kind.map(|k| k.ummr_weights()))
         .unwrap_or((0.5, 0.5));
-    if let Some(b) = raw.calibration.board {
-        if b.cols < 3 || b.rows < 3 || b.square <= 0.0 {
-            problems.push(Problem::new(
-                "calibration.board",
-                "needs at least 3 x 3 squares and a positive square size",
-            ));
+    for (key, b) in [
+        ("calibration.board", raw.calibration.board),
+        ("calibration.air_board", raw.calibration.air_board),
+    ] {
+        if let Some(b) = b {
+            if b.cols < 3 || b.rows < 3 || !(b.square > 0.0 && b.square.is_finite()) {
+                problems.push(Problem::new(
+                    key,
+                    "needs at least 3 x 3 squares and a positive square size",
+                ));
+            }
         }
     }
 
@@ -572,6 +582,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         parameterisation,
         ummr_weights,
         board: raw.calibration.board,
+        air_board: raw.calibration.air_board.or(raw.calibration.board),
         shell_deviation,
     })
 }

@@ -542,8 +542,10 @@ impl Simulation {
         Ok(out)
     }
 
-    fn board(&self) -> Result<Board, SimError> {
-        let b = self.sensor.config.board.ok_or_else(|| {
+    /// The board pressed into the gel, or (`in_air`) the one held before the bare cameras.
+    fn board(&self, in_air: bool) -> Result<Board, SimError> {
+        let cfg = &self.sensor.config;
+        let b = if in_air { cfg.air_board } else { cfg.board }.ok_or_else(|| {
             SimError::Unsupported(
                 "this configuration has no [calibration] board = { cols, rows, square }".into(),
             )
@@ -633,7 +635,7 @@ impl Simulation {
     }
 
     fn script_board(&self, rng: &mut Rng, in_air: bool) -> Result<Vec<FrameSpec>, SimError> {
-        let board = self.board()?;
+        let board = self.board(in_air)?;
         let n = self.frame_count(if in_air { 20 } else { 15 });
         let centre_b = Vec3::new(0.5 * board.width(), 0.5 * board.height(), 0.0);
         let mut out = Vec::with_capacity(n);
@@ -747,6 +749,11 @@ impl Simulation {
                 exposure: 1.0,
             });
         }
+        // How often the drawn poses pass: a board too large for the margin shows here first.
+        tracing::debug!(
+            "{} board poses: {n} of {tries} drawn usable",
+            if in_air { "in-air" } else { "pressed" }
+        );
         Ok(out)
     }
 

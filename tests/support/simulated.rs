@@ -29,9 +29,15 @@ pub fn frames(design: &str, scene: Scene, n: usize, seed: u64) -> (SensorConfig,
     (cfg, frames)
 }
 
-/// The configuration's board as inner corners (the configuration counts squares).
-pub fn board(cfg: &SensorConfig) -> Board {
-    let b = cfg.board.expect("configuration with a board");
+/// The board of a scene as inner corners (the configuration counts squares): the in-air board
+/// for `Scene::Air`, else the one pressed into the gel.
+pub fn board(cfg: &SensorConfig, scene: Scene) -> Board {
+    let b = if scene == Scene::Air {
+        cfg.air_board
+    } else {
+        cfg.board
+    }
+    .expect("configuration with a board");
     Board::new(b.cols as usize - 1, b.rows as usize - 1, b.square).expect("board")
 }
 
