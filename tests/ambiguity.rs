@@ -184,7 +184,7 @@ fn flat_designs_report_the_far_floor_of_the_index_valley() {
 
 #[test]
 fn the_daemon_takes_the_solution_nearest_its_last_good_calibration() {
-    use gelstereo::pipeline::calibrate::resolve_ambiguity;
+    use gelstereo::pipeline::calibrate::{resolve_ambiguity, Reference};
     let cfg = SensorConfig::builtin("palm1").unwrap();
     let truth = palm1_truth(&cfg);
     let obs = rest_observations(&cfg, &truth, 1, REST_FRAMES);
@@ -205,7 +205,14 @@ fn the_daemon_takes_the_solution_nearest_its_last_good_calibration() {
     // A last good calibration near the truth (an earlier UMMR, say) picks the truth's floor...
     let mut near = truth.clone();
     near.set("mu1", true_mu1 + 0.003);
-    let r = resolve_ambiguity(o.clone(), Some(&near));
+    let r = resolve_ambiguity(
+        o.clone(),
+        Some(Reference {
+            values: &near,
+            name: "the last good calibration".into(),
+            undecided: false,
+        }),
+    );
     assert!((r.x[k1] - true_mu1).abs() < 0.01, "{}", r.x[k1]);
     assert_eq!(r.alternatives.len() + 1, count, "no solution is lost");
     assert_eq!(r.values.get("mu1").unwrap(), r.x[k1]);

@@ -607,3 +607,29 @@ fn run_names_another_sensors_recording_in_a_warning() {
         "{err}"
     );
 }
+
+#[test]
+fn run_refuses_to_replace_another_sensors_calibration_file() {
+    use gelstereo::calibration::CalibrationFile;
+    use gelstereo::config::SensorConfig;
+    let palm2 = SensorConfig::builtin("palm2").unwrap();
+    let path = tmp("other-sensor-calib.json");
+    let _ = std::fs::remove_file(&path);
+    CalibrationFile::new(&palm2.id, "mbsc", palm2.values.clone())
+        .write_atomic(&path)
+        .unwrap();
+    let before = std::fs::read(&path).unwrap();
+    // The embedded default is the simulated Tip.
+    let out = run(bin().args(["run", "--no-ros", "--calibration"]).arg(&path));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains(&format!("is for sensor `{}`", palm2.id)),
+        "{}",
+        stderr(&out)
+    );
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        before,
+        "the file was touched"
+    );
+}

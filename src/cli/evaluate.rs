@@ -98,6 +98,13 @@ fn open(p: &Path) -> CliResult<Recording> {
     Recording::open(p).map_err(Failure::usage)
 }
 
+/// A further recording (rest, boards, air), with a warning when another sensor made it.
+fn open_for(p: &Path, cfg: &crate::config::SensorConfig) -> CliResult<Recording> {
+    let rec = open(p)?;
+    super::calibrate::warn_if_other_sensor(cfg, &rec);
+    Ok(rec)
+}
+
 pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let rec = open(&a.recording)?;
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
@@ -122,7 +129,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     // TTM: the in-air cameras, from --air or the configuration.
     let ttm_rig = match &a.air {
         Some(dir) => {
-            let air = open(dir)?;
+            let air = open_for(dir, &cfg)?;
             let board = observe::air_board_of(&cfg).map_err(Failure::usage)?;
             let found = observe::board_views(&air, &board, || {})
                 .map_err(|e| Failure::usage(anyhow!("{}: {e}", dir.display())))?;
@@ -149,13 +156,18 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         .and_then(|s| s.as_plane())
         .is_some();
     let rest_obs = match &a.rest {
-        Some(dir) => Some(rest_observations(&open(dir)?, &cfg, &cfg.values, 64)?),
+        Some(dir) => Some(rest_observations(
+            &open_for(dir, &cfg)?,
+            &cfg,
+            &cfg.values,
+            64,
+        )?),
         None => None,
     };
     let mut board_views = None;
     match &a.checkerboard {
         Some(dir) => {
-            let board_rec = open(dir)?;
+            let board_rec = open_for(dir, &cfg)?;
             let views = checkerboard_views(&board_rec, &cfg)?;
             board_views = Some(views.clone());
             let board = observe::board_of(&cfg).map_err(Failure::usage)?;

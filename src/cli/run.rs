@@ -165,6 +165,26 @@ fn warn_if_other_sensor(cfg: &DaemonConfig) {
     }
 }
 
+/// The daemon saves its calibration where it reads the last good one: another sensor's file
+/// there would be replaced (kept only as `.prev`), so that path is refused before it starts.
+fn refuse_another_sensors_calibration(cfg: &DaemonConfig) -> CliResult {
+    let p = &cfg.calibration_file;
+    if !cfg.persist || !p.exists() {
+        return Ok(());
+    }
+    match crate::calibration::CalibrationFile::read(p) {
+        Ok(f) if f.sensor_id != cfg.sensor.id => Err(Failure::usage(anyhow!(
+            "{}: this calibration file is for sensor `{}`, not `{}` (the configured sensor), and \
+             the daemon would replace it with its own calibration; give `--calibration` another \
+             path, or `--sensor` the configuration of that sensor",
+            p.display(),
+            f.sensor_id,
+            cfg.sensor.id
+        ))),
+        _ => Ok(()),
+    }
+}
+
 /// Command-line paths are relative to the working directory, not to the configuration file.
 fn absolute(p: &Path) -> PathBuf {
     if p.is_absolute() {
@@ -214,6 +234,7 @@ pub fn build_outputs(
 pub fn run(args: RunArgs) -> CliResult {
     let cfg = load_config(&args)?;
     warn_if_other_sensor(&cfg);
+    refuse_another_sensors_calibration(&cfg)?;
     // clap takes `--ros-args` itself; RosArgs parses whole `--ros-args ...` sections.
     let ros_args: Vec<String> = match &args.ros_args {
         Some(tail) => std::iter::once("--ros-args".to_string())

@@ -200,11 +200,27 @@ pub fn nominal(cfg: &SensorConfig) -> Active {
     }
 }
 
+/// What decides between equally good self-calibrations: another calibration's values.
+pub struct Reference<'a> {
+    pub values: &'a Values,
+    /// Named in the log: "the last good calibration (<path>)", "--near <path>".
+    pub name: String,
+    /// The reference is itself a self-calibration that could not choose (its file lists other
+    /// solutions): taking the solution nearest it keeps the answer steady from run to run, but
+    /// decides nothing.
+    pub undecided: bool,
+}
+
+/// How a user decides an ambiguous self-calibration.
+const DECIDE_HINT: &str = "boards pressed into the gel at a tilt (`gelstereo calibrate ummr \
+     --rest`; boards laid flat on a flat gel do not decide it), or a calibration of the sensor's \
+     materials, handed over with `gelstereo run --calibration FILE` or `calibrate mbsc --near FILE`";
+
 /// Where the rest markers fit other solutions as well as the best ([`Outcome::alternatives`]),
 /// takes the one nearest `reference` (the last good calibration: the sensor has not changed its
 /// indices since), in units of each parameter's bound interval. Without a reference the best
 /// fit stays, with a warning; either way the choice is logged.
-pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome {
+pub fn resolve_ambiguity(mut o: Outcome, reference: Option<Reference>) -> Outcome {
     // An alternative of another length (the design solution, without shape-deviation terms the
     // best one carries) cannot stand in for it.
     let len = o.x.len();
@@ -224,21 +240,29 @@ pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome 
     let Some(reference) = reference else {
         tracing::warn!(
             "self-calibration is ambiguous: {} other solution(s) fit the rest markers as well \
-             (first: {}); keeping the best fit ({}). A calibration from a checkerboard \
-             recording (`gelstereo calibrate ummr --rest`), saved as the last good file, decides it",
+             (first: {}), and clouds from the wrong one can be several times less accurate in \
+             depth; keeping the best fit ({}). What decides it: {DECIDE_HINT}",
             o.alternatives.len(),
             describe(&o.alternatives[0].x),
             describe(&o.x)
         );
         return o;
     };
+    if reference.undecided {
+        tracing::warn!(
+            "self-calibration is still ambiguous: {} is itself a self-calibration that could not \
+             choose; taking the solution nearest it, so the answer stays the same from run to \
+             run, but nothing has decided it. What decides it: {DECIDE_HINT}",
+            reference.name
+        );
+    }
     let distance = |x: &[f64]| -> f64 {
         o.parameterisation
             .params
             .iter()
             .zip(x)
             .map(|(p, v)| {
-                let r = reference.get_or(&p.name, *v);
+                let r = reference.values.get_or(&p.name, *v);
                 ((v - r) / (p.upper - p.lower).max(1e-12)).powi(2)
             })
             .sum()
@@ -253,8 +277,9 @@ pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome 
         Some((k, d)) if d < distance(&o.x) => {
             let alt = o.alternatives.remove(k);
             tracing::warn!(
-                "self-calibration is ambiguous: taking the solution nearest the last good \
-                 calibration ({}) over the best fit ({}, chi-square {:.1} lower)",
+                "self-calibration is ambiguous: taking the solution nearest {} ({}) over the \
+                 best fit ({}, chi-square {:.1} lower)",
+                reference.name,
                 describe(&alt.x),
                 describe(&o.x),
                 alt.delta_chi2
@@ -277,9 +302,9 @@ pub fn resolve_ambiguity(mut o: Outcome, reference: Option<&Values>) -> Outcome 
             );
         }
         _ => tracing::info!(
-            "self-calibration is ambiguous; the best fit ({}) is also the solution nearest the \
-             last good calibration",
-            describe(&o.x)
+            "self-calibration is ambiguous; the best fit ({}) is also the solution nearest {}",
+            describe(&o.x),
+            reference.name
         ),
     }
     o

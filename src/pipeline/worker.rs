@@ -590,7 +590,20 @@ fn fresh(
         o
     } else {
         let reference = calibrate::last_good(s, &cfg.calibration_file).ok();
-        calibrate::resolve_ambiguity(o, reference.as_ref().map(|a| &a.values))
+        // A last good file that lists other solutions was itself an ambiguous self-calibration.
+        let undecided = CalibrationFile::read(&cfg.calibration_file)
+            .is_ok_and(|f| f.parameters.iter().any(|p| !p.alternatives.is_empty()));
+        calibrate::resolve_ambiguity(
+            o,
+            reference.as_ref().map(|a| calibrate::Reference {
+                values: &a.values,
+                name: format!(
+                    "the last good calibration ({})",
+                    cfg.calibration_file.display()
+                ),
+                undecided,
+            }),
+        )
     };
     calibrate::check_gate(&o, &cfg.gate)
         .map_err(|e| format!("the quality gate rejects it: {e}"))?;

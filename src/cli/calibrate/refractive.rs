@@ -108,9 +108,9 @@ pub(crate) fn warn_if_other_sensor(cfg: &SensorConfig, rec: &Recording) {
     let own = rec.config();
     if own.id != cfg.id {
         eprintln!(
-            "warning: {}: the recording was made with sensor `{}` ({}), not `{}` ({}) as given by \
-             --config; results with another sensor's configuration are meaningless unless it is the \
-             same hardware",
+            "warning: {}: the recording was made with sensor `{}` ({}), not `{}` ({}), whose \
+             configuration is in use (from --config, or from the main recording); results with \
+             another sensor's configuration are meaningless unless it is the same hardware",
             rec.dir().display(),
             own.id,
             own.name,
@@ -319,8 +319,13 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
     }
     for a in &o.alternatives {
         s += &format!(
-            "\nanother solution fits the data as well (chi-square {:+.1} from the best): ",
-            a.delta_chi2
+            "\nanother solution fits the data as well (chi-square {:+.1} from the one above): ",
+            // No "-0.0".
+            if a.delta_chi2.abs() < 0.05 {
+                0.0
+            } else {
+                a.delta_chi2
+            }
         );
         let vals: Vec<String> = o
             .parameterisation
@@ -330,9 +335,10 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
             .map(|(p, v)| format!("{} {v:.5}", p.name))
             .collect();
         s += &vals.join(", ");
-        s += "\n  the rest markers cannot tell these apart; a checkerboard recording \
-              (`calibrate ummr --rest`) can, and `calibrate mbsc --near <its file>` or the \
-              daemon's last good calibration then takes the nearest\n";
+        s += "\n  the rest markers cannot tell these apart. Boards pressed into the gel at a tilt \
+              (`calibrate ummr --rest`; boards laid flat on a flat gel do not decide it) or \
+              a calibration of the sensor's materials can: `calibrate mbsc --near <that file>`, \
+              or the daemon's last good calibration, then takes the nearest\n";
     }
     s += "\nresiduals:\n";
     for (k, v) in &o.residuals {
@@ -355,6 +361,7 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
     let markers = match &a.rest {
         Some(dir) => {
             let rest = Recording::open(dir).map_err(Failure::usage)?;
+            warn_if_other_sensor(&cfg, &rest);
             rest_observations(&rest, &cfg, &cfg.values, 64)?
         }
         None => Vec::new(),
@@ -406,10 +413,29 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
     let mut o = run_mbsc(&cfg, &obs, method, a.seed)?;
     if let (Some(f), Some(p)) = (&near, &a.near) {
         let before = o.x.clone();
-        o = crate::pipeline::calibrate::resolve_ambiguity(o, Some(&f.values));
-        if o.x != before {
+        let undecided = f.parameters.iter().any(|q| !q.alternatives.is_empty());
+        o = crate::pipeline::calibrate::resolve_ambiguity(
+            o,
+            Some(crate::pipeline::calibrate::Reference {
+                values: &f.values,
+                name: format!("--near {}", p.display()),
+                undecided,
+            }),
+        );
+        if o.alternatives.is_empty() {
             eprintln!(
-                "took the solution nearest {} (the best fit is listed below as another solution)",
+                "--near {}: the fit is not ambiguous; it decides nothing",
+                p.display()
+            );
+        } else if o.x != before {
+            eprintln!(
+                "--near {}: took the solution nearest it (the best fit is listed below as \
+                 another solution)",
+                p.display()
+            );
+        } else {
+            eprintln!(
+                "--near {}: the best fit is also the solution nearest it",
                 p.display()
             );
         }
