@@ -203,7 +203,7 @@ pub fn nominal(cfg: &SensorConfig) -> Active {
 /// What decides between equally good self-calibrations: another calibration's values.
 pub struct Reference<'a> {
     pub values: &'a Values,
-    /// Named in the log: "the last good calibration (<path>)", "--near <path>".
+    /// Named in the log: `the last good calibration (PATH)`, `--near PATH`.
     pub name: String,
     /// The reference is itself a self-calibration that could not choose (its file lists other
     /// solutions): taking the solution nearest it keeps the answer steady from run to run, but
