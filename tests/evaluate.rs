@@ -220,6 +220,18 @@ fn evaluate_skips_rows_without_inputs_and_rejects_bad_input() {
         .arg(d.join("probe")));
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("NAME=FILE"));
+    // A name of one of the evaluation's own rows would make two rows of that name.
+    let bad = run(bin()
+        .args([
+            "evaluate",
+            "--config",
+            "tip",
+            "--calibration",
+            "ummr=x.json",
+        ])
+        .arg(d.join("probe")));
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("own rows"));
     let bad = run(bin()
         .args(["calibrate", "mbsc", "--method", "best"])
         .arg(d.join("rest")));

@@ -94,6 +94,47 @@ fn stereo_views(views: &[BoardView]) -> Vec<StereoView> {
         .collect()
 }
 
+/// Rows the evaluation names itself; `-alt<k>` rows follow the MBSC ones.
+const BUILT_IN_ROWS: [&str; 9] = [
+    "ttm",
+    "cpam",
+    "ummr",
+    "ummr-f1",
+    "ummr-f2",
+    "mbsc-paper",
+    "mbsc",
+    "ummr+mbsc",
+    "oracle",
+];
+
+/// The `--calibration NAME=FILE` arguments, read: each name its own row, each file this sensor's.
+fn calibration_args(
+    specs: &[String],
+    sensor_id: &str,
+) -> CliResult<Vec<(String, String, CalibrationFile)>> {
+    let mut out: Vec<(String, String, CalibrationFile)> = Vec::new();
+    for spec in specs {
+        let (name, file) = spec
+            .split_once('=')
+            .filter(|(n, f)| !n.is_empty() && !f.is_empty())
+            .ok_or_else(|| Failure::usage(anyhow!("--calibration `{spec}`: expected NAME=FILE")))?;
+        if BUILT_IN_ROWS.contains(&name) || name.contains("-alt") {
+            return Err(Failure::usage(anyhow!(
+                "--calibration `{spec}`: `{name}` is the name of one of the evaluation's own rows; \
+                 choose another (e.g. `my-{name}`)"
+            )));
+        }
+        if out.iter().any(|(n, _, _)| n == name) {
+            return Err(Failure::usage(anyhow!(
+                "--calibration `{spec}`: the name `{name}` is given twice"
+            )));
+        }
+        let f = CalibrationFile::read_for(Path::new(file), sensor_id).map_err(Failure::usage)?;
+        out.push((name.to_string(), file.to_string(), f));
+    }
+    Ok(out)
+}
+
 fn open(p: &Path) -> CliResult<Recording> {
     Recording::open(p).map_err(Failure::usage)
 }
@@ -108,6 +149,8 @@ fn open_for(p: &Path, cfg: &crate::config::SensorConfig) -> CliResult<Recording>
 pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let rec = open(&a.recording)?;
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
+    // Checked before the minutes of detection and calibration.
+    let extra = calibration_args(&a.calibrations, &cfg.id)?;
     let (samples, missed) = probe_samples(&rec)?;
     if samples.is_empty() {
         return Err(Failure::usage(anyhow!(
@@ -220,16 +263,12 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         }
         _ => notes.push("ummr+mbsc skipped: needs --checkerboard and --rest".into()),
     }
-    for spec in &a.calibrations {
-        let (name, file) = spec
-            .split_once('=')
-            .ok_or_else(|| Failure::usage(anyhow!("--calibration `{spec}`: expected NAME=FILE")))?;
-        let f = CalibrationFile::read_for(Path::new(file), &cfg.id).map_err(Failure::usage)?;
+    for (name, file, f) in &extra {
         let mut v = cfg.values.clone();
         for (k, x) in f.values.iter() {
             v.set(k, *x);
         }
-        models.push((name.to_string(), model_at(&cfg, &v, file)?));
+        models.push((name.clone(), model_at(&cfg, &v, file)?));
     }
     let oracle = match rec.true_values() {
         Some(v) => {
