@@ -633,3 +633,22 @@ fn run_refuses_to_replace_another_sensors_calibration_file() {
         "the file was touched"
     );
 }
+
+#[test]
+fn project_says_how_many_points_have_no_image() {
+    let input = tmp("project-unseen.csv");
+    // One point in the gel, one far outside either camera's view.
+    std::fs::write(&input, "x,y,z\n4,0,25\n500,0,25\n").unwrap();
+    let out = run(bin().args(["project", "--config", "tip"]).arg(&input));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 3, "{text}");
+    assert!(!lines[1].starts_with(','), "{text}");
+    assert_eq!(lines[2], ",,,", "{text}");
+    assert!(
+        stderr(&out).contains("1 of 2 points have no image"),
+        "{}",
+        stderr(&out)
+    );
+}

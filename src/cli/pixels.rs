@@ -167,6 +167,8 @@ pub fn project(a: ProjectArgs) -> CliResult {
     let rows = read_csv(&a.points, 3)?;
     let mut w = output(&a.output)?;
     writeln!(w, "ul,vl,ur,vr")?;
+    let mut unseen = 0;
+    let total = rows.len();
     for r in rows {
         let Some(r) = r else {
             writeln!(w, ",,,")?;
@@ -174,6 +176,9 @@ pub fn project(a: ProjectArgs) -> CliResult {
         };
         let x = Vec3::new(r[0], r[1], r[2]);
         let (l, rr) = model.project_pair(&x);
+        if l.is_none() || rr.is_none() {
+            unseen += 1;
+        }
         match (l, rr) {
             (Some(l), Some(rr)) => writeln!(w, "{:.9},{:.9},{:.9},{:.9}", l.x, l.y, rr.x, rr.y)?,
             (Some(l), None) => writeln!(w, "{:.9},{:.9},,", l.x, l.y)?,
@@ -182,6 +187,12 @@ pub fn project(a: ProjectArgs) -> CliResult {
         }
     }
     w.flush()?;
+    if unseen > 0 {
+        tracing::warn!(
+            "{unseen} of {total} points have no image in one or both cameras (outside the view, \
+             not in the gel, or behind total internal reflection; written as empty fields)"
+        );
+    }
     Ok(())
 }
 
