@@ -211,6 +211,12 @@ pub fn marker_visibility(model: &StereoModel, markers: &[Vec3]) -> (usize, f64) 
     (n, if n > 0 { err / n as f64 } else { f64::NAN })
 }
 
+/// Six significant digits, written as short as they go: an imported calibration's coefficients
+/// carry seventeen.
+fn short(k: f64) -> String {
+    format!("{}", format!("{k:.5e}").parse::<f64>().unwrap_or(k))
+}
+
 pub fn info(a: InfoArgs) -> CliResult {
     if a.toml {
         // Validated first, so that what is printed is a configuration that loads.
@@ -225,15 +231,16 @@ pub fn info(a: InfoArgs) -> CliResult {
         println!("design: {}", d.title());
     }
     for (side, c) in [("left", &cfg.rig.left), ("right", &cfg.rig.right)] {
+        let dist: Vec<String> = c.distortion.to_array().iter().map(|k| short(*k)).collect();
         println!(
-            "{side:>5} camera: {}x{}  f = ({:.2}, {:.2})  c = ({:.2}, {:.2})  dist = {:?}",
+            "{side:>5} camera: {}x{}  f = ({:.2}, {:.2})  c = ({:.2}, {:.2})  dist = [{}]",
             c.width,
             c.height,
             c.fx,
             c.fy,
             c.cx,
             c.cy,
-            c.distortion.to_array()
+            dist.join(", ")
         );
     }
     let t = cfg.rig.translation;
@@ -283,4 +290,15 @@ pub fn info(a: InfoArgs) -> CliResult {
         board(cfg.air_board)
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn coefficients_are_shown_to_six_significant_digits() {
+        assert_eq!(super::short(-0.15227222972653642), "-0.152272");
+        assert_eq!(super::short(0.0005944763054859083), "0.000594476");
+        assert_eq!(super::short(-0.011), "-0.011");
+        assert_eq!(super::short(0.0), "0");
+    }
 }
