@@ -652,3 +652,88 @@ fn project_says_how_many_points_have_no_image() {
         stderr(&out)
     );
 }
+
+/// A reference calibration (boards and many rest frames, here the recording's truth with the
+/// deviations such a calibration reports) anchors `calibrate mbsc --anchor` and the daemon's
+/// start-up; a missing or unusable one is a usage error before anything runs.
+#[test]
+fn a_reference_calibration_anchors_the_self_calibration() {
+    use gelstereo::calibration::CalibrationFile;
+    use gelstereo::recording::Recording;
+    let rest = simulated(
+        "anchor-rest",
+        &[
+            "--config",
+            "tip",
+            "--scene",
+            "rest",
+            "--frames",
+            "12",
+            "--perturb",
+            "--seed",
+            "2",
+        ],
+    );
+    let rec = Recording::open(&rest).unwrap();
+    let cfg = rec.config();
+    let truth = rec.true_values().unwrap().clone();
+    let std: Vec<f64> = cfg
+        .parameterisation
+        .names()
+        .map(|n| if n.starts_with("mu") { 0.003 } else { 0.002 })
+        .collect();
+    let reference = CalibrationFile::new(&cfg.id, "ummr+mbsc", truth.clone())
+        .with_parameters(&cfg.parameterisation, Some(&std));
+    let path = tmp("anchor-reference.json");
+    reference.write_atomic(&path).unwrap();
+
+    let out_file = tmp("anchor-mbsc.json");
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--anchor"])
+        .arg(&path)
+        .arg("--out")
+        .arg(&out_file)
+        .arg(&rest));
+    assert!(out.status.success(), "{}", stderr(&out));
+    let got = CalibrationFile::read(&out_file).unwrap();
+    for (n, s) in cfg.parameterisation.names().zip(&std) {
+        let e = got.values.get(n).unwrap() - truth.get(n).unwrap();
+        assert!(e.abs() < 3.0 * s, "{n}: {e}");
+    }
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--method", "paper", "--anchor"])
+        .arg(&path)
+        .arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+
+    let daemon = tmp("anchor-daemon.json");
+    let _ = std::fs::remove_file(&daemon);
+    let out = run(bin()
+        .args(["run", "--no-ros", "--fast", "--reference"])
+        .arg(&path)
+        .arg("--calibration")
+        .arg(&daemon)
+        .args(["--source", "replay"])
+        .arg(&rest));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("anchored to the reference calibration"),
+        "{err}"
+    );
+    // The reference is read only: the daemon saves to its own calibration file.
+    assert_eq!(CalibrationFile::read(&path).unwrap().method, "ummr+mbsc");
+    let saved = CalibrationFile::read(&daemon).unwrap();
+    for (n, s) in cfg.parameterisation.names().zip(&std) {
+        let e = saved.values.get(n).unwrap() - truth.get(n).unwrap();
+        assert!(e.abs() < 3.0 * s, "daemon {n}: {e}");
+    }
+    let out = run(bin().args(["run", "--no-ros", "--reference", "/nonexistent/ref.json"]));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("startup.reference")
+            && stderr(&out).contains("/nonexistent/ref.json"),
+        "{}",
+        stderr(&out)
+    );
+}

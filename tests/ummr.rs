@@ -3,7 +3,9 @@
 
 mod common;
 use common::*;
+use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
 use gelstereo::calibration::ummr::{self, UmmrOptions, Weights};
+use gelstereo::calibration::CalibrationFile;
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::Rng;
 use gelstereo::sensor::PaperDesign;
@@ -88,7 +90,6 @@ fn ummr_matches_the_oracle_on_biotip() {
 /// plane still leaves a weak (mu1, d_xy) direction, reported by the deviations.
 #[test]
 fn boards_on_the_contact_plane_pin_the_depth_shift_on_tip() {
-    use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
     let design = PaperDesign::Tip;
     let cfg = SensorConfig::builtin(design.name()).unwrap();
     let square = cfg.board.unwrap().square;
@@ -154,22 +155,27 @@ fn boards_on_the_contact_plane_pin_the_depth_shift_on_tip() {
 }
 
 /// Boards pressed into a flat gel measure the gel's index directly (a wrong one stretches a tilted
-/// board in depth), which the rest markers cannot: jointly they pick the truth's floor of the
-/// (mu1, mu2) valley that the markers alone leave open (`tests/ambiguity.rs`). Measured (seeds
-/// 1-3): Tip 1.02x, 1.62x, 1.09x the oracle, Palm2.0 1.70x, 1.08x, 1.12x, mu2 within 0.004 of the
-/// truth. Short of 1.15x on Tip seed 2 and Palm2.0 seed 1: the plate's distance against its index
-/// is left to the markers, and the reported deviations are too small there (d_xy 0.005 mm for a
-/// 0.03 mm error, mu2 0.0004 for 0.003): the board terms are weighted as if independent.
+/// board in depth), which the rest markers cannot; the markers fix where the stack sits, which a
+/// board of free pose cannot. What neither sees well is the plate's distance against its index
+/// (their paraxial combination d + t/mu1 is all an image of a flat stack shows): that direction is
+/// set by the angle dependence of refraction alone, so it takes enough marker frames. The bundle
+/// adjustment of boards and markers (`calibration::bundle`) uses all of it and reports honest
+/// deviations. Measured (seeds 1-4, 20 pressed boards): with 256 rest frames Tip 0.99-1.004x and
+/// Palm2.0 1.00-1.03x the oracle; with 16, 1.00-1.56x and 1.03-2.01x, the worst 0.9 and 2.3
+/// deviations off; the squared UMMR terms alone were 1.02-1.62x and 1.08-1.70x at 16.
+/// Anchored to that calibration (`mbsc::Anchor`), the daemon's start-up self-calibration of 10
+/// frames is 0.99-1.03x (1.02-7.6x alone), and after a 10 K warming of both indices 1.00-1.04x,
+/// where keeping the old calibration would give up to 1.43x.
 #[test]
-fn pressed_boards_with_the_rest_markers_pin_the_gel_index_on_flat_designs() {
+fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
     for (design, tilt, depth) in [
         (PaperDesign::Tip, 10.0, 2.5),
         (PaperDesign::Palm2, 8.0, 1.5),
     ] {
         let cfg = SensorConfig::builtin(design.name()).unwrap();
         let square = cfg.board.unwrap().square;
-        for seed in 1..=3u64 {
-            let (truth, obs) = true_sensor(&cfg, seed);
+        for seed in 1..=4u64 {
+            let (truth, obs) = true_sensor_frames(&cfg, seed, 256);
             let pts = probe_points(&cfg, &truth, design, seed);
             let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
             let views = board_views(&cfg, &truth, 20, tilt, depth, seed);
@@ -184,14 +190,72 @@ fn pressed_boards_with_the_rest_markers_pin_the_gel_index_on_flat_designs() {
             )
             .unwrap();
             let ratio = mede(&cfg.model_at(&o.values).unwrap(), &pts) / oracle;
-            let mu2 = o.values.get("mu2").unwrap() - truth.get("mu2").unwrap();
+            let truth_x = cfg.parameterisation.to_vector(&truth);
+            let z: Vec<String> = o
+                .parameterisation
+                .names()
+                .enumerate()
+                .map(|(k, n)| format!("{n} {:+.2}", (o.x[k] - truth_x[k]) / o.std[k]))
+                .collect();
             eprintln!(
-                "{design:?} seed {seed}: joint (pressed boards + rest markers) {ratio:.3}x the \
-                 oracle, mu2 off by {mu2:+.5}, {:.2} s",
-                o.seconds
+                "{design:?} seed {seed}: boards + 256 rest frames, bundle adjusted: {ratio:.3}x \
+                 the oracle, {:.2} s; errors in deviations: {}",
+                o.seconds,
+                z.join(", ")
             );
-            assert!(mu2.abs() < 0.005, "{design:?} seed {seed}: mu2 {mu2}");
-            assert!(ratio < 2.0, "{design:?} seed {seed}: {ratio}");
+            assert!(o.residuals.contains_key("board_reprojection_rms_px"));
+            assert!(ratio <= 1.15, "{design:?} seed {seed}: {ratio}");
+            // The deviations are honest: every error within four of them.
+            for (k, (x, t)) in o.x.iter().zip(&truth_x).enumerate() {
+                let e = (x - t) / o.std[k];
+                assert!(e.abs() < 4.0, "{design:?} seed {seed}: parameter {k} {e}");
+            }
+            // The daemon's start-up self-calibration (10 fresh rest frames) anchored to this
+            // calibration keeps its accuracy; alone it cannot (the bound of 10 frames).
+            let file = CalibrationFile::from_outcome(&cfg.id, &o);
+            let anchor = mbsc::Anchor::from_file(&cfg, &file).unwrap();
+            let fresh = rest_observations(&cfg, &truth, seed + 100, 10);
+            let start_up = |anchor: Option<mbsc::Anchor>| {
+                let opts = MbscOptions {
+                    prior: true,
+                    anchor,
+                    ..Default::default()
+                };
+                let s = mbsc::calibrate(&cfg, &fresh, Method::Absolute, &opts, |_, _| {}).unwrap();
+                mede(&cfg.model_at(&s.values).unwrap(), &pts) / oracle
+            };
+            let (alone, anchored) = (start_up(None), start_up(Some(anchor.clone())));
+            // Ten kelvin warmer since (dn/dT about -1.3e-4/K for acrylic, -4e-4/K for silicone):
+            // the anchored self-calibration follows what the markers see of it, where keeping
+            // the anchor's values would not.
+            let mut warm = truth.clone();
+            warm.set("mu1", truth.get("mu1").unwrap() - 0.0013);
+            warm.set("mu2", truth.get("mu2").unwrap() - 0.004);
+            let warm_model = cfg.model_at(&warm).unwrap();
+            let warm_pts = probe_points(&cfg, &warm, design, seed);
+            let warm_oracle = mede(&warm_model, &warm_pts);
+            let warm_obs = rest_observations(&cfg, &warm, seed + 200, 10);
+            let opts = MbscOptions {
+                prior: true,
+                anchor: Some(anchor),
+                ..Default::default()
+            };
+            let m = mbsc::calibrate(&cfg, &warm_obs, Method::Absolute, &opts, |_, _| {}).unwrap();
+            let followed = mede(&cfg.model_at(&m.values).unwrap(), &warm_pts) / warm_oracle;
+            let stale = mede(&cfg.model_at(&o.values).unwrap(), &warm_pts) / warm_oracle;
+            eprintln!(
+                "{design:?} seed {seed}: start-up MBSC of 10 frames {alone:.3}x alone, \
+                 {anchored:.3}x anchored; 10 K warmer: {followed:.3}x anchored, {stale:.3}x with \
+                 the old calibration kept"
+            );
+            assert!(
+                anchored <= 1.15,
+                "{design:?} seed {seed}: anchored {anchored}"
+            );
+            assert!(
+                followed <= 1.15,
+                "{design:?} seed {seed}: 10 K warmer {followed}"
+            );
         }
     }
 }

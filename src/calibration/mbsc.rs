@@ -67,7 +67,54 @@ pub struct MbscOptions {
     pub ambiguity_search: bool,
     /// The prior's standard deviation as a fraction of each parameter's bound interval.
     pub prior_width: f64,
+    /// A calibration to refine rather than replace (ours only): see [`Anchor`].
+    pub anchor: Option<Anchor>,
 }
+
+/// An earlier calibration of the same sensor as a Gaussian prior on the design parameters: its
+/// values and standard deviations, in the configuration's parameterisation order (a parameter with
+/// no finite deviation is left free). Behind a flat plate the rest markers of a few frames barely
+/// see the plate's distance against its index (the Cramer-Rao bound of 16 frames is several times
+/// the oracle's error); a calibration from pressed boards and many rest frames pins it. Anchored,
+/// the self-calibration keeps that knowledge and still follows what the markers do see (a drift of
+/// the gel's index, a plate that moved).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Anchor {
+    pub x: Vec<f64>,
+    pub std: Vec<f64>,
+}
+
+impl Anchor {
+    /// The anchor of a calibration file for `cfg`: each parameter by name, deviations inflated to
+    /// at least `ANCHOR_MIN_FRACTION` of its bound interval (the file's deviations are for the
+    /// noise of its data, not for the sensor changing since).
+    pub fn from_file(cfg: &SensorConfig, f: &super::CalibrationFile) -> Result<Self, String> {
+        let mut x = Vec::new();
+        let mut std = Vec::new();
+        for p in &cfg.parameterisation.params {
+            let e = f.parameters.iter().find(|e| e.name == p.name);
+            let value = e
+                .map(|e| e.value)
+                .or_else(|| f.values.get(&p.name).ok())
+                .ok_or_else(|| format!("it has no value for the parameter `{}`", p.name))?;
+            let floor = ANCHOR_MIN_FRACTION * (p.upper - p.lower);
+            x.push(value);
+            std.push(
+                e.and_then(|e| e.std)
+                    .filter(|s| s.is_finite())
+                    .map_or(f64::INFINITY, |s| s.max(floor)),
+            );
+        }
+        if std.iter().all(|s| !s.is_finite()) {
+            return Err("it reports no standard deviation for any parameter".into());
+        }
+        Ok(Self { x, std })
+    }
+}
+
+/// Floor of an anchor's deviation, as a fraction of the parameter's bound interval: 1e-3 is 0.0004
+/// of an index and 0.006 mm of a plate distance, below what moves the MEDE by a few percent.
+pub const ANCHOR_MIN_FRACTION: f64 = 1e-3;
 
 impl Default for MbscOptions {
     fn default() -> Self {
@@ -84,6 +131,7 @@ impl Default for MbscOptions {
             prior: false,
             ambiguity_search: true,
             prior_width: PRIOR_WIDTH,
+            anchor: None,
         }
     }
 }
@@ -575,6 +623,15 @@ pub fn calibrate(
                         0.0
                     });
                 }
+                if let Some(a) = &opts.anchor {
+                    for (k, (m, s)) in a.x.iter().zip(&a.std).enumerate().take(x.len()) {
+                        out.push(if noise.is_finite() && s.is_finite() {
+                            (x[k] - m) / s * noise
+                        } else {
+                            0.0
+                        });
+                    }
+                }
                 for i in 0..n {
                     let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
                     let (l, r) = prep.raw[i];
@@ -600,13 +657,24 @@ pub fn calibrate(
         residuals_with(&params, x, out, noise, f64::NAN)
     };
     let mut noise = f64::INFINITY;
-    if method == Method::Absolute && opts.prior {
+    let anchor = opts.anchor.as_ref().filter(|_| method == Method::Absolute);
+    if method == Method::Absolute && (opts.prior || anchor.is_some()) {
         // The pixel noise, from the reprojection residuals of a first polish without the prior.
         let first = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
         let m = first.residuals.saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
     }
     let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+    if let Some(a) = anchor {
+        // The anchor's basin, which the global search (blind to the anchor) may not have found.
+        let from: Vec<f64> = (0..lo.len())
+            .map(|k| a.x.get(k).map_or(de.x[k], |v| v.clamp(lo[k], hi[k])))
+            .collect();
+        let near = polish::minimise(|x, o| residuals_of(x, o, noise), &from, &lo, &hi, &opts.lm);
+        if near.cost < lm.cost {
+            lm = near;
+        }
+    }
     // The global search ranks basins by 3D distances, the polish by reprojection: look along the
     // weak direction for other floors of the reprojection cost and report them. One that fits
     // clearly better (by more than the ambiguity band) replaces the search's basin; within the

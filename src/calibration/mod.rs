@@ -1,6 +1,7 @@
 //! Calibration: the calibration file format, in-air stereo calibration from checkerboards
 //! (Zhang's method), the CPAM baseline, UMMR and MBSC.
 
+pub mod bundle;
 pub mod cpam;
 pub mod crb;
 pub mod evolution;

@@ -6,6 +6,7 @@
 //! differential evolution finds the basin; Levenberg-Marquardt on the squared terms polishes it and
 //! gives the uncertainties.
 
+use super::bundle::{self, BundleOptions};
 use super::evolution::{self, DeOptions};
 use super::mbsc::Outcome;
 use super::polish::{self, LmOptions};
@@ -73,6 +74,10 @@ pub struct UmmrOptions {
     /// reconstruction in depth, which behind a flat plate is what a wrong (mu1, d_xy) pair does;
     /// the plane of known offset is an absolute reference that can.
     pub board_on_contact: bool,
+    /// With rest markers, finish with the bundle adjustment of boards and markers
+    /// ([`super::bundle`]); off (or with `board_on_contact`), the polished squared UMMR terms
+    /// are the answer.
+    pub bundle: bool,
 }
 
 impl Default for UmmrOptions {
@@ -87,6 +92,7 @@ impl Default for UmmrOptions {
             lm: LmOptions::default(),
             normalisation_samples: 64,
             board_on_contact: false,
+            bundle: true,
         }
     }
 }
@@ -300,6 +306,7 @@ pub fn calibrate_joint(
         return Err(UmmrError::NoParameters);
     }
     let base = cfg.model();
+    let input_views = views;
     let views: Vec<View> = views
         .iter()
         .filter_map(|v| prepare(&base, v, square))
@@ -460,9 +467,28 @@ pub fn calibrate_joint(
     } else {
         de.x.clone()
     };
+    // With rest markers, the bundle adjustment of boards and markers is the efficient estimate
+    // from the same data (see `bundle`); the squared UMMR terms above only start it. It frees
+    // every board's pose, so boards held to the contact plane keep the terms' answer.
+    let (mut x, mut std, mut bundle_terms) = (x, lm.std, None);
+    if !rest.is_empty() && opts.bundle && !opts.board_on_contact {
+        match bundle::Problem::new(cfg, input_views, square, markers)
+            .and_then(|p| p.solve(&x, &BundleOptions::default()))
+        {
+            Ok(s) => {
+                bundle_terms = Some((s.board_rms_px, s.marker_rms_px));
+                (x, std) = (s.x, s.std);
+            }
+            Err(e) => tracing::warn!("joint calibration: bundle adjustment skipped: {e}"),
+        }
+    }
     let values = params.apply(&cfg.values, &x);
     let mut residuals = BTreeMap::new();
     residuals.insert("objective".into(), objective(&x));
+    if let Some((b, m)) = bundle_terms {
+        residuals.insert("board_reprojection_rms_px".into(), b);
+        residuals.insert("marker_reprojection_rms_px".into(), m);
+    }
     if let Some(f) = raw4(&x) {
         residuals.insert("f1_mean_distance_error_mm".into(), f[0]);
         residuals.insert("f2_mean_abs_cosine".into(), f[1]);
@@ -482,7 +508,7 @@ pub fn calibrate_joint(
         values,
         parameterisation: params,
         x,
-        std: lm.std,
+        std,
         alternatives: Vec::new(),
         residuals,
         markers_used: views.iter().map(|v| v.grid.len()).sum::<usize>() + rest.len(),

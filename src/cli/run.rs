@@ -36,6 +36,11 @@ pub struct RunArgs {
     /// Calibration file (default: the state directory's `<sensor id>.json`).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
+    /// A calibration file the start-up self-calibration refines rather than replaces (one from
+    /// `gelstereo calibrate ummr --rest`: boards pressed at a tilt and many rest frames); read
+    /// only. Needed on flat designs, whose rest markers of a few frames cannot pin the plate.
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
     /// Record the published messages to an MCAP file.
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -130,6 +135,9 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     }
     if let Some(c) = &args.calibration {
         raw.calibration_file = Some(absolute(c));
+    }
+    if let Some(r) = &args.reference {
+        raw.startup.reference = Some(absolute(r));
     }
     if let Some(r) = &args.record {
         raw.record = Some(absolute(r));

@@ -83,6 +83,9 @@ pub struct RawStartup {
     pub persist: Option<bool>,
     /// Seconds to wait for the gel to be still (not in contact) before falling back.
     pub max_wait_s: Option<f64>,
+    /// A calibration file the self-calibration refines (anchors to) rather than replaces: one
+    /// from pressed boards and many rest frames (`gelstereo calibrate ummr --rest`). Read only.
+    pub reference: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -211,12 +214,23 @@ pub struct DaemonConfig {
     /// it falls back to the last good calibration or the nominal values.
     pub startup_max_wait: Duration,
     pub persist: bool,
+    /// `[startup] reference`: the calibration the self-calibration is anchored to.
+    pub reference: Option<StartupReference>,
     pub frame_queue: usize,
     pub cloud_queue: usize,
     pub gate: QualityGate,
     pub contact: ContactParams,
     pub record: Option<PathBuf>,
     pub ros: RosConfig,
+}
+
+/// A reference calibration, read and checked once at start.
+#[derive(Clone, Debug)]
+pub struct StartupReference {
+    pub path: PathBuf,
+    /// The method that made it (`ummr+mbsc`, ...), for the log.
+    pub method: String,
+    pub anchor: crate::calibration::mbsc::Anchor,
 }
 
 /// Default rest frames averaged for a self-calibration. More help behind flat layers, where the
@@ -604,6 +618,31 @@ impl DaemonConfig {
             ));
         }
 
+        let reference = match (&raw.startup.reference, &sensor) {
+            (Some(path), Some(sensor)) => {
+                let path = rel(path);
+                let read = crate::calibration::CalibrationFile::read_for(&path, &sensor.id)
+                    .map_err(|e| e.to_string())
+                    .and_then(|f| {
+                        crate::calibration::mbsc::Anchor::from_file(sensor, &f)
+                            .map(|a| (f.method, a))
+                            .map_err(|e| format!("{}: {e}", path.display()))
+                    });
+                match read {
+                    Ok((method, anchor)) => Some(StartupReference {
+                        path,
+                        method,
+                        anchor,
+                    }),
+                    Err(e) => {
+                        p.push(Problem::new("startup.reference", e));
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+
         match (sensor, source) {
             (Some(sensor), Some(mut source)) if p.is_empty() => {
                 if let SourceConfig::V4l2(v) = &mut source {
@@ -629,6 +668,7 @@ impl DaemonConfig {
                     startup_rest_frames,
                     startup_max_wait: Duration::from_secs_f64(max_wait_s.clamp(0.0, 1e6)),
                     persist: raw.startup.persist.unwrap_or(true),
+                    reference,
                     frame_queue,
                     cloud_queue,
                     gate,

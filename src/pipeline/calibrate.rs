@@ -99,9 +99,15 @@ pub fn observations(rest: &[Option<PixelPair>]) -> Vec<Observation> {
 /// Our MBSC with the weak prior towards the nominal design: on flat designs one direction of
 /// (mu1, mu2, d) is barely seen by the markers, and without the prior it runs into a bound,
 /// where the gate would reject the calibration for a pinned parameter.
-pub fn self_calibrate(cfg: &SensorConfig, obs: &[Observation]) -> Result<Outcome, String> {
+/// With an `anchor` (the daemon's `[startup] reference`) it refines that calibration.
+pub fn self_calibrate(
+    cfg: &SensorConfig,
+    obs: &[Observation],
+    anchor: Option<&mbsc::Anchor>,
+) -> Result<Outcome, String> {
     let opts = MbscOptions {
         prior: true,
+        anchor: anchor.cloned(),
         ..MbscOptions::default()
     };
     mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {}).map_err(|e| e.to_string())

@@ -585,7 +585,15 @@ fn fresh(
     obs: &[crate::calibration::mbsc::Observation],
 ) -> Result<(Active, Outcome), String> {
     let s = &cfg.sensor;
-    let o = calibrate::self_calibrate(s, obs)?;
+    let anchor = cfg.reference.as_ref().map(|r| {
+        tracing::info!(
+            "self-calibration anchored to the reference calibration {} ({})",
+            r.path.display(),
+            r.method
+        );
+        &r.anchor
+    });
+    let o = calibrate::self_calibrate(s, obs, anchor)?;
     let o = if o.alternatives.is_empty() {
         o
     } else {

@@ -63,6 +63,12 @@ pub struct MbscArgs {
     /// `calibrate ummr`, say), as the daemon does with its last good calibration.
     #[arg(long, value_name = "FILE")]
     pub near: Option<PathBuf>,
+    /// Refine this calibration file rather than replace it (ours only): its values and
+    /// deviations are a prior, as the daemon's `[startup] reference` is. A calibration from
+    /// pressed boards and many rest frames (`calibrate ummr --rest`) pins what a few rest frames
+    /// of a flat design cannot.
+    #[arg(long, value_name = "FILE")]
+    pub anchor: Option<PathBuf>,
     /// Seed of the differential evolution.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -211,8 +217,12 @@ pub(crate) fn run_mbsc(
     obs: &[mbsc::Observation],
     method: Method,
     seed: u64,
+    anchor: Option<mbsc::Anchor>,
 ) -> CliResult<Outcome> {
-    let mut opts = MbscOptions::default();
+    let mut opts = MbscOptions {
+        anchor,
+        ..MbscOptions::default()
+    };
     opts.de.seed = seed;
     let b = bar(opts.de.max_generations as u64, method.name(), "generations");
     let out = mbsc::calibrate(cfg, obs, method, &opts, |g, _| b.set_position(g as u64))
@@ -409,8 +419,24 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         ),
         None => None,
     };
+    let anchor = match &a.anchor {
+        Some(p) if method == Method::Absolute => Some(
+            CalibrationFile::read_for(p, &cfg.id)
+                .map_err(|e| e.to_string())
+                .and_then(|f| {
+                    mbsc::Anchor::from_file(&cfg, &f).map_err(|e| format!("{}: {e}", p.display()))
+                })
+                .map_err(|e| Failure::usage(anyhow!("--anchor: {e}")))?,
+        ),
+        Some(_) => {
+            return Err(Failure::usage(anyhow!(
+                "--anchor needs --method ours (the paper's method has no prior)"
+            )))
+        }
+        None => None,
+    };
     let obs = rest_observations(&rec, &cfg, &values, a.frames)?;
-    let mut o = run_mbsc(&cfg, &obs, method, a.seed)?;
+    let mut o = run_mbsc(&cfg, &obs, method, a.seed, anchor)?;
     if let (Some(f), Some(p)) = (&near, &a.near) {
         let before = o.x.clone();
         let undecided = f.parameters.iter().any(|q| !q.alternatives.is_empty());
