@@ -38,6 +38,9 @@ pub struct EvaluateArgs {
     /// Rest recording: the paper's MBSC and ours.
     #[arg(long)]
     pub rest: Option<PathBuf>,
+    /// Average the rest markers over at most this many frames.
+    #[arg(long, default_value_t = 64)]
+    pub rest_frames: usize,
     /// In-air checkerboard recording: TTM with cameras calibrated from it (default: the
     /// configuration's in-air cameras).
     #[arg(long)]
@@ -203,7 +206,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
             &open_for(dir, &cfg)?,
             &cfg,
             &cfg.values,
-            64,
+            a.rest_frames,
         )?),
         None => None,
     };

@@ -33,6 +33,10 @@ pub struct UmmrArgs {
     /// Rest recording to calibrate jointly with (the boards and our MBSC's marker terms).
     #[arg(long)]
     pub rest: Option<PathBuf>,
+    /// Average the rest markers over at most this many frames (the flat designs need about
+    /// 256 to pin the plate's distance against its index).
+    #[arg(long, default_value_t = 64)]
+    pub rest_frames: usize,
     /// Seed of the differential evolution.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -372,7 +376,7 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
         Some(dir) => {
             let rest = Recording::open(dir).map_err(Failure::usage)?;
             warn_if_other_sensor(&cfg, &rest);
-            rest_observations(&rest, &cfg, &cfg.values, 64)?
+            rest_observations(&rest, &cfg, &cfg.values, a.rest_frames)?
         }
         None => Vec::new(),
     };
