@@ -515,3 +515,125 @@ fn deviated_shells_are_traced_and_projected_exactly() {
     let (_, med, _) = stats(&blobs.iter().map(|b| b.err.norm()).collect::<Vec<_>>());
     assert!(med < 0.05, "median centroid error {med} px");
 }
+
+/// A checkerboard scene's board poses on a flat design, without rendering.
+fn board_run(design: &str, tilt: Option<f64>, seed: u64) -> Simulation {
+    let cfg = SensorConfig::builtin(design).expect("builtin");
+    Simulation::new(
+        &cfg,
+        SimConfig {
+            scene: Scene::Checkerboard,
+            seed,
+            perturb: true,
+            board_tilt_deg: tilt,
+            ..SimConfig::default()
+        },
+    )
+    .unwrap_or_else(|e| panic!("{design}: {e}"))
+}
+
+#[test]
+fn boards_on_flat_gels_are_pressed_in_tilted_every_square_touching_or_laid_flat_at_tilt_0() {
+    use gelstereo::sim::scene::{board_max_depth, default_board_tilt};
+    use gelstereo::sim::RestShape;
+    for design in ["tip", "palm2"] {
+        for seed in [1, 2] {
+            let s = board_run(design, None, seed);
+            let RestShape::Plane { origin, normal } = s.sensor.contact else {
+                panic!("{design}: flat contact");
+            };
+            let max_tilt = default_board_tilt(&s.sensor.config);
+            assert_eq!(s.board_tilt(), Some(max_tilt));
+            let limit = board_max_depth(&s.sensor.config);
+            // Depth below the rest surface of a board-frame point.
+            let below = |pose: &gelstereo::geometry::Iso3, p: Vec3| {
+                (origin - pose.transform_point(&p.into()).coords).dot(&normal)
+            };
+            let (mut tilts, mut presses) = (Vec::new(), Vec::new());
+            for i in 0..s.len() {
+                let View::Board { board, pose, .. } = &s.frame_spec(i).unwrap().view else {
+                    panic!("board scene");
+                };
+                let (w, h) = (board.width(), board.height());
+                let squares = [(0.0, 0.0), (w, 0.0), (w, h), (0.0, h)]
+                    .map(|(x, y)| below(pose, Vec3::new(x, y, 0.0)));
+                let shallowest = squares.iter().copied().fold(f64::INFINITY, f64::min);
+                let deepest = board
+                    .outline()
+                    .iter()
+                    .map(|p| below(pose, *p))
+                    .fold(f64::NEG_INFINITY, f64::max);
+                assert!(
+                    shallowest >= -1e-9,
+                    "{design} frame {i}: a square off the gel"
+                );
+                assert!(
+                    deepest <= limit + 1e-9,
+                    "{design} frame {i}: {deepest} mm deep"
+                );
+                let tilt = (pose.rotation * Vec3::z())
+                    .dot(&normal)
+                    .clamp(-1.0, 1.0)
+                    .acos()
+                    .to_degrees();
+                assert!(tilt <= max_tilt + 1e-9, "{design} frame {i}: tilt {tilt}");
+                tilts.push(tilt);
+                presses.push(shallowest);
+            }
+            let range = |v: &[f64]| {
+                v.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+                    - v.iter().copied().fold(f64::INFINITY, f64::min)
+            };
+            eprintln!(
+                "{design} seed {seed}: tilts {:.1}..{:.1} deg, shallowest square corner \
+                 {:.2}..{:.2} mm in",
+                tilts.iter().copied().fold(f64::INFINITY, f64::min),
+                tilts.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                presses.iter().copied().fold(f64::INFINITY, f64::min),
+                presses.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            );
+            // 15 uniform draws: tilts over most of the range, the press over several depths.
+            assert!(range(&tilts) > 0.4 * max_tilt, "{design}: tilts {tilts:?}");
+            assert!(
+                tilts.iter().filter(|t| **t > 1.0).count() >= 10,
+                "{design}: {tilts:?}"
+            );
+            assert!(range(&presses) > 0.4, "{design}: presses {presses:?}");
+            let header = s.header(String::new(), gelstereo::recording::Layout::Pair);
+            let sim = header.simulation.unwrap();
+            assert_eq!(sim["boards_on_contact"], false);
+            assert_eq!(sim["board_tilt_max_deg"], max_tilt);
+
+            // Tilt 0: today's boards, every corner on the contact plane.
+            let flat = board_run(design, Some(0.0), seed);
+            for i in 0..flat.len() {
+                let t = flat.truth(flat.frame_spec(i).unwrap(), i);
+                for c in &t.corners {
+                    let d = (origin - c.position).dot(&normal);
+                    assert!(
+                        d.abs() < 1e-9,
+                        "{design} frame {i}: corner {d} mm off the plane"
+                    );
+                }
+            }
+            let header = flat.header(String::new(), gelstereo::recording::Layout::Pair);
+            assert_eq!(header.simulation.unwrap()["boards_on_contact"], true);
+        }
+    }
+    // Curved contacts take their boards tangent: a tilt there is refused, 0 is today's scene.
+    let cfg = SensorConfig::builtin("biotip").unwrap();
+    let with = |t: f64| {
+        Simulation::new(
+            &cfg,
+            SimConfig {
+                scene: Scene::Checkerboard,
+                frames: Some(2),
+                board_tilt_deg: Some(t),
+                ..SimConfig::default()
+            },
+        )
+    };
+    let e = with(5.0).unwrap_err().to_string();
+    assert!(e.contains("flat contact"), "{e}");
+    assert!(with(0.0).is_ok());
+}

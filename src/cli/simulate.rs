@@ -15,7 +15,8 @@ pub enum SceneArg {
     Rest,
     /// Scripted presses and slides of spherical and flat indenters.
     Press,
-    /// A checkerboard pressed onto the unpainted gel at random poses (UMMR calibration).
+    /// A checkerboard pressed into the unpainted gel at random poses, tilted on flat gels (UMMR
+    /// calibration; see --board-tilt).
     Checkerboard,
     /// The board seen by the bare cameras in air (in-air stereo calibration).
     Air,
@@ -85,6 +86,12 @@ pub struct SimulateArgs {
     /// that a daemon replaying the recording starts up on an untouched gel.
     #[arg(long)]
     pub lead_in: Option<f64>,
+    /// Checkerboard scene on a flat gel (Tip, Palm2.0): largest tilt in degrees of the boards,
+    /// pressed in at a random tilt about a random in-plane axis with every square touching the
+    /// gel (default: Tip 10, others 8); 0 lays them flat on the contact, as
+    /// `calibrate ummr --on-contact` needs. Tilted boards show the gel's index; flat ones do not.
+    #[arg(long, value_name = "DEG")]
+    pub board_tilt: Option<f64>,
     /// Frame rate (frames per second) for the time stamps.
     #[arg(long, default_value_t = 30.0)]
     pub fps: f64,
@@ -136,6 +143,18 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
             "--lead-in must be a non-negative number of seconds"
         )));
     }
+    if a.board_tilt.is_some() && !matches!(a.scene, SceneArg::Checkerboard) {
+        return Err(Failure::usage(anyhow!(
+            "--board-tilt applies to --scene checkerboard"
+        )));
+    }
+    if let Some(t) = a.board_tilt {
+        if !(0.0..=30.0).contains(&t) {
+            return Err(Failure::usage(anyhow!(
+                "--board-tilt must be 0 to 30 degrees"
+            )));
+        }
+    }
     if a.frames == Some(0) {
         return Err(Failure::usage(anyhow!("--frames must be at least 1")));
     }
@@ -159,6 +178,7 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         } else {
             0.0
         },
+        board_tilt_deg: a.board_tilt,
         ..SimConfig::default()
     };
     let sim = Simulation::new(&cfg, sim_cfg).map_err(Failure::usage)?;

@@ -46,7 +46,10 @@
 //!   indices run 0, 1, 2, ... in order.
 //! - `scene` (`rest`, `press`, `checkerboard`, `air`, `probe`), `true_values` (the geometry values
 //!   the simulator rendered with) and `simulation` (the simulator's settings) are present for
-//!   simulated recordings and absent or `null` for real sensors.
+//!   simulated recordings and absent or `null` for real sensors. A checkerboard recording's
+//!   `simulation` also says how its boards were posed: `boards_on_contact` (laid flat on a flat
+//!   contact, which `calibrate ummr --on-contact` needs) and, on flat designs,
+//!   `board_tilt_max_deg` and `board_depth_max_mm`.
 //!
 //! `truth/NNNNNN.json` (optional, one per frame):
 //!

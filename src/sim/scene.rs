@@ -22,7 +22,8 @@ pub enum Scene {
     Rest,
     /// Indenters pressing and sliding over the markers.
     Press,
-    /// A checkerboard pressed onto the unpainted gel at random poses (UMMR calibration).
+    /// A checkerboard pressed into the unpainted gel at random poses, tilted on a flat gel (UMMR
+    /// calibration).
     Checkerboard,
     /// The same board seen by the bare cameras in air (in-air stereo calibration).
     Air,
@@ -87,6 +88,9 @@ pub struct SimConfig {
     /// Seconds of rest frames before a press scene's first press (counted in `frames`): a
     /// recording a daemon can start up on, as it would on a sensor not yet touched.
     pub lead_in_s: Real,
+    /// Checkerboard scene on a flat contact: largest tilt (degrees) of a board pressed into the
+    /// gel (`None`: the design's, [`default_board_tilt`]; 0: boards laid flat on the contact).
+    pub board_tilt_deg: Option<Real>,
 }
 
 impl Default for SimConfig {
@@ -102,6 +106,7 @@ impl Default for SimConfig {
             frame_rate: 30.0,
             exposure_jitter: 0.0,
             lead_in_s: 0.0,
+            board_tilt_deg: None,
         }
     }
 }
@@ -115,6 +120,28 @@ pub fn max_depth(cfg: &SensorConfig) -> Real {
         None => 1.0,
     }
 }
+
+/// Largest tilt (degrees) of a board pressed into a flat gel when not told otherwise: a hand
+/// pressing a rigid board holds it within a few degrees of the plate (the unit tests'
+/// `tests/common::board_views` use the same: Tip 10, Palm2.0 8).
+pub fn default_board_tilt(cfg: &SensorConfig) -> Real {
+    match cfg.design_kind {
+        Some(PaperDesign::Tip) => 10.0,
+        _ => 8.0,
+    }
+}
+
+/// Deepest point (mm) of a board pressed into a flat gel: the design's deepest probe press (Tip
+/// 3.0, Palm2.0 3.5), within the scene's guard of 0.85 gel thicknesses. Every square touching
+/// the gel needs the depth: a board tilted by 8 degrees spans 2.2-3.6 mm across Palm2.0's 20 x 16
+/// mm of squares.
+pub fn board_max_depth(cfg: &SensorConfig) -> Real {
+    probe_depths(cfg).last().copied().unwrap_or(1.0)
+}
+
+/// How far (mm) the shallowest square corner of a tilted board is pressed in at most: boards
+/// are seen at several depths, not all just touching.
+const BOARD_PRESS_MM: Real = 1.0;
 
 /// The probe depths of a design: the paper's steps.
 pub fn probe_depths(cfg: &SensorConfig) -> Vec<Real> {
@@ -214,6 +241,20 @@ impl Simulation {
             config.shell_error,
             &mut dev_rng,
         )?);
+        if let Some(t) = config.board_tilt_deg {
+            if !(0.0..=30.0).contains(&t) {
+                return Err(SimError::Unsupported(format!(
+                    "board tilt {t} degrees: must be 0 to 30"
+                )));
+            }
+            if t > 0.0 && !matches!(sensor.contact, RestShape::Plane { .. }) {
+                return Err(SimError::Unsupported(
+                    "a board tilt applies to flat contact surfaces; on a curved one the board \
+                     is tangent to the surface (use 0 or leave it out)"
+                        .into(),
+                ));
+            }
+        }
         let air = sensor.model.without_refraction();
         let mut sim = Self {
             renderer: Renderer::new(sensor.clone(), config.render),
@@ -232,6 +273,19 @@ impl Simulation {
 
     pub fn is_empty(&self) -> bool {
         self.frames.is_empty()
+    }
+
+    /// Largest tilt (degrees) of the boards pressed into a flat gel by this run's checkerboard
+    /// scene (0: laid flat on the contact); `None` for other scenes and curved contacts, whose
+    /// boards are tangent to the surface.
+    pub fn board_tilt(&self) -> Option<Real> {
+        (self.config.scene == Scene::Checkerboard
+            && matches!(self.sensor.contact, RestShape::Plane { .. }))
+        .then(|| {
+            self.config
+                .board_tilt_deg
+                .unwrap_or_else(|| default_board_tilt(&self.sensor.config))
+        })
     }
 
     pub fn frame_spec(&self, index: usize) -> Option<&FrameSpec> {
@@ -258,6 +312,37 @@ impl Simulation {
         let cam = self.sensor.model.camera(Side::Left);
         let (faces, contact) = self.sensor.deviations();
         let o = &self.config.render;
+        let mut simulation = serde_json::json!({
+            "seed": self.config.seed,
+            "perturbed": self.config.perturb,
+            "perturb_margin": self.config.perturb_margin,
+            "noise_sigma": o.noise_sigma,
+            "blur_sigma": o.blur_sigma,
+            "exposure": o.exposure,
+            "exposure_jitter": self.config.exposure_jitter,
+            "lead_in_s": self.config.lead_in_s,
+            "supersample": o.supersample,
+            "fast": o.fast,
+            "shell_error_rms_mm": self.sensor.deviation_rms,
+            "shell_deviation": {
+                "basis": "real spherical harmonics of degrees 2 and 3 (mean square 1), about each dome's centre in {S} axes",
+                "surfaces": faces,
+                "contact": contact,
+            },
+            "marker_radius_mm": self.sensor.config.markers.dot_radius(),
+        });
+        // What `calibrate ummr --on-contact` checks: whether the boards lie on the contact.
+        if let Some(tilt) = self.board_tilt() {
+            simulation["board_tilt_max_deg"] = tilt.into();
+            simulation["board_depth_max_mm"] = if tilt > 0.0 {
+                board_max_depth(&self.sensor.config).into()
+            } else {
+                0.0.into()
+            };
+            simulation["boards_on_contact"] = (tilt == 0.0).into();
+        } else if self.config.scene == Scene::Checkerboard {
+            simulation["boards_on_contact"] = false.into();
+        }
         RecordingHeader {
             sensor_config: config_text,
             image: ImageSize {
@@ -268,25 +353,7 @@ impl Simulation {
             layout,
             scene: Some(self.config.scene.name().to_string()),
             true_values: Some(self.sensor.values.clone()),
-            simulation: Some(serde_json::json!({
-                "seed": self.config.seed,
-                "perturbed": self.config.perturb,
-                "perturb_margin": self.config.perturb_margin,
-                "noise_sigma": o.noise_sigma,
-                "blur_sigma": o.blur_sigma,
-                "exposure": o.exposure,
-                "exposure_jitter": self.config.exposure_jitter,
-                "lead_in_s": self.config.lead_in_s,
-                "supersample": o.supersample,
-                "fast": o.fast,
-                "shell_error_rms_mm": self.sensor.deviation_rms,
-                "shell_deviation": {
-                    "basis": "real spherical harmonics of degrees 2 and 3 (mean square 1), about each dome's centre in {S} axes",
-                    "surfaces": faces,
-                    "contact": contact,
-                },
-                "marker_radius_mm": self.sensor.config.markers.dot_radius(),
-            })),
+            simulation: Some(simulation),
         }
     }
 
@@ -566,12 +633,13 @@ impl Simulation {
         })
     }
 
-    /// Whether an in-air board pose gives a view the checkerboard detector takes in both images:
+    /// Whether a board pose (in air, or pressed into the gel) gives a view the checkerboard
+    /// detector takes in both images:
     /// image around the outermost corners for `AIR_MARGIN_SQUARES` squares every way (a board
     /// cut by the image edge is rejected as partial), and, for a half-turn symmetric board, one
     /// candidate for corner (0,0) clearly nearer the image's top-left than the other (the
     /// detector's ordering rule; else it rejects the view as ambiguous).
-    fn air_pose_usable(&self, board: &Board, pose: &Iso3) -> bool {
+    fn pose_usable(&self, board: &Board, pose: &Iso3, in_air: bool) -> bool {
         // From the pattern's edge, which is one square beyond the outermost corners.
         let e = (AIR_MARGIN_SQUARES - 1.0) * board.square;
         let (w, h) = (board.width(), board.height());
@@ -586,10 +654,7 @@ impl Simulation {
                 Vec3::new(w + e, y, 0.0),
             ]
         });
-        let project = |p: Vec3| {
-            self.air
-                .project_pair(&pose.transform_point(&p.into()).coords)
-        };
+        let project = |p: Vec3| self.project(&pose.transform_point(&p.into()).coords, in_air);
         if !outline.into_iter().all(|p| {
             let (l, r) = project(p);
             l.is_some() && r.is_some()
@@ -657,6 +722,8 @@ impl Simulation {
             ));
         }
         let cam = *self.sensor.model.camera(Side::Left);
+        let flat = matches!(shape, RestShape::Plane { .. });
+        let tilt_max = self.board_tilt().unwrap_or(0.0).to_radians();
         let (mut tries, max_tries) = (0usize, 400 * n.max(1));
         while out.len() < n {
             tries += 1;
@@ -673,7 +740,7 @@ impl Simulation {
                 // distortion shows, decouple it from the stereo rotation: with centres within
                 // 12.5%, the Tip's 7 x 5 board gave the rotation to only 0.013 degrees), tilted by
                 // 10 to 40 degrees about a random in-plane axis. Poses the detector would reject
-                // are drawn again (`air_pose_usable`), so every view counts in both cameras.
+                // are drawn again (`pose_usable`), so every view counts in both cameras.
                 // Wider ranges did not pay on the Tip (measured with a margin of four squares):
                 // tilts of 25 to 55 degrees cost corner accuracy (up to 0.07 px) for no better
                 // rotation, and offsets up to 45% with boards of 35 to 60% gave the same
@@ -710,9 +777,7 @@ impl Simulation {
                 let ex = e1 * spin.cos() + e2 * spin.sin();
                 let ey = nrm.cross(&ex);
                 let rot = Mat3::from_columns(&[ex, ey, nrm]);
-                let q = UnitQuat::from_rotation_matrix(&Rot3::from_matrix_unchecked(rot));
-                // Press deep enough that the squares (all corners) touch the gel.
-                let mut depth: Real = 0.0;
+                let mut q = UnitQuat::from_rotation_matrix(&Rot3::from_matrix_unchecked(rot));
                 let (w, h) = (board.width(), board.height());
                 let squares = [
                     Vec3::zeros(),
@@ -720,22 +785,63 @@ impl Simulation {
                     Vec3::new(w, h, 0.0),
                     Vec3::new(0.0, h, 0.0),
                 ];
-                for p in squares {
-                    let x = c + q * (p - centre_b);
-                    let below = shape.retract(&x);
-                    depth = depth.max((x - below).dot(&nrm));
+                let guard = 0.85 * self.gel_thickness(&c, &nrm);
+                let mut depth: Real = 0.0;
+                if flat && tilt_max > 0.0 {
+                    // Pressed in at a tilt, as a hand does: a board parallel to the plate cannot
+                    // show the gel's index, a tilted one spans depths a wrong index stretches.
+                    let phi = rng.range(0.0, std::f64::consts::TAU);
+                    let axis = nalgebra::Unit::new_normalize(e1 * phi.cos() + e2 * phi.sin());
+                    let mut tilt = rng.range(0.0, tilt_max);
+                    let limit = board_max_depth(&self.sensor.config).min(guard);
+                    // Depths below the rest plane at no press: every square corner in contact
+                    // needs the shallowest at 0 or deeper, the border's deepest within `limit`.
+                    let below = |q: &UnitQuat, p: &Vec3| -(q * (p - centre_b)).dot(&nrm);
+                    let span = |q: &UnitQuat| {
+                        let deepest = board
+                            .outline()
+                            .iter()
+                            .map(|p| below(q, p))
+                            .fold(Real::NEG_INFINITY, Real::max);
+                        let shallowest = squares
+                            .iter()
+                            .map(|p| below(q, p))
+                            .fold(Real::INFINITY, Real::min);
+                        (deepest - shallowest, shallowest)
+                    };
+                    let mut tilted = UnitQuat::from_axis_angle(&axis, tilt) * q;
+                    let (mut sp, _) = span(&tilted);
+                    if sp > limit {
+                        // Depths about an in-plane axis grow as sin(tilt): the largest that fits.
+                        tilt = (limit / sp * tilt.sin()).min(1.0).asin();
+                        tilted = UnitQuat::from_axis_angle(&axis, tilt) * q;
+                        sp = span(&tilted).0;
+                    }
+                    let press = rng.range(0.0, (limit - sp).clamp(0.0, BOARD_PRESS_MM));
+                    q = tilted;
+                    depth = press - span(&q).1;
+                } else {
+                    // Press deep enough that the squares (all corners) touch the gel.
+                    for p in squares {
+                        let x = c + q * (p - centre_b);
+                        let below = shape.retract(&x);
+                        depth = depth.max((x - below).dot(&nrm));
+                    }
+                    if !flat {
+                        depth += 0.02;
+                    }
                 }
-                if !matches!(shape, RestShape::Plane { .. }) {
-                    depth += 0.02;
-                }
-                if depth > 0.85 * self.gel_thickness(&c, &nrm) {
+                if depth > guard {
                     continue;
                 }
                 let origin = c - nrm * depth - q * centre_b;
                 Iso3::from_parts(Translation3::from(origin), q)
             };
+            // Tilted boards are posed for the detector as in-air ones are (boards laid flat keep
+            // today's poses, of which the detector rejects about one in fifteen).
+            let checked = in_air || (flat && tilt_max > 0.0);
             if !self.corners_visible(&board, &pose, in_air)
-                || (in_air && !self.air_pose_usable(&board, &pose))
+                || (checked && !self.pose_usable(&board, &pose, in_air))
             {
                 continue;
             }
