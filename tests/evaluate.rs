@@ -251,9 +251,41 @@ fn evaluate_skips_rows_without_inputs_and_rejects_bad_input() {
 fn calibrate_ummr_on_the_contact_plane_writes_a_file() {
     let d = recordings();
     let cal = d.join("ummr.json");
-    let table = ok(&run(bin()
+    // The scene's boards are pressed in at a tilt: holding them to the contact plane is refused.
+    let out = run(bin()
         .args(["calibrate", "ummr", "--config", "tip", "--on-contact"])
         .arg(d.join("checkerboard"))
+        .arg("--out")
+        .arg(&cal));
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--board-tilt 0"), "{err}");
+    assert!(!cal.exists());
+    // Boards laid flat on the contact.
+    let flat = d.join("checkerboard-flat");
+    ok(&run(bin()
+        .args([
+            "simulate",
+            "--config",
+            "tip",
+            "--scene",
+            "checkerboard",
+            "--perturb",
+        ])
+        .args([
+            "--seed",
+            "3",
+            "--frames",
+            "5",
+            "--board-tilt",
+            "0",
+            "--force",
+            "--out",
+        ])
+        .arg(&flat)));
+    let table = ok(&run(bin()
+        .args(["calibrate", "ummr", "--config", "tip", "--on-contact"])
+        .arg(&flat)
         .arg("--out")
         .arg(&cal)));
     assert!(table.contains("contact_plane_mean_distance_mm"), "{table}");

@@ -19,7 +19,7 @@ use std::path::PathBuf;
 
 mod refractive;
 pub(crate) use refractive::{
-    bar, checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr,
+    bar, boards_on_contact, checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr,
     warn_if_other_sensor,
 };
 pub use refractive::{MbscArgs, UmmrArgs};

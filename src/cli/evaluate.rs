@@ -7,7 +7,9 @@
 //! UMMR with its F1-only and F2-only ablations from `--checkerboard`, the paper's MBSC and ours
 //! from `--rest`, any `--calibration name=file`, and the oracle (the recording's true parameters).
 
-use super::calibrate::{checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr};
+use super::calibrate::{
+    boards_on_contact, checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr,
+};
 use super::{CliResult, Failure};
 use crate::calibration::cpam::calibrate_cpam;
 use crate::calibration::mbsc::Method;
@@ -196,7 +198,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         StereoModel::new(ttm_rig, crate::geometry::trace::LayerStack::air()),
     ));
 
-    let flat_contact = cfg
+    let mut flat_contact = cfg
         .contact_at(&cfg.values)
         .ok()
         .and_then(|s| s.as_plane())
@@ -214,6 +216,12 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     match &a.checkerboard {
         Some(dir) => {
             let board_rec = open_for(dir, &cfg)?;
+            if flat_contact && boards_on_contact(&board_rec) == Some(false) {
+                // Pressed, tilted boards: the joint fit must not hold them to the contact plane.
+                flat_contact = false;
+                notes
+                    .push("ummr+mbsc: boards pressed into the gel, not held to the contact".into());
+            }
             let views = checkerboard_views(&board_rec, &cfg)?;
             board_views = Some(views.clone());
             let board = observe::board_of(&cfg).map_err(Failure::usage)?;
@@ -257,7 +265,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         }
         None => notes.push("mbsc-paper, mbsc skipped: no --rest".into()),
     }
-    // Beyond the paper: boards and markers together (boards held to a flat contact plane).
+    // Beyond the paper: boards and markers together (held to a flat contact plane they lie on).
     match (&board_views, &rest_obs) {
         (Some(views), Some(obs)) => {
             let o = run_ummr(&cfg, views, Weights::full(&cfg), flat_contact, obs, a.seed)?;

@@ -25,9 +25,10 @@ pub struct UmmrArgs {
     /// (perpendicularity only): the paper's ablations.
     #[arg(long, default_value = "full")]
     pub terms: String,
-    /// The boards lie on the flat contact surface (laid fully onto a flat gel, not pressed in):
-    /// hold every corner to the contact plane too, which pins the shift in depth that distances
-    /// and angles cannot see.
+    /// The boards lie on the flat contact surface (laid fully onto a flat gel, not pressed in:
+    /// `simulate --board-tilt 0`): hold every corner to the contact plane too, which pins the
+    /// shift in depth that distances and angles cannot see. Refused on a recording whose manifest
+    /// says its boards are pressed in.
     #[arg(long)]
     pub on_contact: bool,
     /// Rest recording to calibrate jointly with (the boards and our MBSC's marker terms).
@@ -367,8 +368,28 @@ pub(crate) fn write_calibration(cfg: &SensorConfig, o: &Outcome, path: &Path) ->
     Ok(())
 }
 
+/// Whether a checkerboard recording's boards lie on the contact, as `simulate` records it in the
+/// manifest (`boards_on_contact`); `None` when the manifest does not say (a real sensor's).
+pub(crate) fn boards_on_contact(rec: &Recording) -> Option<bool> {
+    rec.manifest()
+        .simulation
+        .as_ref()?
+        .get("boards_on_contact")?
+        .as_bool()
+}
+
 pub fn ummr(a: UmmrArgs) -> CliResult {
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
+    if a.on_contact && boards_on_contact(&rec) == Some(false) {
+        // Holding pressed, tilted boards to the contact plane biases every parameter.
+        return Err(Failure::usage(anyhow!(
+            "{}: the recording's manifest says its boards are pressed into the gel, not laid on \
+             the contact (simulation.boards_on_contact = false), so --on-contact does not apply: \
+             leave it out, or record boards laid flat with `simulate --scene checkerboard \
+             --board-tilt 0`",
+            rec.dir().display()
+        )));
+    }
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
     let weights = parse_terms(&a.terms, &cfg)?;
     let views = checkerboard_views(&rec, &cfg)?;
