@@ -229,8 +229,13 @@ fn timing() {
 #[path = "support/simulated.rs"]
 mod simulated;
 
-fn simulated_rms(design: &str, scene: gelstereo::sim::Scene, n: usize) -> (f64, usize, usize) {
-    let (cfg, frames) = simulated::frames(design, scene, n, 3);
+fn simulated_rms(
+    design: &str,
+    scene: gelstereo::sim::Scene,
+    n: usize,
+    board_tilt_deg: Option<f64>,
+) -> (f64, usize, usize) {
+    let (cfg, frames) = simulated::frames_tilted(design, scene, n, 3, board_tilt_deg);
     let board = simulated::board(&cfg, scene);
     let (mut sq, mut count, mut found) = (0.0, 0, 0);
     for f in &frames {
@@ -257,7 +262,7 @@ fn simulated_rms(design: &str, scene: gelstereo::sim::Scene, n: usize) -> (f64, 
 #[test]
 fn simulated_in_air_corners_are_within_0_05_px_of_the_truth() {
     for design in ["tip", "palm2"] {
-        let (rms, found, n) = simulated_rms(design, gelstereo::sim::Scene::Air, 8);
+        let (rms, found, n) = simulated_rms(design, gelstereo::sim::Scene::Air, 8, None);
         eprintln!("{design} air: corner RMS {rms:.4} px, {found} of {n} images");
         assert!(rms < 0.05, "{design}: corner RMS {rms} px");
         // The `air` scene poses the board with a detection margin: every image counts.
@@ -266,9 +271,97 @@ fn simulated_in_air_corners_are_within_0_05_px_of_the_truth() {
 }
 
 #[test]
-fn simulated_boards_pressed_on_the_gel_are_found_through_the_refraction() {
-    let (rms, found, n) = simulated_rms("tip", gelstereo::sim::Scene::Checkerboard, 8);
-    eprintln!("tip through the gel: corner RMS {rms:.4} px, {found} of {n} images");
+fn simulated_boards_laid_on_the_gel_are_found_through_the_refraction() {
+    // Laid flat on the contact (`--board-tilt 0`); the tilted boards are tested below.
+    let (rms, found, n) = simulated_rms("tip", gelstereo::sim::Scene::Checkerboard, 8, Some(0.0));
+    eprintln!("tip laid on the gel: corner RMS {rms:.4} px, {found} of {n} images");
     assert!(rms < 0.05, "corner RMS {rms} px");
     assert!(found + 3 >= n, "only {found} of {n} images");
 }
+
+/// Detection on boards pressed into the flat gels at a tilt (the checkerboard scene's default on
+/// Tip and Palm2.0): every image found, its corners at the truth's refractive projections.
+#[test]
+fn simulated_tilted_boards_pressed_into_flat_gels_are_found_at_their_projections() {
+    use gelstereo::config::SensorConfig;
+    use gelstereo::geometry::Vec3;
+    use gelstereo::sim::{RestShape, Scene, SimConfig, Simulation};
+    use rayon::prelude::*;
+    for design in ["tip", "palm2"] {
+        let cfg = SensorConfig::builtin(design).unwrap();
+        let sim = Simulation::new(
+            &cfg,
+            SimConfig {
+                scene: Scene::Checkerboard,
+                frames: Some(6),
+                seed: 4,
+                perturb: true,
+                ..SimConfig::default()
+            },
+        )
+        .unwrap();
+        let RestShape::Plane { origin, normal } = sim.sensor.contact else {
+            panic!("{design}: flat contact");
+        };
+        let board = simulated::board(&cfg, Scene::Checkerboard);
+        let frames: Vec<_> = (0..sim.len())
+            .into_par_iter()
+            .map(|i| sim.render(i).unwrap())
+            .collect();
+        let (mut sq, mut count, mut worst, mut found) = (0.0, 0, 0.0f64, 0);
+        let (mut tilts, mut depths) = (Vec::new(), Vec::new());
+        for f in &frames {
+            let pose = f.truth.board_pose.as_ref().expect("board pose");
+            let z = Vec3::new(
+                pose.rotation[0][2],
+                pose.rotation[1][2],
+                pose.rotation[2][2],
+            );
+            tilts.push(z.dot(&normal).clamp(-1.0, 1.0).acos().to_degrees());
+            // Depth of the shallowest inner corner below the rest surface.
+            depths.push(
+                f.truth
+                    .corners
+                    .iter()
+                    .map(|c| (origin - c.position).dot(&normal))
+                    .fold(f64::INFINITY, f64::min),
+            );
+            let (l, r) = detect_stereo(&f.left, &f.right, &board, &DetectOptions::default());
+            for (res, left) in [(l, true), (r, false)] {
+                let c = res.unwrap_or_else(|e| panic!("{design} frame {}: {e}", f.index));
+                let exact = simulated::exact(&f.truth, &board, left);
+                let (s, m, turned) = simulated::errors(&c.points, &exact);
+                assert_eq!(m, board.len());
+                for (k, p) in c.points.iter().enumerate() {
+                    let j = if turned { board.len() - 1 - k } else { k };
+                    worst = worst.max((p - exact[j].unwrap()).norm());
+                }
+                sq += s;
+                count += m;
+                found += 1;
+            }
+        }
+        let rms = (sq / count as f64).sqrt();
+        eprintln!(
+            "{design} tilted boards: corner RMS {rms:.4} px, worst {worst:.4} px, {found} images; \
+             tilts {tilts:.1?} deg, shallowest corner {depths:.2?} mm in"
+        );
+        assert_eq!(found, 2 * frames.len());
+        assert!(rms < TILTED_RMS_PX, "{design}: corner RMS {rms} px");
+        assert!(worst < TILTED_WORST_PX, "{design}: worst corner {worst} px");
+        assert!(tilts.iter().filter(|t| **t > 1.0).count() >= 4, "{tilts:?}");
+        assert!(
+            depths.iter().all(|d| *d > 0.0),
+            "a corner off the gel: {depths:?}"
+        );
+        let spread = depths.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+            - depths.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(spread > 0.3, "{design}: boards at one depth: {depths:?}");
+    }
+}
+
+/// Corner accuracy on tilted pressed boards (default noise of 2 grey levels): the flat boards'
+/// and in-air RMS bound; twice the worst corner measured (Tip 0.045, Palm2.0 0.076 px, seed 4).
+/// Measured RMS: Tip 0.021, Palm2.0 0.023 px, as laid flat (0.020) and in air (0.021).
+const TILTED_RMS_PX: f64 = 0.05;
+const TILTED_WORST_PX: f64 = 0.15;

@@ -279,10 +279,6 @@ mod simulated;
 use gelstereo::calibration::zhang::{StereoCalibration, REFINE_ROUNDS};
 use gelstereo::sim::Scene;
 
-fn simulated_calibration(design: &str, scene: Scene, n: usize) -> (StereoRig, StereoCalibration) {
-    simulated_calibration_seeded(design, scene, n, 1)
-}
-
 /// In air, as `gelstereo calibrate stereo` does: calibrated, then the corners refined with the
 /// calibrated lenses and calibrated again, `REFINE_ROUNDS` times.
 fn simulated_calibration_seeded(
@@ -291,8 +287,19 @@ fn simulated_calibration_seeded(
     n: usize,
     seed: u64,
 ) -> (StereoRig, StereoCalibration) {
+    simulated_calibration_tilted(design, scene, n, seed, None)
+}
+
+/// [`simulated_calibration_seeded`] with the checkerboard scene's board tilt.
+fn simulated_calibration_tilted(
+    design: &str,
+    scene: Scene,
+    n: usize,
+    seed: u64,
+    board_tilt_deg: Option<f64>,
+) -> (StereoRig, StereoCalibration) {
     use rayon::prelude::*;
-    let (cfg, frames) = simulated::frames(design, scene, n, seed);
+    let (cfg, frames) = simulated::frames_tilted(design, scene, n, seed, board_tilt_deg);
     let board = simulated::board(&cfg, scene);
     let opts = DetectOptions::default();
     let mut views: Vec<StereoView> = frames
@@ -430,9 +437,15 @@ fn twenty_simulated_in_air_views_of_the_tip_meet_the_targets() {
 
 #[test]
 fn cpam_from_simulated_views_through_the_gel() {
-    let (_, c) = simulated_calibration("tip", Scene::Checkerboard, 15);
-    // The Tip's plate is square to the cameras: one fronto-parallel plane.
+    // Boards laid flat on the Tip's contact, which is square to the cameras: one fronto-parallel
+    // plane, so the focal length is held.
+    let (_, c) = simulated_calibration_tilted("tip", Scene::Checkerboard, 15, 1, Some(0.0));
     assert!(c.focal_fixed);
+    assert!(c.rms_px < 0.05, "rms {}", c.rms_px);
+    // Pressed in at a tilt (the scene's default) the planes differ and the focal length is free.
+    let (_, c) = simulated_calibration_tilted("tip", Scene::Checkerboard, 15, 1, None);
+    eprintln!("cpam on tilted boards: rms {:.4} px", c.rms_px);
+    assert!(!c.focal_fixed);
     assert!(c.rms_px < 0.05, "rms {}", c.rms_px);
 }
 

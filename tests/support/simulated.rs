@@ -11,6 +11,17 @@ use rayon::prelude::*;
 
 /// The configuration and `n` rendered frames of a scene (default noise, 2 grey levels).
 pub fn frames(design: &str, scene: Scene, n: usize, seed: u64) -> (SensorConfig, Vec<SimFrame>) {
+    frames_tilted(design, scene, n, seed, None)
+}
+
+/// [`frames`] with the checkerboard scene's board tilt (`None`: the design's default).
+pub fn frames_tilted(
+    design: &str,
+    scene: Scene,
+    n: usize,
+    seed: u64,
+    board_tilt_deg: Option<f64>,
+) -> (SensorConfig, Vec<SimFrame>) {
     let cfg = SensorConfig::builtin(design).expect("built-in design");
     let sim = Simulation::new(
         &cfg,
@@ -18,6 +29,7 @@ pub fn frames(design: &str, scene: Scene, n: usize, seed: u64) -> (SensorConfig,
             scene,
             frames: Some(n),
             seed,
+            board_tilt_deg,
             ..SimConfig::default()
         },
     )
