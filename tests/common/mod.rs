@@ -168,7 +168,8 @@ pub fn board_views(
 }
 
 /// Boards laid flat onto a flat contact surface (as the simulator's checkerboard scene does on the
-/// flat designs): in the contact plane at random places and turns, corners with noisy pixels.
+/// flat designs with `board_tilt_deg` 0): in the contact plane at random places and turns, corners
+/// with noisy pixels.
 pub fn boards_on_contact(
     cfg: &SensorConfig,
     truth: &Values,
