@@ -88,8 +88,9 @@ pub struct SimulateArgs {
     pub lead_in: Option<f64>,
     /// Checkerboard scene on a flat gel (Tip, Palm2.0): largest tilt in degrees of the boards,
     /// pressed in at a random tilt about a random in-plane axis with every square touching the
-    /// gel and no point deeper than the design's deepest probe press (default: Tip 10, others 8);
-    /// 0 lays them flat on the contact, as
+    /// gel and no point deeper than the design's deepest probe press (a tilt that would go
+    /// deeper is reduced to the largest that fits; default: Tip 10, others 8); 0 lays them flat
+    /// on the contact, as
     /// `calibrate ummr --on-contact` needs. Tilted boards show the gel's index; flat ones do not.
     #[arg(long, value_name = "DEG")]
     pub board_tilt: Option<f64>,
