@@ -3,7 +3,6 @@
 //! The result must say so (a second solution next to the local deviations), and one of the
 //! reported solutions must be the truth.
 
-use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
 use gelstereo::config::SensorConfig;
 use gelstereo::sensor::{PaperDesign, Values};
 
@@ -34,14 +33,7 @@ fn palm1_reports_the_second_solution_and_one_of_the_two_is_the_truth() {
     let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
     for seed in [1, 2] {
         let obs = rest_observations(&cfg, &truth, seed, REST_FRAMES);
-        let o = mbsc::calibrate(
-            &cfg,
-            &obs,
-            Method::Absolute,
-            &MbscOptions::default(),
-            |_, _| {},
-        )
-        .unwrap();
+        let o = ours(&cfg, &obs);
         let names: Vec<&str> = o.parameterisation.names().collect();
         let k1 = names.iter().position(|n| *n == "mu1").unwrap();
         let true_mu1 = truth.get("mu1").unwrap();
@@ -91,14 +83,7 @@ fn a_well_determined_calibration_reports_no_second_solution() {
     let cfg = SensorConfig::builtin("biotip").unwrap();
     for seed in [1, 2] {
         let (_, obs) = true_sensor(&cfg, seed);
-        let o = mbsc::calibrate(
-            &cfg,
-            &obs,
-            Method::Absolute,
-            &MbscOptions::default(),
-            |_, _| {},
-        )
-        .unwrap();
+        let o = ours(&cfg, &obs);
         assert!(
             o.alternatives.is_empty(),
             "seed {seed}: {:?}",
@@ -121,14 +106,7 @@ fn flat_designs_report_the_far_floor_of_the_index_valley() {
         let (truth, obs) = true_sensor_frames(&cfg, seed, frames);
         let pts = probe_points(&cfg, &truth, design, seed);
         let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
-        let o = mbsc::calibrate(
-            &cfg,
-            &obs,
-            Method::Absolute,
-            &MbscOptions::default(),
-            |_, _| {},
-        )
-        .unwrap();
+        let o = ours(&cfg, &obs);
         let k1 = o.parameterisation.names().position(|n| n == "mu1").unwrap();
         let true_mu1 = truth.get("mu1").unwrap();
         let mut solutions = vec![(o.x[k1], o.values.clone(), 0.0)];
@@ -188,14 +166,7 @@ fn the_daemon_takes_the_solution_nearest_its_last_good_calibration() {
     let cfg = SensorConfig::builtin("palm1").unwrap();
     let truth = palm1_truth(&cfg);
     let obs = rest_observations(&cfg, &truth, 1, REST_FRAMES);
-    let o = mbsc::calibrate(
-        &cfg,
-        &obs,
-        Method::Absolute,
-        &MbscOptions::default(),
-        |_, _| {},
-    )
-    .unwrap();
+    let o = ours(&cfg, &obs);
     assert!(!o.alternatives.is_empty());
     let k1 = o.parameterisation.names().position(|n| n == "mu1").unwrap();
     let true_mu1 = truth.get("mu1").unwrap();

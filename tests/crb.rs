@@ -5,7 +5,6 @@
 mod common;
 use common::*;
 use gelstereo::calibration::crb;
-use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::Rng;
 use gelstereo::sensor::PaperDesign;
@@ -57,14 +56,7 @@ fn row(cfg: &SensorConfig, design: PaperDesign, seed: u64) -> Row {
         .iter()
         .map(|&f| {
             let (_, obs) = true_sensor_frames(cfg, seed, f);
-            let o = mbsc::calibrate(
-                cfg,
-                &obs,
-                Method::Absolute,
-                &MbscOptions::default(),
-                |_, _| {},
-            )
-            .unwrap();
+            let o = ours(cfg, &obs);
             let ratio =
                 |v: &gelstereo::sensor::Values| mede(&cfg.model_at(v).unwrap(), &pts) / oracle;
             let gap = |y: &[f64]| -> f64 {

@@ -3,7 +3,7 @@
 //! deviations. The MBSC comparisons are slow in debug builds: run
 //! `cargo test --release --test shells -- --nocapture` for the numbers.
 
-use gelstereo::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
+use gelstereo::calibration::mbsc::Observation;
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::deviation::ShellDeviation;
 use gelstereo::geometry::trace::closest_approach;
@@ -168,17 +168,6 @@ fn the_deviated_model_traces_as_the_simulator() {
     }
 }
 
-fn calibrate(cfg: &SensorConfig, obs: &[Observation]) -> Outcome {
-    mbsc::calibrate(
-        cfg,
-        obs,
-        Method::Absolute,
-        &MbscOptions::default(),
-        |_, _| {},
-    )
-    .unwrap()
-}
-
 struct Run {
     oracle: f64,
     without: f64,
@@ -190,7 +179,7 @@ struct Run {
 
 fn run_with(design: PaperDesign, rms: f64, seed: u64, surfaces: Option<(Vec<usize>, bool)>) -> Run {
     let f = fixture(design, rms, seed);
-    let without = calibrate(&f.cfg, &f.obs);
+    let without = ours(&f.cfg, &f.obs);
     let mut cfg = f.cfg.clone();
     cfg.enable_shell_deviation(BOUND).unwrap();
     if let Some((s, c)) = surfaces {
@@ -198,7 +187,7 @@ fn run_with(design: PaperDesign, rms: f64, seed: u64, surfaces: Option<(Vec<usiz
         spec.surfaces = s;
         spec.contact = c;
     }
-    let with = calibrate(&cfg, &f.obs);
+    let with = ours(&cfg, &f.obs);
     let dev: Vec<f64> = with
         .parameterisation
         .params

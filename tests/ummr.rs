@@ -3,7 +3,7 @@
 
 mod common;
 use common::*;
-use gelstereo::calibration::mbsc::{self, MbscOptions, Method};
+use gelstereo::calibration::mbsc::{self, MbscOptions};
 use gelstereo::calibration::ummr::{self, UmmrOptions, Weights};
 use gelstereo::calibration::CalibrationFile;
 use gelstereo::config::SensorConfig;
@@ -118,14 +118,7 @@ fn boards_on_the_contact_plane_pin_the_depth_shift_on_tip() {
         let (plain, _) = run(false, &[]);
         let (plane, o) = run(true, &[]);
         let (joint, _) = run(true, &obs);
-        let alone = mbsc::calibrate(
-            &cfg,
-            &obs,
-            Method::Absolute,
-            &MbscOptions::default(),
-            |_, _| {},
-        )
-        .unwrap();
+        let alone = ours(&cfg, &obs);
         let alone = mede(&cfg.model_at(&alone.values).unwrap(), &pts);
         eprintln!(
             "Tip seed {seed}: oracle {oracle:.4}, UMMR {plain:.4} ({:.2}x), on the plane {plane:.4} \
@@ -221,7 +214,7 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
                     anchor,
                     ..Default::default()
                 };
-                let s = mbsc::calibrate(&cfg, &fresh, Method::Absolute, &opts, |_, _| {}).unwrap();
+                let s = ours_with(&cfg, &fresh, &opts);
                 mede(&cfg.model_at(&s.values).unwrap(), &pts) / oracle
             };
             let (alone, anchored) = (start_up(None), start_up(Some(anchor.clone())));
@@ -240,7 +233,7 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
                 anchor: Some(anchor),
                 ..Default::default()
             };
-            let m = mbsc::calibrate(&cfg, &warm_obs, Method::Absolute, &opts, |_, _| {}).unwrap();
+            let m = ours_with(&cfg, &warm_obs, &opts);
             let followed = mede(&cfg.model_at(&m.values).unwrap(), &warm_pts) / warm_oracle;
             let stale = mede(&cfg.model_at(&o.values).unwrap(), &warm_pts) / warm_oracle;
             eprintln!(

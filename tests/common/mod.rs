@@ -2,7 +2,7 @@
 //! noisy observations from the true model, probe points in the gel, and the MEDE metric.
 #![allow(dead_code)]
 
-use gelstereo::calibration::mbsc::Observation;
+use gelstereo::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
 use gelstereo::calibration::ummr::{BoardCorner, BoardView};
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::{Rng, StereoModel, Vec2, Vec3};
@@ -220,4 +220,14 @@ pub fn boards_on_contact(
         }
     }
     out
+}
+
+/// Our MBSC with its defaults, as `calibrate mbsc` runs it.
+pub fn ours(cfg: &SensorConfig, obs: &[Observation]) -> Outcome {
+    ours_with(cfg, obs, &MbscOptions::default())
+}
+
+/// Our MBSC with `opts`.
+pub fn ours_with(cfg: &SensorConfig, obs: &[Observation], opts: &MbscOptions) -> Outcome {
+    mbsc::calibrate(cfg, obs, Method::Absolute, opts, |_, _| {}).unwrap()
 }
