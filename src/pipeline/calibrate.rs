@@ -318,11 +318,19 @@ pub fn resolve_ambiguity(mut o: Outcome, reference: Option<Reference>) -> Outcom
 
 /// The last good calibration file, if there is a usable one.
 pub fn last_good(cfg: &SensorConfig, path: &Path) -> Result<Active, String> {
+    last_good_file(cfg, path).map(|(a, _)| a)
+}
+
+/// [`last_good`] and the file it came from (read once).
+pub fn last_good_file(
+    cfg: &SensorConfig,
+    path: &Path,
+) -> Result<(Active, CalibrationFile), String> {
     let f = CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
     let created = std::fs::metadata(path)
         .and_then(|m| m.modified())
         .unwrap_or_else(|_| SystemTime::now());
-    active(
+    let a = active(
         cfg,
         &f.values,
         CalibrationStatus {
@@ -332,5 +340,6 @@ pub fn last_good(cfg: &SensorConfig, path: &Path) -> Result<Active, String> {
             created,
         },
     )
-    .map_err(|e| format!("{}: {e}", path.display()))
+    .map_err(|e| format!("{}: {e}", path.display()))?;
+    Ok((a, f))
 }

@@ -597,10 +597,12 @@ fn fresh(
     let o = if o.alternatives.is_empty() {
         o
     } else {
-        let reference = calibrate::last_good(s, &cfg.calibration_file).ok();
+        let last = calibrate::last_good_file(s, &cfg.calibration_file).ok();
         // A last good file that lists other solutions was itself an ambiguous self-calibration.
-        let undecided = CalibrationFile::read(&cfg.calibration_file)
-            .is_ok_and(|f| f.parameters.iter().any(|p| !p.alternatives.is_empty()));
+        let undecided = last
+            .as_ref()
+            .is_some_and(|(_, f)| f.parameters.iter().any(|p| !p.alternatives.is_empty()));
+        let reference = last.map(|(a, _)| a);
         calibrate::resolve_ambiguity(
             o,
             reference.as_ref().map(|a| calibrate::Reference {
