@@ -19,8 +19,8 @@ use std::path::PathBuf;
 
 mod refractive;
 pub(crate) use refractive::{
-    bar, boards_on_contact, checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr,
-    warn_if_other_sensor,
+    bar, boards_on_contact, checkerboard_views, config_for, other_sensor, rest_observations,
+    run_mbsc, run_ummr, warn_if_other_sensor,
 };
 pub use refractive::{MbscArgs, UmmrArgs};
 

@@ -158,18 +158,10 @@ fn warn_if_other_sensor(cfg: &DaemonConfig) {
     let Ok(rec) = crate::recording::Recording::open(dir) else {
         return;
     };
-    let own = rec.config();
-    if own.id != cfg.sensor.id {
-        tracing::warn!(
-            "{}: the recording was made with sensor `{}` ({}), not `{}` ({}) as configured \
-             (--sensor or the file's `sensor`); clouds from another sensor's configuration are \
-             meaningless unless it is the same hardware",
-            dir.display(),
-            own.id,
-            own.name,
-            cfg.sensor.id,
-            cfg.sensor.name
-        );
+    if let Some(w) =
+        super::calibrate::other_sensor(&cfg.sensor, &rec, "--sensor or the file's `sensor`")
+    {
+        tracing::warn!("{w}");
     }
 }
 

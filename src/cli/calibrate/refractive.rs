@@ -116,19 +116,31 @@ pub(crate) fn config_for(
 /// A configuration given on the command line for a recording made with another sensor: the
 /// markers may still be "identified", wrongly, so say it before the results mislead.
 pub(crate) fn warn_if_other_sensor(cfg: &SensorConfig, rec: &Recording) {
-    let own = rec.config();
-    if own.id != cfg.id {
-        eprintln!(
-            "warning: {}: the recording was made with sensor `{}` ({}), not `{}` ({}), whose \
-             configuration is in use (from --config, or from the main recording); results with \
-             another sensor's configuration are meaningless unless it is the same hardware",
+    if let Some(w) = other_sensor(cfg, rec, "from --config, or from the main recording") {
+        eprintln!("warning: {w}");
+    }
+}
+
+/// The warning for a recording of another sensor than `cfg` (which `configured_by` chose), if it
+/// is one: the offline tools print it, the daemon logs it.
+pub(crate) fn other_sensor(
+    cfg: &SensorConfig,
+    rec: &Recording,
+    configured_by: &str,
+) -> Option<String> {
+    let own = rec.config_ref();
+    (own.id != cfg.id).then(|| {
+        format!(
+            "{}: the recording was made with sensor `{}` ({}), not `{}` ({}), whose \
+             configuration is in use ({configured_by}); results with another sensor's \
+             configuration are meaningless unless it is the same hardware",
             rec.dir().display(),
             own.id,
             own.name,
             cfg.id,
             cfg.name
-        );
-    }
+        )
+    })
 }
 
 /// A progress bar on a terminal, hidden otherwise (so logs and pipes stay clean).
