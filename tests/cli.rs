@@ -728,6 +728,47 @@ fn a_reference_calibration_anchors_the_self_calibration() {
         let e = saved.values.get(n).unwrap() - truth.get(n).unwrap();
         assert!(e.abs() < 3.0 * s, "daemon {n}: {e}");
     }
+    // With no last good calibration to fall back to, the reference is used, not the nominal
+    // values.
+    let missing = tmp("anchor-no-last-good.json");
+    let _ = std::fs::remove_file(&missing);
+    let toml = tmp("anchor-daemon.toml");
+    std::fs::write(
+        &toml,
+        format!(
+            "calibration_file = {:?}\n[startup]\ncalibration = \"last_good\"\nreference = {:?}\n",
+            missing.display().to_string(),
+            path.display().to_string()
+        ),
+    )
+    .unwrap();
+    let out = run(bin()
+        .args(["run", "--no-ros", "--fast", "--config"])
+        .arg(&toml)
+        .args(["--source", "replay"])
+        .arg(&rest));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("using the reference calibration") && !err.contains("NOMINAL"),
+        "{err}"
+    );
+    // The reference as the daemon's own file would be overwritten: refused, untouched.
+    let before = std::fs::read(&path).unwrap();
+    let out = run(bin()
+        .args(["run", "--no-ros", "--fast", "--reference"])
+        .arg(&path)
+        .arg("--calibration")
+        .arg(&path)
+        .args(["--source", "replay"])
+        .arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(stderr(&out).contains("also the daemon's calibration file"));
+    assert_eq!(std::fs::read(&path).unwrap(), before);
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--frames", "0"])
+        .arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     let out = run(bin().args(["run", "--no-ros", "--reference", "/nonexistent/ref.json"]));
     assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(

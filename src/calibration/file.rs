@@ -214,6 +214,16 @@ impl CalibrationFile {
             let prev = dir.join(format!("{name}.prev"));
             if Self::read(path).is_ok() {
                 std::fs::copy(path, &prev).map_err(err)?;
+            } else {
+                // Not a calibration (a wrong path, someone's notes): not the last good one, but
+                // not ours to destroy either.
+                let keep = dir.join(format!("{name}.unreadable"));
+                std::fs::copy(path, &keep).map_err(err)?;
+                tracing::warn!(
+                    "{}: was not a calibration file; kept as {}",
+                    path.display(),
+                    keep.display()
+                );
             }
         }
         std::fs::rename(&tmp, path).map_err(err)?;
@@ -276,6 +286,18 @@ mod tests {
         std::fs::write(&path, "{\"format\": \"gelstereo-calibration\"").unwrap();
         let e = CalibrationFile::read(&path).unwrap_err().to_string();
         assert!(e.contains("cal.json") && e.contains("not a valid"), "{e}");
+        // Writing over a file that is not a calibration keeps it beside, and the last good one.
+        a.write_atomic(&path).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(dir.join("cal.json.unreadable")).unwrap(),
+            "{\"format\": \"gelstereo-calibration\""
+        );
+        assert_eq!(
+            CalibrationFile::read(&dir.join("cal.json.prev"))
+                .unwrap()
+                .method,
+            "mbsc"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 

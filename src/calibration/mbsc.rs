@@ -770,6 +770,11 @@ pub fn calibrate(
     if let Some(k) = shell_kept {
         residuals.insert("shell_terms_kept".into(), k as f64);
     }
+    if let Some(a) = anchor {
+        // In the file, so that a refined calibration says it was not from the markers alone.
+        let n = a.std.iter().filter(|s| s.is_finite()).count();
+        residuals.insert("anchored_parameters".into(), n as f64);
+    }
     if method == Method::Absolute && lm_residuals > 0 {
         residuals.insert(
             "reprojection_rms_px".into(),

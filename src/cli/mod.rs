@@ -142,6 +142,15 @@ impl SensorArgs {
 
 /// The configuration's TOML text: the file's, or the built-in one's (the same rule as
 /// [`SensorConfig::load_or_builtin`]: a file of that name wins).
+/// A count of frames that must be at least 1 (clap's parser for `--frames`-like flags).
+pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
+}
+
 pub(crate) fn config_text(arg: &str) -> CliResult<String> {
     let p = std::path::Path::new(arg);
     if !p.exists() {

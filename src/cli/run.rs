@@ -38,7 +38,8 @@ pub struct RunArgs {
     pub calibration: Option<PathBuf>,
     /// A calibration file the start-up self-calibration refines rather than replaces (one from
     /// `gelstereo calibrate ummr --rest`: boards pressed at a tilt and many rest frames); read
-    /// only. Needed on flat designs, whose rest markers of a few frames cannot pin the plate.
+    /// only. Needed on flat designs: a few rest frames cannot pin their plate's distance against
+    /// its index.
     #[arg(long)]
     pub reference: Option<PathBuf>,
     /// Record the published messages to an MCAP file.
@@ -165,14 +166,36 @@ fn warn_if_other_sensor(cfg: &DaemonConfig) {
     }
 }
 
-/// The daemon saves its calibration where it reads the last good one: another sensor's file
-/// there would be replaced (kept only as `.prev`), so that path is refused before it starts.
+/// The daemon saves its calibration where it reads the last good one: another sensor's file, or
+/// the reference calibration, there would be replaced (kept only as `.prev`), so that path is
+/// refused before it starts.
 fn refuse_another_sensors_calibration(cfg: &DaemonConfig) -> CliResult {
     let p = &cfg.calibration_file;
     if !cfg.persist || !p.exists() {
         return Ok(());
     }
+    if cfg
+        .reference
+        .as_ref()
+        .is_some_and(|r| same_file(&r.path, p))
+    {
+        return Err(Failure::usage(anyhow!(
+            "{}: the reference calibration is also the daemon's calibration file, which it \
+             overwrites with every fresh self-calibration; give `--calibration` (or \
+             `calibration_file`) another path",
+            p.display()
+        )));
+    }
     match crate::calibration::CalibrationFile::read(p) {
+        Err(e) => {
+            // Starting matters more: a fresh calibration replaces it, and the file is kept
+            // beside it (`.unreadable`), so nothing is lost.
+            tracing::warn!(
+                "{e}; a fresh self-calibration will replace it, keeping it as {}.unreadable",
+                p.display()
+            );
+            Ok(())
+        }
         Ok(f) if f.sensor_id != cfg.sensor.id => Err(Failure::usage(anyhow!(
             "{}: this calibration file is for sensor `{}`, not `{}` (the configured sensor), and \
              the daemon would replace it with its own calibration; give `--calibration` another \
@@ -182,6 +205,14 @@ fn refuse_another_sensors_calibration(cfg: &DaemonConfig) -> CliResult {
             cfg.sensor.id
         ))),
         _ => Ok(()),
+    }
+}
+
+/// Whether two paths name one file (either may not exist yet).
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => a == b,
     }
 }
 

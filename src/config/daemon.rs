@@ -230,6 +230,8 @@ pub struct StartupReference {
     pub path: PathBuf,
     /// The method that made it (`ummr+mbsc`, ...), for the log.
     pub method: String,
+    /// Its values: what the daemon falls back to when there is no last good calibration.
+    pub values: crate::sensor::Values,
     pub anchor: crate::calibration::mbsc::Anchor,
 }
 
@@ -625,13 +627,14 @@ impl DaemonConfig {
                     .map_err(|e| e.to_string())
                     .and_then(|f| {
                         crate::calibration::mbsc::Anchor::from_file(sensor, &f)
-                            .map(|a| (f.method, a))
+                            .map(|a| (f, a))
                             .map_err(|e| format!("{}: {e}", path.display()))
                     });
                 match read {
-                    Ok((method, anchor)) => Some(StartupReference {
+                    Ok((f, anchor)) => Some(StartupReference {
                         path,
-                        method,
+                        method: f.method,
+                        values: f.values,
                         anchor,
                     }),
                     Err(e) => {

@@ -218,9 +218,10 @@ pub struct Reference<'a> {
 }
 
 /// How a user decides an ambiguous self-calibration.
-const DECIDE_HINT: &str = "boards pressed into the gel at a tilt (`gelstereo calibrate ummr \
-     --rest`; boards laid flat on a flat gel do not decide it), or a calibration of the sensor's \
-     materials, handed over with `gelstereo run --calibration FILE` or `calibrate mbsc --near FILE`";
+const DECIDE_HINT: &str = "boards pressed into the gel at a tilt with a long rest recording \
+     (`gelstereo calibrate ummr --rest`; boards laid flat on a flat gel do not decide it), handed \
+     over as the reference to refine (`gelstereo run --reference FILE`, `calibrate mbsc --anchor \
+     FILE`), or just to choose the floor (`run --calibration FILE`, `calibrate mbsc --near FILE`)";
 
 /// Where the rest markers fit other solutions as well as the best ([`Outcome::alternatives`]),
 /// takes the one nearest `reference` (the last good calibration: the sensor has not changed its

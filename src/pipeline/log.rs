@@ -54,6 +54,7 @@ pub fn source_text(s: CalibrationSource) -> &'static str {
     match s {
         CalibrationSource::Fresh => "fresh",
         CalibrationSource::LastGood => "last good",
+        CalibrationSource::Reference => "reference",
         CalibrationSource::Nominal => "NOMINAL",
     }
 }

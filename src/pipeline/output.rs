@@ -53,6 +53,9 @@ pub enum CalibrationSource {
     Fresh,
     /// The last good calibration file, because self-calibration failed or was not run.
     LastGood,
+    /// The `[startup] reference` calibration, because there was neither a fresh nor a last good
+    /// one.
+    Reference,
     /// The configuration's nominal values: no calibration is available (a loud warning).
     Nominal,
 }

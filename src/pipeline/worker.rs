@@ -357,12 +357,41 @@ impl Worker {
                     (a, Some(w))
                 }
                 Err(e) => {
-                    let w = format!(
-                        "{why}; no last good calibration ({e}): using the configuration's NOMINAL \
-                         values, reconstruction may be off by a millimetre or more"
-                    );
+                    let reference = cfg.reference.as_ref().and_then(|r| {
+                        calibrate::active(
+                            s,
+                            &r.values,
+                            crate::pipeline::output::CalibrationStatus {
+                                source: crate::pipeline::output::CalibrationSource::Reference,
+                                method: r.method.clone(),
+                                residual: f64::NAN,
+                                created: std::fs::metadata(&r.path)
+                                    .and_then(|m| m.modified())
+                                    .unwrap_or_else(|_| std::time::SystemTime::now()),
+                            },
+                        )
+                        .ok()
+                        .map(|a| (a, r.path.display().to_string()))
+                    });
+                    let (active, w) = match reference {
+                        Some((a, path)) => (
+                            a,
+                            format!(
+                                "{why}; no last good calibration ({e}): using the reference \
+                                 calibration {path}"
+                            ),
+                        ),
+                        None => (
+                            calibrate::nominal(s),
+                            format!(
+                                "{why}; no last good calibration ({e}): using the \
+                                 configuration's NOMINAL values, reconstruction may be off by a \
+                                 millimetre or more"
+                            ),
+                        ),
+                    };
                     tracing::warn!("{w}");
-                    (calibrate::nominal(s), Some(w))
+                    (active, Some(w))
                 }
             }
         };

@@ -228,6 +228,7 @@ impl DiagnosticArray {
         let source = match cal.source {
             CalibrationSource::Fresh => "fresh",
             CalibrationSource::LastGood => "last good file",
+            CalibrationSource::Reference => "reference file",
             CalibrationSource::Nominal => "nominal",
         };
         let residual = if cal.residual.is_finite() {

@@ -36,7 +36,7 @@ pub struct UmmrArgs {
     pub rest: Option<PathBuf>,
     /// Average the rest markers over at most this many frames (the flat designs need about
     /// 256 to pin the plate's distance against its index).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
     pub rest_frames: usize,
     /// Seed of the differential evolution.
     #[arg(long, default_value_t = 1)]
@@ -60,8 +60,8 @@ pub struct MbscArgs {
     /// distances of key markers).
     #[arg(long, default_value = "ours")]
     pub method: String,
-    /// Average the markers over at most this many frames.
-    #[arg(long, default_value_t = 64)]
+    /// Average the markers over at most this many frames (more pin a flat design better).
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
     pub frames: usize,
     /// Where the rest markers fit several solutions equally well (behind a flat plate, or
     /// Palm1.0's two indices), take the one nearest this calibration file (an earlier
@@ -472,6 +472,14 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         }
         None => None,
     };
+    if let (Some(an), Some(p)) = (&anchor, &a.anchor) {
+        eprintln!(
+            "--anchor {}: refining that calibration ({} of {} parameters with deviations)",
+            p.display(),
+            an.std.iter().filter(|s| s.is_finite()).count(),
+            an.std.len()
+        );
+    }
     let obs = rest_observations(&rec, &cfg, &values, a.frames)?;
     let mut o = run_mbsc(&cfg, &obs, method, a.seed, anchor)?;
     if let (Some(f), Some(p)) = (&near, &a.near) {
