@@ -765,6 +765,17 @@ fn a_reference_calibration_anchors_the_self_calibration() {
     assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(stderr(&out).contains("also the daemon's calibration file"));
     assert_eq!(std::fs::read(&path).unwrap(), before);
+    // A reference from other bounds (a value outside this configuration's) is refused.
+    let mut outside = reference.clone();
+    outside.parameters[0].value = 1.9;
+    let bad = tmp("anchor-outside.json");
+    outside.write_atomic(&bad).unwrap();
+    let out = run(bin()
+        .args(["calibrate", "mbsc", "--anchor"])
+        .arg(&bad)
+        .arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(stderr(&out).contains("outside the configuration's bounds"));
     let out = run(bin()
         .args(["calibrate", "mbsc", "--frames", "0"])
         .arg(&rest));

@@ -98,6 +98,12 @@ impl Anchor {
                 .or_else(|| f.values.get(&p.name).ok())
                 .ok_or_else(|| format!("it has no value for the parameter `{}`", p.name))?;
             let floor = ANCHOR_MIN_FRACTION * (p.upper - p.lower);
+            if !(p.lower..=p.upper).contains(&value) {
+                return Err(format!(
+                    "its `{}` = {value} is outside the configuration's bounds [{}, {}]",
+                    p.name, p.lower, p.upper
+                ));
+            }
             x.push(value);
             std.push(
                 e.and_then(|e| e.std)

@@ -402,6 +402,15 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
             rec.dir().display()
         )));
     }
+    if !a.on_contact && boards_on_contact(&rec) == Some(true) {
+        eprintln!(
+            "warning: {}: the recording's boards lie flat on the contact \
+             (simulation.boards_on_contact = true): such boards cannot see the gel's index behind \
+             a flat plate; press them in at a tilt (the checkerboard scene's default), or hold \
+             these to the contact plane with --on-contact",
+            rec.dir().display()
+        );
+    }
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
     let weights = parse_terms(&a.terms, &cfg)?;
     let views = checkerboard_views(&rec, &cfg)?;
