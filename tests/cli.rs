@@ -789,3 +789,47 @@ fn a_reference_calibration_anchors_the_self_calibration() {
         stderr(&out)
     );
 }
+
+#[test]
+fn calibrate_ummr_refuses_recordings_of_the_wrong_scene() {
+    let rest = simulated(
+        "ummr-scene-rest",
+        &["--config", "tip", "--scene", "rest", "--frames", "2"],
+    );
+    let board = simulated(
+        "ummr-scene-board",
+        &[
+            "--config",
+            "tip",
+            "--scene",
+            "checkerboard",
+            "--frames",
+            "1",
+        ],
+    );
+    let out = run(bin().args(["calibrate", "ummr"]).arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("needs a \"checkerboard\" recording"),
+        "{}",
+        stderr(&out)
+    );
+    // The rest recording is checked too, before the boards are detected.
+    let out = run(bin()
+        .args(["calibrate", "ummr", "--rest"])
+        .arg(&board)
+        .arg(&board));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("needs a \"rest\" recording"),
+        "{}",
+        stderr(&out)
+    );
+    let out = run(bin().args(["calibrate", "mbsc"]).arg(&board));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("needs a \"rest\" recording"),
+        "{}",
+        stderr(&out)
+    );
+}

@@ -38,6 +38,10 @@ pub struct UmmrArgs {
     /// 256 to pin the plate's distance against its index).
     #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
     pub rest_frames: usize,
+    /// Use recordings whose manifests name another scene (the boards' not `checkerboard`, the
+    /// rest's not `rest`).
+    #[arg(long)]
+    pub force: bool,
     /// Seed of the differential evolution.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -390,8 +394,38 @@ pub(crate) fn boards_on_contact(rec: &Recording) -> Option<bool> {
         .as_bool()
 }
 
+/// A recording whose manifest names another scene than `want`: refused (it cannot give what the
+/// calibration needs, and fails later with a puzzling detection error), or with `force` warned.
+fn check_scene(rec: &Recording, want: &str, role: &str, force: bool) -> CliResult {
+    match rec.scene() {
+        Some(scene) if scene != want && !force => Err(Failure::usage(anyhow!(
+            "{}: the recording's manifest says scene = \"{scene}\", but {role} needs a \"{want}\" \
+             recording; --force uses it anyway",
+            rec.dir().display()
+        ))),
+        Some(scene) if scene != want => {
+            eprintln!(
+                "warning: {}: scene \"{scene}\" is not a {want} recording (--force)",
+                rec.dir().display()
+            );
+            Ok(())
+        }
+        _ => Ok(()),
+    }
+}
+
 pub fn ummr(a: UmmrArgs) -> CliResult {
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
+    check_scene(&rec, "checkerboard", "UMMR's board recording", a.force)?;
+    // Checked before the minutes of board detection.
+    let rest = match &a.rest {
+        Some(dir) => {
+            let r = Recording::open(dir).map_err(Failure::usage)?;
+            check_scene(&r, "rest", "--rest", a.force)?;
+            Some(r)
+        }
+        None => None,
+    };
     if a.on_contact && boards_on_contact(&rec) == Some(false) {
         // Holding pressed, tilted boards to the contact plane biases every parameter.
         return Err(Failure::usage(anyhow!(
@@ -414,11 +448,10 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
     let weights = parse_terms(&a.terms, &cfg)?;
     let views = checkerboard_views(&rec, &cfg)?;
-    let markers = match &a.rest {
-        Some(dir) => {
-            let rest = Recording::open(dir).map_err(Failure::usage)?;
-            warn_if_other_sensor(&cfg, &rest);
-            rest_observations(&rest, &cfg, &cfg.values, a.rest_frames)?
+    let markers = match &rest {
+        Some(rest) => {
+            warn_if_other_sensor(&cfg, rest);
+            rest_observations(rest, &cfg, &cfg.values, a.rest_frames)?
         }
         None => Vec::new(),
     };
@@ -432,21 +465,13 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
 pub fn mbsc(a: MbscArgs) -> CliResult {
     let method = parse_method(&a.method)?;
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
-    match rec.scene() {
-        Some(scene) if scene != "rest" && !a.force => {
-            return Err(Failure::usage(anyhow!(
-                "{}: the recording's manifest says scene = \"{scene}\": MBSC calibrates on the \
-                 rest shape, so it needs a rest recording (the gel untouched); --force uses this \
-                 one anyway",
-                rec.dir().display()
-            )))
-        }
-        Some(scene) if scene != "rest" => eprintln!(
-            "warning: {}: scene \"{scene}\" is not a rest recording (--force)",
-            rec.dir().display()
-        ),
-        _ => {}
-    }
+    // Pressed markers are no rest shape, and bias the calibration.
+    check_scene(
+        &rec,
+        "rest",
+        "MBSC, which calibrates on the rest shape (the gel untouched),",
+        a.force,
+    )?;
     let (mut cfg, values) = config_for(&a.config, &a.calibration, &rec)?;
     if let Some(bound) = a.shell_deviation {
         if method != Method::Absolute {
