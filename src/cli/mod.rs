@@ -140,8 +140,6 @@ impl SensorArgs {
     }
 }
 
-/// The configuration's TOML text: the file's, or the built-in one's (the same rule as
-/// [`SensorConfig::load_or_builtin`]: a file of that name wins).
 /// A count of frames that must be at least 1 (clap's parser for `--frames`-like flags).
 pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
     match s.parse::<usize>() {
@@ -151,6 +149,8 @@ pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
     }
 }
 
+/// The configuration's TOML text: the file's, or the built-in one's (the same rule as
+/// [`SensorConfig::load_or_builtin`]: a file of that name wins).
 pub(crate) fn config_text(arg: &str) -> CliResult<String> {
     let p = std::path::Path::new(arg);
     if !p.exists() {
