@@ -85,6 +85,22 @@ pub struct Anchor {
 }
 
 impl Anchor {
+    /// Reads a calibration file of `cfg`'s sensor as an anchor: the file and its anchor, or what
+    /// is wrong with it (naming the file).
+    pub fn read(
+        cfg: &SensorConfig,
+        path: &std::path::Path,
+    ) -> Result<(super::CalibrationFile, Self), String> {
+        let f = super::CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+        let a = Self::from_file(cfg, &f).map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok((f, a))
+    }
+
+    /// How many parameters the anchor holds (those with a finite deviation).
+    pub fn anchored(&self) -> usize {
+        self.std.iter().filter(|s| s.is_finite()).count()
+    }
+
     /// The anchor of a calibration file for `cfg`: each parameter by name, deviations inflated to
     /// at least `ANCHOR_MIN_FRACTION` of its bound interval (the file's deviations are for the
     /// noise of its data, not for the sensor changing since).
@@ -111,10 +127,11 @@ impl Anchor {
                     .map_or(f64::INFINITY, |s| s.max(floor)),
             );
         }
-        if std.iter().all(|s| !s.is_finite()) {
+        let a = Self { x, std };
+        if a.anchored() == 0 {
             return Err("it reports no standard deviation for any parameter".into());
         }
-        Ok(Self { x, std })
+        Ok(a)
     }
 }
 
@@ -778,8 +795,7 @@ pub fn calibrate(
     }
     if let Some(a) = anchor {
         // In the file, so that a refined calibration says it was not from the markers alone.
-        let n = a.std.iter().filter(|s| s.is_finite()).count();
-        residuals.insert("anchored_parameters".into(), n as f64);
+        residuals.insert("anchored_parameters".into(), a.anchored() as f64);
     }
     if method == Method::Absolute && lm_residuals > 0 {
         residuals.insert(

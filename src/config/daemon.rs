@@ -623,14 +623,7 @@ impl DaemonConfig {
         let reference = match (&raw.startup.reference, &sensor) {
             (Some(path), Some(sensor)) => {
                 let path = rel(path);
-                let read = crate::calibration::CalibrationFile::read_for(&path, &sensor.id)
-                    .map_err(|e| e.to_string())
-                    .and_then(|f| {
-                        crate::calibration::mbsc::Anchor::from_file(sensor, &f)
-                            .map(|a| (f, a))
-                            .map_err(|e| format!("{}: {e}", path.display()))
-                    });
-                match read {
+                match crate::calibration::mbsc::Anchor::read(sensor, &path) {
                     Ok((f, anchor)) => Some(StartupReference {
                         path,
                         method: f.method,

@@ -492,12 +492,9 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
     };
     let anchor = match &a.anchor {
         Some(p) if method == Method::Absolute => Some(
-            CalibrationFile::read_for(p, &cfg.id)
-                .map_err(|e| e.to_string())
-                .and_then(|f| {
-                    mbsc::Anchor::from_file(&cfg, &f).map_err(|e| format!("{}: {e}", p.display()))
-                })
-                .map_err(|e| Failure::usage(anyhow!("--anchor: {e}")))?,
+            mbsc::Anchor::read(&cfg, p)
+                .map_err(|e| Failure::usage(anyhow!("--anchor: {e}")))?
+                .1,
         ),
         Some(_) => {
             return Err(Failure::usage(anyhow!(
@@ -510,7 +507,7 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         eprintln!(
             "--anchor {}: refining that calibration ({} of {} parameters with deviations)",
             p.display(),
-            an.std.iter().filter(|s| s.is_finite()).count(),
+            an.anchored(),
             an.std.len()
         );
     }
