@@ -328,19 +328,29 @@ pub fn last_good_file(
     path: &Path,
 ) -> Result<(Active, CalibrationFile), String> {
     let f = CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
-    let created = std::fs::metadata(path)
-        .and_then(|m| m.modified())
-        .unwrap_or_else(|_| SystemTime::now());
-    let a = active(
-        cfg,
-        &f.values,
-        CalibrationStatus {
-            source: CalibrationSource::LastGood,
-            method: f.method.clone(),
-            residual: residual_of(&f.residuals),
-            created,
-        },
-    )
-    .map_err(|e| format!("{}: {e}", path.display()))?;
+    let status = file_status(
+        path,
+        &f.method,
+        residual_of(&f.residuals),
+        CalibrationSource::LastGood,
+    );
+    let a = active(cfg, &f.values, status).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((a, f))
+}
+
+/// The status of a calibration read from `path`: created when the file was last written.
+pub fn file_status(
+    path: &Path,
+    method: &str,
+    residual: f64,
+    source: CalibrationSource,
+) -> CalibrationStatus {
+    CalibrationStatus {
+        source,
+        method: method.to_string(),
+        residual,
+        created: std::fs::metadata(path)
+            .and_then(|m| m.modified())
+            .unwrap_or_else(|_| SystemTime::now()),
+    }
 }

@@ -358,20 +358,15 @@ impl Worker {
                 }
                 Err(e) => {
                     let reference = cfg.reference.as_ref().and_then(|r| {
-                        calibrate::active(
-                            s,
-                            &r.values,
-                            crate::pipeline::output::CalibrationStatus {
-                                source: crate::pipeline::output::CalibrationSource::Reference,
-                                method: r.method.clone(),
-                                residual: f64::NAN,
-                                created: std::fs::metadata(&r.path)
-                                    .and_then(|m| m.modified())
-                                    .unwrap_or_else(|_| std::time::SystemTime::now()),
-                            },
-                        )
-                        .ok()
-                        .map(|a| (a, r.path.display().to_string()))
+                        let status = calibrate::file_status(
+                            &r.path,
+                            &r.method,
+                            f64::NAN,
+                            crate::pipeline::output::CalibrationSource::Reference,
+                        );
+                        calibrate::active(s, &r.values, status)
+                            .ok()
+                            .map(|a| (a, r.path.display().to_string()))
                     });
                     let (active, w) = match reference {
                         Some((a, path)) => (
