@@ -91,6 +91,16 @@ impl Pose {
     }
 }
 
+/// Where one Levenberg-Marquardt run ended: the point, its unweighted residuals, and what it
+/// took.
+struct End {
+    x: Vec<f64>,
+    poses: Vec<Pose>,
+    r: Vec<f64>,
+    iterations: usize,
+    evaluations: usize,
+}
+
 /// The result of [`Problem::solve`].
 #[derive(Clone, Debug)]
 pub struct Solution {
@@ -170,10 +180,6 @@ impl<'a> Problem<'a> {
             markers,
             marker_obs,
         })
-    }
-
-    pub fn parameterisation(&self) -> &Parameterisation {
-        &self.params
     }
 
     fn model(&self, x: &[f64]) -> Option<StereoModel> {
@@ -320,7 +326,8 @@ impl<'a> Problem<'a> {
     }
 
     /// Levenberg-Marquardt from (`x`, `poses`) with fixed weights; design parameters held inside
-    /// their bounds. Returns the end point and the iterations and residual evaluations used.
+    /// their bounds. Returns the end point, its unweighted residuals, and the iterations and
+    /// residual evaluations used.
     fn minimise(
         &self,
         mut x: Vec<f64>,
@@ -328,7 +335,7 @@ impl<'a> Problem<'a> {
         wb: f64,
         wm: f64,
         opts: &BundleOptions,
-    ) -> Option<(Vec<f64>, Vec<Pose>, usize, usize)> {
+    ) -> Option<End> {
         let nd = x.len();
         let (lo, hi) = (self.params.lower(), self.params.upper());
         let mut r = self.residuals(&x, &poses)?;
@@ -366,7 +373,7 @@ impl<'a> Problem<'a> {
                     .enumerate()
                     .map(|(i, p)| {
                         let o = nd + POSE_DIM * i;
-                        p.moved(step.as_slice().get(o..o + POSE_DIM).unwrap_or(&[0.0; 6]))
+                        p.moved(&step.as_slice()[o..o + POSE_DIM])
                     })
                     .collect();
                 evaluations += 1;
@@ -389,45 +396,47 @@ impl<'a> Problem<'a> {
                 break;
             }
         }
-        let _ = r;
-        Some((x, poses, iterations, evaluations))
+        Some(End {
+            x,
+            poses,
+            r,
+            iterations,
+            evaluations,
+        })
     }
 
-    /// Per group, the pixel noise estimated from the residuals at (`x`, `poses`): each board
-    /// takes six degrees of freedom, the design's few are shared and ignored.
-    fn noise(&self, x: &[f64], poses: &[Pose]) -> Option<(f64, f64)> {
-        let r = self.residuals(x, poses)?;
+    /// Per group, the pixel noise estimated from the unweighted residuals `r`: each board takes
+    /// six degrees of freedom, the design's few are shared and ignored.
+    fn noise(&self, r: &[f64]) -> (f64, f64) {
         let nb = self.board_rows();
         let sb = (r[..nb].iter().map(|v| v * v).sum::<f64>()
             / (nb as f64 - (POSE_DIM * self.boards.len()) as f64).max(1.0))
         .sqrt();
         let nm = r.len() - nb;
         let sm = (r[nb..].iter().map(|v| v * v).sum::<f64>() / (nm as f64).max(1.0)).sqrt();
-        Some((sb.max(MIN_NOISE_PX), sm.max(MIN_NOISE_PX)))
+        (sb.max(MIN_NOISE_PX), sm.max(MIN_NOISE_PX))
     }
 
     /// Solves from the design parameters `x0` (the joint UMMR's answer, say), the board poses
     /// started by [`Self::initial_poses`].
     pub fn solve(&self, x0: &[f64], opts: &BundleOptions) -> Result<Solution, BundleError> {
         let poses = self.initial_poses(x0).ok_or(BundleError::BadStart)?;
-        self.residuals(x0, &poses).ok_or(BundleError::BadStart)?;
-        let (mut x, mut poses) = (x0.to_vec(), poses);
+        let (mut x, mut poses, mut r) = (x0.to_vec(), poses, Vec::new());
         let (mut sb, mut sm) = (1.0, 1.0);
         let (mut iterations, mut evaluations) = (0, 0);
         for _ in 0..opts.rounds.max(1) {
-            let (xn, pn, it, ev) = self
-                .minimise(x.clone(), poses.clone(), 1.0 / sb, 1.0 / sm, opts)
+            let end = self
+                .minimise(x, poses, 1.0 / sb, 1.0 / sm, opts)
                 .ok_or(BundleError::BadStart)?;
-            (x, poses) = (xn, pn);
-            iterations += it;
-            evaluations += ev;
-            (sb, sm) = self.noise(&x, &poses).ok_or(BundleError::BadStart)?;
+            (x, poses, r) = (end.x, end.poses, end.r);
+            iterations += end.iterations;
+            evaluations += end.evaluations;
+            (sb, sm) = self.noise(&r);
         }
         let j = self
             .jacobian(&x, &poses, 1.0 / sb, 1.0 / sm)
             .ok_or(BundleError::BadStart)?;
         let std = marginal_std(&(j.transpose() * &j), x.len());
-        let r = self.residuals(&x, &poses).ok_or(BundleError::BadStart)?;
         let nb = self.board_rows();
         let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
         Ok(Solution {
@@ -441,20 +450,6 @@ impl<'a> Problem<'a> {
             iterations,
             evaluations,
         })
-    }
-
-    /// The Fisher information (unit-free: per unit^2 of each parameter) of the design parameters
-    /// and board poses at (`x`, `poses`) for independent pixel noise `board_px` and `marker_px`:
-    /// the Cramer-Rao bound of this bundle adjustment is its inverse.
-    pub fn information(
-        &self,
-        x: &[f64],
-        poses: &[Pose],
-        board_px: f64,
-        marker_px: f64,
-    ) -> Option<DMatrix<f64>> {
-        let j = self.jacobian(x, poses, 1.0 / board_px, 1.0 / marker_px)?;
-        Some(j.transpose() * j)
     }
 }
 
