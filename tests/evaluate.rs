@@ -34,25 +34,32 @@ fn recordings() -> &'static PathBuf {
         let d = std::env::temp_dir().join(format!("gelstereo-evaluate-{}", std::process::id()));
         std::fs::create_dir_all(&d).unwrap();
         for (scene, frames) in [("rest", "2"), ("checkerboard", "5"), ("probe", "14")] {
-            ok(&run(bin()
-                .args([
-                    "simulate",
-                    "--config",
-                    "tip",
-                    "--scene",
-                    scene,
-                    "--perturb",
-                    "--seed",
-                    "3",
-                    "--frames",
-                    frames,
-                    "--force",
-                    "--out",
-                ])
-                .arg(d.join(scene))));
+            simulate_tip(scene, frames, &[], &d.join(scene));
         }
         d
     })
+}
+
+/// A recording of the perturbed Tip of seed 3 (the sensor every test here evaluates), with any
+/// further `simulate` flags.
+fn simulate_tip(scene: &str, frames: &str, extra: &[&str], out: &Path) {
+    ok(&run(bin()
+        .args([
+            "simulate",
+            "--config",
+            "tip",
+            "--scene",
+            scene,
+            "--perturb",
+            "--seed",
+            "3",
+            "--frames",
+            frames,
+            "--force",
+        ])
+        .args(extra)
+        .arg("--out")
+        .arg(out)));
 }
 
 /// MEDE of a method's row in the evaluate table.
@@ -263,26 +270,7 @@ fn calibrate_ummr_on_the_contact_plane_writes_a_file() {
     assert!(!cal.exists());
     // Boards laid flat on the contact.
     let flat = d.join("checkerboard-flat");
-    ok(&run(bin()
-        .args([
-            "simulate",
-            "--config",
-            "tip",
-            "--scene",
-            "checkerboard",
-            "--perturb",
-        ])
-        .args([
-            "--seed",
-            "3",
-            "--frames",
-            "5",
-            "--board-tilt",
-            "0",
-            "--force",
-            "--out",
-        ])
-        .arg(&flat)));
+    simulate_tip("checkerboard", "5", &["--board-tilt", "0"], &flat);
     let table = ok(&run(bin()
         .args(["calibrate", "ummr", "--config", "tip", "--on-contact"])
         .arg(&flat)
