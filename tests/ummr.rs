@@ -3,11 +3,12 @@
 
 mod common;
 use common::*;
-use gelstereo::calibration::mbsc::{self, MbscOptions};
+use gelstereo::calibration::mbsc;
 use gelstereo::calibration::ummr::{self, UmmrOptions, Weights};
 use gelstereo::calibration::CalibrationFile;
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::Rng;
+use gelstereo::pipeline::calibrate::self_calibrate;
 use gelstereo::sensor::PaperDesign;
 
 fn check(design: PaperDesign, seeds: &[u64], tilt_deg: f64, max_depth: f64, max_ratio: f64) {
@@ -208,16 +209,14 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
             let file = CalibrationFile::from_outcome(&cfg.id, &o);
             let anchor = mbsc::Anchor::from_file(&cfg, &file).unwrap();
             let fresh = rest_observations(&cfg, &truth, seed + 100, 10);
-            let start_up = |anchor: Option<mbsc::Anchor>| {
-                let opts = MbscOptions {
-                    prior: true,
-                    anchor,
-                    ..Default::default()
-                };
-                let s = ours_with(&cfg, &fresh, &opts);
-                mede(&cfg.model_at(&s.values).unwrap(), &pts) / oracle
+            // As the daemon runs it.
+            let start_up = |obs: &[mbsc::Observation], anchor: Option<&mbsc::Anchor>| {
+                self_calibrate(&cfg, obs, anchor).unwrap().values
             };
-            let (alone, anchored) = (start_up(None), start_up(Some(anchor.clone())));
+            let ratio =
+                |v: &gelstereo::sensor::Values| mede(&cfg.model_at(v).unwrap(), &pts) / oracle;
+            let alone = ratio(&start_up(&fresh, None));
+            let anchored = ratio(&start_up(&fresh, Some(&anchor)));
             // Ten kelvin warmer since (dn/dT about -1.3e-4/K for acrylic, -4e-4/K for silicone):
             // the anchored self-calibration follows what the markers see of it, where keeping
             // the anchor's values would not.
@@ -228,13 +227,8 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
             let warm_pts = probe_points(&cfg, &warm, design, seed);
             let warm_oracle = mede(&warm_model, &warm_pts);
             let warm_obs = rest_observations(&cfg, &warm, seed + 200, 10);
-            let opts = MbscOptions {
-                prior: true,
-                anchor: Some(anchor),
-                ..Default::default()
-            };
-            let m = ours_with(&cfg, &warm_obs, &opts);
-            let followed = mede(&cfg.model_at(&m.values).unwrap(), &warm_pts) / warm_oracle;
+            let m = start_up(&warm_obs, Some(&anchor));
+            let followed = mede(&cfg.model_at(&m).unwrap(), &warm_pts) / warm_oracle;
             let stale = mede(&cfg.model_at(&o.values).unwrap(), &warm_pts) / warm_oracle;
             eprintln!(
                 "{design:?} seed {seed}: start-up MBSC of 10 frames {alone:.3}x alone, \

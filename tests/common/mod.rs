@@ -224,10 +224,12 @@ pub fn boards_on_contact(
 
 /// Our MBSC with its defaults, as `calibrate mbsc` runs it.
 pub fn ours(cfg: &SensorConfig, obs: &[Observation]) -> Outcome {
-    ours_with(cfg, obs, &MbscOptions::default())
-}
-
-/// Our MBSC with `opts`.
-pub fn ours_with(cfg: &SensorConfig, obs: &[Observation], opts: &MbscOptions) -> Outcome {
-    mbsc::calibrate(cfg, obs, Method::Absolute, opts, |_, _| {}).unwrap()
+    mbsc::calibrate(
+        cfg,
+        obs,
+        Method::Absolute,
+        &MbscOptions::default(),
+        |_, _| {},
+    )
+    .unwrap()
 }
