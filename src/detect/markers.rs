@@ -18,9 +18,9 @@
 //!    per-pixel value: the pixel set only seeds step 6). Blocks darker than `min_background` (the
 //!    housing around the gel) detect nothing, and a blob that reaches one is dropped (it may be
 //!    cut there).
-//! 3. **Runs.** Each chunk of a row is compared with its threshold in one vector instruction; a
-//!    chunk without members costs nothing more, and the runs of the others are read off the
-//!    comparison's byte mask.
+//! 3. **Runs.** Each chunk of a row is compared with its threshold in one vector compare and one
+//!    mask extraction, into a bit mask of the row; a word of the mask without members costs one
+//!    test, and the runs of the others are read off it with bit scans.
 //! 4. **Components.** Runs of consecutive rows that touch (8-connectivity) are joined by
 //!    union-find; each component's pixel count and first and second moments are sums over its
 //!    runs in closed form.
@@ -41,10 +41,13 @@
 //! that bias depends on the sensor's geometry and is corrected after identification
 //! (`crate::track::bias`, in progress).
 
+use super::lanes::{below_mask16, below_mask64, F4};
 use image::GrayImage;
 
-/// Pixels tested at once in the scan for member pixels.
+/// Pixels tested at once in the scan for member pixels (one threshold each).
 const CHUNK: usize = 16;
+/// Chunks per word of a row's member bit mask.
+const CHUNKS_PER_WORD: usize = 64 / CHUNK;
 /// Lanes of the refinement's inner loop (one SSE vector of f32; wider wastes more on the edges
 /// of windows about a dozen pixels wide).
 const LANES: usize = 4;
@@ -162,6 +165,16 @@ impl Blob {
     }
 }
 
+/// Step 6's weight of four pixels, the one place the refinement's weighting is written: the
+/// window's soft edge (1 inside the blob's grown ellipse, falling to 0 over about a pixel of its
+/// minor axis; `r2` is the squared normalised radius, `half_edge` half the minor semi-axis) times
+/// the relative darkness `1 - value / background` (`inv_bg` is 1 / background at each pixel).
+#[inline(always)]
+fn centre_weight(r2: F4, half_edge: f32, value: F4, inv_bg: F4) -> F4 {
+    let window = ((1.0 - r2) * half_edge + 0.5).clamp(0.0, 1.0);
+    window * (1.0 - value * inv_bg)
+}
+
 /// Eigenvalues (descending) of the symmetric 2 x 2 matrix [[a, b], [b, c]].
 fn eigen2(a: f64, b: f64, c: f64) -> (f64, f64) {
     let m = 0.5 * (a + c);
@@ -181,13 +194,15 @@ struct Run {
 
 /// Moments of one component.
 #[derive(Clone, Copy, Debug, Default)]
+/// The sums are exact integers (twice the sums of x, which are half-integers), so they convert to
+/// exactly the f64 sums of the same terms.
 struct Acc {
     n: u64,
-    sx: f64,
-    sy: f64,
-    sxx: f64,
-    sxy: f64,
-    syy: f64,
+    sx2: u64,
+    sy: u64,
+    sxx: u64,
+    sxy2: u64,
+    syy: u64,
     vmin: u8,
     x0: u32,
     y0: u32,
@@ -219,9 +234,13 @@ pub struct Detector {
     colmax: Vec<i16>,
     /// Per chunk of the scan: the block interval and fraction of its centre column; its
     /// threshold in the current row.
-    chunk_at: Vec<(usize, f32)>,
-    chunk_thr: Vec<u8>,
-    gv: Vec<f32>,
+    chunk_block: Vec<usize>,
+    chunk_frac: Vec<f32>,
+    /// The block thresholds each chunk interpolates between, gathered per chunk for the current
+    /// interval of block rows: left and right block of the top row, then of the bottom row.
+    chunk_corners: [Vec<f32>; 4],
+    /// The current row's member pixels, one bit each.
+    bits: Vec<u64>,
     runs: Vec<Run>,
     parent: Vec<u32>,
     slot: Vec<u32>,
@@ -274,9 +293,10 @@ impl Detector {
             pair: vec![0; w],
             quad: vec![0; w],
             colmax: vec![0; gw],
-            chunk_thr: vec![0; chunk_at.len()],
-            chunk_at,
-            gv: vec![0.0; gw],
+            chunk_corners: std::array::from_fn(|_| vec![0.0; chunk_at.len()]),
+            chunk_block: chunk_at.iter().map(|c| c.0).collect(),
+            chunk_frac: chunk_at.iter().map(|c| c.1).collect(),
+            bits: vec![0; w.div_ceil(64)],
             runs: Vec::with_capacity(RESERVED_RUNS),
             parent: Vec::with_capacity(RESERVED_RUNS),
             slot: Vec::with_capacity(RESERVED_RUNS),
@@ -391,20 +411,18 @@ impl Detector {
                 let row = &px[y * w + xs..y * w + xs + len];
                 let ibg0 = ibg_x + igy * (y as f64 - by) as f32;
                 let (qa, qb) = (qxy2 * dy, qyy * dy * dy);
-                let (mut rw, mut rx) = ([0.0f32; LANES], [0.0f32; LANES]);
+                let (mut rw, mut rx) = (F4::splat(0.0), F4::splat(0.0));
                 for (blk, chunk) in row.chunks_exact(LANES).enumerate() {
-                    let base = (blk * LANES) as f32;
-                    for l in 0..LANES {
-                        let fi = base + l as f32;
-                        let dx = dx0 + fi;
-                        let r2 = (qxx * dx + qa) * dx + qb;
-                        let m = ((1.0 - r2) * half_edge + 0.5).clamp(0.0, 1.0);
-                        let wgt = m * (1.0 - chunk[l] as f32 * (ibg0 + igx * fi));
-                        rw[l] += wgt;
-                        rx[l] += wgt * dx;
-                    }
+                    // Lane offsets from the block's start, exact in f32.
+                    let fi = F4::ramp((blk * LANES) as f32);
+                    let dx = dx0 + fi;
+                    let r2 = (qxx * dx + qa) * dx + qb;
+                    let value = F4::from_u8(chunk.try_into().expect("a whole lane block"));
+                    let wgt = centre_weight(r2, half_edge, value, ibg0 + igx * fi);
+                    rw += wgt;
+                    rx += wgt * dx;
                 }
-                let (rw, rx) = (rw.iter().sum::<f32>(), rx.iter().sum::<f32>());
+                let (rw, rx) = (rw.sum(), rx.sum());
                 sw += rw;
                 sx += rx;
                 sy += rw * dy;
@@ -461,7 +479,10 @@ impl Detector {
             let y_hi = ((j + 1) * b).min(h);
             let cells = &mut self.bg_raw[j * self.gw..(j + 1) * self.gw];
             cells.iter_mut().for_each(|c| *c = 0.0);
-            self.colmax.iter_mut().for_each(|c| *c = 0);
+            // The largest 2 x 2 sum at every column over the block row's sampled row pairs, in
+            // i16 so the maximum is one instruction per eight on baseline x86-64; the blocks'
+            // maxima are taken from it once per block row.
+            self.quad.iter_mut().for_each(|q| *q = 0);
             let mut y = y_lo;
             while y < y_hi {
                 let y2 = (y + 1).min(y_hi - 1);
@@ -469,17 +490,15 @@ impl Detector {
                 for ((s, &a), &c) in self.pair.iter_mut().zip(ra).zip(rb) {
                     *s = a as i16 + c as i16;
                 }
-                // Sums of 2 x 2 pixels (every horizontal offset), in i16 so the maximum is one
-                // instruction per eight on baseline x86-64.
+                // Sums of 2 x 2 pixels (every horizontal offset).
                 for (q, s) in self.quad.iter_mut().zip(self.pair.windows(2)) {
-                    *q = s[0] + s[1];
+                    *q = (*q).max(s[0] + s[1]);
                 }
-                self.quad[w - 1] = 2 * self.pair[w - 1];
-                for (i, m) in self.colmax.iter_mut().enumerate() {
-                    let seg = &self.quad[i * b..((i + 1) * b).min(w)];
-                    *m = seg.iter().fold(*m, |m, &q| m.max(q));
-                }
+                self.quad[w - 1] = self.quad[w - 1].max(2 * self.pair[w - 1]);
                 y += BACKGROUND_ROW_STEP;
+            }
+            for (m, seg) in self.colmax.iter_mut().zip(self.quad.chunks(b)) {
+                *m = seg.iter().fold(0, |m, &q| m.max(q));
             }
             for (c, &m) in cells.iter_mut().zip(&self.colmax) {
                 *c = m as f32;
@@ -529,45 +548,47 @@ impl Detector {
         self.runs.clear();
         self.parent.clear();
         let mut prev = 0..0;
+        let mut corners_of = usize::MAX;
         for y in 0..self.height {
             let (j, fy) = locate(&self.cy, y as f32);
-            let (top, bot) = (
-                &self.thr_grid[j * gw..(j + 1) * gw],
-                &self.thr_grid[(j + 1) * gw..(j + 2) * gw],
-            );
-            for ((g, &t), &b) in self.gv.iter_mut().zip(top).zip(bot) {
-                *g = t + (b - t) * fy;
+            if j != corners_of {
+                let (top, bot) = (
+                    &self.thr_grid[j * gw..(j + 1) * gw],
+                    &self.thr_grid[(j + 1) * gw..(j + 2) * gw],
+                );
+                let [tl, tr, bl, br] = &mut self.chunk_corners;
+                for (c, &k) in self.chunk_block.iter().enumerate() {
+                    (tl[c], tr[c], bl[c], br[c]) = (top[k], top[k + 1], bot[k], bot[k + 1]);
+                }
+                corners_of = j;
             }
             let row = &px[y * w..(y + 1) * w];
             let first = self.runs.len();
-            // The run still open at the end of the last chunk: (first x, darkest value so far).
+            self.row_mask(row, fy);
+            // The runs of set bits; a run still open at a word's end continues in the next.
             let mut open: Option<u32> = None;
-            for (t, &(k, f)) in self.chunk_thr.iter_mut().zip(&self.chunk_at) {
-                *t = (self.gv[k] + (self.gv[k + 1] - self.gv[k]) * f) as u8;
-            }
-            for (c, (pc, &t)) in row.chunks(CHUNK).zip(&self.chunk_thr).enumerate() {
-                let mut m = below_mask(pc, t);
-                let xc = (c * CHUNK) as u32;
-                let len = pc.len() as u32;
+            for (i, &word) in self.bits.iter().enumerate() {
+                let base = (i * 64) as u32;
+                let mut m = word;
                 if let Some(x0) = open {
-                    // Continue the open run through the chunk's leading members.
-                    let n = ((!m).trailing_zeros() / 8).min(len);
-                    if n == len {
+                    let n = (!m).trailing_zeros();
+                    if n == 64 {
                         continue;
                     }
-                    self.runs.push(run(row, y, x0, xc + n));
+                    self.runs.push(run(row, y, x0, base + n));
                     open = None;
-                    m &= !((1u128 << (8 * n)) - 1);
+                    m &= !((1u64 << n) - 1);
                 }
                 while m != 0 {
-                    let s = m.trailing_zeros() / 8;
-                    let e = s + (!(m >> (8 * s))).trailing_zeros() / 8;
-                    if e >= len {
-                        open = Some(xc + s);
+                    let s = m.trailing_zeros();
+                    // Zeros shift in from the top, so the run ends within the word or at its end.
+                    let e = s + (!(m >> s)).trailing_zeros();
+                    if e >= 64 {
+                        open = Some(base + s);
                         break;
                     }
-                    self.runs.push(run(row, y, xc + s, xc + e));
-                    m &= !((1u128 << (8 * e)) - 1);
+                    self.runs.push(run(row, y, base + s, base + e));
+                    m &= !((1u64 << e) - 1);
                 }
             }
             if let Some(x0) = open {
@@ -594,6 +615,46 @@ impl Detector {
         }
     }
 
+    /// The pixels of `row` darker than their chunk's threshold (the block thresholds of the
+    /// current interval of block rows interpolated bilinearly: down each block column to the row,
+    /// at `fy`, then across to the chunk), as a bit mask of 64 pixels a word in `bits` (bits
+    /// past the row's end 0).
+    #[inline]
+    fn row_mask(&mut self, row: &[u8], fy: f32) {
+        let [tl, tr, bl, br] = &self.chunk_corners;
+        let f = &self.chunk_frac;
+        let words = row.len() / 64;
+        for (i, (word, px)) in self.bits.iter_mut().zip(row.chunks_exact(64)).enumerate() {
+            let c = i * CHUNKS_PER_WORD;
+            let lanes = |v: &[f32]| F4::load(v[c..c + 4].try_into().expect("four chunks"));
+            let (tl, tr, bl, br) = (lanes(tl), lanes(tr), lanes(bl), lanes(br));
+            let left = tl + (bl - tl) * fy;
+            let right = tr + (br - tr) * fy;
+            let t = left + (right - left) * lanes(f);
+            *word = below_mask64(px.try_into().expect("a whole word"), t);
+        }
+        // The row's last, partial word, chunk by chunk, with the same arithmetic.
+        if let Some(last) = self.bits.get_mut(words) {
+            *last = 0;
+            let start = words * CHUNKS_PER_WORD;
+            for (k, pc) in row[words * 64..].chunks(CHUNK).enumerate() {
+                let c = start + k;
+                let left = tl[c] + (bl[c] - tl[c]) * fy;
+                let right = tr[c] + (br[c] - tr[c]) * fy;
+                // Thresholds lie in [0, 255): the cast only drops the fraction.
+                let t = (left + (right - left) * f[c]) as i32 as u8;
+                let m = match <&[u8; CHUNK]>::try_from(pc) {
+                    Ok(full) => below_mask16(full, t),
+                    Err(_) => pc
+                        .iter()
+                        .enumerate()
+                        .fold(0, |m, (i, &v)| m | (u16::from(v < t) << i)),
+                };
+                *last |= (m as u64) << (CHUNK * k);
+            }
+        }
+    }
+
     /// Steps 4-5: component moments, seed centres and filters.
     #[inline(never)]
     fn blobs(&mut self, out: &mut Vec<Blob>) {
@@ -614,17 +675,17 @@ impl Detector {
             }
             let a = &mut self.accs[self.slot[root] as usize];
             let n = (r.x1 - r.x0) as u64;
-            let (x0, x1, y) = (r.x0 as u64, r.x1 as u64, r.y as f64);
-            // Sums of x and x^2 over x0..x1 in closed form.
-            let sx = (n * (x0 + x1 - 1)) as f64 * 0.5;
+            let (x0, x1, y) = (r.x0 as u64, r.x1 as u64, r.y as u64);
+            // Sums of x (twice) and x^2 over x0..x1 in closed form.
+            let sx2 = n * (x0 + x1 - 1);
             let sq = |m: u64| m * (m + 1) * (2 * m + 1) / 6;
-            let sxx = (sq(x1 - 1) - if x0 > 0 { sq(x0 - 1) } else { 0 }) as f64;
+            let sxx = sq(x1 - 1) - if x0 > 0 { sq(x0 - 1) } else { 0 };
             a.n += n;
-            a.sx += sx;
-            a.sy += y * n as f64;
+            a.sx2 += sx2;
+            a.sy += y * n;
             a.sxx += sxx;
-            a.sxy += y * sx;
-            a.syy += y * y * n as f64;
+            a.sxy2 += y * sx2;
+            a.syy += y * y * n;
             a.vmin = a.vmin.min(r.vmin);
             a.x0 = a.x0.min(r.x0);
             a.x1 = a.x1.max(r.x1 - 1);
@@ -645,11 +706,12 @@ impl Detector {
                 continue;
             }
             let n = a.n as f64;
-            let (mx, my) = (a.sx / n, a.sy / n);
+            let (sx, sxy) = (a.sx2 as f64 * 0.5, a.sxy2 as f64 * 0.5);
+            let (mx, my) = (sx / n, a.sy as f64 / n);
             let cov = [
-                a.sxx / n - mx * mx,
-                a.sxy / n - mx * my,
-                a.syy / n - my * my,
+                a.sxx as f64 / n - mx * mx,
+                sxy / n - mx * my,
+                a.syy as f64 / n - my * my,
             ];
             let (l1, l2) = eigen2(cov[0], cov[1], cov[2]);
             // A one-pixel-wide blob has l2 = 0; the pixel's own extent (1/12) keeps it finite.
@@ -713,24 +775,6 @@ fn locate(centres: &[f32], t: f32) -> (usize, f32) {
     let k = (((t - centres[0]) / step).max(0.0) as usize).min(n - 2);
     let f = ((t - centres[k]) / (centres[k + 1] - centres[k])).clamp(0.0, 1.0);
     (k, f)
-}
-
-/// Byte i is 0xFF where pixel i of a chunk is below `t`, else 0: one compare on a full chunk
-/// (a byte mask, since baseline x86-64 builds it in a register, where a bit mask takes dozens of
-/// instructions). Bytes past a short chunk's end are 0.
-#[inline]
-fn below_mask(px: &[u8], t: u8) -> u128 {
-    let mut b = [0u8; CHUNK];
-    if let Ok(p) = <&[u8; CHUNK]>::try_from(px) {
-        for (m, &v) in b.iter_mut().zip(p) {
-            *m = if v < t { 0xFF } else { 0 };
-        }
-    } else {
-        for (m, &v) in b.iter_mut().zip(px) {
-            *m = if v < t { 0xFF } else { 0 };
-        }
-    }
-    u128::from_le_bytes(b)
 }
 
 /// A run of row `y` over `x0..x1`, with its darkest value.
@@ -857,6 +901,32 @@ mod tests {
         assert_eq!(find(&mut p, 5), 1);
         assert_eq!(find(&mut p, 2), 1);
         assert_eq!(find(&mut p, 3), 3);
+    }
+
+    #[test]
+    fn row_masks_mark_the_pixels_below_their_chunks_threshold() {
+        // 200 pixels: three whole words and a partial one with a short last chunk.
+        let mut d = Detector::new(200, 40, DetectorParams::default()).unwrap();
+        let mut rng = crate::geometry::Rng::new(3);
+        let n = d.chunk_frac.len();
+        for c in 0..n {
+            for k in 0..4 {
+                d.chunk_corners[k][c] = rng.range(0.0, 254.0) as f32;
+            }
+        }
+        let row: Vec<u8> = (0..200).map(|_| rng.below(256) as u8).collect();
+        for fy in [0.0f32, 0.3, 1.0] {
+            d.row_mask(&row, fy);
+            for (x, &v) in row.iter().enumerate() {
+                let c = x / CHUNK;
+                let [tl, tr, bl, br] = d.chunk_corners.each_ref().map(|v| v[c]);
+                let (left, right) = (tl + (bl - tl) * fy, tr + (br - tr) * fy);
+                let t = (left + (right - left) * d.chunk_frac[c]) as u8;
+                let bit = d.bits[x / 64] >> (x % 64) & 1;
+                assert_eq!(bit == 1, v < t, "pixel {x}");
+            }
+            assert_eq!(d.bits[3] >> 8, 0, "bits past the row's end");
+        }
     }
 
     #[test]

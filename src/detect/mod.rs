@@ -15,5 +15,6 @@
 //! f64. Images are [`image::GrayImage`] (8-bit, row-major, no padding).
 
 pub mod checkerboard;
+mod lanes;
 pub mod markers;
 pub mod probe;
