@@ -5,13 +5,20 @@
 //! snapshots and takes [`output::Command`]s back.
 //!
 //! # Stages
-//! Three threads joined by [`queue::DropQueue`]s that drop the oldest item when full (and count
-//! it), so overload costs frames, never latency:
+//! Four threads joined by [`queue::DropQueue`]s, so that the stages overlap: while the worker
+//! detects one frame, the next is decoded. The queue after the source drops the oldest frame when
+//! full (and counts it), so overload costs frames, never latency; the stages after it hold a frame
+//! each at most:
 //! 1. **source**: reads the [`crate::source::Source`], counts skipped frames, and reopens a failed
 //!    source with backoff (an error in [`output::Health`] meanwhile);
-//! 2. **worker** (`worker`): detection (both images in parallel), tracking, reconstruction,
-//!    displacements and contact; the start-up calibration and the commands;
-//! 3. **publisher**: hands each cloud to every output, measures capture-to-publish latency, and
+//! 2. **decode**: turns the frame's images to grey ([`crate::source::Encoded::decode`]: PNG files
+//!    of a recording, a camera's MJPEG buffers), the right image on a second thread of its own
+//!    (`helper`) while this one decodes the left; an undecodable frame is skipped and counted; the
+//!    decoded frame waits for the worker, one frame ahead of it;
+//! 3. **worker** (`worker`): detection (the right image on its own persistent thread), tracking,
+//!    reconstruction (a batch into buffers the worker owns), displacements and contact; the
+//!    start-up calibration and the commands;
+//! 4. **publisher**: hands each cloud to every output, measures capture-to-publish latency, and
 //!    publishes a health snapshot about once a second.
 //!
 //! [`run`] is async only to wait: for its shutdown future, for commands, and for the threads to
@@ -24,13 +31,15 @@
 //! in the log and a `Warn` level in every health snapshot. Clouds are published from then on.
 
 pub mod calibrate;
+mod helper;
 pub mod log;
 pub mod output;
 pub mod queue;
 mod worker;
 
 use crate::config::daemon::{DaemonConfig, SourceConfig};
-use crate::source::{Backoff, Frame, Next, Source};
+use crate::recording::GrayImage;
+use crate::source::{Backoff, Encoded, EncodedFrame, Frame, Images, Next, Source};
 use output::{CalibrationStatus, Command, Health, Level, MarkerCloud, Output};
 use queue::{DropQueue, Pop};
 use std::future::Future;
@@ -179,18 +188,25 @@ pub async fn run_with_source(
         recalibrating: AtomicBool::new(false),
         markers_total: AtomicUsize::new(0),
     });
-    let frames = Arc::new(DropQueue::new(cfg.frame_queue));
+    let raw = Arc::new(DropQueue::new(cfg.frame_queue));
+    // One decoded frame waits for the worker while it works on the one before.
+    let frames = Arc::new(DropQueue::new(1));
     let clouds = Arc::new(DropQueue::new(cfg.cloud_queue));
     let (cmd_tx, cmd_rx) = std::sync::mpsc::channel();
     let worker = worker::Worker::new(
         cfg.clone(),
         shared.clone(),
         size,
+        source.can_wait(),
         cmd_rx,
         frames.clone(),
         clouds.clone(),
     )
     .map_err(|e| PipelineError::Setup(format!("{}: {e}", cfg.sensor.path.display())))?;
+    let decode_right =
+        helper::Helper::spawn("decode-right", move |e: Encoded| e.decode(size.0, size.1)).map_err(
+            |e| PipelineError::Internal(format!("cannot start the decode-right thread: {e}")),
+        )?;
     tracing::info!("pipeline: {} -> {}", shared.source_name, cfg.sensor.name);
 
     let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
@@ -202,8 +218,12 @@ pub async fn run_with_source(
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
     let threads = [
         spawn("source", {
-            let (sh, q) = (shared.clone(), frames.clone());
+            let (sh, q) = (shared.clone(), raw.clone());
             Box::new(move || source_loop(source, &sh, &q))
+        })?,
+        spawn("decode", {
+            let (sh, input, output) = (shared.clone(), raw.clone(), frames.clone());
+            Box::new(move || decode_loop(&input, &output, size, &decode_right, &sh))
         })?,
         spawn("worker", Box::new(move || worker.run()))?,
         spawn("publish", {
@@ -277,31 +297,19 @@ pub async fn run_with_source(
 
 /// The source stage: reads frames into the queue, skips unreadable ones, reopens a failed
 /// source with backoff, until stopped or the source ends.
-fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<Frame>) {
+fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<EncodedFrame>) {
+    let _close = q.closer();
     let mut backoff = Backoff::default();
     let can_wait = source.can_wait();
     let can_wait_at_startup = source.can_wait_at_startup();
     while !sh.stop.load(Ordering::Relaxed) {
-        match source.next() {
-            Ok(Next::Frame(f)) => {
-                sh.captured.fetch_add(1, Ordering::Relaxed);
-                if can_wait {
-                    if q.push_wait(f, &sh.stop).is_err() {
-                        break;
-                    }
-                } else if can_wait_at_startup && sh.starting.load(Ordering::Relaxed) {
-                    let t = Instant::now();
-                    if q.push_wait(f, &sh.stop).is_err() {
-                        break;
-                    }
-                    source.held_back(t.elapsed());
-                } else if q.push(f).is_some() {
-                    sh.dropped.fetch_add(1, Ordering::Relaxed);
-                }
-            }
+        let f: EncodedFrame = match source.next() {
+            Ok(Next::Frame(f)) => f.into(),
+            Ok(Next::Encoded(f)) => f,
             Ok(Next::Skipped { seq, reason }) => {
                 tracing::warn!("{}: frame {seq} skipped: {reason}", sh.source_name);
                 sh.skipped.fetch_add(1, Ordering::Relaxed);
+                continue;
             }
             Ok(Next::End) => break,
             Err(e) => {
@@ -330,10 +338,80 @@ fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<Frame>) {
                         }
                     }
                 }
+                continue;
+            }
+        };
+        sh.captured.fetch_add(1, Ordering::Relaxed);
+        if can_wait {
+            if q.push_wait(f, &sh.stop).is_err() {
+                break;
+            }
+        } else if can_wait_at_startup && sh.starting.load(Ordering::Relaxed) {
+            let t = Instant::now();
+            if q.push_wait(f, &sh.stop).is_err() {
+                break;
+            }
+            source.held_back(t.elapsed());
+        } else if q.push(f).is_some() {
+            sh.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The decode stage: every frame's images to grey, the right image on the helper thread while
+/// this one decodes the left; a frame that does not decode is skipped and counted. Each decoded
+/// frame waits for the worker to take it (it is not dropped: the source's queue did the
+/// dropping), until the source's queue is closed and drained or the worker has ended.
+fn decode_loop(
+    input: &DropQueue<EncodedFrame>,
+    output: &DropQueue<Frame>,
+    (w, h): (u32, u32),
+    right: &helper::Helper<Encoded, Result<GrayImage, String>>,
+    sh: &Shared,
+) {
+    let (_close_in, _close_out) = (input.closer(), output.closer());
+    loop {
+        let f = match input.pop(Duration::from_secs(1)) {
+            Pop::Item(f) => f,
+            Pop::Empty => continue,
+            Pop::Closed => break,
+        };
+        let images = match f.images {
+            // Nothing to decode: no hand-over.
+            Images::Pair(Encoded::Gray(l), Encoded::Gray(r)) => Ok((l, r)),
+            Images::Pair(l, r) => {
+                right.start(r);
+                let l = l.decode(w, h);
+                let r = right.finish();
+                l.and_then(|l| Ok((l, r?)))
+            }
+            Images::SideBySide(both) => both.decode(2 * w, h).map(|both| {
+                let (mut l, mut r) = (GrayImage::new(0, 0), GrayImage::new(0, 0));
+                crate::source::convert::split_side_by_side(&both, &mut l, &mut r);
+                (l, r)
+            }),
+        };
+        match images {
+            Ok((left, right)) => {
+                let frame = Frame {
+                    seq: f.seq,
+                    capture: f.capture,
+                    left,
+                    right,
+                };
+                if output.push_until_closed(frame).is_err() {
+                    break;
+                }
+            }
+            Err(reason) => {
+                // A frame that does not decode was not captured after all, as one the source
+                // could not read.
+                tracing::warn!("{}: frame {} skipped: {reason}", sh.source_name, f.seq);
+                sh.captured.fetch_sub(1, Ordering::Relaxed);
+                sh.skipped.fetch_add(1, Ordering::Relaxed);
             }
         }
     }
-    q.close();
 }
 
 /// Capture-to-publish latencies of one health interval.
@@ -410,6 +488,7 @@ impl Shared {
 /// The publishing stage: every cloud to every output, latency measured at hand-off, a health
 /// snapshot every [`HEALTH_INTERVAL`]; outputs are finished when the cloud queue closes.
 fn publish_loop(mut outputs: Vec<Box<dyn Output>>, sh: &Shared, q: &DropQueue<MarkerCloud>) {
+    let _close = q.closer();
     let mut w = Window {
         start: Some(Instant::now()),
         ..Window::default()

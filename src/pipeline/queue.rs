@@ -85,6 +85,22 @@ impl<T> DropQueue<T> {
         Ok(())
     }
 
+    /// Adds an item, waiting for room as long as it takes, for a stage that must not drop what
+    /// reached it: gives the item back only if the queue is closed (its consumer has ended).
+    pub fn push_until_closed(&self, item: T) -> Result<(), T> {
+        let mut s = self.lock();
+        while s.items.len() >= self.capacity {
+            if s.closed {
+                return Err(item);
+            }
+            s = self.space.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+        s.items.push_back(item);
+        drop(s);
+        self.ready.notify_one();
+        Ok(())
+    }
+
     /// Takes the oldest item, waiting up to `timeout`.
     pub fn pop(&self, timeout: Duration) -> Pop<T> {
         let deadline = Instant::now() + timeout;
@@ -111,9 +127,17 @@ impl<T> DropQueue<T> {
     }
 
     /// No more items will come; consumers drain what is left, then see [`Pop::Closed`].
+    /// Producers waiting for room get their item back: a consumer closes its input when it ends.
     pub fn close(&self) {
         self.lock().closed = true;
         self.ready.notify_all();
+        self.space.notify_all();
+    }
+
+    /// A guard that closes the queue when dropped: a stage holds one for each of its queues, so
+    /// that its neighbours stop waiting on it however it ends (a panic included).
+    pub fn closer(&self) -> Closer<'_, T> {
+        Closer(self)
     }
 
     pub fn len(&self) -> usize {
@@ -122,6 +146,15 @@ impl<T> DropQueue<T> {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+}
+
+/// See [`DropQueue::closer`].
+pub struct Closer<'a, T>(&'a DropQueue<T>);
+
+impl<T> Drop for Closer<'_, T> {
+    fn drop(&mut self) {
+        self.0.close();
     }
 }
 
@@ -153,6 +186,23 @@ mod tests {
         q.push(7);
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         assert_eq!(q.push_wait(8, &stop), Err(8));
+    }
+
+    #[test]
+    fn push_until_closed_waits_for_room_until_the_consumer_closes() {
+        use std::sync::Arc;
+        let q = Arc::new(DropQueue::new(1));
+        assert_eq!(q.push_until_closed(1), Ok(()));
+        let q2 = q.clone();
+        let t = std::thread::spawn(move || q2.push_until_closed(2));
+        std::thread::sleep(Duration::from_millis(20));
+        assert_eq!(q.pop(Duration::ZERO), Pop::Item(1));
+        assert_eq!(t.join().unwrap(), Ok(()));
+        let q2 = q.clone();
+        let t = std::thread::spawn(move || q2.push_until_closed(3));
+        std::thread::sleep(Duration::from_millis(20));
+        q.close();
+        assert_eq!(t.join().unwrap(), Err(3));
     }
 
     #[test]

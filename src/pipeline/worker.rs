@@ -1,9 +1,10 @@
 //! The processing stage: detection, tracking, reconstruction and displacements for each frame;
 //! the start-up calibration; and the commands (recalibrate, reset the reference). Runs on its own
-//! thread; a recalibration's MBSC runs on another one while this one keeps publishing with the old
-//! model.
+//! thread, with the right image's detection on a persistent helper thread; a recalibration's MBSC
+//! runs on another one while this one keeps publishing with the old model.
 
 use super::calibrate::{self, Active};
+use super::helper::Helper;
 use super::output::{
     CalibrationSource, CalibrationStatus, Command, CommandReply, MarkerCloud, MarkerPoint,
 };
@@ -12,8 +13,9 @@ use super::Shared;
 use crate::calibration::mbsc::Outcome;
 use crate::calibration::CalibrationFile;
 use crate::config::daemon::{DaemonConfig, StartupPolicy};
-use crate::detect::markers::{Blob, Detector, DetectorParams};
-use crate::geometry::{PixelPair, Vec3};
+use crate::detect::markers::{Blob, DetectError, Detector, DetectorParams};
+use crate::geometry::{PixelPair, StereoPoint, Vec3};
+use crate::recording::GrayImage;
 use crate::source::Frame;
 use crate::track::{Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
 use std::sync::atomic::Ordering;
@@ -40,10 +42,17 @@ enum Recal {
     },
 }
 
+/// The right image's detection on the helper thread: the image and the blob vector go there and
+/// come back (moved, not copied) with the result.
+type RightDetection =
+    Helper<(GrayImage, Vec<Blob>), (GrayImage, Vec<Blob>, Result<(), DetectError>)>;
+
 pub(super) struct Worker {
     cfg: Arc<DaemonConfig>,
     shared: Arc<Shared>,
-    detectors: [Detector; 2],
+    /// The left image's detector; the right image's lives on `right`'s thread.
+    detector: Detector,
+    right: RightDetection,
     blobs: [Vec<Blob>; 2],
     tracker: Tracker,
     active: Active,
@@ -64,6 +73,14 @@ pub(super) struct Worker {
     rest_pos: Vec<Option<Vec3>>,
     /// This frame's pixel pairs by id.
     pairs: Vec<Option<PixelPair>>,
+    /// The batch reconstructed for a cloud: the pixel pairs of the published markers seen in
+    /// this frame, their places in `ids`, and their points (reused from frame to frame).
+    batch_pixels: Vec<PixelPair>,
+    batch_slots: Vec<usize>,
+    batch_points: Vec<Option<StereoPoint>>,
+    /// Wait for room in the cloud queue instead of dropping (a source that waits for the
+    /// pipeline, such as a recording played as fast as possible, loses nothing).
+    wait_for_publisher: bool,
     contact: bool,
     recal: Recal,
     commands: mpsc::Receiver<Command>,
@@ -76,6 +93,7 @@ impl Worker {
         cfg: Arc<DaemonConfig>,
         shared: Arc<Shared>,
         size: (u32, u32),
+        wait_for_publisher: bool,
         commands: mpsc::Receiver<Command>,
         frames: Arc<DropQueue<Frame>>,
         clouds: Arc<DropQueue<MarkerCloud>>,
@@ -83,10 +101,13 @@ impl Worker {
         let s = &cfg.sensor;
         let nominal = calibrate::nominal(s);
         let det = || Detector::new(size.0, size.1, DetectorParams::default());
-        let detectors = [
-            det().map_err(|e| e.to_string())?,
-            det().map_err(|e| e.to_string())?,
-        ];
+        let detector = det().map_err(|e| e.to_string())?;
+        let mut right_detector = det().map_err(|e| e.to_string())?;
+        let right = Helper::spawn("detect-right", move |(img, mut blobs): (GrayImage, _)| {
+            let r = right_detector.detect(&img, &mut blobs);
+            (img, blobs, r)
+        })
+        .map_err(|e| format!("cannot start the detect-right thread: {e}"))?;
         // Identification and the rim bias only need the nominal model: they locate markers to a
         // fraction of their spacing, far coarser than any calibration changes.
         let identifier = Identifier::new(s, &nominal.model, &s.values, IdentifyParams::default())
@@ -95,7 +116,8 @@ impl Worker {
         let tracker = Tracker::new(identifier, bias, TrackerParams::default());
         let n = tracker.markers().len();
         Ok(Self {
-            detectors,
+            detector,
+            right,
             blobs: [Vec::new(), Vec::new()],
             tracker,
             active: nominal,
@@ -109,6 +131,10 @@ impl Worker {
             rest_px: vec![None; n],
             rest_pos: vec![None; n],
             pairs: vec![None; n],
+            batch_pixels: Vec::with_capacity(n),
+            batch_slots: Vec::with_capacity(n),
+            batch_points: Vec::with_capacity(n),
+            wait_for_publisher,
             contact: false,
             recal: Recal::Idle,
             cfg,
@@ -121,6 +147,9 @@ impl Worker {
 
     /// Processes frames until the frame queue is closed and drained.
     pub(super) fn run(mut self) {
+        // Closed however the worker ends, so the decode stage never waits for it in vain.
+        let frames = self.frames.clone();
+        let _close = frames.closer();
         loop {
             self.poll_commands();
             self.poll_recalibration();
@@ -159,20 +188,15 @@ impl Worker {
         self.clouds.close();
     }
 
-    fn process(&mut self, f: Frame) {
-        let [dl, dr] = &mut self.detectors;
-        let [bl, br] = &mut self.blobs;
-        // A scoped thread, not rayon: the sim and replay sources keep rayon's pool busy
-        // rendering and decoding, and a frame's detection must not queue behind that work.
-        let (a, b) = std::thread::scope(|s| {
-            let right = s.spawn(|| dr.detect(&f.right, br));
-            let a = dl.detect(&f.left, bl);
-            // A panic in detection is a bug: it ends the worker like any other.
-            let b = right
-                .join()
-                .unwrap_or_else(|p| std::panic::resume_unwind(p));
-            (a, b)
-        });
+    fn process(&mut self, mut f: Frame) {
+        // The right image on the helper thread, not rayon's pool: the sim source keeps that busy
+        // rendering, and a frame's detection must not queue behind it.
+        let right = std::mem::replace(&mut f.right, GrayImage::new(0, 0));
+        self.right
+            .start((right, std::mem::take(&mut self.blobs[1])));
+        let a = self.detector.detect(&f.left, &mut self.blobs[0]);
+        let (right, blobs, b) = self.right.finish();
+        (f.right, self.blobs[1]) = (right, blobs);
         if let Err(e) = a.and(b) {
             tracing::warn!("frame {}: {e}", f.seq);
             self.shared.skipped.fetch_add(1, Ordering::Relaxed);
@@ -213,41 +237,61 @@ impl Worker {
         }
         let cloud = self.cloud(&f);
         self.contact = cloud.contact;
-        if self.clouds.push(cloud).is_some() {
+        if self.wait_for_publisher {
+            // An error means the publisher has ended; the pipeline is going down.
+            let _ = self.clouds.push_until_closed(cloud);
+        } else if self.clouds.push(cloud).is_some() {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
         self.collect_recalibration();
     }
 
-    /// Reconstructs this frame's markers with the active model.
-    fn cloud(&self, f: &Frame) -> MarkerCloud {
-        let model = &self.active.model;
-        let mut pressed = 0;
+    /// Reconstructs this frame's markers with the active model: the pairs seen in this frame
+    /// as one batch into the worker's buffers, then a point for every published id.
+    fn cloud(&mut self, f: &Frame) -> MarkerCloud {
+        let (px, slots, out) = (
+            &mut self.batch_pixels,
+            &mut self.batch_slots,
+            &mut self.batch_points,
+        );
+        px.clear();
+        slots.clear();
+        for (k, &id) in self.ids.iter().enumerate() {
+            if let Some(p) = self.pairs[id as usize] {
+                px.push(p);
+                slots.push(k);
+            }
+        }
+        out.clear();
+        out.resize(px.len(), None);
+        self.active.model.reconstruct_batch(px, out);
         let thr = self.cfg.contact.threshold_mm;
-        let points = self
+        let mut points: Vec<MarkerPoint> = self
             .ids
             .iter()
-            .map(|&id| {
-                let sp = self.pairs[id as usize].and_then(|p| model.reconstruct(&p));
-                let position = sp.map(|s| s.point);
-                let displacement = match (position, self.rest_pos[id as usize]) {
-                    (Some(p), Some(r)) => Some(p - r),
-                    _ => None,
-                };
-                if displacement.is_some_and(|d| d.norm() > thr) {
-                    pressed += 1;
-                }
-                MarkerPoint {
-                    id,
-                    position: displacement.and(position),
-                    displacement,
-                    gap: match (sp, displacement) {
-                        (Some(s), Some(_)) => s.gap,
-                        _ => f64::NAN,
-                    },
-                }
+            .map(|&id| MarkerPoint {
+                id,
+                position: None,
+                displacement: None,
+                gap: f64::NAN,
             })
             .collect();
+        let mut pressed = 0;
+        for (&k, sp) in slots.iter().zip(out.iter()) {
+            let (Some(sp), Some(rest)) = (sp, self.rest_pos[points[k].id as usize]) else {
+                continue;
+            };
+            let d = sp.point - rest;
+            if d.norm() > thr {
+                pressed += 1;
+            }
+            points[k] = MarkerPoint {
+                position: Some(sp.point),
+                displacement: Some(d),
+                gap: sp.gap,
+                ..points[k]
+            };
+        }
         MarkerCloud {
             seq: f.seq,
             capture: f.capture,
@@ -265,12 +309,15 @@ impl Worker {
     /// Rest positions from the rest pixels with the active model (after every model change, so
     /// displacements never mix two calibrations).
     fn update_rest_positions(&mut self) {
-        let m = &self.active.model;
-        self.rest_pos = self
+        // Rows without pixels are NaN pairs, which reconstruct to nothing.
+        let px: Vec<PixelPair> = self
             .rest_px
             .iter()
-            .map(|p| p.and_then(|p| m.reconstruct(&p)).map(|s| s.point))
+            .map(|p| p.unwrap_or([f64::NAN; 4]))
             .collect();
+        let mut out = vec![None; px.len()];
+        self.active.model.reconstruct_batch(&px, &mut out);
+        self.rest_pos = out.into_iter().map(|s| s.map(|s| s.point)).collect();
     }
 
     fn set_active(&mut self, a: Active, warning: Option<String>) {

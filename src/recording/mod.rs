@@ -537,38 +537,69 @@ fn read_gray(
     width: u32,
     height: u32,
 ) -> Result<GrayImage, RecordingError> {
+    decode_gray(index, file, &read_frame_file(index, file)?, width, height)
+}
+
+/// The bytes of a frame's file, with the errors [`Recording::frame`] gives.
+pub fn read_frame_file(index: usize, file: &Path) -> Result<Vec<u8>, RecordingError> {
+    std::fs::read(file).map_err(|e| RecordingError::Frame {
+        index,
+        file: file.to_path_buf(),
+        reason: if e.kind() == std::io::ErrorKind::NotFound {
+            "file is missing".into()
+        } else {
+            format!("cannot read: {e}")
+        },
+    })
+}
+
+/// A frame file's PNG bytes as 8-bit grey of the expected size, with the errors
+/// [`Recording::frame`] gives. An 8-bit grey PNG (what recordings hold) decodes straight into
+/// the image; any other kind through the `image` crate, by its luma.
+pub fn decode_gray(
+    index: usize,
+    file: &Path,
+    bytes: &[u8],
+    width: u32,
+    height: u32,
+) -> Result<GrayImage, RecordingError> {
     let err = |reason: String| RecordingError::Frame {
         index,
         file: file.to_path_buf(),
         reason,
     };
-    let bytes = std::fs::read(file).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            err("file is missing".into())
-        } else {
-            err(format!("cannot read: {e}"))
-        }
-    })?;
-    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-        .map_err(|e| err(format!("not a readable PNG: {e}")))?;
-    let gray = img.into_luma8();
-    if (gray.width(), gray.height()) != (width, height) {
-        return Err(err(format!(
-            "image is {}x{}, expected {width}x{height}",
-            gray.width(),
-            gray.height()
-        )));
+    let unreadable = |e: &dyn std::fmt::Display| err(format!("not a readable PNG: {e}"));
+    let wrong_size = |w: u32, h: u32| err(format!("image is {w}x{h}, expected {width}x{height}"));
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = decoder.read_info().map_err(|e| unreadable(&e))?;
+    let info = reader.info();
+    if (info.width, info.height) != (width, height) {
+        return Err(wrong_size(info.width, info.height));
     }
-    Ok(gray)
+    if reader.output_color_type() == (png::ColorType::Grayscale, png::BitDepth::Eight) {
+        let mut img = GrayImage::new(width, height);
+        reader.next_frame(&mut img).map_err(|e| unreadable(&e))?;
+        return Ok(img);
+    }
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+        .map_err(|e| unreadable(&e))?
+        .into_luma8();
+    if (img.width(), img.height()) != (width, height) {
+        return Err(wrong_size(img.width(), img.height()));
+    }
+    Ok(img)
 }
 
-/// Encodes an 8-bit grey image as PNG bytes.
+/// Encodes an 8-bit grey image as PNG bytes. The `Up` filter for every row: on the simulator's
+/// noisy frames it compresses within 5% of the adaptive choice, and it is the cheapest to undo,
+/// so frames decode about a third faster (replay's main cost; BENCHMARKS.md, issue 18).
 pub fn encode_png(img: &GrayImage) -> Result<Vec<u8>, RecordingError> {
     let mut out = Vec::with_capacity(img.as_raw().len() / 2);
     image::codecs::png::PngEncoder::new_with_quality(
         &mut out,
         image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Adaptive,
+        image::codecs::png::FilterType::Up,
     )
     .write_image(
         img.as_raw(),

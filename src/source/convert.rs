@@ -2,6 +2,7 @@
 //! pairing of two cameras' buffers by capture time. Pure functions, so everything a camera source
 //! does to its bytes is tested without a camera.
 
+use super::Encoded;
 use crate::recording::GrayImage;
 use std::time::Duration;
 
@@ -12,7 +13,7 @@ pub enum PixelFormat {
     Grey,
     /// Packed YUV 4:2:2 (V4L2 `YUYV`): the luma bytes are taken.
     Yuyv,
-    /// Motion JPEG (V4L2 `MJPG`), one JPEG per buffer (needs the `v4l2` feature's decoder).
+    /// Motion JPEG (V4L2 `MJPG`), one JPEG per buffer, decoded from its luma plane.
     Mjpeg,
 }
 
@@ -66,8 +67,6 @@ pub enum ConvertError {
         got_w: u32,
         got_h: u32,
     },
-    #[error("MJPEG needs the `v4l2` cargo feature (its JPEG decoder)")]
-    NoJpeg,
 }
 
 fn reshape(img: &mut GrayImage, width: u32, height: u32) {
@@ -122,38 +121,60 @@ pub fn to_gray(
     Ok(())
 }
 
-/// Decodes a JPEG to grey (colour JPEGs by their luma).
-#[cfg(feature = "v4l2")]
+/// Decodes a JPEG to grey into `out` (reshaped if its size differs): a colour JPEG by its luma
+/// plane alone, so the chroma planes are not transformed, upsampled or converted.
 pub fn gray_from_jpeg(
     bytes: &[u8],
     width: u32,
     height: u32,
     out: &mut GrayImage,
 ) -> Result<(), ConvertError> {
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg)
-        .map_err(|e| ConvertError::Jpeg(e.to_string()))?
-        .into_luma8();
-    if (img.width(), img.height()) != (width, height) {
+    use zune_core::{bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions};
+    let jpeg = |e: &dyn std::fmt::Display| ConvertError::Jpeg(e.to_string());
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::Luma);
+    let mut d = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    // The headers first: a buffer of another size is refused before anything is decoded.
+    d.decode_headers().map_err(|e| jpeg(&e))?;
+    let (w, h) = d
+        .dimensions()
+        .ok_or_else(|| jpeg(&"no image size in the headers"))?;
+    if (w, h) != (width as usize, height as usize) {
         return Err(ConvertError::JpegSize {
             width,
             height,
-            got_w: img.width(),
-            got_h: img.height(),
+            got_w: w as u32,
+            got_h: h as u32,
         });
     }
-    *out = img;
-    Ok(())
+    if d.output_colorspace() != Some(ColorSpace::Luma) {
+        return Err(jpeg(&format_args!(
+            "decodes to {:?}, not grey",
+            d.output_colorspace()
+        )));
+    }
+    reshape(out, width, height);
+    d.decode_into(out).map_err(|e| jpeg(&e))
 }
 
-/// Without the `v4l2` feature there is no JPEG decoder.
-#[cfg(not(feature = "v4l2"))]
-pub fn gray_from_jpeg(
-    _bytes: &[u8],
-    _width: u32,
-    _height: u32,
-    _out: &mut GrayImage,
-) -> Result<(), ConvertError> {
-    Err(ConvertError::NoJpeg)
+impl Encoded {
+    /// The image as grey of `width` x `height`: decoded (a PNG straight into the image, a JPEG
+    /// from its luma plane) or, already grey, as it is (the detector checks its size). The error
+    /// names the frame's file or camera.
+    pub fn decode(self, width: u32, height: u32) -> Result<GrayImage, String> {
+        match self {
+            Encoded::Gray(g) => Ok(g),
+            Encoded::Png { bytes, index, file } => {
+                crate::recording::decode_gray(index, &file, &bytes, width, height)
+                    .map_err(|e| e.to_string())
+            }
+            Encoded::Jpeg { bytes, camera } => {
+                let mut g = GrayImage::new(0, 0);
+                gray_from_jpeg(&bytes, width, height, &mut g)
+                    .map_err(|e| format!("{camera}: {e}"))?;
+                Ok(g)
+            }
+        }
+    }
 }
 
 /// Splits a side-by-side image (left camera in the left half) into two camera images.
@@ -280,7 +301,6 @@ mod tests {
         assert_eq!((l.item, r.item), ('g', 'h'));
     }
 
-    #[cfg(feature = "v4l2")]
     #[test]
     fn mjpeg_decodes_to_grey_of_the_stream_size() {
         let img = GrayImage::from_fn(32, 16, |x, y| image::Luma([(x * 8 + y) as u8]));

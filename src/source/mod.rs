@@ -1,8 +1,11 @@
 //! Frame sources of the daemon: where stereo frames come from, behind one interface.
 //!
 //! A [`Source`] hands out [`Frame`]s: two 8-bit grey images stamped with the system time at
-//! capture and a sequence number. Sources block (they wait for a camera, a render, or the
-//! recording's clock), so the pipeline drives each one from a dedicated thread.
+//! capture and a sequence number; or [`EncodedFrame`]s, whose images are still compressed (a
+//! recording's PNG files, a camera's MJPEG buffers), which the pipeline decodes on threads of
+//! its own, left and right in parallel, while the previous frame is detected. Sources block (they
+//! wait for a camera, a render, or the recording's clock), so the pipeline drives each one from a
+//! dedicated thread.
 //!
 //! - [`sim`]: the live simulated sensor (rest frames, then a looping press script).
 //! - [`replay`]: a recording directory, in real time, as fast as possible, or looped; unreadable
@@ -20,6 +23,7 @@ pub mod sim;
 pub mod v4l2;
 
 use crate::recording::GrayImage;
+use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
 
 /// One stereo frame.
@@ -35,10 +39,55 @@ pub struct Frame {
     pub right: GrayImage,
 }
 
+/// One camera image as a source read it.
+#[derive(Debug)]
+pub enum Encoded {
+    /// Already grey (rendered, or a GREY or YUYV buffer converted while the camera held it).
+    Gray(GrayImage),
+    /// A recording's PNG file; its frame index and path name it in errors.
+    Png {
+        bytes: Vec<u8>,
+        index: usize,
+        file: PathBuf,
+    },
+    /// One MJPEG buffer of the named camera.
+    Jpeg { bytes: Vec<u8>, camera: String },
+}
+
+/// The images of an [`EncodedFrame`].
+#[derive(Debug)]
+pub enum Images {
+    Pair(Encoded, Encoded),
+    /// One image with the left camera's in its left half.
+    SideBySide(Encoded),
+}
+
+/// A stereo frame as read, before decoding ([`Encoded::decode`] turns each image to grey).
+#[derive(Debug)]
+pub struct EncodedFrame {
+    /// As [`Frame::seq`].
+    pub seq: u64,
+    /// As [`Frame::capture`].
+    pub capture: SystemTime,
+    pub images: Images,
+}
+
+impl From<Frame> for EncodedFrame {
+    fn from(f: Frame) -> Self {
+        Self {
+            seq: f.seq,
+            capture: f.capture,
+            images: Images::Pair(Encoded::Gray(f.left), Encoded::Gray(f.right)),
+        }
+    }
+}
+
 /// What a source produced.
 #[derive(Debug)]
 pub enum Next {
     Frame(Frame),
+    /// A frame whose images the pipeline decodes.
+    Encoded(EncodedFrame),
     /// A frame could not be used (truncated, corrupt); the stream goes on.
     Skipped {
         seq: u64,

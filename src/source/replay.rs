@@ -1,9 +1,10 @@
 //! Replay of a recording directory ([`crate::recording`]) as a live source: in real time (the
-//! manifest's time stamps), as fast as possible, or looped. A frame that cannot be read
-//! (truncated, corrupt, wrong size) is skipped with its reason, not fatal.
+//! manifest's time stamps), as fast as possible, or looped. The frame files are read here and
+//! decoded by the pipeline's decode stage; a frame that cannot be read or decoded (missing,
+//! truncated, corrupt, wrong size) is skipped with its reason, not fatal.
 
-use super::{sleep_until, Frame, Next, Source, SourceError};
-use crate::recording::{GrayImage, ImageSize, Layout, Recording, RecordingError};
+use super::{sleep_until, Encoded, EncodedFrame, Images, Next, Source, SourceError};
+use crate::recording::{frame_path, read_frame_file, Layout, Recording, RecordingError};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -122,24 +123,27 @@ impl Source for ReplaySource {
                 return Ok(Next::End);
             }
         }
-        let read = if self.rec.layout() == Layout::Pair {
-            // The two PNGs decode in parallel: decoding is most of a replayed frame's cost.
-            let files = self.rec.frame_files(i);
-            let size = self.rec.image_size();
-            let (l, r) = rayon::join(
-                || read_png(i, &files[0], size),
-                || read_png(i, &files[1], size),
-            );
-            l.and_then(|l| r.map(|r| (l, r)))
-        } else {
-            self.rec.frame(i).map(|f| (f.left, f.right))
+        // The files are read here and decoded by the pipeline's decode stage.
+        let read = |file: PathBuf| {
+            let bytes = read_frame_file(i, &file)?;
+            Ok(Encoded::Png {
+                bytes,
+                index: i,
+                file,
+            })
         };
-        match read {
-            Ok((left, right)) => Ok(Next::Frame(Frame {
+        let images = match self.rec.layout() {
+            Layout::Pair => {
+                let file = |side| frame_path(&self.dir, i, Some(side));
+                read(file("left")).and_then(|l| Ok(Images::Pair(l, read(file("right"))?)))
+            }
+            Layout::SideBySide => read(frame_path(&self.dir, i, None)).map(Images::SideBySide),
+        };
+        match images {
+            Ok(images) => Ok(Next::Encoded(EncodedFrame {
                 seq,
                 capture: SystemTime::now(),
-                left,
-                right,
+                images,
             })),
             // A frame's own problem skips it; anything else (the directory gone) fails the source.
             Err(e @ RecordingError::Frame { .. }) => Ok(Next::Skipped {
@@ -163,28 +167,4 @@ impl Source for ReplaySource {
         }
         Ok(())
     }
-}
-
-/// One camera's PNG as 8-bit grey of the recording's size, with the errors
-/// [`Recording::frame`] gives.
-fn read_png(index: usize, file: &Path, size: ImageSize) -> Result<GrayImage, RecordingError> {
-    let err = |reason: String| RecordingError::Frame {
-        index,
-        file: file.to_path_buf(),
-        reason,
-    };
-    let bytes = std::fs::read(file).map_err(|e| err(format!("cannot read: {e}")))?;
-    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-        .map_err(|e| err(format!("not a readable PNG: {e}")))?
-        .into_luma8();
-    if (img.width(), img.height()) != (size.width, size.height) {
-        return Err(err(format!(
-            "image is {}x{}, expected {}x{}",
-            img.width(),
-            img.height(),
-            size.width,
-            size.height
-        )));
-    }
-    Ok(img)
 }

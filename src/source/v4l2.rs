@@ -1,5 +1,6 @@
 //! Video4Linux cameras (cargo feature `v4l2`): two devices paired by buffer timestamp within a
-//! tolerance, or one side-by-side device; MJPEG, YUYV or GREY; the size and rate asked for are
+//! tolerance, or one side-by-side device; MJPEG (its buffers decoded by the pipeline's decode
+//! stage, from their luma plane), YUYV or GREY (converted here); the size and rate asked for are
 //! read back from the device and a difference is warned about. Devices are named by path
 //! (`/dev/video0`) or stable link (`/dev/v4l/by-id/...`). A read error fails the source; the
 //! pipeline reopens it with backoff.
@@ -7,8 +8,8 @@
 //! Buffer timestamps are the driver's monotonic clock; they are mapped to the system clock with
 //! one offset taken at open, so every frame keeps the time it was exposed, not when we read it.
 
-use super::convert::{split_side_by_side, to_gray, Pairer, PixelFormat, Stamped};
-use super::{Frame, Next, Source, SourceError};
+use super::convert::{to_gray, Pairer, PixelFormat, Stamped};
+use super::{Encoded, EncodedFrame, Images, Next, Source, SourceError};
 use crate::config::daemon::{V4l2Config, V4l2Devices};
 use crate::recording::GrayImage;
 use std::path::{Path, PathBuf};
@@ -130,25 +131,63 @@ impl Camera {
         })
     }
 
-    /// The next buffer as grey with its monotonic stamp; `Ok(Err)` for a buffer that does not
-    /// convert (a corrupt JPEG), skipped without failing the camera.
-    fn read(&mut self, out: &mut GrayImage) -> Result<Result<Duration, String>, String> {
+    /// The next buffer with its monotonic stamp: MJPEG as its bytes, for the pipeline's decode
+    /// stage; GREY and YUYV converted to grey here, while the driver's buffer is held. `Ok(Err)`
+    /// for a buffer that does not convert, skipped without failing the camera.
+    fn read(&mut self) -> Result<Result<(Duration, Encoded), String>, String> {
         let (buf, meta) = self
             .stream
             .next()
             .map_err(|e| format!("{}: {e}", self.name))?;
-        let used = (meta.bytesused as usize).min(buf.len());
         let stamp = Duration::from(meta.timestamp);
+        let bytes = &buf[..(meta.bytesused as usize).min(buf.len())];
+        if self.format == PixelFormat::Mjpeg {
+            let camera = self.name.clone();
+            let bytes = bytes.to_vec();
+            return Ok(Ok((stamp, Encoded::Jpeg { bytes, camera })));
+        }
+        let mut g = GrayImage::new(0, 0);
         Ok(to_gray(
             self.format,
-            &buf[..used],
+            bytes,
             self.width,
             self.height,
             self.stride,
-            out,
+            &mut g,
         )
-        .map(|()| stamp)
+        .map(|()| (stamp, Encoded::Gray(g)))
         .map_err(|e| format!("{}: {e}", self.name)))
+    }
+
+    /// [`read`](Self::read) for a side-by-side camera: a GREY or YUYV buffer straight into the
+    /// two camera images (each half from its place in the buffer, its rows a buffer row apart).
+    fn read_side_by_side(&mut self) -> Result<Result<(Duration, Images), String>, String> {
+        if self.format == PixelFormat::Mjpeg {
+            return Ok(self.read()?.map(|(t, both)| (t, Images::SideBySide(both))));
+        }
+        let (buf, meta) = self
+            .stream
+            .next()
+            .map_err(|e| format!("{}: {e}", self.name))?;
+        let stamp = Duration::from(meta.timestamp);
+        let bytes = &buf[..(meta.bytesused as usize).min(buf.len())];
+        let bpp = if self.format == PixelFormat::Yuyv {
+            2
+        } else {
+            1
+        };
+        let (w, h) = (self.width / 2, self.height);
+        let stride = if self.stride == 0 {
+            self.width as usize * bpp
+        } else {
+            self.stride
+        };
+        let right_bytes = bytes.get(w as usize * bpp..).unwrap_or(&[]);
+        let (mut l, mut r) = (GrayImage::new(0, 0), GrayImage::new(0, 0));
+        Ok(to_gray(self.format, bytes, w, h, stride, &mut l)
+            .and_then(|()| to_gray(self.format, right_bytes, w, h, stride, &mut r))
+            .map(|()| (stamp, Images::Pair(Encoded::Gray(l), Encoded::Gray(r))))
+            .map_err(|e| format!("{}: {e}", self.name)))
     }
 }
 
@@ -156,12 +195,10 @@ impl Camera {
 pub struct V4l2Source {
     cfg: V4l2Config,
     cams: Vec<Camera>,
-    pairer: Pairer<GrayImage>,
+    pairer: Pairer<Encoded>,
     offset: Duration,
     seq: u64,
     name: String,
-    /// Images the cameras convert into (reused).
-    scratch: [GrayImage; 2],
     _stop: Arc<AtomicBool>,
 }
 
@@ -178,7 +215,6 @@ impl V4l2Source {
             offset: clock_offset(),
             seq: 0,
             name,
-            scratch: [GrayImage::new(1, 1), GrayImage::new(1, 1)],
             _stop: stop,
         };
         s.open_cameras()?;
@@ -227,40 +263,29 @@ impl Source for V4l2Source {
     fn next(&mut self) -> Result<Next, SourceError> {
         let seq = self.seq;
         if self.cams.len() == 1 {
-            let mut both = std::mem::replace(&mut self.scratch[0], GrayImage::new(1, 1));
-            let r = self.cams[0].read(&mut both).map_err(|e| self.fail(e))?;
+            let r = self.cams[0].read_side_by_side().map_err(|e| self.fail(e))?;
             self.seq += 1;
-            let stamp = match r {
-                Ok(s) => s,
-                Err(reason) => {
-                    self.scratch[0] = both;
-                    return Ok(Next::Skipped { seq, reason });
-                }
-            };
-            let (mut l, mut r) = (GrayImage::new(1, 1), GrayImage::new(1, 1));
-            split_side_by_side(&both, &mut l, &mut r);
-            self.scratch[0] = both;
-            return Ok(Next::Frame(Frame {
-                seq,
-                capture: self.stamp(stamp),
-                left: l,
-                right: r,
-            }));
+            return Ok(match r {
+                Ok((stamp, images)) => Next::Encoded(EncodedFrame {
+                    seq,
+                    capture: self.stamp(stamp),
+                    images,
+                }),
+                Err(reason) => Next::Skipped { seq, reason },
+            });
         }
         // Alternate between the cameras until two buffers pair up.
         for k in (0..2).cycle() {
-            let mut img = GrayImage::new(self.cfg.width, self.cfg.height);
-            match self.cams[k].read(&mut img).map_err(|e| self.fail(e))? {
-                Ok(time) => {
-                    if let Some((l, r)) = self.pairer.push(k, Stamped { time, item: img }) {
+            match self.cams[k].read().map_err(|e| self.fail(e))? {
+                Ok((time, item)) => {
+                    if let Some((l, r)) = self.pairer.push(k, Stamped { time, item }) {
                         self.seq += 1;
                         // The pair's stamp is the earlier exposure.
                         let capture = self.stamp(l.time.min(r.time));
-                        return Ok(Next::Frame(Frame {
+                        return Ok(Next::Encoded(EncodedFrame {
                             seq,
                             capture,
-                            left: l.item,
-                            right: r.item,
+                            images: Images::Pair(l.item, r.item),
                         }));
                     }
                 }
