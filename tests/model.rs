@@ -362,3 +362,99 @@ fn total_internal_reflection_and_misses_give_no_point_not_nan() {
         }
     }
 }
+
+/// A dome of radius 10 mm and index 1.5, its centre 20 mm ahead, under a contact sphere of
+/// radius 13: the issue-14 case of a visible point near the rim that forward projection missed.
+const RIM_DOME: &str = r#"
+[sensor]
+name = "rim dome"
+design = "custom"
+[cameras.left]
+width = 640
+height = 480
+fx = 300.0
+fy = 300.0
+cx = 319.5
+cy = 239.5
+[cameras.right]
+width = 640
+height = 480
+fx = 300.0
+fy = 300.0
+cx = 319.5
+cy = 239.5
+[cameras.extrinsics]
+rotation_rpy_deg = [0.0, 0.0, 0.0]
+translation = [6.0, 0.0, 0.0]
+[refraction]
+frame = "origin"
+[refraction.values]
+d_x = 0.0
+d_y = 0.0
+d_z = 20.0
+mu1 = 1.5
+[[refraction.surfaces]]
+shape = { type = "sphere", radius = 10.0, hemisphere = true }
+medium = "mu1"
+[contact]
+shape = { type = "sphere", radius = 13.0, hemisphere = true }
+[markers]
+layout = "list"
+positions = [[0.0, 0.0, 13.0]]
+dot_radius = 0.3
+"#;
+
+/// Back then forward projection over a dense grid of each image: every pixel whose ray gets
+/// through the stack into the gel comes back to itself, for points on the contact surface and
+/// inside the gel. Near a dome's rim the straight line from the camera to such a point leaves the
+/// dome where the refracted ray does not, so a projection started there must find its way in.
+#[test]
+fn back_then_forward_projection_returns_every_pixel_up_to_a_domes_rim() {
+    let dome = SensorConfig::from_toml(RIM_DOME, std::path::Path::new("rim-dome.toml")).unwrap();
+    let mut cases: Vec<(String, SensorConfig)> = designs()
+        .into_iter()
+        .map(|(d, c)| (format!("{d:?}"), c))
+        .collect();
+    cases.push(("rim dome".into(), dome));
+    for (name, cfg) in &cases {
+        let model = cfg.model();
+        let contact = cfg.contact_at(&cfg.values).unwrap();
+        let (mut tested, mut missed, mut worst) = (0, Vec::new(), 0.0f64);
+        for side in [Side::Left, Side::Right] {
+            let cam = model.camera(side);
+            for v in (0..cam.height).step_by(8) {
+                for u in (0..cam.width).step_by(8) {
+                    let px = Vec2::new(u as f64 + 0.25, v as f64 + 0.75);
+                    let Some(ray) = model.back_project(side, px.x, px.y) else {
+                        continue;
+                    };
+                    let Some(hit) = contact.intersect(&ray) else {
+                        continue;
+                    };
+                    for f in [1.0, 0.5] {
+                        let x = ray.at(f * hit.t);
+                        match model.project(side, &x) {
+                            Some(again) => worst = worst.max((again - px).norm()),
+                            None => missed.push((side, px, x)),
+                        }
+                        tested += 1;
+                    }
+                }
+            }
+        }
+        assert!(tested > 1000, "{name}: only {tested} pixels tested");
+        assert!(
+            missed.is_empty(),
+            "{name}: {} of {tested} points have no projection, first {:?}",
+            missed.len(),
+            missed[0]
+        );
+        assert!(worst < ROUND_TRIP_PX, "{name}: worst round trip {worst} px");
+    }
+    // The issue's point itself: seen by the left camera at a pixel that reconstructs it.
+    let dome = &cases.last().unwrap().1;
+    let x = Vec3::new(12.310097, 0.0, 22.170602);
+    let model = dome.model();
+    let l = model.project(Side::Left, &x);
+    assert!(l.is_some(), "the rim point has no left pixel");
+}

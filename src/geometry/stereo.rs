@@ -32,6 +32,10 @@ const PROJECT_STEP_TOL: Real = 1e-13;
 /// A converged forward projection's ray passes this close to the point (mm) or is rejected.
 const PROJECT_RESIDUAL_TOL: Real = 1e-8;
 const PROJECT_MAX_ITERS: usize = 40;
+/// Directions tried between the pinhole guess and the optical axis for a start that traces.
+const PROJECT_START_STEPS: usize = 16;
+/// A Gauss-Newton step is halved at most down to this fraction before projection gives up.
+const PROJECT_MIN_SCALE: Real = 1e-6;
 /// Batches smaller than this run on the calling thread: rayon's fork-join costs more than it saves.
 const PAR_MIN_BATCH: usize = 2048;
 
@@ -209,6 +213,12 @@ impl StereoModel {
     }
 
     /// Forward projection to undistorted normalised coordinates, without the image-bounds check.
+    ///
+    /// Damped Gauss-Newton: every accepted step leaves a ray that traces through the whole stack
+    /// and passes closer to the point; a step that misses a surface or lands farther is halved.
+    /// The start is the pinhole direction, or, where that straight line leaves the stack (near a
+    /// dome's rim the refracted ray stays inside where the straight line does not), the first
+    /// direction towards the optical axis whose ray traces.
     pub fn project_normalised(&self, side: Side, x: &Vec3) -> Option<Vec2> {
         let (origin, rot) = match side {
             Side::Left => (Vec3::zeros(), Mat3::identity()),
@@ -218,56 +228,64 @@ impl StereoModel {
         if local.z <= 0.0 {
             return None;
         }
-        let mut n = Vec2::new(local.x / local.z, local.y / local.z);
+        let pinhole = Vec2::new(local.x / local.z, local.y / local.z);
         if self.stack.interfaces.is_empty() {
-            return Some(n);
+            return Some(pinhole);
         }
-        let mut step_scale = 1.0;
-        for _ in 0..PROJECT_MAX_ITERS {
+        // The ray through normalised coordinates `n` with its derivatives, and how far it passes
+        // from the point (the residual vector e, perpendicular to the ray).
+        let state = |n: Vec2| -> Option<(RayJet, Vec3)> {
             let c = Vec3::new(n.x, n.y, 1.0);
             let cn = c.norm();
             let d = c / cn;
             // d(d)/d(n) = (I - d d^T) / |c| times the first two unit columns.
             let dd = (Mat3::identity() - d * d.transpose()) / cn;
-            let jet_in = RayJet {
+            let jet = self.stack.trace_jet(RayJet {
                 ray: Ray::new(origin, rot * d),
                 d_origin: Mat3x2::zeros(),
                 d_dir: rot * dd.fixed_columns::<2>(0).into_owned(),
-            };
-            let Some(jet) = self.stack.trace_jet(jet_in) else {
-                // The guess missed a surface: retreat halfway towards the pinhole start.
-                step_scale *= 0.5;
-                if step_scale < 1e-6 {
-                    return None;
-                }
-                n = Vec2::new(local.x / local.z, local.y / local.z) * (1.0 - step_scale)
-                    + n * step_scale;
-                continue;
-            };
+            })?;
+            let w = x - jet.ray.origin;
+            let e = w - jet.ray.dir * jet.ray.dir.dot(&w);
+            Some((jet, e))
+        };
+        let (mut n, (mut jet, mut e)) = (0..=PROJECT_START_STEPS)
+            .map(|k| pinhole * (1.0 - k as Real / PROJECT_START_STEPS as Real))
+            .find_map(|n| state(n).map(|s| (n, s)))?;
+        for _ in 0..PROJECT_MAX_ITERS {
             let r = jet.ray.dir;
             let w = x - jet.ray.origin;
             let rw = r.dot(&w);
-            let e = w - r * rw;
             // de = -(dr (r.w) + r (dr.w)) - (I - r r^T) dP
             let proj = Mat3::identity() - r * r.transpose();
             let j: Mat3x2 =
                 -(jet.d_dir * rw + r * (w.transpose() * jet.d_dir)) - proj * jet.d_origin;
-            let jtj = j.transpose() * j;
-            let jte = j.transpose() * e;
-            let step = jtj.try_inverse()? * jte;
-            n -= step;
+            let step = (j.transpose() * j).try_inverse()? * (j.transpose() * e);
             if step.amax() < PROJECT_STEP_TOL {
                 return (e.norm() < PROJECT_RESIDUAL_TOL && rw > 0.0).then_some(n);
             }
+            let mut scale = 1.0;
+            loop {
+                let candidate = n - step * scale;
+                match state(candidate) {
+                    // Accept a step that does not move away; at the noise floor of the residual
+                    // (converged) every step is accepted and the step test above ends it.
+                    Some((j2, e2)) if e2.norm() <= e.norm() * (1.0 + 1e-9) + 1e-15 => {
+                        (n, jet, e) = (candidate, j2, e2);
+                        break;
+                    }
+                    _ => {
+                        scale *= 0.5;
+                        if scale < PROJECT_MIN_SCALE {
+                            // No step improves: converged if the ray already meets the point.
+                            return (e.norm() < PROJECT_RESIDUAL_TOL && rw > 0.0).then_some(n);
+                        }
+                    }
+                }
+            }
         }
         // Out of iterations: accept only if the last state is already exact.
-        let ray = self.stack.trace(self.air_ray_from(origin, rot, n))?;
-        let w = x - ray.origin;
-        let e = w - ray.dir * ray.dir.dot(&w);
-        (e.norm() < PROJECT_RESIDUAL_TOL && ray.dir.dot(&w) > 0.0).then_some(n)
-    }
-
-    fn air_ray_from(&self, origin: Vec3, rot: Mat3, n: Vec2) -> Ray {
-        Ray::new(origin, rot * Vec3::new(n.x, n.y, 1.0).normalize())
+        let w = x - jet.ray.origin;
+        (e.norm() < PROJECT_RESIDUAL_TOL && jet.ray.dir.dot(&w) > 0.0).then_some(n)
     }
 }
