@@ -3,6 +3,7 @@
 //! must fix (configuration, arguments), 1 for a failure while working.
 
 mod calibrate;
+mod convert;
 mod detect;
 mod evaluate;
 mod pixels;
@@ -58,6 +59,9 @@ pub enum Command {
     /// Detect, identify and track the markers of a recording: `frame,id,ul,vl,ur,vr` CSV and
     /// optional overlay images.
     Detect(detect::DetectArgs),
+    /// Convert a run of the independent simulation harness (`../shared/harness`) into a
+    /// recording, with a sensor configuration from its geometry and the design's nominal values.
+    Convert(convert::ConvertArgs),
     /// Render a simulated sensor scene (rest, press, checkerboard, air, probe) into a recording.
     Simulate(simulate::SimulateArgs),
     /// Calibration: in-air stereo (`calibrate stereo`), refractive from boards (`calibrate ummr`)
@@ -237,6 +241,7 @@ pub fn main() -> ExitCode {
         Command::Project(a) => pixels::project(a),
         Command::Info(a) => pixels::info(a),
         Command::Simulate(a) => simulate::simulate(a),
+        Command::Convert(a) => convert::convert(a),
         Command::Detect(a) => detect::detect(a),
         Command::Calibrate(c) => calibrate::calibrate(c),
         Command::Evaluate(a) => evaluate::evaluate(a),

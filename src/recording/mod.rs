@@ -74,6 +74,8 @@
 //! Readers work on recordings without any truth (real sensors). A missing, truncated or
 //! mismatched frame (wrong size, unreadable PNG) is an error naming the frame and the file.
 
+pub mod harness;
+
 use crate::config::{ConfigError, SensorConfig};
 use crate::geometry::math::{Mat3, Real, Vec2, Vec3};
 use crate::sensor::Values;
