@@ -100,6 +100,36 @@ fn score(s: &mut Score, truth: &[(u32, Vec2)], blobs: &[Blob], bias: &RimBias, s
     s.false_blobs += bu.iter().filter(|u| !**u).count();
 }
 
+/// This thread's CPU time in seconds (Linux; the wall clock elsewhere is no substitute, so NaN).
+fn thread_cpu() -> f64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .map_or(f64::NAN, |ns| ns as f64 * 1e-9)
+}
+
+/// Milliseconds to read `bytes` from main memory: the best of several passes summing a 256 MB
+/// buffer (far larger than any cache) in 64-bit words, eight independent sums at a time.
+fn memory_floor_ms(bytes: usize) -> f64 {
+    let words = vec![1u64; 32 << 20];
+    let best = (0..5)
+        .map(|_| {
+            let t = Instant::now();
+            let mut acc = [0u64; 8];
+            for c in black_box(&words).chunks_exact(8) {
+                for k in 0..8 {
+                    acc[k] = acc[k].wrapping_add(c[k]);
+                }
+            }
+            black_box(acc);
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min);
+    let bandwidth = (words.len() * 8) as f64 / best;
+    println!("read bandwidth: {:.1} GB/s", bandwidth * 1e-9);
+    bytes as f64 / bandwidth * 1e3
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let out: Option<PathBuf> = args
@@ -110,10 +140,13 @@ fn main() {
     if let Some(d) = &out {
         std::fs::create_dir_all(d).expect("output directory");
     }
+    let floor_ms = memory_floor_ms(640 * 480);
+    let mut cpu_all = Vec::new();
     println!(
-        "{:<7} {:>8} {:>8} {:>9} {:>8} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "{:<7} {:>8} {:>8} {:>8} {:>9} {:>8} {:>6} {:>9} {:>9} {:>9} {:>9} {:>9}",
         "design",
         "markers",
+        "CPU ms",
         "ms/img",
         "min ms",
         "recall",
@@ -133,12 +166,13 @@ fn main() {
         let bias = RimBias::new(&cfg, &rest.sensor.model, &rest.sensor.values).unwrap();
         let mut det = Detector::new(640, 480, DetectorParams::default()).unwrap();
         let mut blobs: Vec<Blob> = Vec::with_capacity(2048);
-        let (mut medians, mut mins) = (Vec::new(), Vec::new());
+        let (mut medians, mut mins, mut cpus) = (Vec::new(), Vec::new(), Vec::new());
         let mut sc = Score::default();
         let mut images = Vec::new();
         for f in &frames {
             for (side, img) in [(Side::Left, &f.left), (Side::Right, &f.right)] {
                 det.detect(img, &mut blobs).unwrap();
+                let c0 = thread_cpu();
                 let ts: Vec<f64> = (0..REPS)
                     .map(|_| {
                         let t = Instant::now();
@@ -146,6 +180,7 @@ fn main() {
                         t.elapsed().as_secs_f64()
                     })
                     .collect();
+                cpus.push((thread_cpu() - c0) / REPS as f64);
                 mins.push(ts.iter().copied().fold(f64::INFINITY, f64::min));
                 medians.push(median(ts));
                 let with_ids: Vec<(u32, Vec2)> = f
@@ -216,15 +251,21 @@ fn main() {
             track_ts.push(t.elapsed().as_secs_f64());
         }
         let track_max = track_ts.iter().copied().fold(0.0, f64::max);
-        let (ms, min_ms) = (1e3 * median(medians), 1e3 * median(mins));
+        let (ms, min_ms, cpu_ms) = (
+            1e3 * median(medians),
+            1e3 * median(mins),
+            1e3 * median(cpus),
+        );
+        cpu_all.push(cpu_ms);
         let recall = sc.found as f64 / sc.in_view as f64;
         let rms_raw = (sc.sq_raw / sc.matched as f64).sqrt();
         let rms_cor = (sc.sq_cor / sc.matched as f64).sqrt();
         let per_image = sc.matched as f64 / (2 * frames.len()) as f64;
         println!(
-            "{:<7} {:>8.0} {:>8.3} {:>9.3} {:>8.4} {:>6} {:>9.4} {:>9.4} {:>9.1} {:>9.3} {:>9.3}",
+            "{:<7} {:>8.0} {:>8.3} {:>8.3} {:>9.3} {:>8.4} {:>6} {:>9.4} {:>9.4} {:>9.1} {:>9.3} {:>9.3}",
             design.name(),
             per_image,
+            cpu_ms,
             ms,
             min_ms,
             recall,
@@ -240,6 +281,7 @@ fn main() {
             design.name().into(),
             serde_json::json!({
                 "ms_per_image": ms,
+                "cpu_ms_per_image": cpu_ms,
                 "min_ms_per_image": min_ms,
                 "markers_per_image": per_image,
                 "recall": recall,
@@ -249,6 +291,12 @@ fn main() {
             }),
         );
     }
+    println!(
+        "memory floor: one read of a 640 x 480 image from memory takes {floor_ms:.4} ms at this \
+         machine's read bandwidth; detection (CPU) takes {:.1}-{:.1} times that",
+        cpu_all.iter().copied().fold(f64::INFINITY, f64::min) / floor_ms,
+        cpu_all.iter().copied().fold(0.0, f64::max) / floor_ms
+    );
     if let Some(d) = &out {
         std::fs::write(
             d.join("truth.json"),

@@ -9,18 +9,35 @@
 //! 3. resident memory: the process's high-water mark (VmHWM) after both runs. The recording is
 //!    rendered by a child process, so the simulator's memory is not counted.
 //!
-//! `cargo bench --bench pipeline [-- --seconds S --frames N]`. Targets (issue 7): latency p50
-//! <= 2 ms, p99 <= 5 ms; >= 300 fps; <= 80 MB; first cloud <= 2 s.
+//! `cargo bench --bench pipeline [-- --seconds S --frames N --design D --scale K --mjpeg
+//! --daemons N]`:
+//!
+//! - `--design` (tip, palm2, palm1, biotip; default tip) sets the markers per frame;
+//! - `--scale 2` renders 1280x960 images (the cameras' focal lengths and centres scaled);
+//! - `--mjpeg` adds a fast run in which every frame arrives as two colour JPEGs, encoded as a
+//!   camera sends them (quality 90, 4:2:0), decoded by the pipeline from their luma planes;
+//! - `--daemons N` adds a fast run of N daemons at once, each its own process (sensors per host).
+//!
+//! Targets (issue 18, 357 markers at 640x480): CPU <= 2 ms per frame, latency p50 <= 1 ms, p99 <=
+//! 2.5 ms, >= 900 fps, first cloud <= 1.5 s; 1280x960 and MJPEG >= 200 fps; three daemons >= 150
+//! fps each; <= 80 MB.
 
-use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig};
+use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig, SourceConfig};
 use gelstereo::config::SensorConfig;
 use gelstereo::pipeline::output::{Health, MarkerCloud, Output, OutputError};
 use gelstereo::source::sim::{SimScript, SimSourceConfig};
+use gelstereo::source::{Encoded, EncodedFrame, Images, Next, SourceError};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
-const TIP: &str = include_str!("../config/tip.toml");
+const DESIGNS: [(&str, &str); 4] = [
+    ("tip", include_str!("../config/tip.toml")),
+    ("palm2", include_str!("../config/palm2.toml")),
+    ("palm1", include_str!("../config/palm1.toml")),
+    ("biotip", include_str!("../config/biotip.toml")),
+];
 const REST_FRAMES: usize = 30;
 const FPS: f64 = 60.0;
 /// Clouds that can be waiting when the start-up calibration ends: the default queue depths
@@ -82,8 +99,39 @@ fn cpu_seconds() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn generate(dir: &Path, frames: usize) {
-    let cfg = SensorConfig::builtin("tip").unwrap();
+/// The design's configuration text with its cameras' images `scale` times as large.
+fn sensor_text(design: &str, scale: u32) -> String {
+    let text = DESIGNS
+        .iter()
+        .find(|(d, _)| *d == design)
+        .unwrap_or_else(|| panic!("--design: one of tip, palm2, palm1, biotip, not `{design}`"))
+        .1;
+    if scale == 1 {
+        return text.to_string();
+    }
+    text.lines()
+        .map(|l| {
+            let key = l.split('=').next().unwrap_or("").trim();
+            match key {
+                "width" | "height" | "fx" | "fy" | "cx" | "cy" => {
+                    let (k, v) = l.split_once('=').unwrap();
+                    let v: f64 = v.split('#').next().unwrap().trim().parse().unwrap();
+                    let v = v * scale as f64;
+                    if key == "width" || key == "height" {
+                        format!("{k}= {v:.0}")
+                    } else {
+                        format!("{k}= {v}")
+                    }
+                }
+                _ => l.to_string(),
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn generate(dir: &Path, frames: usize, text: String) {
+    let cfg = SensorConfig::from_toml(&text, Path::new("bench-sensor.toml")).unwrap();
     let script = SimScript::new(
         &cfg,
         SimSourceConfig {
@@ -94,15 +142,14 @@ fn generate(dir: &Path, frames: usize) {
         },
     )
     .unwrap();
-    script
-        .write_recording(TIP.to_string(), dir, frames)
-        .unwrap();
+    script.write_recording(text, dir, frames).unwrap();
 }
 
 fn config(dir: &Path, rec: &Path, extra: &str) -> DaemonConfig {
     let text = format!(
-        "sensor = \"tip\"\ncalibration_file = \"{}\"\n[ros]\nenabled = false\n{extra}\n\
+        "sensor = \"{}\"\ncalibration_file = \"{}\"\n[ros]\nenabled = false\n{extra}\n\
          [source]\nkind = \"replay\"\npath = \"{}\"\n",
+        dir.join("sensor.toml").display(),
         dir.join("cal.json").display(),
         rec.display()
     );
@@ -115,34 +162,234 @@ fn pct(v: &mut [Duration], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize].as_secs_f64() * 1e3
 }
 
+/// What a fast run measured.
+struct Fast {
+    /// Clouds published per second, from the first cloud on.
+    fps: f64,
+    seconds: f64,
+    captured: u64,
+    dropped: u64,
+    p50_ms: f64,
+    p99_ms: f64,
+    /// CPU time of the whole process (all threads) per published cloud.
+    cpu_ms: f64,
+}
+
+impl Fast {
+    fn print(&self, what: &str) {
+        println!(
+            "{what}: {:.0} clouds/s over {:.1} s; {} captured, {} dropped; latency p50 {:.3} ms p99 {:.3} ms",
+            self.fps, self.seconds, self.captured, self.dropped, self.p50_ms, self.p99_ms
+        );
+        // CPU time per frame does not depend on what else the machine runs: the rate two idle
+        // cores could reach if the stages kept both busy.
+        println!(
+            "  CPU {:.2} ms per published frame (all threads): at most {:.0} fps on 2 idle cores",
+            self.cpu_ms,
+            2e3 / self.cpu_ms
+        );
+    }
+}
+
+/// A grey image as a colour camera's JPEG: the grey in all three channels, quality 90.
+fn jpeg(g: &gelstereo::recording::GrayImage) -> Vec<u8> {
+    let rgb: Vec<u8> = g.as_raw().iter().flat_map(|&v| [v, v, v]).collect();
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90)
+        .encode(&rgb, g.width(), g.height(), image::ExtendedColorType::Rgb8)
+        .unwrap();
+    out
+}
+
+/// A camera's MJPEG stream from a recording's frames: each image a colour JPEG (the grey image
+/// in all three channels, quality 90), looped as fast as the pipeline takes them.
+struct MjpegSource {
+    frames: Vec<(Vec<u8>, Vec<u8>)>,
+    size: (u32, u32),
+    next: u64,
+}
+
+impl MjpegSource {
+    fn new(rec: &Path) -> Self {
+        let r = gelstereo::recording::Recording::open(rec).unwrap();
+        let frames: Vec<_> = (0..r.len())
+            .map(|i| {
+                let f = r.frame(i).unwrap();
+                (jpeg(&f.left), jpeg(&f.right))
+            })
+            .collect();
+        let size = r.image_size();
+        let kb = frames.iter().map(|(l, r)| l.len() + r.len()).sum::<usize>() as f64
+            / frames.len() as f64
+            / 2048.0;
+        eprintln!(
+            "MJPEG: {} frames encoded, {kb:.0} kB per image",
+            frames.len()
+        );
+        Self {
+            frames,
+            size: (size.width, size.height),
+            next: 0,
+        }
+    }
+}
+
+impl gelstereo::source::Source for MjpegSource {
+    fn name(&self) -> String {
+        "mjpeg bench".into()
+    }
+    fn image_size(&self) -> (u32, u32) {
+        self.size
+    }
+    fn next(&mut self) -> Result<Next, SourceError> {
+        let (l, r) = &self.frames[self.next as usize % self.frames.len()];
+        let camera = |c: &str| c.to_string();
+        let f = EncodedFrame {
+            seq: self.next,
+            capture: SystemTime::now(),
+            images: Images::Pair(
+                Encoded::Jpeg {
+                    bytes: l.clone(),
+                    camera: camera("left"),
+                },
+                Encoded::Jpeg {
+                    bytes: r.clone(),
+                    camera: camera("right"),
+                },
+            ),
+        };
+        self.next += 1;
+        Ok(Next::Encoded(f))
+    }
+    fn reopen(&mut self) -> Result<(), SourceError> {
+        Ok(())
+    }
+    fn can_wait(&self) -> bool {
+        true
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+/// The recording looped as fast as possible for `seconds` (the last good calibration from the
+/// real-time run), from the recording's PNG files or, with `mjpeg`, from that source.
+fn fast(
+    rt: &tokio::runtime::Runtime,
+    dir: &Path,
+    rec: &Path,
+    seconds: f64,
+    mjpeg: Option<MjpegSource>,
+) -> Fast {
+    let probe = Probe::default();
+    let cfg = config(dir, rec, "[startup]\ncalibration = \"last_good\"\n");
+    let cfg = DaemonConfig {
+        source: match cfg.source {
+            SourceConfig::Replay { dir, .. } => SourceConfig::Replay {
+                dir,
+                pace: gelstereo::source::replay::Pace::Fast,
+                looped: true,
+            },
+            other => other,
+        },
+        ..cfg
+    };
+    let (_tx, rx) = tokio::sync::mpsc::channel(1);
+    let p2 = probe.clone();
+    let measured = Arc::new(Mutex::new((0usize, 0.0f64, 0.0f64)));
+    let m2 = measured.clone();
+    let shutdown = async move {
+        // Count from the first cloud, so the start-up is not in the rate.
+        while p2.first.lock().unwrap().is_none() {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let n0 = p2.latencies.lock().unwrap().len();
+        let (t, c0) = (Instant::now(), cpu_seconds());
+        tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
+        let n1 = p2.latencies.lock().unwrap().len();
+        *m2.lock().unwrap() = (n1 - n0, t.elapsed().as_secs_f64(), cpu_seconds() - c0);
+    };
+    let outputs: Vec<Box<dyn Output>> = vec![Box::new(probe.clone())];
+    let s = match mjpeg {
+        None => rt.block_on(gelstereo::pipeline::run(cfg, outputs, rx, shutdown)),
+        Some(src) => {
+            let stop = Arc::new(AtomicBool::new(false));
+            rt.block_on(gelstereo::pipeline::run_with_source(
+                cfg,
+                Box::new(src),
+                stop,
+                outputs,
+                rx,
+                shutdown,
+            ))
+        }
+    }
+    .unwrap();
+    let (n, dt, cpu) = *measured.lock().unwrap();
+    let mut lat = probe.latencies.lock().unwrap().clone();
+    Fast {
+        fps: n as f64 / dt,
+        seconds: dt,
+        captured: s.frames_captured,
+        dropped: s.frames_dropped,
+        p50_ms: pct(&mut lat, 0.5),
+        p99_ms: pct(&mut lat, 0.99),
+        cpu_ms: cpu / n.max(1) as f64 * 1e3,
+    }
+}
+
 fn main() {
     let frames: usize = arg("--frames").and_then(|s| s.parse().ok()).unwrap_or(180);
+    let design = arg("--design").unwrap_or_else(|| "tip".into());
+    let scale: u32 = arg("--scale").and_then(|s| s.parse().ok()).unwrap_or(1);
+    let seconds: f64 = arg("--seconds").and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    let daemons: usize = arg("--daemons").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let flag = |f: &str| std::env::args().any(|a| a == f);
     if let Ok(dir) = std::env::var("GELSTEREO_BENCH_GENERATE") {
-        generate(Path::new(&dir), frames);
+        generate(Path::new(&dir), frames, sensor_text(&design, scale));
         return;
     }
-    let seconds: f64 = arg("--seconds").and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    if let Ok(dir) = std::env::var("GELSTEREO_BENCH_DAEMON") {
+        // One of `--daemons` daemons: a fast run on the parent's recording, its result on one line.
+        let dir = PathBuf::from(dir);
+        let f = fast(&runtime(), &dir, &dir.join("../rec"), seconds, None);
+        println!(
+            "daemon {} {} {} {} {} {}",
+            f.fps,
+            f.cpu_ms,
+            f.p50_ms,
+            f.p99_ms,
+            f.dropped,
+            vm_hwm_kb()
+        );
+        return;
+    }
     let work =
         std::env::temp_dir().join(format!("gelstereo-bench-pipeline-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&work);
     std::fs::create_dir_all(&work).unwrap();
+    std::fs::write(work.join("sensor.toml"), sensor_text(&design, scale)).unwrap();
     let rec: PathBuf = work.join("rec");
     let t = Instant::now();
     let st = std::process::Command::new(std::env::current_exe().unwrap())
         .env("GELSTEREO_BENCH_GENERATE", &rec)
-        .args(["--frames", &frames.to_string()])
+        .args(["--frames", &frames.to_string(), "--design", &design])
+        .args(["--scale", &scale.to_string()])
         .status()
         .unwrap();
     assert!(st.success(), "generating the recording failed");
     eprintln!(
-        "recording: {frames} frames at {FPS} fps ({REST_FRAMES} at rest), rendered in {:.1} s",
+        "recording: {design}, {} x {} images, {frames} frames at {FPS} fps ({REST_FRAMES} at rest), rendered in {:.1} s",
+        640 * scale,
+        480 * scale,
         t.elapsed().as_secs_f64()
     );
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = runtime();
 
     // 1. Real time with the start-up self-calibration.
     let probe = Probe::default();
@@ -171,7 +418,7 @@ fn main() {
         s.calibration.residual
     );
     println!(
-        "  start-up to first cloud {:.3} s (target 2 s)\n  latency after the start-up backlog: p50 {:.3} ms (target 2), p99 {:.3} ms (target 5), max {:.3} ms\n  latency of all clouds: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+        "  start-up to first cloud {:.3} s (target 1.5 s)\n  latency after the start-up backlog: p50 {:.3} ms (target 1), p99 {:.3} ms (target 2.5), max {:.3} ms\n  latency of all clouds: p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
         first.map_or(f64::NAN, |d| d.as_secs_f64()),
         pct(&mut steady, 0.5),
         pct(&mut steady, 0.99),
@@ -182,72 +429,69 @@ fn main() {
     );
 
     // 2. As fast as possible, looped, for `seconds`.
-    let probe = Probe::default();
-    let cfg = config(&work, &rec, "[startup]\ncalibration = \"last_good\"\n");
-    let cfg = DaemonConfig {
-        source: match cfg.source {
-            gelstereo::config::daemon::SourceConfig::Replay { dir, .. } => {
-                gelstereo::config::daemon::SourceConfig::Replay {
-                    dir,
-                    pace: gelstereo::source::replay::Pace::Fast,
-                    looped: true,
+    fast(&rt, &work, &rec, seconds, None).print("as fast as possible (PNG replay; target 900)");
+    // 3. The same frames as a camera's MJPEG stream.
+    if flag("--mjpeg") {
+        let src = MjpegSource::new(&rec);
+        fast(&rt, &work, &rec, seconds, Some(src)).print("as fast as possible (MJPEG; target 200)");
+    }
+    // 4. Several daemons on one host, each a process of its own with a copy of the calibration.
+    if daemons > 0 {
+        let children: Vec<_> = (0..daemons)
+            .map(|k| {
+                let d = work.join(format!("daemon{k}"));
+                std::fs::create_dir_all(&d).unwrap();
+                for f in ["sensor.toml", "cal.json"] {
+                    std::fs::copy(work.join(f), d.join(f)).unwrap();
                 }
-            }
-            other => other,
-        },
-        ..cfg
-    };
-    let (_tx, rx) = tokio::sync::mpsc::channel(1);
-    let p2 = probe.clone();
-    let measured = Arc::new(Mutex::new((0usize, 0.0f64, 0.0f64)));
-    let m2 = measured.clone();
-    let shutdown = async move {
-        // Count from the first cloud, so the start-up is not in the rate.
-        while p2.first.lock().unwrap().is_none() {
-            tokio::time::sleep(Duration::from_millis(5)).await;
+                std::process::Command::new(std::env::current_exe().unwrap())
+                    .env("GELSTEREO_BENCH_DAEMON", &d)
+                    .args(["--seconds", &seconds.to_string()])
+                    .stdout(std::process::Stdio::piped())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        let results: Vec<Vec<f64>> = children
+            .into_iter()
+            .map(|c| {
+                let out = c.wait_with_output().unwrap();
+                assert!(out.status.success(), "a daemon of --daemons failed");
+                let text = String::from_utf8(out.stdout).unwrap();
+                let line = text.lines().find(|l| l.starts_with("daemon ")).unwrap();
+                line.split_whitespace()
+                    .skip(1)
+                    .map(|v| v.parse().unwrap())
+                    .collect()
+            })
+            .collect();
+        println!("{daemons} daemons at once (PNG replay, fast; target 150 fps each with 3):");
+        for (k, r) in results.iter().enumerate() {
+            println!(
+                "  daemon {k}: {:.0} clouds/s, CPU {:.2} ms per frame, latency p50 {:.3} ms p99 {:.3} ms, {} dropped, VmHWM {:.1} MB",
+                r[0],
+                r[1],
+                r[2],
+                r[3],
+                r[4],
+                r[5] / 1024.0
+            );
         }
-        let n0 = p2.latencies.lock().unwrap().len();
-        let (t, c0) = (Instant::now(), cpu_seconds());
-        tokio::time::sleep(Duration::from_secs_f64(seconds)).await;
-        let n1 = p2.latencies.lock().unwrap().len();
-        *m2.lock().unwrap() = (n1 - n0, t.elapsed().as_secs_f64(), cpu_seconds() - c0);
-    };
-    let s = rt
-        .block_on(gelstereo::pipeline::run(
-            cfg,
-            vec![Box::new(probe.clone())],
-            rx,
-            shutdown,
-        ))
-        .unwrap();
-    let (n, dt, cpu) = *measured.lock().unwrap();
-    let mut lat = probe.latencies.lock().unwrap().clone();
-    println!(
-        "as fast as possible: {:.0} clouds/s over {dt:.1} s (target 300); {} captured, {} dropped; latency p50 {:.3} ms p99 {:.3} ms",
-        n as f64 / dt,
-        s.frames_captured,
-        s.frames_dropped,
-        pct(&mut lat, 0.5),
-        pct(&mut lat, 0.99),
-    );
-    // CPU time per frame does not depend on what else the machine runs: the rate two idle
-    // cores could reach if the stages kept both busy.
-    let per_frame = cpu / n.max(1) as f64;
-    println!(
-        "  CPU {:.2} ms per published frame (all threads): at most {:.0} fps on 2 idle cores",
-        per_frame * 1e3,
-        2.0 / per_frame
-    );
+        println!(
+            "  together {:.0} clouds/s",
+            results.iter().map(|r| r[0]).sum::<f64>()
+        );
+    }
     println!(
         "resident memory high-water mark (VmHWM): {:.1} MB (target 80)",
         vm_hwm_kb() as f64 / 1024.0
     );
-    stages(&rec);
+    stages(&rec, flag("--mjpeg"));
     let _ = std::fs::remove_dir_all(&work);
 }
 
 /// Where a frame's time goes, stage by stage on one thread (medians over the recording).
-fn stages(rec: &Path) {
+fn stages(rec: &Path, mjpeg: bool) {
     use gelstereo::detect::markers::{Detector, DetectorParams};
     use gelstereo::track::{Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
     let r = gelstereo::recording::Recording::open(rec).unwrap();
@@ -258,9 +502,12 @@ fn stages(rec: &Path) {
         RimBias::new(&cfg, &model, &cfg.values).unwrap(),
         TrackerParams::default(),
     );
-    let mut det = Detector::new(640, 480, DetectorParams::default()).unwrap();
+    let size = r.image_size();
+    let mut det = Detector::new(size.width, size.height, DetectorParams::default()).unwrap();
     let (mut bl, mut br) = (Vec::new(), Vec::new());
     let mut t: [Vec<f64>; 4] = Default::default();
+    let mut jpeg_ms = Vec::new();
+    let mut grey = gelstereo::recording::GrayImage::new(size.width, size.height);
     for i in 0..r.len() {
         let a = Instant::now();
         let f = r.frame(i).unwrap();
@@ -279,6 +526,15 @@ fn stages(rec: &Path) {
             .count();
         std::hint::black_box(n);
         let e = Instant::now();
+        if mjpeg {
+            let (jl, jr) = (jpeg(&f.left), jpeg(&f.right));
+            let t = Instant::now();
+            for j in [&jl, &jr] {
+                gelstereo::source::convert::gray_from_jpeg(j, size.width, size.height, &mut grey)
+                    .unwrap();
+            }
+            jpeg_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
         if i > 0 {
             // Frame 0 identifies from scratch; the daemon does that once.
             for (k, (x, y)) in [(a, b), (b, c), (c, d), (d, e)].into_iter().enumerate() {
@@ -297,4 +553,10 @@ fn stages(rec: &Path) {
         med(&mut t[2]),
         med(&mut t[3])
     );
+    if mjpeg {
+        println!(
+            "  MJPEG decode from the luma plane (2 images) {:.3}",
+            med(&mut jpeg_ms)
+        );
+    }
 }

@@ -4,6 +4,7 @@
 
 mod calibrate;
 mod convert;
+mod csv;
 mod detect;
 mod evaluate;
 mod pixels;

@@ -1,10 +1,11 @@
 //! `reconstruct`, `project` and `info`: the model on CSV files, and a configuration summary.
 
-use super::{CliResult, Failure, SensorArgs};
-use crate::geometry::{PixelPair, Side, StereoModel, StereoPoint, Vec3};
+use super::csv::{self, Row};
+use super::{CliResult, SensorArgs};
+use crate::geometry::{PixelPair, Side, StereoModel, StereoPoint, Vec2, Vec3};
 use anyhow::{anyhow, Context};
-use std::io::{BufRead, BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Method {
@@ -47,145 +48,98 @@ pub struct InfoArgs {
     pub toml: bool,
 }
 
-/// Reads a numeric CSV with `n` columns. The first line is a header unless it parses as numbers.
-/// A row with empty fields (as `project` writes for a point out of view) is `None`, so rows stay
-/// aligned through a chain of commands. Errors name the file and line.
-pub fn read_csv(path: &Path, n: usize) -> CliResult<Vec<Option<Vec<f64>>>> {
-    let name = path.display().to_string();
-    let reader: Box<dyn BufRead> = if path == Path::new("-") {
-        Box::new(std::io::stdin().lock())
-    } else {
-        let f = std::fs::File::open(path)
-            .with_context(|| format!("{name}: cannot open"))
-            .map_err(Failure::usage)?;
-        Box::new(std::io::BufReader::new(f))
-    };
-    let mut rows = Vec::new();
-    for (i, line) in reader.lines().enumerate() {
-        // Unreadable input (not text, say) is the user's to fix, like a bad row.
-        let line = line
-            .with_context(|| format!("{name}:{}: cannot read", i + 1))
-            .map_err(Failure::usage)?;
-        let t = line.trim();
-        if t.is_empty() || t.starts_with('#') {
-            continue;
-        }
-        let fields: Vec<&str> = t.split(',').map(str::trim).collect();
-        if fields.len() == n && fields.iter().any(|f| f.is_empty()) {
-            if let Some(bad) = fields
-                .iter()
-                .find(|f| !f.is_empty() && f.parse::<f64>().is_err())
-            {
-                return Err(Failure::usage(anyhow!(
-                    "{name}:{}: not a number: `{bad}`",
-                    i + 1
-                )));
-            }
-            rows.push(None);
-            continue;
-        }
-        let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
-        match parsed {
-            Ok(v) if v.len() == n && v.iter().all(|x| x.is_finite()) => rows.push(Some(v)),
-            Ok(v) if v.len() != n => {
-                return Err(Failure::usage(anyhow!(
-                    "{name}:{}: expected {n} columns, found {}",
-                    i + 1,
-                    v.len()
-                )))
-            }
-            Ok(_) => {
-                return Err(Failure::usage(anyhow!(
-                    "{name}:{}: values must be finite numbers",
-                    i + 1
-                )))
-            }
-            Err(_) if rows.is_empty() && i == 0 => continue, // the header line
-            Err(e) => {
-                return Err(Failure::usage(anyhow!(
-                    "{name}:{}: not a number ({e}) in `{t}`",
-                    i + 1
-                )))
-            }
-        }
-    }
-    Ok(rows)
-}
-
 fn output(path: &Option<PathBuf>) -> CliResult<Box<dyn Write>> {
+    const CAPACITY: usize = 1 << 16;
     Ok(match path {
-        None => Box::new(BufWriter::new(std::io::stdout().lock())),
-        Some(p) => Box::new(BufWriter::new(
+        None => Box::new(BufWriter::with_capacity(CAPACITY, std::io::stdout().lock())),
+        Some(p) => Box::new(BufWriter::with_capacity(
+            CAPACITY,
             std::fs::File::create(p).with_context(|| format!("{}: cannot create", p.display()))?,
         )),
     })
 }
 
+/// `reconstruct`: streamed ([`csv::stream`]), rows reconstructed in parallel chunks. Empty input
+/// rows become NaN pixels, which reconstruct to no point: the row stays, empty.
 pub fn reconstruct(a: ReconstructArgs) -> CliResult {
     let (_cfg, model) = a.sensor.load_model()?;
     let model = match a.method {
         Method::Rsrt => model,
         Method::Ttm => model.without_refraction(),
     };
-    let rows = read_csv(&a.pixels, 4)?;
-    // Empty input rows become NaN pixels, which reconstruct to no point: the row stays, empty.
-    let pixels: Vec<PixelPair> = rows
-        .iter()
-        .map(|r| {
-            r.as_ref()
-                .map_or([f64::NAN; 4], |r| [r[0], r[1], r[2], r[3]])
-        })
-        .collect();
-    let mut out = vec![None; pixels.len()];
-    model.par_reconstruct_batch(&pixels, &mut out);
     let mut w = output(&a.output)?;
     writeln!(w, "x,y,z,gap")?;
-    let mut missing = 0;
-    for p in &out {
-        match p {
-            Some(StereoPoint { point, gap }) => {
-                writeln!(w, "{:.6},{:.6},{:.6},{:.6}", point.x, point.y, point.z, gap)?
-            }
-            None => {
-                missing += 1;
-                writeln!(w, ",,,")?
+    let (rows, missing) = csv::stream::<4, _>(&a.pixels, &mut w, |chunk, text| {
+        let pixels: Vec<PixelPair> = chunk
+            .iter()
+            .map(|r| match r {
+                Row::Values(v) => *v,
+                _ => [f64::NAN; 4],
+            })
+            .collect();
+        let mut out = vec![None; pixels.len()];
+        model.reconstruct_batch(&pixels, &mut out);
+        text.reserve(out.len() * 48);
+        let mut none = 0;
+        for p in &out {
+            match p {
+                Some(StereoPoint { point, gap }) => {
+                    for (k, v) in [point.x, point.y, point.z, *gap].into_iter().enumerate() {
+                        if k > 0 {
+                            text.push(b',');
+                        }
+                        csv::push_fixed(text, v, 6);
+                    }
+                    text.push(b'\n');
+                }
+                None => {
+                    none += 1;
+                    text.extend_from_slice(b",,,\n");
+                }
             }
         }
-    }
+        none
+    })?;
     w.flush()?;
     if missing > 0 {
-        tracing::warn!(
-            "{missing} of {} rows have no solution (written as empty fields)",
-            out.len()
-        );
+        tracing::warn!("{missing} of {rows} rows have no solution (written as empty fields)");
     }
     Ok(())
 }
 
+/// `project`: streamed like [`reconstruct`].
 pub fn project(a: ProjectArgs) -> CliResult {
     let (_cfg, model) = a.sensor.load_model()?;
-    let rows = read_csv(&a.points, 3)?;
     let mut w = output(&a.output)?;
     writeln!(w, "ul,vl,ur,vr")?;
-    let mut unseen = 0;
-    let total = rows.len();
-    for r in rows {
-        let Some(r) = r else {
-            writeln!(w, ",,,")?;
-            continue;
+    let (total, unseen) = csv::stream::<3, _>(&a.points, &mut w, |chunk, text| {
+        text.reserve(chunk.len() * 64);
+        let mut unseen = 0;
+        let pixel = |text: &mut Vec<u8>, p: Option<Vec2>| {
+            if let Some(p) = p {
+                csv::push_fixed(text, p.x, 9);
+                text.push(b',');
+                csv::push_fixed(text, p.y, 9);
+            } else {
+                text.push(b',');
+            }
         };
-        let x = Vec3::new(r[0], r[1], r[2]);
-        let (l, rr) = model.project_pair(&x);
-        if l.is_none() || rr.is_none() {
-            unseen += 1;
+        for r in chunk {
+            let Row::Values(v) = r else {
+                text.extend_from_slice(b",,,\n");
+                continue;
+            };
+            let (l, rr) = model.project_pair(&Vec3::new(v[0], v[1], v[2]));
+            if l.is_none() || rr.is_none() {
+                unseen += 1;
+            }
+            pixel(text, l);
+            text.push(b',');
+            pixel(text, rr);
+            text.push(b'\n');
         }
-        match (l, rr) {
-            (Some(l), Some(rr)) => writeln!(w, "{:.9},{:.9},{:.9},{:.9}", l.x, l.y, rr.x, rr.y)?,
-            (Some(l), None) => writeln!(w, "{:.9},{:.9},,", l.x, l.y)?,
-            (None, Some(rr)) => writeln!(w, ",,{:.9},{:.9}", rr.x, rr.y)?,
-            (None, None) => writeln!(w, ",,,")?,
-        }
-    }
+        unseen
+    })?;
     w.flush()?;
     if unseen > 0 {
         tracing::warn!(
