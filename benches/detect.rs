@@ -1,11 +1,14 @@
 //! Marker detection speed on one thread, and accuracy, on simulated frames of the four designs;
 //! identification and tracking times.
 //!
-//! `cargo bench --bench detect` prints, per design: the median time per 640 x 480 image of
-//! `Detector::detect` (the median over images of the median of repeated runs), the markers found,
+//! `cargo bench --bench detect` prints, per design: the thread's CPU time and the median time per
+//! 640 x 480 image of `Detector::detect` (the median over images of the mean, respectively the
+//! median, of repeated runs), the markers found,
 //! false detections, the RMS centre error against the exact projections raw and with the
 //! rim-bias correction; the time of one identification of a stereo frame; and the median and
-//! slowest `Tracker::update` over a simulated press sequence.
+//! slowest `Tracker::update` over a simulated press sequence. Last, the memory floor: the time one
+//! read of an image from main memory takes at the machine's measured read bandwidth, and how many
+//! times that detection takes.
 //!
 //! `-- --out DIR` also writes the rest images (`DIR/<design>_<frame>_<side>.png`), their exact
 //! marker projections (`DIR/truth.json`) and our figures (`DIR/ours.json`) for

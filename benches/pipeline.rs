@@ -429,7 +429,15 @@ fn main() {
     );
 
     // 2. As fast as possible, looped, for `seconds`.
-    fast(&rt, &work, &rec, seconds, None).print("as fast as possible (PNG replay; target 900)");
+    let target = if scale == 1 { 900 } else { 200 };
+    fast(&rt, &work, &rec, seconds, None).print(&format!(
+        "as fast as possible (PNG replay; target {target})"
+    ));
+    // Before the MJPEG run, whose encoded stream (the camera's side) is in this process too.
+    println!(
+        "resident memory high-water mark (VmHWM): {:.1} MB (target 80)",
+        vm_hwm_kb() as f64 / 1024.0
+    );
     // 3. The same frames as a camera's MJPEG stream.
     if flag("--mjpeg") {
         let src = MjpegSource::new(&rec);
@@ -482,10 +490,6 @@ fn main() {
             results.iter().map(|r| r[0]).sum::<f64>()
         );
     }
-    println!(
-        "resident memory high-water mark (VmHWM): {:.1} MB (target 80)",
-        vm_hwm_kb() as f64 / 1024.0
-    );
     stages(&rec, flag("--mjpeg"));
     let _ = std::fs::remove_dir_all(&work);
 }

@@ -59,16 +59,20 @@ pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, Str
     }
     // Every field must parse (the first that does not is the error, whatever the count).
     let mut values = [0.0; N];
-    for (k, f) in t.split(',').map(str::trim).enumerate() {
-        match f.parse::<f64>() {
-            Ok(v) if k < N => values[k] = v,
-            Ok(_) => {}
-            Err(_) if first => return Ok(Row::Skip), // the header line
-            Err(e) => return Err(format!("not a number ({e}) in `{t}`")),
-        }
-    }
-    if count != N {
-        return Err(format!("expected {N} columns, found {count}"));
+    let parsed = if count == N {
+        fields
+            .iter()
+            .zip(&mut values)
+            .try_for_each(|(f, v)| f.parse::<f64>().map(|x| *v = x))
+    } else {
+        t.split(',')
+            .try_for_each(|f| f.trim().parse::<f64>().map(|_| ()))
+    };
+    match parsed {
+        Err(_) if first => return Ok(Row::Skip), // the header line
+        Err(e) => return Err(format!("not a number ({e}) in `{t}`")),
+        Ok(()) if count != N => return Err(format!("expected {N} columns, found {count}")),
+        Ok(()) => {}
     }
     if !values.iter().all(|x| x.is_finite()) {
         return Err("values must be finite numbers".into());
@@ -209,42 +213,54 @@ pub fn push_fixed(out: &mut Vec<u8>, x: f64, digits: usize) {
     let s = x.abs() * scale;
     // Below 1e13 the scaled value's rounding error is under 2e-3, so a fraction more than 1e-2
     // from one half rounds as the exact value does.
-    let fl = s.floor();
-    let frac = s - fl;
-    if !(s < 1e13) || (frac - 0.5).abs() < 1e-2 {
+    if !(s < 1e13) {
         write!(out, "{x:.digits$}").expect("writing to a Vec");
         return;
     }
-    let r = fl as u64 + u64::from(frac > 0.5);
+    // Truncation is the floor of a non-negative value (and quicker than floor(), a libm call
+    // without SSE4.1).
+    let fl = s as u64;
+    let frac = s - fl as f64;
+    if (frac - 0.5).abs() < 1e-2 {
+        write!(out, "{x:.digits$}").expect("writing to a Vec");
+        return;
+    }
+    let r = fl + u64::from(frac > 0.5);
     let p = 10u64.pow(digits as u32);
     if x.is_sign_negative() {
         out.push(b'-');
     }
-    push_u64(out, r / p);
+    push_digits(out, r / p, 1);
     if digits > 0 {
         out.push(b'.');
-        let mut f = r % p;
-        let at = out.len();
-        out.resize(at + digits, b'0');
-        for k in (0..digits).rev() {
-            out[at + k] = b'0' + (f % 10) as u8;
-            f /= 10;
-        }
+        push_digits(out, r % p, digits);
     }
 }
 
-fn push_u64(out: &mut Vec<u8>, mut v: u64) {
-    let mut tmp = [0u8; 20];
+/// "00" to "99".
+const PAIRS: &[u8; 200] = b"0001020304050607080910111213141516171819\
+2021222324252627282930313233343536373839404142434445464748495051525354555657585960616263646566\
+676869707172737475767778798081828384858687888990919293949596979899";
+
+/// Appends `v` in decimal with at least `width` digits (zeros in front), two digits at a time.
+fn push_digits(out: &mut Vec<u8>, mut v: u64, width: usize) {
+    let mut tmp = [b'0'; 20];
     let mut i = tmp.len();
-    loop {
-        i -= 1;
-        tmp[i] = b'0' + (v % 10) as u8;
-        v /= 10;
-        if v == 0 {
-            break;
-        }
+    while v >= 100 {
+        let d = (v % 100) as usize * 2;
+        v /= 100;
+        i -= 2;
+        tmp[i..i + 2].copy_from_slice(&PAIRS[d..d + 2]);
     }
-    out.extend_from_slice(&tmp[i..]);
+    if v >= 10 {
+        i -= 2;
+        tmp[i..i + 2].copy_from_slice(&PAIRS[v as usize * 2..v as usize * 2 + 2]);
+    } else {
+        i -= 1;
+        tmp[i] = b'0' + v as u8;
+    }
+    let start = i.min(tmp.len() - width);
+    out.extend_from_slice(&tmp[start..]);
 }
 
 #[cfg(test)]
