@@ -14,6 +14,8 @@
 //!
 //! - `--design` (tip, palm2, palm1, biotip; default tip) sets the markers per frame;
 //! - `--scale 2` renders 1280x960 images (the cameras' focal lengths and centres scaled);
+//! - `--pitch P --dot-radius R` (mm) replace the marker grid's, for more markers per frame
+//!   (grid designs: tip, palm2);
 //! - `--mjpeg` adds a fast run in which every frame arrives as two colour JPEGs, encoded as a
 //!   camera sends them (quality 90, 4:2:0), decoded by the pipeline from their luma planes;
 //! - `--daemons N` adds a fast run of N daemons at once, each its own process (sensors per host).
@@ -99,21 +101,21 @@ fn cpu_seconds() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-/// The design's configuration text with its cameras' images `scale` times as large.
+/// The design's configuration text with its cameras' images `scale` times as large, and the
+/// marker grid's pitch and dot radius (mm) replaced by `--pitch` and `--dot-radius` if given.
 fn sensor_text(design: &str, scale: u32) -> String {
+    let pitch = arg("--pitch");
+    let dot = arg("--dot-radius");
     let text = DESIGNS
         .iter()
         .find(|(d, _)| *d == design)
         .unwrap_or_else(|| panic!("--design: one of tip, palm2, palm1, biotip, not `{design}`"))
         .1;
-    if scale == 1 {
-        return text.to_string();
-    }
     text.lines()
         .map(|l| {
             let key = l.split('=').next().unwrap_or("").trim();
             match key {
-                "width" | "height" | "fx" | "fy" | "cx" | "cy" => {
+                "width" | "height" | "fx" | "fy" | "cx" | "cy" if scale != 1 => {
                     let (k, v) = l.split_once('=').unwrap();
                     let v: f64 = v.split('#').next().unwrap().trim().parse().unwrap();
                     let v = v * scale as f64;
@@ -123,6 +125,8 @@ fn sensor_text(design: &str, scale: u32) -> String {
                         format!("{k}= {v}")
                     }
                 }
+                "pitch" if pitch.is_some() => format!("pitch = {}", pitch.as_ref().unwrap()),
+                "dot_radius" if dot.is_some() => format!("dot_radius = {}", dot.as_ref().unwrap()),
                 _ => l.to_string(),
             }
         })
@@ -380,6 +384,8 @@ fn main() {
         .env("GELSTEREO_BENCH_GENERATE", &rec)
         .args(["--frames", &frames.to_string(), "--design", &design])
         .args(["--scale", &scale.to_string()])
+        .args(std::env::args().skip_while(|a| a != "--pitch").take(2))
+        .args(std::env::args().skip_while(|a| a != "--dot-radius").take(2))
         .status()
         .unwrap();
     assert!(st.success(), "generating the recording failed");

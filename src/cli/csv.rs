@@ -213,7 +213,7 @@ pub fn push_fixed(out: &mut Vec<u8>, x: f64, digits: usize) {
     let s = x.abs() * scale;
     // Below 1e13 the scaled value's rounding error is under 2e-3, so a fraction more than 1e-2
     // from one half rounds as the exact value does.
-    if !(s < 1e13) {
+    if s.is_nan() || s >= 1e13 {
         write!(out, "{x:.digits$}").expect("writing to a Vec");
         return;
     }
