@@ -34,12 +34,13 @@
 //!    darkness is linear in how much of a pixel the paint covers, so anti-aliased edge pixels
 //!    count exactly, and it does not lean towards the brighter side of a lighting gradient. The
 //!    window is symmetric about the estimate, so a slightly wrong background adds weight evenly on
-//!    both sides. On simulated frames this takes the centre error from about 0.045 px (a
-//!    thresholded centroid) to about 0.01 px.
+//!    both sides. The window clips a blurred dot's edge, so one pass leans towards its start;
+//!    the second, centred where the first ended, is at the fixed point. On simulated frames this
+//!    takes the centre error from about 0.045 px (a thresholded centroid) to about 0.005 px.
 //!
 //! Obliquely seen markers near the rim have a centroid that is not the projection of their centre;
 //! that bias depends on the sensor's geometry and is corrected after identification
-//! (`crate::track::bias`, in progress).
+//! (`crate::track::bias`).
 
 use image::GrayImage;
 
@@ -80,7 +81,8 @@ pub struct DetectorParams {
     /// Least ratio of the pixel count to the area of the ellipse with the blob's second moments
     /// (1 for a filled ellipse; irregular or hollow shapes fall below).
     pub min_fill: f64,
-    /// Passes of the windowed centroid (step 6); 0 keeps the centroid of the pixel set.
+    /// Passes of the windowed centroid (step 6), each centred where the last ended; 0 keeps the
+    /// centroid of the pixel set.
     pub refine_passes: u32,
     /// How far the refinement window reaches beyond the blob's ellipse (pixels).
     pub refine_margin: f64,
@@ -97,7 +99,11 @@ impl Default for DetectorParams {
             max_area: 1500,
             max_elongation: 3.5,
             min_fill: 0.7,
-            refine_passes: 1,
+            // The window is centred on the previous estimate and clips a blurred dot's edge, which
+            // pulls one pass towards its start (the pixel set's centroid): 0.009 px per axis with
+            // a 0.5 px blur. A second pass, centred where the first ended, is at the window's
+            // fixed point to within 0.0005 px.
+            refine_passes: 2,
             refine_margin: 1.0,
         }
     }

@@ -25,6 +25,10 @@ pub fn probe_params() -> DetectorParams {
         min_area: 4,
         max_area: 6000,
         max_elongation: 5.0,
+        // A pressed dot is stretched, and its centroid is off its centre's projection by up to
+        // 0.2 px anyway: a second pass, which the small round markers need, follows the stretch
+        // (Palm1.0's probe frames: RMS 0.20 to 0.21 px).
+        refine_passes: 1,
         ..DetectorParams::default()
     }
 }
