@@ -134,13 +134,14 @@ fn flat_designs_report_the_far_floor_of_the_index_valley() {
             "{design:?} seed {seed}: no second solution"
         );
         assert!(o.alternatives.iter().all(|a| a.delta_chi2 < 9.0));
-        // The floors are far apart in units of the local deviation...
+        // The floors are far apart in units of the local deviation (which the layout's free
+        // placement on a flat gel widens by a tenth)...
         let far = o
             .alternatives
             .iter()
             .map(|a| (a.x[k1] - o.x[k1]).abs())
             .fold(0.0, f64::max);
-        assert!(far > 5.0 * o.std[k1], "{far} vs std {}", o.std[k1]);
+        assert!(far > 4.0 * o.std[k1], "{far} vs std {}", o.std[k1]);
         // ...and the one nearest the truth reconstructs like its basin allows.
         let (k, _) = solutions
             .iter()

@@ -32,7 +32,7 @@ fn row(cfg: &SensorConfig, design: PaperDesign, seed: u64) -> Row {
     let pts = probe_points(cfg, &truth, design, seed);
     let oracle = mede(&cfg.model_at(&truth).unwrap(), &pts);
     // Our MBSC has no layout nuisance by default; the bound is for the same estimator.
-    let b = crb::mbsc_bound(cfg, &x, &ids, false, None).unwrap();
+    let b = crb::mbsc_bound(cfg, &x, &ids, None).unwrap();
     let (lo, hi) = (cfg.parameterisation.lower(), cfg.parameterisation.upper());
     let mut rng = Rng::new(seed ^ 0xC4B);
     let bound = FRAMES
@@ -193,7 +193,7 @@ fn knowing_the_gel_index_leaves_the_plate_distance_to_the_markers() {
                     mede(&cfg.model_at(&v).unwrap(), &pts) / oracle
                 }))
             };
-            let plain = crb::mbsc_bound(&cfg, &x, &ids, false, None).unwrap();
+            let plain = crb::mbsc_bound(&cfg, &x, &ids, None).unwrap();
             let mut known = plain.clone();
             known.prior[k2] = 1.0 / (0.0003f64 * 0.0003);
             let (p16, k16, k64) = (ratio(&plain, 16), ratio(&known, 16), ratio(&known, 64));

@@ -188,8 +188,9 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
             let z: Vec<String> = o
                 .parameterisation
                 .names()
+                .zip(&truth_x)
                 .enumerate()
-                .map(|(k, n)| format!("{n} {:+.2}", (o.x[k] - truth_x[k]) / o.std[k]))
+                .map(|(k, (n, t))| format!("{n} {:+.2}", (o.x[k] - t) / o.std[k]))
                 .collect();
             eprintln!(
                 "{design:?} seed {seed}: boards + 256 rest frames, bundle adjusted: {ratio:.3}x \

@@ -108,6 +108,8 @@ pub struct Solution {
     pub x: Vec<f64>,
     /// Their standard deviations, board poses marginalised (infinite where undetermined).
     pub std: Vec<f64>,
+    /// The covariance those deviations come from.
+    pub covariance: super::solve::Covariance,
     pub poses: Vec<Pose>,
     /// Estimated pixel noise (per axis) of the board corners and of the rest markers.
     pub board_noise_px: f64,
@@ -170,12 +172,17 @@ impl<'a> Problem<'a> {
             None
         } else {
             // Every id is in the layout (filtered above), so this cannot fail.
-            Predictor::new(cfg, &ids, false).ok()
+            Predictor::new(cfg, &ids).ok()
         };
+        // The design's parameters, then the layout's placement where it is free (the markers'
+        // predictor's own parameterisation, so that one vector serves boards and markers).
+        let params = markers
+            .as_ref()
+            .map_or(cfg.parameterisation.clone(), |p| p.parameterisation.clone());
         Ok(Self {
             cfg,
             base: cfg.model(),
-            params: cfg.parameterisation.clone(),
+            params,
             boards,
             markers,
             marker_obs,
@@ -436,11 +443,12 @@ impl<'a> Problem<'a> {
         let j = self
             .jacobian(&x, &poses, 1.0 / sb, 1.0 / sm)
             .ok_or(BundleError::BadStart)?;
-        let std = marginal_std(&(j.transpose() * &j), x.len());
+        let covariance = super::solve::covariance(&(j.transpose() * &j), 1.0, x.len());
         let nb = self.board_rows();
         let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
         Ok(Solution {
-            std,
+            std: covariance.std.clone(),
+            covariance,
             board_rms_px: rms(&r[..nb]),
             marker_rms_px: rms(&r[nb..]),
             x,
@@ -451,37 +459,6 @@ impl<'a> Problem<'a> {
             evaluations,
         })
     }
-}
-
-/// The standard deviations of the first `nd` parameters from the information matrix `h`, the
-/// rest marginalised; infinite for a parameter on a direction `h` does not determine.
-pub fn marginal_std(h: &DMatrix<f64>, nd: usize) -> Vec<f64> {
-    let n = h.nrows();
-    // Unit diagonal first: the parameters' units differ by orders of magnitude.
-    let d: Vec<f64> = (0..n).map(|k| 1.0 / h[(k, k)].max(1e-300).sqrt()).collect();
-    let s = DMatrix::from_fn(n, n, |a, b| h[(a, b)] * d[a] * d[b]);
-    let svd = s.svd(true, true);
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
-        return vec![f64::INFINITY; nd];
-    };
-    let smax = svd.singular_values.max();
-    (0..nd)
-        .map(|i| {
-            let mut var = 0.0;
-            for k in 0..n {
-                let sv = svd.singular_values[k];
-                let w = v_t[(k, i)] * u[(i, k)];
-                if sv <= smax * 1e-12 {
-                    if v_t[(k, i)].abs() > 1e-6 {
-                        return f64::INFINITY;
-                    }
-                } else {
-                    var += w / sv;
-                }
-            }
-            var.max(0.0).sqrt() * d[i]
-        })
-        .collect()
 }
 
 /// The rigid motion taking `from` onto `to` in the least-squares sense (Kabsch).
@@ -518,21 +495,5 @@ mod tests {
         let b: Vec<Vec3> = a.iter().map(|p| q * p + t).collect();
         let p = rigid_fit(&a, &b);
         assert!(p.q.angle_to(&q) < 1e-12 && (p.t - t).norm() < 1e-12);
-    }
-
-    #[test]
-    fn marginal_std_inverts_and_flags_an_unseen_direction() {
-        let h = DMatrix::from_row_slice(2, 2, &[4.0, 0.0, 0.0, 100.0]);
-        let s = marginal_std(&h, 2);
-        assert!(
-            (s[0] - 0.5).abs() < 1e-12 && (s[1] - 0.1).abs() < 1e-12,
-            "{s:?}"
-        );
-        // Correlated: marginalising the second widens the first.
-        let h = DMatrix::from_row_slice(2, 2, &[1.0, 0.9, 0.9, 1.0]);
-        let s = marginal_std(&h, 1);
-        assert!((s[0] - (1.0f64 / 0.19).sqrt()).abs() < 1e-9, "{s:?}");
-        let h = DMatrix::from_row_slice(2, 2, &[1.0, 1.0, 1.0, 1.0]);
-        assert!(marginal_std(&h, 1)[0].is_infinite());
     }
 }

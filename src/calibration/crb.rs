@@ -3,8 +3,8 @@
 //! Our MBSC ([`super::mbsc::Method::Absolute`]) minimises the reprojection error of the markers'
 //! predicted positions. With independent Gaussian pixel noise of `sigma` per axis the Fisher
 //! information is `J^T J / sigma^2`, `J` the Jacobian of the predicted pixels with respect to the
-//! free parameters (the layout's nuisance placement included when asked for), so no unbiased
-//! estimator from those pixels has a covariance below `sigma^2 (J^T J)^-1`. Behind flat layers one
+//! free parameters (the layout's placement included where the configuration leaves it free), so
+//! no unbiased estimator from those pixels has a covariance below `sigma^2 (J^T J)^-1`. Behind flat layers one
 //! combination of (d, mu1, mu2) is seen only through the angle dependence of refraction: the bound
 //! says how well the data can possibly fix it, which is what our estimator is judged against.
 
@@ -40,6 +40,8 @@ pub struct Bound {
     pub jtj: DMatrix<f64>,
     /// Prior information added to `J^T J / sigma^2` (diagonal, per unit^2).
     pub prior: DVector<f64>,
+    /// How many of the parameters are the design's (the rest place the layout).
+    pub design: usize,
 }
 
 /// The predicted raw pixels of a set of markers in both images, as our MBSC's bundle adjustment
@@ -55,11 +57,11 @@ pub struct Predictor<'a> {
 }
 
 impl<'a> Predictor<'a> {
-    pub fn new(cfg: &'a SensorConfig, ids: &[u32], nuisance: bool) -> Result<Self, CrbError> {
+    /// The predictor of markers `ids`, its parameters the design's, then the layout's placement
+    /// where the configuration leaves it free.
+    pub fn new(cfg: &'a SensorConfig, ids: &[u32]) -> Result<Self, CrbError> {
         let mut params = cfg.parameterisation.clone();
-        if nuisance {
-            params.params.extend(mbsc::nuisance_parameters(cfg));
-        }
+        params.params.extend(mbsc::nuisance_parameters(cfg));
         let layout = ids
             .iter()
             .map(|id| {
@@ -110,14 +112,13 @@ impl<'a> Predictor<'a> {
 }
 
 /// Computes `J^T J` of our MBSC's reprojection residuals at the design parameters `x` for the
-/// markers `ids` (both images), with the layout's nuisance placement as free parameters when
-/// `nuisance`, and the weak prior of [`super::mbsc::MbscOptions::prior`] of that width (fraction
+/// markers `ids` (both images), with the layout's placement as free parameters where the
+/// configuration leaves it free, and the weak prior of [`super::mbsc::MbscOptions::prior`] of that width (fraction
 /// of each bound interval) when `prior` is given.
 pub fn mbsc_bound(
     cfg: &SensorConfig,
     x: &[f64],
     ids: &[u32],
-    nuisance: bool,
     prior: Option<f64>,
 ) -> Result<Bound, CrbError> {
     if x.len() != cfg.parameterisation.len() {
@@ -126,7 +127,7 @@ pub fn mbsc_bound(
             expected: cfg.parameterisation.len(),
         });
     }
-    let pred = Predictor::new(cfg, ids, nuisance)?;
+    let pred = Predictor::new(cfg, ids)?;
     let params = pred.parameterisation.clone();
     let mut x0 = x.to_vec();
     x0.resize(params.len(), 0.0);
@@ -160,27 +161,23 @@ pub fn mbsc_bound(
         x: x0,
         jtj: j.transpose() * j,
         prior,
+        design: cfg.parameterisation.len(),
     })
 }
 
 impl Bound {
-    /// The bound's covariance for pixel noise `sigma_px` per axis (of the averaged detections).
+    /// The bound's covariance for pixel noise `sigma_px` per axis (of the averaged detections);
+    /// [`CrbError::Singular`] where the data and the prior leave a direction open.
     pub fn covariance(&self, sigma_px: f64) -> Result<DMatrix<f64>, CrbError> {
         let mut info = &self.jtj / (sigma_px * sigma_px);
         for k in 0..info.nrows() {
             info[(k, k)] += self.prior[k];
         }
-        // Scale to unit diagonal: the parameters' units differ by orders of magnitude.
-        let d: Vec<f64> = (0..info.nrows())
-            .map(|k| 1.0 / info[(k, k)].max(1e-300).sqrt())
-            .collect();
-        let s = DMatrix::from_fn(info.nrows(), info.ncols(), |a, b| {
-            info[(a, b)] * d[a] * d[b]
-        });
-        let inv = s.cholesky().ok_or(CrbError::Singular)?.inverse();
-        Ok(DMatrix::from_fn(inv.nrows(), inv.ncols(), |a, b| {
-            inv[(a, b)] * d[a] * d[b]
-        }))
+        let c = super::solve::covariance(&info, 1.0, info.nrows());
+        if !c.determined() {
+            return Err(CrbError::Singular);
+        }
+        Ok(c.matrix)
     }
 
     /// The bound's standard deviation of each parameter at pixel noise `sigma_px`.
@@ -205,7 +202,7 @@ impl Bound {
             .map(|_| {
                 let z = DVector::from_fn(n, |_, _| rng.normal());
                 let e = &l * z;
-                (0..n).map(|k| self.x[k] + e[k]).collect()
+                (0..self.design).map(|k| self.x[k] + e[k]).collect()
             })
             .collect())
     }
@@ -220,15 +217,15 @@ mod tests {
         let cfg = SensorConfig::builtin("tip").unwrap();
         let x = cfg.parameterisation.to_vector(&cfg.values);
         let ids: Vec<u32> = cfg.reference_markers.iter().map(|m| m.id).collect();
-        let b = mbsc_bound(&cfg, &x, &ids, false, None).unwrap();
+        let b = mbsc_bound(&cfg, &x, &ids, None).unwrap();
         let (s1, s2) = (b.std(0.02).unwrap(), b.std(0.01).unwrap());
         for (a, b) in s1.iter().zip(&s2) {
             assert!(a.is_finite() && (a / b - 2.0).abs() < 1e-6, "{a} {b}");
         }
         // Without markers nothing is determined; the prior alone makes the bound regular.
-        let none = mbsc_bound(&cfg, &x, &[], false, None).unwrap();
+        let none = mbsc_bound(&cfg, &x, &[], None).unwrap();
         assert_eq!(none.covariance(0.01).unwrap_err(), CrbError::Singular);
-        let none = mbsc_bound(&cfg, &x, &[], false, Some(0.5)).unwrap();
+        let none = mbsc_bound(&cfg, &x, &[], Some(0.5)).unwrap();
         let s = none.std(0.01).unwrap();
         assert!((s[0] - 0.5 * 0.4).abs() < 1e-9, "{s:?}");
     }

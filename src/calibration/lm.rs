@@ -104,38 +104,13 @@ pub fn minimize(
     }
 }
 
-/// Standard deviations of the parameters: the square roots of the diagonal of
-/// `sigma^2 (J^T J)^-1`, with `sigma^2` the residual variance `|r|^2 / (m - n)`. Parameters the
-/// data do not determine (singular J^T J) get infinity.
+/// Standard deviations of the parameters: `sigma^2 (J^T J)^-1` with `sigma^2` the residual
+/// variance `|r|^2 / (m - n)` ([`super::solve::covariance`]); infinite where undetermined.
 pub fn standard_deviations(j: &DMatrix<f64>, r: &DVector<f64>) -> DVector<f64> {
     let (m, n) = j.shape();
     let dof = m.saturating_sub(n).max(1) as f64;
-    let var = r.norm_squared() / dof;
-    let jtj = j.transpose() * j;
-    // Scale to unit diagonal first so the inverse is well conditioned numerically.
-    let d: DVector<f64> = jtj
-        .diagonal()
-        .map(|x| if x > 0.0 { 1.0 / x.sqrt() } else { 0.0 });
-    let mut s = jtj.clone();
-    for a in 0..n {
-        for b in 0..n {
-            s[(a, b)] *= d[a] * d[b];
-        }
-    }
-    match s.cholesky() {
-        Some(ch) => {
-            let inv = ch.inverse();
-            DVector::from_fn(n, |i, _| {
-                let v = inv[(i, i)] * d[i] * d[i] * var;
-                if d[i] > 0.0 {
-                    v.max(0.0).sqrt()
-                } else {
-                    f64::INFINITY
-                }
-            })
-        }
-        None => DVector::from_element(n, f64::INFINITY),
-    }
+    let c = super::solve::covariance(&(j.transpose() * j), r.norm_squared() / dof, n);
+    DVector::from_vec(c.std)
 }
 
 #[cfg(test)]

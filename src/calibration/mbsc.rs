@@ -10,8 +10,10 @@
 //!   position; we match reconstructed to predicted positions (global search), then minimise the
 //!   reprojection error of the predicted markers in both images (a bundle adjustment, the
 //!   statistically right cost for pixel noise), which also gives per-parameter uncertainties. The
-//!   layout's placement where the design leaves it free (in-plane shift and turn of a flat gel,
-//!   the turn of a pattern on a sphere) is estimated alongside as nuisance parameters.
+//!   layout's placement where the configuration leaves it free (`[calibration] layout_placement`:
+//!   by default the in-plane shift and turn of a flat gel's pattern, which no ray sees) is
+//!   estimated alongside as nuisance parameters: in closed form for each candidate of the global
+//!   search, with the rest in the polish.
 
 use super::evolution::{self, DeOptions};
 use super::polish::{self, LmOptions};
@@ -23,16 +25,11 @@ use crate::sensor::design::{contact_value_name, FrameKind, DEVIATION_PREFIX};
 use crate::sensor::params::{Parameter, Parameterisation};
 use crate::sensor::shape::ShapeSpec;
 use crate::sensor::Values;
+use nalgebra::DMatrix;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-/// One marker seen in both images at rest: its id and raw pixel centres.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Observation {
-    pub id: u32,
-    pub left: Vec2,
-    pub right: Vec2,
-}
+pub use crate::track::frontend::Observation;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Method {
@@ -57,11 +54,9 @@ pub struct MbscOptions {
     pub key_markers: usize,
     pub de: DeOptions,
     pub lm: LmOptions,
-    /// Also estimate the layout's placement where the design leaves it free (ours only). Off by
-    /// default: a pattern printed or moulded to the design, like the simulator's, is better
-    /// served without the extra freedom, which trades against the shell's position on a dome.
-    pub layout_nuisance: bool,
-    /// Weak prior towards the nominal values (ours only).
+    /// Weak prior towards the nominal values (ours only; on by default: the answer is then the
+    /// maximum a posteriori estimate, which a direction the markers cannot see leaves at the
+    /// design's value instead of running into a bound).
     pub prior: bool,
     /// Look for other minima along the weak direction and report them (ours only).
     pub ambiguity_search: bool,
@@ -150,8 +145,7 @@ impl Default for MbscOptions {
                 ..Default::default()
             },
             lm: LmOptions::default(),
-            layout_nuisance: false,
-            prior: false,
+            prior: true,
             ambiguity_search: true,
             prior_width: PRIOR_WIDTH,
             anchor: None,
@@ -170,6 +164,11 @@ pub struct Outcome {
     pub x: Vec<f64>,
     /// Local standard deviations (the basin of `x`); see also `alternatives`.
     pub std: Vec<f64>,
+    /// The covariance of the design's parameters (the first rows of `parameterisation`): the
+    /// basin's own, widened by the spread of the `alternatives` weighted by their likelihood, so
+    /// that a floor the data cannot rule out counts in the uncertainty. Its diagonal may exceed
+    /// `std`'s squares for that reason; rows of undetermined parameters are infinite.
+    pub covariance: DMatrix<f64>,
     /// Other solutions that fit the data about as well as `x`, best first: the data cannot choose
     /// between them, whatever the local deviations say.
     pub alternatives: Vec<Alternative>,
@@ -220,18 +219,30 @@ pub enum MbscError {
     UnknownMarker(u32),
 }
 
-/// Nuisance parameters of the layout placement, by frame and contact shape.
+/// How far a flat gel's pattern may sit from where the design draws it (mm): a plate tilted by
+/// its tolerance (0.05) moves the foot of the camera's perpendicular, which {S} is placed at, by
+/// about that much at these distances.
+pub const PLACEMENT_SHIFT_MM: f64 = 2.0;
+/// How far a pattern may be turned from the design (degrees).
+pub const PLACEMENT_TURN_DEG: f64 = 2.0;
+
+/// Nuisance parameters of the layout placement, by frame and contact shape (none unless the
+/// configuration's placement is free).
 pub(crate) fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
+    if !cfg.layout_free {
+        return Vec::new();
+    }
     let p = |n: &str, lo: f64, hi: f64| Parameter {
         name: n.to_string(),
         lower: lo,
         upper: hi,
     };
-    let turn = 2f64.to_radians();
+    let turn = PLACEMENT_TURN_DEG.to_radians();
+    let shift = PLACEMENT_SHIFT_MM;
     match (&cfg.design.frame, &cfg.design.contact) {
         (FrameKind::Plane, _) => vec![
-            p("layout_tx", -1.0, 1.0),
-            p("layout_ty", -1.0, 1.0),
+            p("layout_tx", -shift, shift),
+            p("layout_ty", -shift, shift),
             p("layout_rz", -turn, turn),
         ],
         (FrameKind::Origin, ShapeSpec::Sphere { .. }) => vec![
@@ -255,15 +266,70 @@ fn contact_centre(cfg: &SensorConfig) -> Option<Vec3> {
 
 /// The layout's placement in {S} from nuisance values (identity where absent).
 pub(crate) fn layout_pose(v: &Values) -> Iso3 {
-    let r = Rot3::from_euler_angles(
-        v.get_or("layout_rx", 0.0),
-        v.get_or("layout_ry", 0.0),
-        v.get_or("layout_rz", 0.0),
-    );
-    Iso3::from_parts(
-        nalgebra::Translation3::new(v.get_or("layout_tx", 0.0), v.get_or("layout_ty", 0.0), 0.0),
-        r.into(),
-    )
+    crate::sensor::markers::placement(v)
+}
+
+/// The placement (values of [`nuisance_parameters`], in order) that best fits the `layout`
+/// positions ({S}) to the reconstructed `points` (camera frame) with {S} at `s_pose`, in closed
+/// form and clamped to the nuisance bounds: a Procrustes fit in {S}'s plane for a flat design
+/// (shift and turn), a rotation about {S}'s origin for a sphere. Empty when the placement is fixed.
+pub(crate) fn fit_placement(
+    cfg: &SensorConfig,
+    s_pose: &Iso3,
+    layout: &[Vec3],
+    points: &[Vec3],
+) -> Vec<f64> {
+    let nuisance = nuisance_parameters(cfg);
+    if nuisance.is_empty() || layout.is_empty() {
+        return nuisance
+            .iter()
+            .map(|p| 0.0f64.clamp(p.lower, p.upper))
+            .collect();
+    }
+    let ps: Vec<Vec3> = points
+        .iter()
+        .map(|p| s_pose.inverse_transform_point(&(*p).into()).coords)
+        .collect();
+    let n = layout.len() as f64;
+    let raw = match cfg.design.frame {
+        FrameKind::Plane => {
+            let qc = layout.iter().sum::<Vec3>() / n;
+            let pc = ps.iter().sum::<Vec3>() / n;
+            let (mut sxx, mut sxy, mut syx, mut syy) = (0.0, 0.0, 0.0, 0.0);
+            for (q, p) in layout.iter().zip(&ps) {
+                let (a, b) = (q - qc, p - pc);
+                sxx += a.x * b.x;
+                sxy += a.x * b.y;
+                syx += a.y * b.x;
+                syy += a.y * b.y;
+            }
+            let theta = (sxy - syx).atan2(sxx + syy);
+            let (c, s) = (theta.cos(), theta.sin());
+            let t = (pc.x - (c * qc.x - s * qc.y), pc.y - (s * qc.x + c * qc.y));
+            vec![t.0, t.1, theta]
+        }
+        FrameKind::Origin => {
+            let mut h = nalgebra::Matrix3::zeros();
+            for (q, p) in layout.iter().zip(&ps) {
+                h += p * q.transpose();
+            }
+            let svd = h.svd(true, true);
+            let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+                return vec![0.0; nuisance.len()];
+            };
+            let mut d = nalgebra::Matrix3::identity();
+            if (u * v_t).determinant() < 0.0 {
+                d[(2, 2)] = -1.0;
+            }
+            let r = Rot3::from_matrix_unchecked(u * d * v_t);
+            let (rx, ry, rz) = r.euler_angles();
+            vec![rx, ry, rz]
+        }
+    };
+    raw.iter()
+        .zip(&nuisance)
+        .map(|(x, p)| x.clamp(p.lower, p.upper))
+        .collect()
 }
 
 /// Picks about `k` markers spread evenly: voxel-downsampling with the voxel size searched so that
@@ -365,8 +431,13 @@ pub(crate) fn prior_sigma(p: &Parameter, width: f64) -> f64 {
 /// Floor of the pixel noise estimate that weighs the weak prior against reprojection residuals.
 const MIN_NOISE_PX: f64 = 0.002;
 
-/// Penalty (mm) for a marker that a candidate geometry cannot reconstruct.
-const MISS_PENALTY: f64 = 10.0;
+/// Penalty (mm) for a marker that a candidate geometry cannot reconstruct, in the global search's
+/// 3D distances.
+const MISS_PENALTY_MM: f64 = 10.0;
+/// Penalty (px, per coordinate) for a marker that a candidate geometry cannot project, in the
+/// polish's reprojection residuals: enough to steer the polish away from such geometries. The
+/// reported reprojection RMS leaves such markers out and counts them instead.
+const MISS_PENALTY_PX: f64 = 10.0;
 const MIN_MARKERS: usize = 12;
 
 /// A deviation term whose standard deviation exceeds this fraction of its bound is undetermined:
@@ -377,8 +448,8 @@ struct ShellStage {
     params: Parameterisation,
     x: Vec<f64>,
     std: Vec<f64>,
-    cost: f64,
-    residuals: usize,
+    /// Of the design's parameters (the first `params` rows).
+    covariance: DMatrix<f64>,
     /// Deviation terms kept (0 when the criterion rejected them all).
     kept: usize,
 }
@@ -395,6 +466,7 @@ fn shell_stage(
     x0: &[f64],
     cost0: f64,
     std0: &[f64],
+    cov0: &DMatrix<f64>,
     dev: &[Parameter],
     residuals: impl Fn(&Parameterisation, &[f64], &mut Vec<f64>) -> bool + Sync,
     lm: &LmOptions,
@@ -464,8 +536,7 @@ fn shell_stage(
                 .copied()
                 .chain(dev.iter().map(|_| f64::INFINITY))
                 .collect(),
-            cost: cost0,
-            residuals: fin.residuals,
+            covariance: cov0.clone(),
             kept: 0,
         };
     }
@@ -489,8 +560,7 @@ fn shell_stage(
         },
         x,
         std,
-        cost: fin.cost,
-        residuals: fin.residuals,
+        covariance: fin.covariance.block(cov0.nrows()),
         kept: k,
     }
 }
@@ -503,7 +573,7 @@ pub fn calibrate(
     opts: &MbscOptions,
     mut progress: impl FnMut(usize, f64),
 ) -> Result<Outcome, MbscError> {
-    let start = Instant::now();
+    let started = Instant::now();
     if cfg.parameterisation.is_empty() {
         return Err(MbscError::NoParameters);
     }
@@ -516,8 +586,12 @@ pub fn calibrate(
             needed: MIN_MARKERS,
         });
     }
-    let mut params = cfg.parameterisation.clone();
-    if method == Method::Absolute && opts.layout_nuisance {
+    // The global search runs over the design's parameters, the layout's placement (where free)
+    // fitted in closed form for each candidate; the polish frees both.
+    let design_params = cfg.parameterisation.clone();
+    let mut params = design_params.clone();
+    let free_placement = method == Method::Absolute && cfg.layout_free;
+    if free_placement {
         params.params.extend(nuisance_parameters(cfg));
     }
     let keys = key_markers(&prep.layout, opts.key_markers);
@@ -550,6 +624,7 @@ pub fn calibrate(
         q + w * delta
     };
     let (lo, hi) = (params.lower(), params.upper());
+    let (de_lo, de_hi) = (design_params.lower(), design_params.upper());
     // The model at a parameter vector of some parameterisation, sharing the cameras'
     // undistortion tables.
     let model_with = |params: &Parameterisation, x: &[f64]| -> Option<(StereoModel, Values)> {
@@ -557,7 +632,6 @@ pub fn calibrate(
         let stack = cfg.design.stack(&v).ok()?;
         Some((base.with_stack(stack), v))
     };
-    let model_at = |x: &[f64]| model_with(&params, x);
     let reconstruct = |m: &StereoModel, i: usize| {
         m.reconstruct_undistorted(prep.left[i], prep.right[i])
             .map(|s| s.point)
@@ -571,39 +645,72 @@ pub fn calibrate(
                 let dq = (prep.layout[keys[a]] - prep.layout[keys[b]]).norm();
                 out.push(match (pts[a], pts[b]) {
                     (Some(pa), Some(pb)) => (pa - pb).norm() - dq,
-                    _ => MISS_PENALTY,
+                    _ => MISS_PENALTY_MM,
                 });
             }
         }
     };
 
+    // The key markers reconstructed at design parameters `x`, their layout positions, and {S}'s
+    // pose with the best placement (fitted where free, the nominal one otherwise).
+    let placed = |x: &[f64]| -> Option<(Vec<Option<Vec3>>, Vec<Vec3>, Iso3, Vec<f64>)> {
+        let v = design_params.apply(&cfg.values, x);
+        let m = base.with_stack(cfg.design.stack(&v).ok()?);
+        let s_pose = cfg.design.s_pose(&v).ok()?;
+        let pts: Vec<Option<Vec3>> = keys.iter().map(|&i| reconstruct(&m, i)).collect();
+        let layout: Vec<Vec3> = keys.iter().map(|&i| layout_at(&v, i)).collect();
+        let (q, p): (Vec<Vec3>, Vec<Vec3>) = layout
+            .iter()
+            .zip(&pts)
+            .filter_map(|(q, p)| p.map(|p| (*q, p)))
+            .unzip();
+        let placement = fit_placement(cfg, &s_pose, &q, &p);
+        let mut pv = Values::default();
+        for (n, x) in nuisance_parameters(cfg).iter().zip(&placement) {
+            pv.set(&n.name, *x);
+        }
+        Some((pts, layout, s_pose * layout_pose(&pv), placement))
+    };
     let objective = |x: &[f64]| -> f64 {
-        let Some((m, v)) = model_at(x) else {
-            return f64::INFINITY;
-        };
         match method {
             Method::Paper => {
+                let Some((m, _)) = model_with(&design_params, x) else {
+                    return f64::INFINITY;
+                };
                 let mut r = Vec::new();
                 pair_residuals(&m, &mut r);
                 r.iter().map(|x| x.abs()).sum::<f64>() / r.len().max(1) as f64
             }
             Method::Absolute => {
-                let Ok(s_pose) = cfg.design.s_pose(&v) else {
+                let Some((pts, layout, pose, _)) = placed(x) else {
                     return f64::INFINITY;
                 };
-                let pose = s_pose * layout_pose(&v);
-                let sum: f64 = keys
+                let sum: f64 = pts
                     .iter()
-                    .map(|&i| {
-                        let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
-                        reconstruct(&m, i).map_or(MISS_PENALTY, |p| (p - predicted).norm())
+                    .zip(&layout)
+                    .map(|(p, q)| {
+                        let predicted = pose.transform_point(&(*q).into()).coords;
+                        p.map_or(MISS_PENALTY_MM, |p| (p - predicted).norm())
                     })
                     .sum();
                 sum / keys.len() as f64
             }
         }
     };
-    let de = evolution::minimise(objective, &lo, &hi, &opts.de, &mut progress);
+    let de = evolution::minimise(objective, &de_lo, &de_hi, &opts.de, &mut progress);
+    // The polish starts from the search's answer with its fitted placement.
+    let start: Vec<f64> = match placed(&de.x) {
+        Some((_, _, _, placement)) if free_placement => {
+            de.x.iter().copied().chain(placement).collect()
+        }
+        _ if free_placement => {
+            de.x.iter()
+                .copied()
+                .chain(nuisance_parameters(cfg).iter().map(|_| 0.0))
+                .collect()
+        }
+        _ => de.x.clone(),
+    };
 
     // Local polish on a smooth least-squares form of the objective.
     // `noise` weighs the prior; infinite means no prior (before the noise is estimated).
@@ -666,8 +773,8 @@ pub fn calibrate(
                                 out.push(p.y - px.y);
                             }
                             None => {
-                                out.push(MISS_PENALTY);
-                                out.push(MISS_PENALTY);
+                                out.push(MISS_PENALTY_PX);
+                                out.push(MISS_PENALTY_PX);
                             }
                         }
                     }
@@ -683,15 +790,15 @@ pub fn calibrate(
     let anchor = opts.anchor.as_ref().filter(|_| method == Method::Absolute);
     if method == Method::Absolute && (opts.prior || anchor.is_some()) {
         // The pixel noise, from the reprojection residuals of a first polish without the prior.
-        let first = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+        let first = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
         let m = first.residuals.saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
     }
-    let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+    let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
     if let Some(a) = anchor {
         // The anchor's basin, which the global search (blind to the anchor) may not have found.
         let from: Vec<f64> = (0..lo.len())
-            .map(|k| a.x.get(k).map_or(de.x[k], |v| v.clamp(lo[k], hi[k])))
+            .map(|k| a.x.get(k).map_or(start[k], |v| v.clamp(lo[k], hi[k])))
             .collect();
         let near = polish::minimise(|x, o| residuals_of(x, o, noise), &from, &lo, &hi, &opts.lm);
         if near.cost < lm.cost {
@@ -699,10 +806,10 @@ pub fn calibrate(
         }
     }
     // The global search ranks basins by 3D distances, the polish by reprojection: look along the
-    // weak direction for other floors of the reprojection cost and report them. One that fits
-    // clearly better (by more than the ambiguity band) replaces the search's basin; within the
-    // band the data cannot choose and the search's basin stays, so the answer does not flip with
-    // the noise of the last few hundredths of a pixel.
+    // weak direction for other floors of the reprojection cost and report them. The cost holds
+    // the prior, so the lowest floor is the most probable answer (the maximum a posteriori):
+    // where the markers cannot choose, the design's nominal values do, and the other floors are
+    // reported as alternatives.
     let mut alternatives = Vec::new();
     let mut search_evaluations = 0;
     if method == Method::Absolute && lm.cost.is_finite() && opts.ambiguity_search {
@@ -715,11 +822,7 @@ pub fn calibrate(
             AMBIGUITY_CHI2,
         );
         search_evaluations = spent;
-        let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
-        if others
-            .first()
-            .is_some_and(|o| o.cost < lm.cost - AMBIGUITY_CHI2 * sigma2)
-        {
+        if others.first().is_some_and(|o| o.cost < lm.cost) {
             let better = others.remove(0);
             others.push(std::mem::replace(&mut lm, better));
             others.sort_by(|a, b| a.cost.total_cmp(&b.cost));
@@ -738,9 +841,11 @@ pub fn calibrate(
     let x = if lm.cost.is_finite() {
         lm.x.clone()
     } else {
-        de.x.clone()
+        start.clone()
     };
-    let (mut lm_cost, mut lm_residuals, mut std) = (lm.cost, lm.residuals, lm.std.clone());
+    let nd = design_params.len();
+    let mut std = lm.std.clone();
+    let mut covariance = lm.covariance.block(nd);
     let mut shell_kept = None;
     // Shape-deviation terms: a second bundle adjustment from the design solution, with all terms
     // free, then again with the undetermined ones held at zero.
@@ -753,13 +858,13 @@ pub fn calibrate(
                 &x,
                 lm.cost,
                 &lm.std,
+                &covariance,
                 &spec.parameters(),
                 |p, x, o| residuals_with(p, x, o, noise, dev_noise),
                 &opts.lm,
             );
-            lm_cost = stage.cost;
-            lm_residuals = stage.residuals;
             std = stage.std;
+            covariance = stage.covariance;
             shell_kept = Some(stage.kept);
             (stage.params, stage.x)
         }
@@ -779,13 +884,18 @@ pub fn calibrate(
         keys.iter()
             .map(|&i| {
                 let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
-                reconstruct(&m, i).map_or(MISS_PENALTY, |p| (p - predicted).norm())
+                reconstruct(&m, i).map_or(MISS_PENALTY_MM, |p| (p - predicted).norm())
             })
             .sum::<f64>()
             / keys.len() as f64
     };
     let model_at = |x: &[f64]| model_with(&params, x);
     let values = params.apply(&cfg.values, &x);
+    let others: Vec<(&[f64], f64)> = alternatives
+        .iter()
+        .map(|a| (a.x.as_slice(), a.delta_chi2))
+        .collect();
+    let covariance = super::solve::widened(&covariance, &x, &others);
 
     let mut residuals = BTreeMap::new();
     residuals.insert("objective_de".into(), de.f);
@@ -797,11 +907,28 @@ pub fn calibrate(
         // In the file, so that a refined calibration says it was not from the markers alone.
         residuals.insert("anchored_parameters".into(), a.anchored() as f64);
     }
-    if method == Method::Absolute && lm_residuals > 0 {
-        residuals.insert(
-            "reprojection_rms_px".into(),
-            (lm_cost / lm_residuals as f64).sqrt(),
-        );
+    if method == Method::Absolute {
+        // The markers' own reprojection residuals at the answer: neither the prior's terms nor
+        // the penalties of markers the geometry cannot project (counted instead).
+        let mut r = Vec::new();
+        if residuals_with(&params, &x, &mut r, f64::INFINITY, f64::INFINITY) {
+            let marker_terms = &r[r.len().saturating_sub(4 * n)..];
+            let (mut sum, mut cnt, mut missed) = (0.0, 0usize, 0usize);
+            for m in marker_terms.chunks(4) {
+                for side in m.chunks(2) {
+                    if side.iter().all(|&v| v == MISS_PENALTY_PX) {
+                        missed += 1;
+                    } else {
+                        sum += side[0] * side[0] + side[1] * side[1];
+                        cnt += 2;
+                    }
+                }
+            }
+            if cnt > 0 {
+                residuals.insert("reprojection_rms_px".into(), (sum / cnt as f64).sqrt());
+            }
+            residuals.insert("projections_missed".into(), missed as f64);
+        }
     }
     // The mean 3D distance between reconstructed and predicted markers, for every method.
     if let Some((m, v)) = model_at(&x) {
@@ -823,6 +950,7 @@ pub fn calibrate(
         parameterisation: params,
         x,
         std,
+        covariance,
         alternatives,
         residuals,
         markers_used: match method {
@@ -831,6 +959,6 @@ pub fn calibrate(
         },
         generations: de.generations,
         evaluations: de.evaluations + lm.evaluations + search_evaluations,
-        seconds: start.elapsed().as_secs_f64(),
+        seconds: started.elapsed().as_secs_f64(),
     })
 }

@@ -10,6 +10,8 @@ pub mod lm;
 pub mod mbsc;
 pub mod observe;
 pub mod polish;
+pub mod predict;
+pub mod solve;
 pub mod ummr;
 pub mod zhang;
 

@@ -37,6 +37,8 @@ pub struct LmResult {
     /// Standard deviations from sigma^2 (J^T J)^-1 with sigma^2 = cost / (m - n); infinite for
     /// a direction the data does not determine.
     pub std: Vec<f64>,
+    /// The whole covariance those deviations come from ([`super::solve::covariance`]).
+    pub covariance: super::solve::Covariance,
 }
 
 /// Minimises `|r(x)|^2` from `x0` inside `[lower, upper]`. `r` writes its residuals into the
@@ -57,6 +59,7 @@ where
             iterations: 0,
             evaluations,
             std: vec![f64::INFINITY; n],
+            covariance: super::solve::Covariance::undetermined(n),
         };
     }
     let m = res.len();
@@ -109,9 +112,12 @@ where
         jac = jacobian(&r, &x, &res, &scale, opts.fd_step, lower, upper);
         evaluations += n;
     }
-    let std = match &jac {
-        Some(j) => covariance_std(j, cost, m, n),
-        None => vec![f64::INFINITY; n],
+    let covariance = match &jac {
+        Some(j) => {
+            let sigma2 = cost / (m as f64 - n as f64).max(1.0);
+            super::solve::covariance(&(j.transpose() * j), sigma2, n)
+        }
+        None => super::solve::Covariance::undetermined(n),
     };
     LmResult {
         x,
@@ -119,7 +125,8 @@ where
         residuals: m,
         iterations,
         evaluations,
-        std,
+        std: covariance.std.clone(),
+        covariance,
     }
 }
 
@@ -314,35 +321,6 @@ where
         j.set_column(i, &DVector::from_vec(c));
     }
     Some(j)
-}
-
-/// Standard deviations from the Gauss-Newton covariance sigma^2 (J^T J)^+. A parameter that moves
-/// along a direction the data does not see (a singular value below 1e-12 of the largest) gets an
-/// infinite deviation rather than a silently small one.
-pub fn covariance_std(j: &DMatrix<f64>, cost: f64, m: usize, n: usize) -> Vec<f64> {
-    let sigma2 = cost / (m as f64 - n as f64).max(1.0);
-    let svd = (j.transpose() * j).svd(true, true);
-    let Some(v_t) = svd.v_t else {
-        return vec![f64::INFINITY; n];
-    };
-    let smax = svd.singular_values.max();
-    (0..n)
-        .map(|i| {
-            let mut var = 0.0;
-            for k in 0..n {
-                let s = svd.singular_values[k];
-                let w = v_t[(k, i)];
-                if s <= smax * 1e-12 {
-                    if w.abs() > 1e-6 {
-                        return f64::INFINITY;
-                    }
-                } else {
-                    var += w * w / s;
-                }
-            }
-            (var * sigma2).sqrt()
-        })
-        .collect()
 }
 
 #[cfg(test)]

@@ -11,7 +11,8 @@ use super::evolution::{self, DeOptions};
 use super::mbsc::Outcome;
 use super::polish::{self, LmOptions};
 use crate::config::SensorConfig;
-use crate::geometry::{Side, StereoModel, Vec2, Vec3};
+use crate::geometry::{Iso3, Side, StereoModel, Vec2, Vec3};
+use crate::sensor::params::Parameterisation;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -215,8 +216,7 @@ fn terms(
 /// distance (mm) between reconstructed and predicted markers.
 fn marker_terms(
     m: &StereoModel,
-    cfg: &SensorConfig,
-    v: &crate::sensor::Values,
+    pose: &Iso3,
     rest: &[RestMarker],
     px: &mut Vec<f64>,
 ) -> Option<f64> {
@@ -224,7 +224,6 @@ fn marker_terms(
     if rest.is_empty() {
         return Some(0.0);
     }
-    let pose = cfg.design.s_pose(v).ok()?;
     let mut dist = 0.0;
     for r in rest {
         let q = pose.transform_point(&r.layout.into()).coords;
@@ -243,6 +242,35 @@ fn marker_terms(
             .map_or(MISS_PX, |s| (s.point - q).norm());
     }
     Some(dist / rest.len() as f64)
+}
+
+/// The rest layout's pose in {C_L} at values `v`: {S}'s pose times the layout's placement, taken
+/// from `v` or, with `fit` (the global search, which does not search the placement), fitted in
+/// closed form to the markers reconstructed through `m`.
+fn layout_pose_at(
+    cfg: &SensorConfig,
+    v: &crate::sensor::Values,
+    m: &StereoModel,
+    rest: &[RestMarker],
+    fit: bool,
+) -> Option<Iso3> {
+    let s_pose = cfg.design.s_pose(v).ok()?;
+    if !fit || !cfg.layout_free || rest.is_empty() {
+        return Some(s_pose * super::mbsc::layout_pose(v));
+    }
+    let (q, p): (Vec<Vec3>, Vec<Vec3>) = rest
+        .iter()
+        .filter_map(|r| {
+            m.reconstruct(&[r.left.x, r.left.y, r.right.x, r.right.y])
+                .map(|s| (r.layout, s.point))
+        })
+        .unzip();
+    let placement = super::mbsc::fit_placement(cfg, &s_pose, &q, &p);
+    let mut pv = crate::sensor::Values::default();
+    for (n, x) in super::mbsc::nuisance_parameters(cfg).iter().zip(placement) {
+        pv.set(&n.name, x);
+    }
+    Some(s_pose * super::mbsc::layout_pose(&pv))
 }
 
 fn mean_abs(v: &[f64]) -> f64 {
@@ -301,9 +329,15 @@ pub fn calibrate_joint(
             })
         })
         .collect();
-    let params = cfg.parameterisation.clone();
-    if params.is_empty() {
+    // The global search runs over the design's parameters (the layout's placement, where free,
+    // fitted for each candidate); the polish and the bundle adjustment free the placement too.
+    let design_params = cfg.parameterisation.clone();
+    if design_params.is_empty() {
         return Err(UmmrError::NoParameters);
+    }
+    let mut params = design_params.clone();
+    if !rest.is_empty() {
+        params.params.extend(super::mbsc::nuisance_parameters(cfg));
     }
     let base = cfg.model();
     let input_views = views;
@@ -315,6 +349,7 @@ pub fn calibrate_joint(
         return Err(UmmrError::NoViews);
     }
     let (lo, hi) = (params.lower(), params.upper());
+    let (de_lo, de_hi) = (design_params.lower(), design_params.upper());
     if opts.board_on_contact
         && cfg
             .contact_at(&cfg.values)
@@ -327,7 +362,7 @@ pub fn calibrate_joint(
     // The model, its values and, for boards on the contact, the contact plane at a parameter
     // vector.
     type At = (StereoModel, crate::sensor::Values, Option<(Vec3, f64)>);
-    let model_at = |x: &[f64]| -> Option<At> {
+    let model_with = |params: &Parameterisation, x: &[f64]| -> Option<At> {
         let v = params.apply(&cfg.values, x);
         let plane = if opts.board_on_contact {
             Some(cfg.contact_at(&v).ok()?.as_plane()?)
@@ -336,21 +371,25 @@ pub fn calibrate_joint(
         };
         Some((base.with_stack(cfg.design.stack(&v).ok()?), v, plane))
     };
-    // Mean |F1|, |F2|, plane distance and marker distance.
-    let raw4 = |x: &[f64]| -> Option<[f64; 4]> {
-        let (m, v, plane) = model_at(x)?;
+    let model_at = |x: &[f64]| model_with(&params, x);
+    // Mean |F1|, |F2|, plane distance and marker distance at design parameters `x` (the global
+    // search's objective; the placement fitted).
+    let raw4_with = |p: &Parameterisation, x: &[f64], fit: bool| -> Option<[f64; 4]> {
+        let (m, v, plane) = model_with(p, x)?;
         let (mut a, mut b, mut c, mut d) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         if !terms(&m, &views, plane, &mut a, &mut b, &mut c) {
             return None;
         }
-        let md = marker_terms(&m, cfg, &v, &rest, &mut d)?;
+        let pose = layout_pose_at(cfg, &v, &m, &rest, fit)?;
+        let md = marker_terms(&m, &pose, &rest, &mut d)?;
         Some([mean_abs(&a), mean_abs(&b), mean_abs(&c), md])
     };
+    let raw4 = |x: &[f64]| raw4_with(&design_params, x, true);
 
     // Min-max normalisation over the box, from a Latin hypercube sample of it.
     let mut rng = crate::geometry::Rng::new(opts.de.seed ^ 0x5EED);
     let k = opts.normalisation_samples.max(4);
-    let dim = lo.len();
+    let dim = de_lo.len();
     let mut perms: Vec<Vec<usize>> = Vec::new();
     for _ in 0..dim {
         let mut p: Vec<usize> = (0..k).collect();
@@ -362,7 +401,10 @@ pub fn calibrate_joint(
     let samples: Vec<Vec<f64>> = (0..k)
         .map(|i| {
             (0..dim)
-                .map(|d| lo[d] + (perms[d][i] as f64 + rng.uniform()) / k as f64 * (hi[d] - lo[d]))
+                .map(|d| {
+                    de_lo[d]
+                        + (perms[d][i] as f64 + rng.uniform()) / k as f64 * (de_hi[d] - de_lo[d])
+                })
                 .collect()
         })
         .collect();
@@ -392,7 +434,35 @@ pub fn calibrate_joint(
             None => f64::INFINITY,
         }
     };
-    let de = evolution::minimise(objective, &lo, &hi, &opts.de, &mut progress);
+    let de = evolution::minimise(objective, &de_lo, &de_hi, &opts.de, &mut progress);
+    // The polish starts from the search's answer with the placement it fitted.
+    let de_start: Vec<f64> = {
+        let placement = model_with(&design_params, &de.x).and_then(|(m, v, _)| {
+            let s_pose = cfg.design.s_pose(&v).ok()?;
+            let pose = layout_pose_at(cfg, &v, &m, &rest, true)?;
+            // The placement as values: the fitted pose relative to {S}'s.
+            Some(s_pose.inverse() * pose)
+        });
+        let nuisance = &params.params[design_params.len()..];
+        let mut x = de.x.clone();
+        for p in nuisance {
+            let value = match (placement, p.name.as_str()) {
+                (Some(t), "layout_tx") => t.translation.x,
+                (Some(t), "layout_ty") => t.translation.y,
+                (Some(t), n) => {
+                    let (rx, ry, rz) = t.rotation.euler_angles();
+                    match n {
+                        "layout_rx" => rx,
+                        "layout_ry" => ry,
+                        _ => rz,
+                    }
+                }
+                (None, _) => 0.0,
+            };
+            x.push(value.clamp(p.lower, p.upper));
+        }
+        x
+    };
 
     // Smooth least-squares form: each term in units of its own noise, estimated from the spread
     // of its residuals, keeping the design's relative weights. The spread at the global search's
@@ -403,7 +473,9 @@ pub fn calibrate_joint(
         Some((m, v, plane)) => {
             let (mut a, mut b, mut c, mut d) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             terms(&m, &views, plane, &mut a, &mut b, &mut c);
-            marker_terms(&m, cfg, &v, &rest, &mut d);
+            if let Some(pose) = layout_pose_at(cfg, &v, &m, &rest, false) {
+                marker_terms(&m, &pose, &rest, &mut d);
+            }
             // The plane distances' spread about their mean: a rigid offset is what the polish
             // is to remove, not noise.
             let mc = c.iter().sum::<f64>() / c.len().max(1) as f64;
@@ -426,7 +498,10 @@ pub fn calibrate_joint(
         if !terms(&m, &views, plane, &mut a, &mut b, &mut c) {
             return false;
         }
-        if marker_terms(&m, cfg, &v, &rest, &mut d).is_none() {
+        let Some(pose) = layout_pose_at(cfg, &v, &m, &rest, false) else {
+            return false;
+        };
+        if marker_terms(&m, &pose, &rest, &mut d).is_none() {
             return false;
         }
         let wa = weights.distances.sqrt() / sigma[0];
@@ -443,7 +518,7 @@ pub fn calibrate_joint(
     } else {
         2
     };
-    let mut start_x = de.x.clone();
+    let mut start_x = de_start.clone();
     let mut lm = None;
     for _ in 0..rounds {
         let sigma = sigmas_at(&start_x);
@@ -465,18 +540,21 @@ pub fn calibrate_joint(
     let x = if lm.cost.is_finite() {
         lm.x.clone()
     } else {
-        de.x.clone()
+        de_start.clone()
     };
     // With rest markers, the bundle adjustment of boards and markers is the efficient estimate
     // from the same data (see `bundle`); the squared UMMR terms above only start it. It frees
     // every board's pose, so boards held to the contact plane keep the terms' answer.
+    let nd = cfg.parameterisation.len();
     let (mut x, mut std, mut bundle_terms) = (x, lm.std, None);
+    let mut covariance = lm.covariance.block(nd);
     if !rest.is_empty() && opts.bundle && !opts.board_on_contact {
         match bundle::Problem::new(cfg, input_views, square, markers)
             .and_then(|p| p.solve(&x, &BundleOptions::default()))
         {
             Ok(s) => {
                 bundle_terms = Some((s.board_rms_px, s.marker_rms_px));
+                covariance = s.covariance.block(nd);
                 (x, std) = (s.x, s.std);
             }
             Err(e) => tracing::warn!("joint calibration: bundle adjustment skipped: {e}"),
@@ -484,12 +562,12 @@ pub fn calibrate_joint(
     }
     let values = params.apply(&cfg.values, &x);
     let mut residuals = BTreeMap::new();
-    residuals.insert("objective".into(), objective(&x));
+    residuals.insert("objective".into(), objective(&x[..design_params.len()]));
     if let Some((b, m)) = bundle_terms {
         residuals.insert("board_reprojection_rms_px".into(), b);
         residuals.insert("marker_reprojection_rms_px".into(), m);
     }
-    if let Some(f) = raw4(&x) {
+    if let Some(f) = raw4_with(&params, &x, false) {
         residuals.insert("f1_mean_distance_error_mm".into(), f[0]);
         residuals.insert("f2_mean_abs_cosine".into(), f[1]);
         if opts.board_on_contact {
@@ -509,6 +587,7 @@ pub fn calibrate_joint(
         parameterisation: params,
         x,
         std,
+        covariance,
         alternatives: Vec::new(),
         residuals,
         markers_used: views.iter().map(|v| v.grid.len()).sum::<usize>() + rest.len(),

@@ -114,6 +114,10 @@ struct RawCalibration {
     air_board: Option<BoardSpec>,
     /// Shape-deviation terms of the curved refracting surfaces for MBSC to estimate.
     shell_deviation: Option<RawShellDeviation>,
+    /// How the marker layout sits on the contact surface: `free` (its in-plane shift and turn on
+    /// a flat gel, its turn on a sphere, estimated with the calibration) or `fixed` (where the
+    /// design draws it). Default: free on flat designs, fixed on curved ones.
+    layout_placement: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -194,6 +198,10 @@ pub struct SensorConfig {
     pub air_board: Option<BoardSpec>,
     /// Shape-deviation terms for MBSC (`[calibration] shell_deviation`), off when `None`.
     pub shell_deviation: Option<ShellDeviationSpec>,
+    /// The layout's placement is estimated with the calibration (`[calibration] layout_placement
+    /// = "free"`): behind flat layers an in-plane shift or turn of the printed pattern changes no
+    /// ray, so its position against the cameras is not known from the design, only measured.
+    pub layout_free: bool,
 }
 
 /// Tolerance on the orthonormality of a rotation matrix given in a file.
@@ -302,9 +310,10 @@ impl SensorConfig {
         self.design.s_pose(values)
     }
 
-    /// The reference markers in the left camera frame at some geometry values.
+    /// The reference markers in the left camera frame at some geometry values (the layout placed
+    /// by them where the calibration estimated its placement).
     pub fn markers_at(&self, values: &Values) -> Result<Vec<Marker>, DesignError> {
-        let pose = self.design.s_pose(values)?;
+        let pose = self.design.s_pose(values)? * crate::sensor::markers::placement(values);
         Ok(self
             .reference_markers
             .iter()
@@ -562,6 +571,18 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         Vec::new()
     };
 
+    let layout_free = match raw.calibration.layout_placement.as_deref() {
+        None => design.frame == FrameKind::Plane,
+        Some("free") => true,
+        Some("fixed") => false,
+        Some(other) => {
+            problems.push(Problem::new(
+                "calibration.layout_placement",
+                format!("`{other}` is neither \"free\" nor \"fixed\""),
+            ));
+            false
+        }
+    };
     if !problems.is_empty() {
         return Err(ConfigError::Invalid {
             file: path.to_path_buf(),
@@ -584,6 +605,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         board: raw.calibration.board,
         air_board: raw.calibration.air_board.or(raw.calibration.board),
         shell_deviation,
+        layout_free,
     })
 }
 

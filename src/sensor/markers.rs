@@ -2,7 +2,7 @@
 
 use super::design::{Design, DesignError};
 use super::values::Values;
-use crate::geometry::math::{Ray, Real, Vec3};
+use crate::geometry::math::{Iso3, Ray, Real, Rot3, Vec3};
 use serde::{Deserialize, Serialize};
 
 /// How the reference markers are laid out.
@@ -120,4 +120,29 @@ impl MarkerSpec {
         }
         Ok(out)
     }
+}
+
+/// Geometry values that place the layout in {S} where the design leaves its placement free: a
+/// shift in {S}'s plane (mm) and a turn (radians, about {S}'s x, y, z axes). Absent values are 0:
+/// the layout where the design draws it.
+pub const PLACEMENT_VALUES: [&str; 5] = [
+    "layout_tx",
+    "layout_ty",
+    "layout_rx",
+    "layout_ry",
+    "layout_rz",
+];
+
+/// The layout's placement in {S} from the geometry values (identity where absent): the layout's
+/// points map as `q -> shift + turn q`.
+pub fn placement(v: &Values) -> Iso3 {
+    let r = Rot3::from_euler_angles(
+        v.get_or("layout_rx", 0.0),
+        v.get_or("layout_ry", 0.0),
+        v.get_or("layout_rz", 0.0),
+    );
+    Iso3::from_parts(
+        nalgebra::Translation3::new(v.get_or("layout_tx", 0.0), v.get_or("layout_ty", 0.0), 0.0),
+        r.into(),
+    )
 }

@@ -1,0 +1,199 @@
+//! What every least-squares calibration shares once it has converged: the parameters' covariance
+//! from the information matrix, with the directions the data leaves open flagged rather than
+//! reported as a silently small number.
+
+use nalgebra::DMatrix;
+
+/// A singular value below this fraction of the largest (after scaling to a unit diagonal) is a
+/// direction the data does not determine.
+const NULL_DIRECTION: f64 = 1e-12;
+/// A parameter with more than this weight on such a direction is undetermined.
+const NULL_WEIGHT: f64 = 1e-6;
+
+/// The covariance of the first `keep` parameters, the others marginalised.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Covariance {
+    /// `keep x keep`; rows and columns of undetermined parameters are left at 0 (their deviation
+    /// is infinite, see `std`).
+    pub matrix: DMatrix<f64>,
+    /// Standard deviation of each kept parameter; infinite where the data leaves a direction
+    /// open along which it moves.
+    pub std: Vec<f64>,
+}
+
+impl Covariance {
+    /// True if every kept parameter is determined.
+    pub fn determined(&self) -> bool {
+        self.std.iter().all(|s| s.is_finite())
+    }
+
+    /// The first `n` rows and columns, an undetermined parameter's variance infinite (so that
+    /// whatever it moves is predicted infinitely uncertain, never silently certain).
+    pub fn block(&self, n: usize) -> DMatrix<f64> {
+        let n = n.min(self.matrix.nrows());
+        let mut m = self.matrix.view((0, 0), (n, n)).into_owned();
+        for k in 0..n {
+            if !self.std[k].is_finite() {
+                m[(k, k)] = f64::INFINITY;
+            }
+        }
+        m
+    }
+
+    /// Nothing determined: `n` infinite deviations.
+    pub fn undetermined(n: usize) -> Self {
+        Self {
+            matrix: DMatrix::zeros(n, n),
+            std: vec![f64::INFINITY; n],
+        }
+    }
+}
+
+/// `sigma2 h^+` for the information matrix `h` (`J^T J` of the residuals, prior rows included),
+/// restricted to its first `keep` parameters (the others, such as board poses, marginalised: the
+/// block of the whole inverse, not the inverse of the block). The matrix is scaled to a unit
+/// diagonal first, since the parameters' units differ by orders of magnitude, and inverted by its
+/// singular values, so a direction without information gives infinite deviations to the
+/// parameters that move along it.
+pub fn covariance(h: &DMatrix<f64>, sigma2: f64, keep: usize) -> Covariance {
+    let n = h.nrows();
+    let keep = keep.min(n);
+    if n == 0 || h.ncols() != n || !sigma2.is_finite() {
+        return Covariance::undetermined(keep);
+    }
+    let d: Vec<f64> = (0..n)
+        .map(|k| {
+            let v = h[(k, k)];
+            if v > 0.0 && v.is_finite() {
+                1.0 / v.sqrt()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let s = DMatrix::from_fn(n, n, |a, b| h[(a, b)] * d[a] * d[b]);
+    if s.iter().any(|x| !x.is_finite()) {
+        return Covariance::undetermined(keep);
+    }
+    let svd = s.svd(true, true);
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Covariance::undetermined(keep);
+    };
+    let smax = svd.singular_values.max();
+    let null: Vec<bool> = svd
+        .singular_values
+        .iter()
+        .map(|&sv| sv <= smax * NULL_DIRECTION)
+        .collect();
+    let open: Vec<bool> = (0..keep)
+        .map(|i| d[i] == 0.0 || (0..n).any(|k| null[k] && v_t[(k, i)].abs() > NULL_WEIGHT))
+        .collect();
+    let mut matrix = DMatrix::zeros(keep, keep);
+    for a in 0..keep {
+        for b in 0..keep {
+            if open[a] || open[b] {
+                continue;
+            }
+            let mut c = 0.0;
+            for k in 0..n {
+                if !null[k] {
+                    c += v_t[(k, a)] * u[(b, k)] / svd.singular_values[k];
+                }
+            }
+            matrix[(a, b)] = c * d[a] * d[b] * sigma2;
+        }
+    }
+    let std = (0..keep)
+        .map(|i| {
+            if open[i] {
+                f64::INFINITY
+            } else {
+                matrix[(i, i)].max(0.0).sqrt()
+            }
+        })
+        .collect();
+    Covariance { matrix, std }
+}
+
+/// A covariance `c` about `x` widened by other solutions the data cannot rule out: the mixture
+/// of the basins, each weighted by its likelihood relative to the best (`exp(-delta_chi2 / 2)`),
+/// with the spread of their centres added (the law of total variance, the basins' own widths
+/// taken as `c`'s). Only the first `c.nrows()` entries of each solution count.
+pub fn widened(c: &DMatrix<f64>, x: &[f64], others: &[(&[f64], f64)]) -> DMatrix<f64> {
+    let n = c.nrows();
+    let weights: Vec<f64> = others
+        .iter()
+        .map(|(_, d)| (-0.5 * d.max(0.0)).exp())
+        .collect();
+    let total = 1.0 + weights.iter().sum::<f64>();
+    if others.is_empty() || x.len() < n || others.iter().any(|(o, _)| o.len() < n) {
+        return c.clone();
+    }
+    // The mixture's mean, then its second moment about that mean.
+    let mut mean = nalgebra::DVector::from_column_slice(&x[..n]) / total;
+    for ((o, _), w) in others.iter().zip(&weights) {
+        mean += nalgebra::DVector::from_column_slice(&o[..n]) * (w / total);
+    }
+    let mut spread = {
+        let d = nalgebra::DVector::from_column_slice(&x[..n]) - &mean;
+        &d * d.transpose() / total
+    };
+    for ((o, _), w) in others.iter().zip(&weights) {
+        let d = nalgebra::DVector::from_column_slice(&o[..n]) - &mean;
+        spread += &d * d.transpose() * (w / total);
+    }
+    // The answer is `x`, not the mixture's mean: its error includes the mean's offset.
+    let offset = nalgebra::DVector::from_column_slice(&x[..n]) - &mean;
+    c + spread + &offset * offset.transpose()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inverts_marginalises_and_flags_an_unseen_direction() {
+        let h = DMatrix::from_row_slice(2, 2, &[4.0, 0.0, 0.0, 100.0]);
+        let c = covariance(&h, 1.0, 2);
+        assert!(
+            (c.std[0] - 0.5).abs() < 1e-12 && (c.std[1] - 0.1).abs() < 1e-12,
+            "{c:?}"
+        );
+        // Scaled by the noise variance.
+        let c = covariance(&h, 4.0, 2);
+        assert!((c.std[0] - 1.0).abs() < 1e-12, "{c:?}");
+        // Correlated: marginalising the second widens the first.
+        let h = DMatrix::from_row_slice(2, 2, &[1.0, 0.9, 0.9, 1.0]);
+        let c = covariance(&h, 1.0, 1);
+        assert!((c.std[0] - (1.0f64 / 0.19).sqrt()).abs() < 1e-9, "{c:?}");
+        // Only the sum is seen: both undetermined.
+        let h = DMatrix::from_row_slice(2, 2, &[1.0, 1.0, 1.0, 1.0]);
+        let c = covariance(&h, 1.0, 2);
+        assert!(c.std.iter().all(|s| s.is_infinite()) && !c.determined());
+        // Units orders of magnitude apart stay exact.
+        let h = DMatrix::from_row_slice(2, 2, &[1e12, 1e4, 1e4, 1e-2]);
+        let c = covariance(&h, 1.0, 2);
+        let inv = h.try_inverse().unwrap();
+        assert!((c.matrix[(0, 1)] / inv[(0, 1)] - 1.0).abs() < 1e-9, "{c:?}");
+        // An open direction's block has an infinite variance, never a silent 0.
+        let h = DMatrix::from_row_slice(2, 2, &[1.0, 0.0, 0.0, 0.0]);
+        let b = covariance(&h, 1.0, 2).block(2);
+        assert!(
+            b[(1, 1)].is_infinite() && (b[(0, 0)] - 1.0).abs() < 1e-12,
+            "{b}"
+        );
+    }
+
+    #[test]
+    fn another_floor_widens_the_covariance_by_its_likelihood() {
+        let c = DMatrix::from_row_slice(1, 1, &[0.01]);
+        // As likely as the best, 1 away: a two-point mixture about x has variance 1/2 from the
+        // spread of the centres, where x itself is off the mean by 1/2: 0.01 + 0.25 + 0.25.
+        let w = widened(&c, &[0.0], &[(&[1.0][..], 0.0)]);
+        assert!((w[(0, 0)] - 0.51).abs() < 1e-12, "{w}");
+        // Far less likely: hardly wider.
+        let w = widened(&c, &[0.0], &[(&[1.0][..], 40.0)]);
+        assert!((w[(0, 0)] - 0.01).abs() < 1e-6, "{w}");
+        assert_eq!(widened(&c, &[0.0], &[]), c);
+    }
+}
