@@ -454,8 +454,8 @@ struct ShellStage {
     kept: usize,
 }
 
-/// The bundle adjustment with shape-deviation terms added to the design's parameters (`x0` their
-/// solution without them). The differential evolution does not search them: they are small
+/// The bundle adjustment with shape-deviation terms added to the design's parameters (`design`
+/// their solution without them). The differential evolution does not search them: they are small
 /// corrections that the polish finds from zero, and twelve per surface would make the global
 /// search far slower. Each term has a prior of zero mean as wide as its bound, so a term the
 /// markers cannot see stays at zero with a standard deviation near the bound; such terms (above
@@ -463,14 +463,14 @@ struct ShellStage {
 /// deviation, and the adjustment is repeated without them, so that they cannot add noise.
 fn shell_stage(
     params: &Parameterisation,
-    x0: &[f64],
-    cost0: f64,
-    std0: &[f64],
-    cov0: &DMatrix<f64>,
+    design: &polish::LmResult,
+    nd_design: usize,
     dev: &[Parameter],
     residuals: impl Fn(&Parameterisation, &[f64], &mut Vec<f64>) -> bool + Sync,
     lm: &LmOptions,
 ) -> ShellStage {
+    let (x0, cost0, std0) = (&design.x, design.cost, &design.std);
+    let cov0 = design.covariance.block(nd_design);
     let run = |free: &[bool], start: &[f64]| {
         let p = Parameterisation {
             params: params
@@ -536,7 +536,7 @@ fn shell_stage(
                 .copied()
                 .chain(dev.iter().map(|_| f64::INFINITY))
                 .collect(),
-            covariance: cov0.clone(),
+            covariance: cov0,
             kept: 0,
         };
     }
@@ -560,10 +560,14 @@ fn shell_stage(
         },
         x,
         std,
-        covariance: fin.covariance.block(cov0.nrows()),
+        covariance: fin.covariance.block(nd_design),
         kept: k,
     }
 }
+
+/// The key markers reconstructed at some design parameters, their layout positions, {S}'s pose
+/// with the best placement, and that placement's values.
+type Placed = (Vec<Option<Vec3>>, Vec<Vec3>, Iso3, Vec<f64>);
 
 /// Runs a marker-based self-calibration on one rest frame's observations.
 pub fn calibrate(
@@ -653,7 +657,7 @@ pub fn calibrate(
 
     // The key markers reconstructed at design parameters `x`, their layout positions, and {S}'s
     // pose with the best placement (fitted where free, the nominal one otherwise).
-    let placed = |x: &[f64]| -> Option<(Vec<Option<Vec3>>, Vec<Vec3>, Iso3, Vec<f64>)> {
+    let placed = |x: &[f64]| -> Option<Placed> {
         let v = design_params.apply(&cfg.values, x);
         let m = base.with_stack(cfg.design.stack(&v).ok()?);
         let s_pose = cfg.design.s_pose(&v).ok()?;
@@ -855,10 +859,8 @@ pub fn calibrate(
             let dev_noise = (lm.cost / m as f64).sqrt().max(MIN_NOISE_PX);
             let stage = shell_stage(
                 &params,
-                &x,
-                lm.cost,
-                &lm.std,
-                &covariance,
+                &lm,
+                nd,
                 &spec.parameters(),
                 |p, x, o| residuals_with(p, x, o, noise, dev_noise),
                 &opts.lm,
