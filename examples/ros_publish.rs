@@ -298,6 +298,7 @@ async fn publish(
                         source: CalibrationSource::Fresh,
                         method: "truth".into(),
                         residual: 0.0,
+                        predicted_error_mm: f64::NAN,
                         created: started,
                     },
                     recalibrating: false,

@@ -120,7 +120,26 @@ fn calibrate_mbsc_writes_a_file_that_reconstruct_uses() {
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cal).unwrap()).unwrap();
     assert_eq!(file["method"], "mbsc");
-    assert_eq!(file["parameters"].as_array().unwrap().len(), 5);
+    // The design's five, then the layout's placement behind a flat plate (free by default).
+    let names: Vec<&str> = file["parameters"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names[..5],
+        ["mu1", "mu2", "d_xy", "z_x", "z_y"],
+        "{names:?}"
+    );
+    assert!(
+        names[5..].iter().all(|n| n.starts_with("layout_")),
+        "{names:?}"
+    );
+    assert!(
+        file["predicted_error"]["calibration_mm"].as_f64().unwrap() > 0.0,
+        "{file}"
+    );
     // A deviation is a positive number, or null where the data does not determine the parameter.
     for p in file["parameters"].as_array().unwrap() {
         assert!(
@@ -188,8 +207,10 @@ fn evaluate_prints_the_table_for_every_method_and_writes_plots() {
         "mbsc",
         "ummr+mbsc",
         "oracle",
+        "nominal",
     ];
     let m: Vec<f64> = rows.iter().map(|r| mede(&out, r)).collect();
+    assert!(m[9] > m[6], "nominal {} vs our MBSC {}", m[9], m[6]);
     eprintln!("{out}");
     let (ttm, ours, oracle) = (m[0], m[6], m[8]);
     assert!(ttm >= 5.0 * ours, "TTM {ttm} vs our MBSC {ours}");

@@ -59,6 +59,7 @@ fn health(k: u64) -> Health {
             source: CalibrationSource::Fresh,
             method: "mbsc".into(),
             residual: 0.012,
+            predicted_error_mm: 0.02,
             created: SystemTime::now(),
         },
         recalibrating: false,

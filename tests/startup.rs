@@ -85,6 +85,45 @@ fn a_press_with_the_default_lead_in_calibrates_and_publishes() {
     assert!(cal.exists(), "no calibration saved: {e}");
 }
 
+/// Issue 14, bug 2: markers near BioTip's rim that a candidate geometry cannot project were
+/// counted in the reported reprojection RMS as 10 px penalties (0.75 px), so the gate fell back
+/// to the nominal values. The start-up must calibrate, save the file with its predicted error,
+/// and say so.
+#[test]
+fn the_biotip_start_up_calibrates_fresh() {
+    let rec = tmp("biotip-rest");
+    let o = bin()
+        .args([
+            "simulate", "--config", "biotip", "--scene", "rest", "--frames", "14", "--seed", "1",
+            "--fast", "--force", "--out",
+        ])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "simulate: {}", err(&o));
+    let cal = tmp("biotip-cal.json");
+    let _ = std::fs::remove_file(&cal);
+    let o = bin()
+        .args([
+            "run", "--no-ros", "--source", "replay", "--fast", "--sensor", "biotip",
+        ])
+        .arg("--calibration")
+        .arg(&cal)
+        .arg(&rec)
+        .output()
+        .unwrap();
+    let e = err(&o);
+    assert_eq!(o.status.code(), Some(0), "{e}");
+    assert!(e.contains("self-calibration passed the gate"), "{e}");
+    assert!(!e.contains("NOMINAL"), "{e}");
+    let f: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cal).expect("calibration saved")).unwrap();
+    let rms = f["residuals"]["reprojection_rms_px"].as_f64().unwrap();
+    assert!(rms < 0.05, "reprojection RMS {rms} px: {f}");
+    let predicted = f["predicted_error"]["calibration_mm"].as_f64().unwrap();
+    assert!(predicted > 0.0 && predicted < 0.05, "{f}");
+}
+
 #[test]
 fn calibrate_mbsc_refuses_a_press_recording_unless_forced() {
     let rec = press("press-mbsc", 12, Some("0"));
@@ -137,6 +176,7 @@ fn the_residual_of_nominal_values_reads_n_a() {
         source,
         method: "x".into(),
         residual,
+        predicted_error_mm: f64::NAN,
         created: SystemTime::now(),
     };
     assert_eq!(

@@ -47,6 +47,14 @@ pub struct CalibrationFile {
     pub residuals: std::collections::BTreeMap<String, f64>,
     #[serde(default)]
     pub markers_used: usize,
+    /// The reconstruction error this calibration predicts for points of the gel (mm; see
+    /// [`crate::calibration::predict`]): absent where it was not computed or is unbounded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predicted_error: Option<crate::calibration::predict::PredictedError>,
+    /// The covariance of the design's parameters (the first rows of `parameters`, in their
+    /// order), rows of the matrix; absent where a parameter is undetermined.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub covariance: Vec<Vec<f64>>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -102,6 +110,8 @@ impl CalibrationFile {
             parameters: Vec::new(),
             residuals: Default::default(),
             markers_used: 0,
+            predicted_error: None,
+            covariance: Vec::new(),
         }
     }
 
@@ -132,7 +142,28 @@ impl CalibrationFile {
             .with_alternatives(&alternatives);
         f.residuals = o.residuals.clone();
         f.markers_used = o.markers_used;
+        if o.covariance.iter().all(|v| v.is_finite()) {
+            f.covariance = o
+                .covariance
+                .row_iter()
+                .map(|r| r.iter().copied().collect())
+                .collect();
+        }
         f
+    }
+
+    /// The calibration error the file predicts (mm), NaN where it does not say.
+    pub fn predicted_calibration_mm(&self) -> f64 {
+        self.predicted_error.map_or(f64::NAN, |p| p.calibration_mm)
+    }
+
+    /// Records the predicted error, where it is bounded.
+    pub fn with_prediction(
+        mut self,
+        p: Option<crate::calibration::predict::PredictedError>,
+    ) -> Self {
+        self.predicted_error = p.filter(|p| p.total_mm.is_finite());
+        self
     }
 
     /// Records other solutions (parameter vectors in the order of `parameters`) that fit as well.

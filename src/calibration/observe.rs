@@ -2,18 +2,16 @@
 //! identified, tracked and averaged over its frames) for MBSC, and the board corners of a
 //! checkerboard recording for UMMR.
 
-use super::mbsc::Observation;
 use super::ummr::{BoardCorner, BoardView};
 use crate::config::sensor::BoardSpec;
 use crate::config::SensorConfig;
 use crate::detect::checkerboard::{detect_stereo, Board, DetectOptions};
-use crate::detect::markers::{Blob, Detector, DetectorParams};
-use crate::geometry::{Side, StereoModel, Vec2};
+use crate::geometry::{Side, StereoModel};
 use crate::recording::{Recording, RecordingError};
 use crate::sensor::Values;
-use crate::track::{Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
+use crate::track::frontend::pixel_pairs;
+use crate::track::{average_rest, FrontEnd};
 use rayon::prelude::*;
-use std::collections::BTreeMap;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ObserveError {
@@ -30,26 +28,17 @@ pub enum ObserveError {
 /// Rest markers averaged over the frames of a rest recording.
 #[derive(Clone, Debug, Default)]
 pub struct RestMarkers {
-    pub observations: Vec<Observation>,
+    /// The markers at rest and the rest of what the one averaging rule found
+    /// ([`crate::track::frontend::average_rest`]): markers that moved, the detection noise.
+    pub rest: crate::track::RestMarkers,
     /// Frames whose markers could be identified.
     pub frames_used: usize,
     pub frames: usize,
-    /// Markers whose centres moved more than [`MAX_REST_MOTION_PX`] (RMS) between the frames,
-    /// by id: the gel was not at rest (touched, pressed), and their means are no rest shape.
-    pub moving: Vec<u32>,
 }
 
-/// A rest marker's centres scatter by detection noise only, a few hundredths of a pixel; more
-/// than this (RMS over the frames, both images together) is motion.
-pub const MAX_REST_MOTION_PX: f64 = 0.5;
-
-/// A marker must be found in both images of at least this fraction of the usable frames to be
-/// averaged: one seen rarely is likely a wrong match.
-const MIN_PRESENCE: f64 = 0.5;
-
-/// Detects, identifies and tracks the markers of every frame (at most `max_frames`) and averages
-/// each marker's centres over the frames it was found in both images. `progress` is called once
-/// per frame.
+/// Detects, identifies and tracks the markers of every frame (at most `max_frames`) through the
+/// marker front end, and averages the frames by its one rule, as the daemon's start-up does.
+/// `progress` is called once per frame.
 pub fn rest_markers(
     rec: &Recording,
     cfg: &SensorConfig,
@@ -70,17 +59,9 @@ pub fn rest_markers(
             size.width, size.height, cam.width, cam.height
         )));
     }
-    let setup = |e: &dyn std::fmt::Display| ObserveError::Setup(e.to_string());
-    let identifier =
-        Identifier::new(cfg, model, values, IdentifyParams::default()).map_err(|e| setup(&e))?;
-    let bias = RimBias::new(cfg, model, values).map_err(|e| setup(&e))?;
-    let mut tracker = Tracker::new(identifier, bias, TrackerParams::default());
-    let mut detector =
-        Detector::new(size.width, size.height, DetectorParams::default()).map_err(|e| setup(&e))?;
-    let (mut bl, mut br): (Vec<Blob>, Vec<Blob>) = (Vec::new(), Vec::new());
-    // Per id: sums of the left and right centres, of their squared norms, and the count.
-    let mut sums: BTreeMap<u32, (Vec2, Vec2, f64, usize)> = BTreeMap::new();
-    let mut used = 0;
+    let mut front = FrontEnd::new(cfg, model, values, (size.width, size.height), false)
+        .map_err(|e| ObserveError::Setup(e.to_string()))?;
+    let mut frames = Vec::with_capacity(n);
     let mut last_error = None;
     for i in 0..n {
         let frame = rec.frame(i)?;
@@ -88,53 +69,26 @@ pub fn rest_markers(
             frame: i,
             message: e.to_string(),
         };
-        detector.detect(&frame.left, &mut bl).map_err(|e| err(&e))?;
-        detector
-            .detect(&frame.right, &mut br)
+        front
+            .detect(&frame.left, &frame.right)
             .map_err(|e| err(&e))?;
         progress(i);
-        match tracker.update(&bl, &br) {
+        match front.track() {
             Ok(markers) => {
-                used += 1;
-                for m in markers {
-                    if let (Some(l), Some(r)) = (m.left, m.right) {
-                        let e = sums
-                            .entry(m.id)
-                            .or_insert((Vec2::zeros(), Vec2::zeros(), 0.0, 0));
-                        e.0 += l;
-                        e.1 += r;
-                        e.2 += l.norm_squared() + r.norm_squared();
-                        e.3 += 1;
-                    }
-                }
+                let mut pairs = Vec::new();
+                pixel_pairs(markers, &mut pairs);
+                frames.push(pairs);
             }
             Err(e) => last_error = Some(err(&e)),
         }
     }
-    if used == 0 {
+    if frames.is_empty() {
         return Err(last_error.unwrap_or(ObserveError::Empty));
     }
-    let need = ((used as f64 * MIN_PRESENCE).ceil() as usize).max(1);
-    let mut moving = Vec::new();
-    let observations = sums
-        .into_iter()
-        .filter(|(_, s)| s.3 >= need)
-        .map(|(id, (l, r, sq, k))| {
-            let k = k as f64;
-            let (left, right) = (l / k, r / k);
-            // Variance about the mean, summed over the four coordinates.
-            let var = sq / k - left.norm_squared() - right.norm_squared();
-            if var.max(0.0).sqrt() > MAX_REST_MOTION_PX {
-                moving.push(id);
-            }
-            Observation { id, left, right }
-        })
-        .collect();
     Ok(RestMarkers {
-        observations,
-        frames_used: used,
+        rest: average_rest(&frames),
+        frames_used: frames.len(),
         frames: n,
-        moving,
     })
 }
 

@@ -50,6 +50,10 @@ pub struct EvaluateArgs {
     /// Write SVG plots into this directory.
     #[arg(long)]
     pub plots: Option<PathBuf>,
+    /// Write the figures as JSON to this file: each method's MEDE and its ratio to the oracle,
+    /// and each calibration's predicted error and its largest parameter error in deviations.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
     /// Seed of the calibrations' differential evolution.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -100,8 +104,9 @@ fn stereo_views(views: &[BoardView]) -> Vec<StereoView> {
 }
 
 /// Rows the evaluation names itself; `-alt<k>` rows follow the MBSC ones.
-const BUILT_IN_ROWS: [&str; 9] = [
+const BUILT_IN_ROWS: [&str; 10] = [
     "ttm",
+    "nominal",
     "cpam",
     "ummr",
     "ummr-f1",
@@ -173,6 +178,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let size = (size.width, size.height);
     let mut models: Vec<(String, StereoModel)> = Vec::new();
     let mut notes: Vec<String> = Vec::new();
+    let mut outcomes: Vec<(String, crate::calibration::mbsc::Outcome, f64)> = Vec::new();
 
     // TTM: the in-air cameras, from --air or the configuration.
     let ttm_rig = match &a.air {
@@ -197,6 +203,8 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         "ttm".into(),
         StereoModel::new(ttm_rig, crate::geometry::trace::LayerStack::air()),
     ));
+    // What a start-up without any calibration would give: the baseline a calibration must beat.
+    models.push(("nominal".into(), cfg.model()));
 
     let mut flat_contact = cfg
         .contact_at(&cfg.values)
@@ -244,14 +252,15 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
                 let o = run_ummr(&cfg, &views, w, false, &[], a.seed)?;
                 eprintln!("{name}: {:.2} s", o.seconds);
                 models.push((name.into(), model_at(&cfg, &o.values, name)?));
+                outcomes.push((name.to_string(), o, 0.0));
             }
         }
         None => notes.push("cpam, ummr, ummr-f1, ummr-f2 skipped: no --checkerboard".into()),
     }
     match &rest_obs {
-        Some(obs) => {
+        Some(rest) => {
             for m in [Method::Paper, Method::Absolute] {
-                let o = run_mbsc(&cfg, obs, m, a.seed, None)?;
+                let o = run_mbsc(&cfg, &rest.observations, m, a.seed, None)?;
                 eprintln!("{}: {:.2} s", m.name(), o.seconds);
                 models.push((m.name().into(), model_at(&cfg, &o.values, m.name())?));
                 // A second solution that fits the rest markers as well gets its own row: the
@@ -261,16 +270,25 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
                     let model = model_at(&cfg, &alt.values, &name)?;
                     models.push((name, model));
                 }
+                outcomes.push((m.name().to_string(), o, rest.noise_px));
             }
         }
         None => notes.push("mbsc-paper, mbsc skipped: no --rest".into()),
     }
     // Beyond the paper: boards and markers together (held to a flat contact plane they lie on).
     match (&board_views, &rest_obs) {
-        (Some(views), Some(obs)) => {
-            let o = run_ummr(&cfg, views, Weights::full(&cfg), flat_contact, obs, a.seed)?;
+        (Some(views), Some(rest)) => {
+            let o = run_ummr(
+                &cfg,
+                views,
+                Weights::full(&cfg),
+                flat_contact,
+                &rest.observations,
+                a.seed,
+            )?;
             eprintln!("ummr+mbsc: {:.2} s", o.seconds);
             models.push(("ummr+mbsc".into(), model_at(&cfg, &o.values, "ummr+mbsc")?));
+            outcomes.push(("ummr+mbsc".into(), o, rest.noise_px));
         }
         _ => notes.push("ummr+mbsc skipped: needs --checkerboard and --rest".into()),
     }
@@ -301,6 +319,38 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         .map(|(n, m)| MethodErrors::compute(n, m, &samples))
         .collect();
     println!("\n{}", eval::table(&methods, oracle));
+    let mut checks = self_checks(&cfg, &outcomes, &methods, &samples, rec.true_values());
+    if let (Some(t), Some(rest), Some((_, mbsc, _))) = (
+        rec.true_values(),
+        &rest_obs,
+        outcomes.iter().find(|(n, _, _)| n == "mbsc"),
+    ) {
+        checks.extend(bound_check(&cfg, t, rest, mbsc, &methods, &samples));
+    }
+    println!("{}", self_check_table(&checks));
+    if let Some(path) = &a.json {
+        let oracle_mede = methods
+            .iter()
+            .find(|m| m.name == "oracle")
+            .map(|m| m.summary().mede);
+        let report = serde_json::json!({
+            "sensor": cfg.name,
+            "probe_samples": samples.len(),
+            "methods": methods.iter().map(|m| {
+                let r = m.summary();
+                serde_json::json!({
+                    "name": m.name,
+                    "mede_mm": finite(r.mede),
+                    "ratio_to_oracle": oracle_mede.and_then(|o| finite(r.mede / o)),
+                    "failed": r.failed,
+                })
+            }).collect::<Vec<_>>(),
+            "calibrations": checks,
+        });
+        let text = serde_json::to_string_pretty(&report).map_err(|e| Failure::usage(anyhow!(e)))?;
+        std::fs::write(path, text + "\n")
+            .map_err(|e| Failure::usage(anyhow!("{}: cannot write: {e}", path.display())))?;
+    }
     for n in &notes {
         println!("note: {n}");
     }
@@ -323,6 +373,150 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         println!("plots in {}", dir.display());
     }
     Ok(())
+}
+
+/// What a calibration says of itself, beside what the probe measured.
+#[derive(Clone, Debug, serde::Serialize)]
+struct SelfCheck {
+    name: String,
+    /// Its predicted calibration error at rest and through the gel (mm,
+    /// [`crate::calibration::predict`]).
+    predicted_mm: Option<f64>,
+    /// The MEDE it predicts on the probe: the oracle's errors there (the probe's detection
+    /// errors) plus its own predicted calibration error.
+    predicted_mede_mm: Option<f64>,
+    mede_mm: Option<f64>,
+    /// Where the recording knows the true values, the design parameter with the largest error in
+    /// units of its reported deviation (an honest deviation keeps this at 3 or less), and that
+    /// ratio.
+    worst_parameter: Option<String>,
+    worst_z: Option<f64>,
+}
+
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
+}
+
+fn self_checks(
+    cfg: &crate::config::SensorConfig,
+    outcomes: &[(String, crate::calibration::mbsc::Outcome, f64)],
+    methods: &[MethodErrors],
+    samples: &[crate::eval::ProbeSample],
+    truth: Option<&crate::sensor::Values>,
+) -> Vec<SelfCheck> {
+    use crate::calibration::predict;
+    let oracle = methods.iter().find(|m| m.name == "oracle");
+    let nd = cfg.parameterisation.len();
+    outcomes
+        .iter()
+        .map(|(name, o, noise)| {
+            let p = predict::of_outcome(cfg, o, *noise);
+            let mede = methods
+                .iter()
+                .find(|m| &m.name == name)
+                .map(|m| m.summary().mede);
+            let predicted_mede = oracle.and_then(|or| {
+                let (px, err): (Vec<_>, Vec<_>) = samples
+                    .iter()
+                    .zip(&or.errors)
+                    .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
+                    .unzip();
+                let x = o.x.get(..nd)?;
+                predict::predicted_mede(cfg, &cfg.parameterisation, x, &o.covariance, &px, &err)
+            });
+            let worst = truth.and_then(|t| {
+                cfg.parameterisation
+                    .params
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(k, q)| {
+                        let sd = o.covariance.get((k, k))?.sqrt().max(*o.std.get(k)?);
+                        Some((q.name.clone(), (o.x[k] - t.get(&q.name).ok()?) / sd))
+                    })
+                    .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+            });
+            SelfCheck {
+                name: name.clone(),
+                predicted_mm: p.and_then(|p| finite(p.calibration_mm)),
+                predicted_mede_mm: predicted_mede.and_then(finite),
+                mede_mm: mede.and_then(finite),
+                worst_z: worst.as_ref().map(|w| w.1),
+                worst_parameter: worst.map(|w| w.0),
+            }
+        })
+        .collect()
+}
+
+/// The Cramer-Rao bound of the rest markers with the weak prior, at the true values, for the
+/// pixel error the MBSC fit left (its reprojection RMS, which holds the detection bias as well as
+/// the noise): the MEDE an efficient estimator would reach on the probe with that data, as a
+/// `crb` row (no parameter errors of its own).
+fn bound_check(
+    cfg: &crate::config::SensorConfig,
+    truth: &crate::sensor::Values,
+    rest: &crate::track::RestMarkers,
+    mbsc: &crate::calibration::mbsc::Outcome,
+    methods: &[MethodErrors],
+    samples: &[crate::eval::ProbeSample],
+) -> Option<SelfCheck> {
+    use crate::calibration::{crb, predict};
+    let mut values = cfg.values.clone();
+    for (k, x) in truth.iter() {
+        values.set(k, *x);
+    }
+    let x = cfg.parameterisation.to_vector(&values);
+    let ids: Vec<u32> = rest.observations.iter().map(|o| o.id).collect();
+    let sigma = *mbsc.residuals.get("reprojection_rms_px")?;
+    let bound = crb::mbsc_bound(cfg, &x, &ids, Some(crate::calibration::mbsc::PRIOR_WIDTH)).ok()?;
+    let nd = cfg.parameterisation.len();
+    let cov = bound
+        .covariance(sigma)
+        .ok()?
+        .view((0, 0), (nd, nd))
+        .into_owned();
+    let oracle = methods.iter().find(|m| m.name == "oracle")?;
+    let (px, err): (Vec<_>, Vec<_>) = samples
+        .iter()
+        .zip(&oracle.errors)
+        .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
+        .unzip();
+    let mede = predict::predicted_mede(cfg, &cfg.parameterisation, &x, &cov, &px, &err)?;
+    let points = predict::gel_points(cfg, &values);
+    let p = predict::predicted_error(cfg, &values, &cfg.parameterisation, &x, &cov, 0.0, &points);
+    Some(SelfCheck {
+        name: "crb".into(),
+        predicted_mm: p.and_then(|p| finite(p.calibration_mm)),
+        predicted_mede_mm: finite(mede),
+        mede_mm: None,
+        worst_parameter: None,
+        worst_z: None,
+    })
+}
+
+fn self_check_table(rows: &[SelfCheck]) -> String {
+    let mut s = format!(
+        "{:<12} {:>15} {:>15} {:>10} {:>7}  largest |error| / std\n",
+        "calibration", "predicted (mm)", "pred. MEDE (mm)", "MEDE (mm)", "ratio"
+    );
+    let num = |x: Option<f64>| x.map_or("-".to_string(), |x| format!("{x:.5}"));
+    for r in rows {
+        let ratio = match (r.predicted_mede_mm, r.mede_mm) {
+            (Some(p), Some(m)) => format!("{:.2}", p / m),
+            _ => "-".into(),
+        };
+        let z = match (&r.worst_parameter, r.worst_z) {
+            (Some(n), Some(z)) => format!("{z:+.2} ({n})"),
+            _ => "-".into(),
+        };
+        s += &format!(
+            "{:<12} {:>15} {:>15} {:>10} {ratio:>7}  {z}\n",
+            r.name,
+            num(r.predicted_mm),
+            num(r.predicted_mede_mm),
+            num(r.mede_mm)
+        );
+    }
+    s
 }
 
 fn model_at(

@@ -466,6 +466,7 @@ mod tests {
                 source: CalibrationSource::Fresh,
                 method: "mbsc".into(),
                 residual: 0.0014,
+                predicted_error_mm: 0.004,
                 created: std::time::SystemTime::now(),
             },
             recalibrating: false,

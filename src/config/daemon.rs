@@ -102,6 +102,9 @@ pub struct RawGate {
     pub max_marker_distance_mm: Option<f64>,
     pub min_markers: Option<usize>,
     pub bound_margin: Option<f64>,
+    pub max_predicted_error_mm: Option<f64>,
+    pub max_residual_excess: Option<f64>,
+    /// Replaced by `max_predicted_error_mm`: refused by name rather than silently ignored.
     pub max_std_fraction: Option<f64>,
 }
 
@@ -165,9 +168,13 @@ pub struct QualityGate {
     pub min_markers: usize,
     /// A parameter closer than this fraction of its bound interval to a bound is pinned.
     pub bound_margin: f64,
-    /// A parameter's standard deviation above this fraction of its bound interval is
-    /// undetermined.
-    pub max_std_fraction: f64,
+    /// The predicted reconstruction error (mm, mean 3D error of a point of the gel from the
+    /// calibration's uncertainty) a calibration must stay under to be saved as good.
+    pub max_predicted_error_mm: f64,
+    /// The reprojection RMS may be at most this many times the noise floor (one frame's
+    /// detection noise over the square root of the frames averaged); far above it the model
+    /// does not describe the markers.
+    pub max_residual_excess: f64,
 }
 
 impl Default for QualityGate {
@@ -177,7 +184,8 @@ impl Default for QualityGate {
             max_marker_distance_mm: 0.1,
             min_markers: 50,
             bound_margin: 0.005,
-            max_std_fraction: 0.25,
+            max_predicted_error_mm: 0.05,
+            max_residual_excess: 50.0,
         }
     }
 }
@@ -233,6 +241,8 @@ pub struct StartupReference {
     /// Its values: what the daemon falls back to when there is no last good calibration.
     pub values: crate::sensor::Values,
     pub anchor: crate::calibration::mbsc::Anchor,
+    /// The calibration error its file predicts (mm), NaN where it does not say.
+    pub predicted_error_mm: f64,
 }
 
 /// Default rest frames averaged for a self-calibration. More help behind flat layers, where the
@@ -566,13 +576,24 @@ impl DaemonConfig {
                 .unwrap_or(dg.max_marker_distance_mm),
             min_markers: g.min_markers.unwrap_or(dg.min_markers),
             bound_margin: g.bound_margin.unwrap_or(dg.bound_margin),
-            max_std_fraction: g.max_std_fraction.unwrap_or(dg.max_std_fraction),
+            max_predicted_error_mm: g
+                .max_predicted_error_mm
+                .unwrap_or(dg.max_predicted_error_mm),
+            max_residual_excess: g.max_residual_excess.unwrap_or(dg.max_residual_excess),
         };
+        if g.max_std_fraction.is_some() {
+            p.push(Problem::new(
+                "gate.max_std_fraction",
+                "is no longer read: the gate judges the predicted reconstruction error instead \
+                 of each parameter's deviation (gate.max_predicted_error_mm, in mm); remove it",
+            ));
+        }
         for (k, v) in [
             ("gate.max_reprojection_px", gate.max_reprojection_px),
             ("gate.max_marker_distance_mm", gate.max_marker_distance_mm),
             ("gate.bound_margin", gate.bound_margin),
-            ("gate.max_std_fraction", gate.max_std_fraction),
+            ("gate.max_predicted_error_mm", gate.max_predicted_error_mm),
+            ("gate.max_residual_excess", gate.max_residual_excess),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 p.push(Problem::new(k, format!("{v} is not a non-negative number")));
@@ -626,6 +647,7 @@ impl DaemonConfig {
                 match crate::calibration::mbsc::Anchor::read(sensor, &path) {
                     Ok((f, anchor)) => Some(StartupReference {
                         path,
+                        predicted_error_mm: f.predicted_calibration_mm(),
                         method: f.method,
                         values: f.values,
                         anchor,

@@ -1,21 +1,20 @@
-//! The daemon's calibration decisions: averaging rest frames into MBSC observations, the quality
-//! gate a self-calibration must pass, the fallbacks (last good file, nominal values), and
-//! persisting a good result atomically.
+//! The daemon's calibration decisions: the quality gate a self-calibration must pass (its
+//! predicted reconstruction error and its residual against the noise floor), the choice between
+//! it and the fallbacks (last good file, reference, nominal values) by what each predicts, and
+//! persisting a good result atomically. The rest frames it calibrates on come from the marker
+//! front end's one averaging rule ([`crate::track::frontend::average_rest`]).
 
 use crate::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
+use crate::calibration::predict::{self, PredictedError};
 use crate::calibration::CalibrationFile;
 use crate::config::daemon::QualityGate;
 use crate::config::SensorConfig;
-use crate::geometry::{PixelPair, StereoModel, Vec2};
+use crate::geometry::StereoModel;
 use crate::pipeline::output::{CalibrationSource, CalibrationStatus};
 use crate::sensor::Values;
+use crate::track::RestMarkers;
 use std::path::Path;
 use std::time::SystemTime;
-
-/// A marker must be found in this fraction of the rest frames to be used.
-const SEEN_FRACTION: f64 = 0.8;
-/// A marker whose centre moves more than this between rest frames (px, RMS) is not at rest.
-pub const MAX_REST_JITTER_PX: f64 = 0.5;
 
 /// The calibration the pipeline reconstructs with: the model and where it came from.
 #[derive(Clone, Debug)]
@@ -23,77 +22,6 @@ pub struct Active {
     pub values: Values,
     pub model: StereoModel,
     pub status: CalibrationStatus,
-}
-
-/// Per-id mean pixel pairs of rest frames (`frames[k][id]`), for markers seen in most frames and
-/// steady across them.
-pub fn average_rest(frames: &[Vec<Option<PixelPair>>]) -> Vec<Option<PixelPair>> {
-    let ids = frames.iter().map(Vec::len).max().unwrap_or(0);
-    let need = ((frames.len() as f64 * SEEN_FRACTION).ceil() as usize).max(1);
-    (0..ids)
-        .map(|id| {
-            let seen: Vec<&PixelPair> = frames
-                .iter()
-                .filter_map(|f| f.get(id).and_then(Option::as_ref))
-                .collect();
-            if seen.len() < need {
-                return None;
-            }
-            let n = seen.len() as f64;
-            let mut mean = [0.0; 4];
-            for p in &seen {
-                for k in 0..4 {
-                    mean[k] += p[k] / n;
-                }
-            }
-            let var = seen
-                .iter()
-                .map(|p| (0..4).map(|k| (p[k] - mean[k]).powi(2)).sum::<f64>())
-                .sum::<f64>()
-                / n;
-            (var.sqrt() <= MAX_REST_JITTER_PX).then_some(mean)
-        })
-        .collect()
-}
-
-/// Ids of markers seen in most frames whose centres move more than the rest jitter across
-/// them: markers that are not at rest, which over several markers means the gel is touched.
-pub fn moving_markers(frames: &[Vec<Option<PixelPair>>]) -> Vec<u32> {
-    let steady = average_rest(frames);
-    let seen = seen_in_most(frames);
-    (0..seen.len())
-        .filter(|&id| seen[id].is_some() && steady.get(id).is_none_or(Option::is_none))
-        .map(|id| id as u32)
-        .collect()
-}
-
-/// Per-id pixel pairs of the latest frame that saw each marker, for markers seen in most
-/// frames: a rest shape when there is no still one (the gel stayed in contact), so that every
-/// marker is published and displacements are at least continuous.
-pub fn seen_in_most(frames: &[Vec<Option<PixelPair>>]) -> Vec<Option<PixelPair>> {
-    let ids = frames.iter().map(Vec::len).max().unwrap_or(0);
-    let need = ((frames.len() as f64 * SEEN_FRACTION).ceil() as usize).max(1);
-    (0..ids)
-        .map(|id| {
-            let mut seen = frames.iter().filter_map(|f| f.get(id).copied().flatten());
-            let count = seen.clone().count();
-            (count >= need).then(|| seen.next_back()).flatten()
-        })
-        .collect()
-}
-
-/// MBSC observations from averaged rest pixels.
-pub fn observations(rest: &[Option<PixelPair>]) -> Vec<Observation> {
-    rest.iter()
-        .enumerate()
-        .filter_map(|(id, p)| {
-            p.map(|p| Observation {
-                id: id as u32,
-                left: Vec2::new(p[0], p[1]),
-                right: Vec2::new(p[2], p[3]),
-            })
-        })
-        .collect()
 }
 
 /// Our MBSC with the weak prior towards the nominal design: on flat designs one direction of
@@ -113,17 +41,77 @@ pub fn self_calibrate(
     mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {}).map_err(|e| e.to_string())
 }
 
+/// What the gate makes of a self-calibration.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Verdict {
+    /// Good: used and saved.
+    Pass,
+    /// It fits the rest markers, but its predicted error is above the gate's (or a parameter is
+    /// pinned at a bound): used only where it still predicts better than the fallback, and not
+    /// saved as the last good calibration.
+    Doubtful(String),
+    /// It does not describe the markers (too few, residuals far above the noise floor): never
+    /// used.
+    Unfit(String),
+}
+
+/// A self-calibration with what the gate found.
+#[derive(Clone, Debug)]
+pub struct Judged {
+    pub outcome: Outcome,
+    /// Its predicted reconstruction error, `None` where the model cannot give it.
+    pub predicted: Option<PredictedError>,
+    /// The residual a perfect model would leave (px): one frame's detection noise over the
+    /// square root of the frames averaged; NaN if unknown (one frame).
+    pub noise_floor_px: f64,
+    pub verdict: Verdict,
+}
+
+impl Judged {
+    /// The predicted calibration error (mm), infinite where unknown.
+    pub fn predicted_mm(&self) -> f64 {
+        self.predicted
+            .map_or(f64::INFINITY, |p| p.calibration_mm)
+            .max(0.0)
+    }
+}
+
 /// `x <= max`, false for NaN (a missing figure fails the gate).
 fn within(x: f64, max: f64) -> bool {
     x <= max
 }
 
-/// Checks a self-calibration against the gate; the error says which test failed and by how much.
+/// Judges a self-calibration made from `rest`: it must use enough markers and fit them (the
+/// reprojection RMS under the gate's, and within `max_residual_excess` of the noise floor), and
+/// then its predicted reconstruction error must be within the gate's and no parameter pinned at
+/// its bound. Per-parameter deviations are not judged alone: a direction the markers cannot see
+/// that moves no point is harmless, one that moves points in depth shows in the prediction.
+pub fn judge(cfg: &SensorConfig, o: Outcome, rest: &RestMarkers, gate: &QualityGate) -> Judged {
+    let noise_floor_px = if rest.frames > 1 && rest.noise_px > 0.0 {
+        rest.noise_px / (rest.frames as f64).sqrt()
+    } else {
+        f64::NAN
+    };
+    let predicted = predict::of_outcome(cfg, &o, rest.noise_px);
+    let verdict = verdict(&o, predicted.as_ref(), noise_floor_px, gate);
+    Judged {
+        outcome: o,
+        predicted,
+        noise_floor_px,
+        verdict,
+    }
+}
+
 // `!(x <= limit)` on purpose: a NaN residual fails the gate.
 #[allow(clippy::neg_cmp_op_on_partial_ord)]
-pub fn check_gate(o: &Outcome, gate: &QualityGate) -> Result<(), String> {
+fn verdict(
+    o: &Outcome,
+    predicted: Option<&PredictedError>,
+    noise_floor_px: f64,
+    gate: &QualityGate,
+) -> Verdict {
     if o.markers_used < gate.min_markers {
-        return Err(format!(
+        return Verdict::Unfit(format!(
             "only {} markers used (the gate needs {})",
             o.markers_used, gate.min_markers
         ));
@@ -131,14 +119,22 @@ pub fn check_gate(o: &Outcome, gate: &QualityGate) -> Result<(), String> {
     let get = |k: &str| o.residuals.get(k).copied().unwrap_or(f64::NAN);
     let rms = get("reprojection_rms_px");
     if !within(rms, gate.max_reprojection_px) {
-        return Err(format!(
+        return Verdict::Unfit(format!(
             "reprojection RMS {rms:.4} px is above the gate's {} px",
             gate.max_reprojection_px
         ));
     }
+    if noise_floor_px.is_finite() && !within(rms, gate.max_residual_excess * noise_floor_px) {
+        return Verdict::Unfit(format!(
+            "reprojection RMS {rms:.4} px is {:.0} times the noise floor of {noise_floor_px:.4} px \
+             (the gate allows {}): the model does not describe these markers",
+            rms / noise_floor_px,
+            gate.max_residual_excess
+        ));
+    }
     let dist = get("marker_distance_mm");
     if !within(dist, gate.max_marker_distance_mm) {
-        return Err(format!(
+        return Verdict::Unfit(format!(
             "mean marker distance {dist:.4} mm is above the gate's {} mm",
             gate.max_marker_distance_mm
         ));
@@ -148,20 +144,67 @@ pub fn check_gate(o: &Outcome, gate: &QualityGate) -> Result<(), String> {
         let x = o.x.get(k).copied().unwrap_or(f64::NAN);
         let margin = gate.bound_margin * width;
         if !(x - p.lower > margin && p.upper - x > margin) {
-            return Err(format!(
+            return Verdict::Doubtful(format!(
                 "`{}` = {x:.5} is pinned at its bound [{}, {}]",
                 p.name, p.lower, p.upper
             ));
         }
-        let s = o.std.get(k).copied().unwrap_or(f64::NAN);
-        if !within(s, gate.max_std_fraction * width) {
-            return Err(format!(
-                "`{}` is undetermined: standard deviation {s:.4} is above {} of its bound interval",
-                p.name, gate.max_std_fraction
-            ));
-        }
     }
-    Ok(())
+    match predicted {
+        None => Verdict::Doubtful("its reconstruction error cannot be predicted".into()),
+        Some(p) if !p.calibration_mm.is_finite() => Verdict::Doubtful(
+            "a parameter that moves the points is not determined by the markers: the predicted \
+             error is unbounded"
+                .into(),
+        ),
+        Some(p) if !within(p.calibration_mm, gate.max_predicted_error_mm) => {
+            Verdict::Doubtful(format!(
+                "predicted reconstruction error {:.4} mm is above the gate's {} mm",
+                p.calibration_mm, gate.max_predicted_error_mm
+            ))
+        }
+        Some(_) => Verdict::Pass,
+    }
+}
+
+/// Whether to use a judged self-calibration rather than the fallback the daemon would take
+/// instead (whose predicted error is `fallback_mm`: the last good file's, the reference's, or
+/// the nominal values' from the design's prior; NaN when a file does not say): a pass always, a
+/// doubtful one only where it predicts a smaller error, so that the daemon never publishes with a
+/// worse calibration than the one it has, nor falls back to nominal values its fit beats.
+pub fn use_fresh(j: &Judged, fallback_mm: f64) -> bool {
+    match &j.verdict {
+        Verdict::Pass => true,
+        Verdict::Unfit(_) => false,
+        Verdict::Doubtful(_) => j.predicted_mm() < fallback_mm,
+    }
+}
+
+/// The calibration the start-up would fall back to, named, and its predicted error (mm): the
+/// last good file (NaN if it does not say), else the reference, else the nominal values.
+pub fn fallback_prediction(cfg: &crate::config::daemon::DaemonConfig) -> (String, f64) {
+    let s = &cfg.sensor;
+    if let Ok((a, _)) = last_good_file(s, &cfg.calibration_file) {
+        return (
+            format!(
+                "the last good calibration {}",
+                cfg.calibration_file.display()
+            ),
+            a.status.predicted_error_mm,
+        );
+    }
+    if let Some(r) = &cfg.reference {
+        return (
+            format!("the reference calibration {}", r.path.display()),
+            r.predicted_error_mm,
+        );
+    }
+    ("the nominal values".to_string(), nominal_predicted_mm(s))
+}
+
+/// The predicted error (mm) of the nominal values, their uncertainty the design's prior.
+pub fn nominal_predicted_mm(cfg: &SensorConfig) -> f64 {
+    predict::of_nominal(cfg, 0.0).map_or(f64::INFINITY, |p| p.calibration_mm)
 }
 
 /// The residual the daemon reports for a calibration (mean marker distance, mm).
@@ -201,6 +244,7 @@ pub fn nominal(cfg: &SensorConfig) -> Active {
             source: CalibrationSource::Nominal,
             method: "nominal".into(),
             residual: f64::NAN,
+            predicted_error_mm: nominal_predicted_mm(cfg),
             created: SystemTime::now(),
         },
     }
@@ -328,12 +372,13 @@ pub fn last_good_file(
     path: &Path,
 ) -> Result<(Active, CalibrationFile), String> {
     let f = CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
-    let status = file_status(
+    let mut status = file_status(
         path,
         &f.method,
         residual_of(&f.residuals),
         CalibrationSource::LastGood,
     );
+    status.predicted_error_mm = f.predicted_calibration_mm();
     let a = active(cfg, &f.values, status).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((a, f))
 }
@@ -349,6 +394,7 @@ pub fn file_status(
         source,
         method: method.to_string(),
         residual,
+        predicted_error_mm: f64::NAN,
         created: std::fs::metadata(path)
             .and_then(|m| m.modified())
             .unwrap_or_else(|_| SystemTime::now()),

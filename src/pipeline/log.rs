@@ -31,7 +31,7 @@ pub fn health_line(h: &Health, contact: bool) -> String {
     let residual = residual_text(c);
     format!(
         "{:.1} fps, {}/{} markers{}, latency p50 {:.2} ms p99 {:.2} ms, {} dropped, {} skipped, \
-         calibration {} ({source}, residual {residual}){}",
+         calibration {} ({source}, residual {residual}, predicted error {}){}",
         h.frame_rate_hz,
         h.markers_tracked,
         h.markers_total,
@@ -41,6 +41,7 @@ pub fn health_line(h: &Health, contact: bool) -> String {
         h.frames_dropped,
         h.frames_skipped,
         c.method,
+        predicted_text(c),
         if h.recalibrating {
             ", recalibrating"
         } else {
@@ -66,6 +67,17 @@ pub fn residual_text(c: &CalibrationStatus) -> String {
         format!("{:.4} mm", c.residual)
     } else if c.source == CalibrationSource::Nominal {
         "n/a (nominal)".into()
+    } else {
+        "n/a".into()
+    }
+}
+
+/// A calibration's predicted error for a person: "0.0123 mm", "unbounded", or "n/a".
+pub fn predicted_text(c: &CalibrationStatus) -> String {
+    if c.predicted_error_mm.is_finite() {
+        format!("{:.4} mm", c.predicted_error_mm)
+    } else if c.predicted_error_mm.is_infinite() {
+        "unbounded".into()
     } else {
         "n/a".into()
     }

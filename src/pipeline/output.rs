@@ -68,6 +68,10 @@ pub struct CalibrationStatus {
     pub method: String,
     /// Residual of the calibration (RMS, mm for MBSC); NaN when there is none.
     pub residual: f64,
+    /// The mean 3D error (mm) the calibration's own uncertainty puts on points of the gel
+    /// ([`crate::calibration::predict`]); NaN where it is not known (a file without it), infinite
+    /// where unbounded.
+    pub predicted_error_mm: f64,
     /// When the calibration was made (its file's timestamp; start-up for nominal).
     pub created: SystemTime,
 }

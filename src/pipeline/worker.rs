@@ -9,13 +9,13 @@ use super::output::{
 };
 use super::queue::{DropQueue, Pop};
 use super::Shared;
-use crate::calibration::mbsc::Outcome;
+
 use crate::calibration::CalibrationFile;
 use crate::config::daemon::{DaemonConfig, StartupPolicy};
 use crate::detect::markers::{Blob, Detector, DetectorParams};
 use crate::geometry::{PixelPair, Vec3};
 use crate::source::Frame;
-use crate::track::{Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
+use crate::track::{average_rest, Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -35,7 +35,7 @@ enum Recal {
     /// MBSC running on another thread.
     Running {
         reply: tokio::sync::oneshot::Sender<CommandReply>,
-        result: mpsc::Receiver<Result<(Active, Outcome), String>>,
+        result: mpsc::Receiver<Result<Fresh, String>>,
         thread: std::thread::JoinHandle<()>,
     },
 }
@@ -288,7 +288,7 @@ impl Worker {
         let Some(frames) = self.startup.as_mut() else {
             return;
         };
-        let moving = calibrate::moving_markers(frames);
+        let moving = average_rest(frames).moving;
         if moving.len() < self.cfg.contact.min_markers {
             if self.startup_contact.take().is_some() {
                 tracing::info!("start-up: the gel is still now");
@@ -301,7 +301,7 @@ impl Worker {
             "gel appears to be in contact at start-up: {} markers moved more than {} px \
              across {} frames",
             moving.len(),
-            calibrate::MAX_REST_JITTER_PX,
+            crate::track::frontend::MAX_REST_MOTION_PX,
             frames.len()
         );
         let waited = self.startup_began.map_or(Duration::ZERO, |t| t.elapsed());
@@ -328,10 +328,11 @@ impl Worker {
     /// Ends the start-up on `frames`: rest shape, calibration by policy. `in_contact` says the
     /// gel never came to rest in time: no self-calibration then, the fallbacks instead.
     fn finish_startup(&mut self, frames: &[Vec<Option<PixelPair>>], in_contact: Option<String>) {
+        let found = average_rest(frames);
         let rest = if in_contact.is_some() {
-            calibrate::seen_in_most(frames)
+            found.latest.clone()
         } else {
-            calibrate::average_rest(frames)
+            found.pixels()
         };
         self.ids = (0..rest.len() as u32)
             .filter(|&id| rest[id as usize].is_some())
@@ -358,12 +359,13 @@ impl Worker {
                 }
                 Err(e) => {
                     let reference = cfg.reference.as_ref().and_then(|r| {
-                        let status = calibrate::file_status(
+                        let mut status = calibrate::file_status(
                             &r.path,
                             &r.method,
                             f64::NAN,
                             crate::pipeline::output::CalibrationSource::Reference,
                         );
+                        status.predicted_error_mm = r.predicted_error_mm;
                         calibrate::active(s, &r.values, status)
                             .ok()
                             .map(|a| (a, r.path.display().to_string()))
@@ -423,21 +425,28 @@ impl Worker {
                 Err(e) => fallback(format!("start-up policy `last_good`: {e}")),
             },
             (StartupPolicy::SelfCalibrate, None) => {
-                let obs = calibrate::observations(&rest);
-                match fresh(&cfg, &obs) {
-                    Ok((a, o)) => {
+                match fresh(&cfg, &found, calibrate::fallback_prediction(&cfg)) {
+                    Ok(f) => {
+                        let o = &f.judged.outcome;
                         tracing::info!(
-                            "self-calibration passed the gate: residual {:.4} mm, reprojection \
-                             {:.4} px, {} markers, {:.2} s",
-                            a.status.residual,
+                            "self-calibration {}: residual {:.4} mm, reprojection {:.4} px \
+                             (noise floor {:.4} px), {} markers, predicted error {}, {:.2} s",
+                            if f.warning.is_none() {
+                                "passed the gate"
+                            } else {
+                                "used"
+                            },
+                            f.active.status.residual,
                             o.residuals
                                 .get("reprojection_rms_px")
                                 .copied()
                                 .unwrap_or(f64::NAN),
+                            f.judged.noise_floor_px,
                             o.markers_used,
+                            crate::pipeline::log::predicted_text(&f.active.status),
                             o.seconds
                         );
-                        (a, None)
+                        (f.active, f.warning)
                     }
                     Err(e) => fallback(format!("self-calibration failed: {e}")),
                 }
@@ -535,13 +544,17 @@ impl Worker {
         else {
             return;
         };
-        let obs = calibrate::observations(&calibrate::average_rest(&frames));
+        let rest = average_rest(&frames);
         let cfg = self.cfg.clone();
+        let current = (
+            "the current calibration".to_string(),
+            self.active.status.predicted_error_mm,
+        );
         let (tx, rx) = mpsc::channel();
         let spawned = std::thread::Builder::new()
             .name("gelstereo-recal".into())
             .spawn(move || {
-                let _ = tx.send(fresh(&cfg, &obs));
+                let _ = tx.send(fresh(&cfg, &rest, current));
             });
         match spawned {
             Ok(thread) => {
@@ -575,18 +588,24 @@ impl Worker {
         let _ = thread.join();
         self.shared.recalibrating.store(false, Ordering::Relaxed);
         let answer = match r {
-            Ok((a, o)) => {
+            Ok(f) => {
+                let o = &f.judged.outcome;
                 let msg = format!(
-                    "recalibrated: residual {:.4} mm, reprojection {:.4} px, {} markers",
-                    a.status.residual,
+                    "recalibrated: residual {:.4} mm, reprojection {:.4} px, {} markers, \
+                     predicted error {}{}",
+                    f.active.status.residual,
                     o.residuals
                         .get("reprojection_rms_px")
                         .copied()
                         .unwrap_or(f64::NAN),
-                    o.markers_used
+                    o.markers_used,
+                    crate::pipeline::log::predicted_text(&f.active.status),
+                    f.warning
+                        .as_ref()
+                        .map_or(String::new(), |w| format!(" ({w})"))
                 );
                 tracing::info!("{msg}");
-                self.set_active(a, None);
+                self.set_active(f.active, f.warning);
                 CommandReply {
                     success: true,
                     message: msg,
@@ -603,11 +622,22 @@ impl Worker {
     }
 }
 
-/// MBSC, the gate, and persisting a good result: the active calibration it gives.
+/// A self-calibration the daemon uses.
+struct Fresh {
+    active: Active,
+    judged: calibrate::Judged,
+    /// Why it is used although the gate doubts it (it predicts better than the fallback).
+    warning: Option<String>,
+}
+
+/// MBSC, the gate, the choice against the fallback (named, with its predicted error in mm), and
+/// persisting a good result: the active calibration it gives.
 fn fresh(
     cfg: &DaemonConfig,
-    obs: &[crate::calibration::mbsc::Observation],
-) -> Result<(Active, Outcome), String> {
+    rest: &crate::track::RestMarkers,
+    fallback: (String, f64),
+) -> Result<Fresh, String> {
+    let obs = &rest.observations;
     let s = &cfg.sensor;
     let anchor = cfg.reference.as_ref().map(|r| {
         tracing::info!(
@@ -639,8 +669,26 @@ fn fresh(
             }),
         )
     };
-    calibrate::check_gate(&o, &cfg.gate)
-        .map_err(|e| format!("the quality gate rejects it: {e}"))?;
+    let judged = calibrate::judge(s, o, rest, &cfg.gate);
+    let (fallback_name, fallback_mm) = fallback;
+    let predicted = judged.predicted_mm();
+    let warning = match &judged.verdict {
+        calibrate::Verdict::Pass => None,
+        calibrate::Verdict::Unfit(why) => {
+            return Err(format!("the quality gate rejects it: {why}"));
+        }
+        calibrate::Verdict::Doubtful(why) if !calibrate::use_fresh(&judged, fallback_mm) => {
+            return Err(format!(
+                "the quality gate doubts it ({why}), and it predicts no smaller an error \
+                 ({predicted:.4} mm) than {fallback_name} ({fallback_mm:.4} mm)"
+            ));
+        }
+        calibrate::Verdict::Doubtful(why) => Some(format!(
+            "self-calibration used although {why}: that is still below the predicted error of \
+             {fallback_name} ({fallback_mm:.4} mm); not saved as the last good calibration"
+        )),
+    };
+    let o = &judged.outcome;
     let a = calibrate::active(
         s,
         &o.values,
@@ -648,18 +696,28 @@ fn fresh(
             source: CalibrationSource::Fresh,
             method: o.method.to_string(),
             residual: calibrate::residual_of(&o.residuals),
+            predicted_error_mm: predicted,
             created: SystemTime::now(),
         },
     )?;
-    if cfg.persist {
+    if let Some(w) = &warning {
+        tracing::warn!("{w}");
+    } else if cfg.persist {
         let path = &cfg.calibration_file;
         // A good calibration is used even when it cannot be saved; the next start-up redoes it.
-        match CalibrationFile::from_outcome(&s.id, &o).write_atomic(path) {
+        match CalibrationFile::from_outcome(&s.id, o)
+            .with_prediction(judged.predicted)
+            .write_atomic(path)
+        {
             Ok(()) => tracing::info!("calibration saved to {}", path.display()),
             Err(e) => tracing::error!("the calibration is used but not saved: {e}"),
         }
     }
-    Ok((a, o))
+    Ok(Fresh {
+        active: a,
+        judged,
+        warning,
+    })
 }
 
 fn refuse(why: &str) -> CommandReply {

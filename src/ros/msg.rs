@@ -197,7 +197,7 @@ pub struct DiagnosticArray {
 }
 
 /// The key-value keys of the pipeline's diagnostic status, in the order published.
-pub const DIAGNOSTIC_KEYS: [&str; 15] = [
+pub const DIAGNOSTIC_KEYS: [&str; 16] = [
     "source",
     "frame rate (Hz)",
     "latency p50 (ms)",
@@ -211,6 +211,7 @@ pub const DIAGNOSTIC_KEYS: [&str; 15] = [
     "calibration method",
     "calibration source",
     "calibration residual (mm)",
+    "calibration predicted error (mm)",
     "calibration age (s)",
     "recalibrating",
 ];
@@ -250,6 +251,9 @@ impl DiagnosticArray {
             cal.method.clone(),
             source.into(),
             residual,
+            crate::pipeline::log::predicted_text(cal)
+                .trim_end_matches(" mm")
+                .to_string(),
             age,
             health.recalibrating.to_string(),
         ];
@@ -604,6 +608,7 @@ mod tests {
                 source: CalibrationSource::Nominal,
                 method: "nominal".into(),
                 residual: f64::NAN,
+                predicted_error_mm: f64::NAN,
                 created: UNIX_EPOCH + Duration::from_secs(1_700_000_000),
             },
             recalibrating: false,

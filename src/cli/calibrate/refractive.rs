@@ -4,6 +4,7 @@
 
 use crate::calibration::mbsc::{self, MbscOptions, Method, Outcome};
 use crate::calibration::observe;
+use crate::calibration::predict::PredictedError;
 use crate::calibration::ummr::{self, UmmrOptions, Weights};
 use crate::calibration::CalibrationFile;
 use crate::cli::{CliResult, Failure, SensorArgs};
@@ -190,7 +191,7 @@ pub(crate) fn rest_observations(
     cfg: &SensorConfig,
     values: &crate::sensor::Values,
     frames: usize,
-) -> CliResult<Vec<mbsc::Observation>> {
+) -> CliResult<crate::track::RestMarkers> {
     let model = cfg.model_at(values).map_err(|e| {
         Failure::usage(anyhow!(
             "the calibrated values do not give a valid sensor: {e}"
@@ -198,15 +199,18 @@ pub(crate) fn rest_observations(
     })?;
     let n = rec.len().min(frames.max(1));
     let b = bar(n as u64, "rest markers", "frames");
-    let rest = observe::rest_markers(rec, cfg, values, &model, frames, |_| b.inc(1))
+    let found = observe::rest_markers(rec, cfg, values, &model, frames, |_| b.inc(1))
         .map_err(|e| Failure::usage(anyhow!("{}: {e}", rec.dir().display())))?;
     b.finish_and_clear();
+    let rest = found.rest;
     eprintln!(
-        "{}: {} markers in both images, averaged over {} of {} frames",
+        "{}: {} markers at rest in both images, averaged over {} of {} frames (detection noise \
+         {:.4} px per frame)",
         rec.dir().display(),
         rest.observations.len(),
-        rest.frames_used,
-        rest.frames
+        found.frames_used,
+        found.frames,
+        rest.noise_px
     );
     // Markers that move are pressed (or mistracked): their means are no rest shape. Three are
     // the daemon's default contact threshold; one or two are usually a marker at the rim.
@@ -214,10 +218,10 @@ pub(crate) fn rest_observations(
         let ids: Vec<String> = rest.moving.iter().take(8).map(u32::to_string).collect();
         eprintln!(
             "warning: {}: {} markers moved more than {} px between frames (ids {}{}): the gel \
-             does not look at rest, and the calibration will be biased",
+             does not look at rest: they are left out",
             rec.dir().display(),
             rest.moving.len(),
-            observe::MAX_REST_MOTION_PX,
+            crate::track::frontend::MAX_REST_MOTION_PX,
             ids.join(", "),
             if rest.moving.len() > ids.len() {
                 ", ..."
@@ -226,7 +230,7 @@ pub(crate) fn rest_observations(
             }
         );
     }
-    Ok(rest.observations)
+    Ok(rest)
 }
 
 /// Moving markers that make a warning: the daemon's default contact threshold.
@@ -300,7 +304,7 @@ pub(crate) fn run_ummr(
 }
 
 /// The final table: parameters with bounds and standard deviations, then the residuals.
-pub(crate) fn outcome_table(o: &Outcome) -> String {
+pub(crate) fn outcome_table(o: &Outcome, predicted: Option<&PredictedError>) -> String {
     let mut s = format!(
         "{}: {} generations, {} evaluations, {:.3} s, {} observations used\n\n",
         o.method, o.generations, o.evaluations, o.seconds, o.markers_used
@@ -311,7 +315,13 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
     );
     let ambiguity = o.ambiguity();
     for (k, p) in o.parameterisation.params.iter().enumerate() {
-        let std = o.std.get(k).copied().unwrap_or(f64::INFINITY);
+        // A design parameter's deviation includes the other solutions' spread (the covariance's).
+        let local = o.std.get(k).copied().unwrap_or(f64::INFINITY);
+        let std = if k < o.covariance.nrows() {
+            local.max(o.covariance[(k, k)].sqrt())
+        } else {
+            local
+        };
         let width = p.upper - p.lower;
         let at_bound =
             (o.x[k] - p.lower).abs() < 1e-3 * width || (p.upper - o.x[k]).abs() < 1e-3 * width;
@@ -371,6 +381,20 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
               a calibration of the sensor's materials can: `calibrate mbsc --near <that file>`, \
               or the daemon's last good calibration, then takes the nearest\n";
     }
+    s += &match predicted {
+        Some(p) if p.total_mm.is_finite() => format!(
+            "\npredicted reconstruction error (mean 3D error of a point of the gel, at rest or \
+             pressed): {:.4} mm from the calibration (the same in every frame), {:.4} mm from one \
+             frame's detection noise ({:.4} px), {:.4} mm in all\n",
+            p.calibration_mm, p.detection_mm, p.noise_px, p.total_mm
+        ),
+        Some(_) => "\npredicted reconstruction error: unbounded (a parameter that moves the \
+                    points is not determined by the data)\n"
+            .to_string(),
+        None => "\npredicted reconstruction error: not available (the model at these values \
+                 cannot reconstruct the gel's points)\n"
+            .to_string(),
+    };
     s += "\nresiduals:\n";
     for (k, v) in &o.residuals {
         s += &format!("  {k:<28} {v:.6}\n");
@@ -379,8 +403,25 @@ pub(crate) fn outcome_table(o: &Outcome) -> String {
 }
 
 /// Writes an outcome as the calibration file (atomically, keeping the last good one).
-pub(crate) fn write_calibration(cfg: &SensorConfig, o: &Outcome, path: &Path) -> CliResult {
-    CalibrationFile::from_outcome(&cfg.id, o).write_atomic(path)?;
+pub(crate) fn write_calibration(
+    cfg: &SensorConfig,
+    o: &Outcome,
+    predicted: Option<PredictedError>,
+    path: &Path,
+) -> CliResult {
+    CalibrationFile::from_outcome(&cfg.id, o)
+        .with_prediction(predicted)
+        .write_atomic(path)?;
+    Ok(())
+}
+
+/// Prints an outcome's table and writes its calibration file, with its predicted error for
+/// detections of `noise_px` per frame.
+fn report_and_write(cfg: &SensorConfig, o: &Outcome, noise_px: f64, path: &Path) -> CliResult {
+    let predicted = crate::calibration::predict::of_outcome(cfg, o, noise_px);
+    print!("{}", outcome_table(o, predicted.as_ref()));
+    write_calibration(cfg, o, predicted, path)?;
+    println!("\nwrote {}", path.display());
     Ok(())
 }
 
@@ -453,13 +494,17 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
             warn_if_other_sensor(&cfg, rest);
             rest_observations(rest, &cfg, &cfg.values, a.rest_frames)?
         }
-        None => Vec::new(),
+        None => Default::default(),
     };
-    let o = run_ummr(&cfg, &views, weights, a.on_contact, &markers, a.seed)?;
-    print!("{}", outcome_table(&o));
-    write_calibration(&cfg, &o, &a.out)?;
-    println!("\nwrote {}", a.out.display());
-    Ok(())
+    let o = run_ummr(
+        &cfg,
+        &views,
+        weights,
+        a.on_contact,
+        &markers.observations,
+        a.seed,
+    )?;
+    report_and_write(&cfg, &o, markers.noise_px, &a.out)
 }
 
 pub fn mbsc(a: MbscArgs) -> CliResult {
@@ -511,8 +556,8 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
             an.std.len()
         );
     }
-    let obs = rest_observations(&rec, &cfg, &values, a.frames)?;
-    let mut o = run_mbsc(&cfg, &obs, method, a.seed, anchor)?;
+    let rest = rest_observations(&rec, &cfg, &values, a.frames)?;
+    let mut o = run_mbsc(&cfg, &rest.observations, method, a.seed, anchor)?;
     if let (Some(f), Some(p)) = (&near, &a.near) {
         let before = o.x.clone();
         let undecided = f.parameters.iter().any(|q| !q.alternatives.is_empty());
@@ -542,8 +587,5 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
             );
         }
     }
-    print!("{}", outcome_table(&o));
-    write_calibration(&cfg, &o, &a.out)?;
-    println!("\nwrote {}", a.out.display());
-    Ok(())
+    report_and_write(&cfg, &o, rest.noise_px, &a.out)
 }

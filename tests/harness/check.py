@@ -1,0 +1,58 @@
+#!/usr/bin/env python3
+"""Bounds on gelstereo's results on the independent harness's images (tests/harness/run.sh).
+
+For each design: the daemon's start-up must calibrate (never fall back to nominal values its fit
+beats); `evaluate`'s MBSC must beat the nominal values, be within RATIO of the oracle (the true
+parameters on the same detections; None where the design is information-limited, see
+BENCHMARKS.md), predict its own MEDE within a factor PREDICTED, and report deviations that cover
+its parameter errors (|error| <= Z sigma). Prints every figure it judges, then what failed.
+"""
+import json
+import sys
+from pathlib import Path
+
+# design: (largest MBSC MEDE / oracle, or None where information-limited)
+RATIO = {"tip": None, "biotip": 1.3, "palm1": 1.3, "palm2": 1.3}
+PREDICTED = 2.0  # predicted MEDE within this factor of the measured one
+Z = 3.0  # largest |parameter error| / reported deviation
+
+
+def main() -> int:
+    out = Path(sys.argv[1])
+    failures = []
+    for s in sys.argv[2:]:
+        log = (out / f"{s}-run.log").read_text(errors="replace")
+        started = [l for l in log.splitlines() if "self-calibration" in l]
+        print(f"{s}: start-up: " + (started[-1].strip() if started else "(no self-calibration line)"))
+        if "NOMINAL" in log or not any(
+            k in log for k in ("self-calibration passed the gate", "self-calibration used")
+        ):
+            failures.append(f"{s}: the daemon's start-up did not use its self-calibration (see {out}/{s}-run.log)")
+        rep = json.loads((out / f"{s}-evaluate.json").read_text())
+        methods = {m["name"]: m for m in rep["methods"]}
+        checks = {c["name"]: c for c in rep["calibrations"]}
+        mbsc, nominal, oracle = methods["mbsc"], methods["nominal"], methods["oracle"]
+        c = checks["mbsc"]
+        print(
+            f"{s}: MEDE mbsc {mbsc['mede_mm']:.4f} mm ({mbsc['ratio_to_oracle']:.2f}x oracle "
+            f"{oracle['mede_mm']:.4f}), nominal {nominal['mede_mm']:.4f} mm; predicted MEDE "
+            f"{c['predicted_mede_mm']}, predicted calibration error {c['predicted_mm']}; largest "
+            f"|error|/std {c['worst_z']} ({c['worst_parameter']})"
+        )
+        if not mbsc["mede_mm"] < nominal["mede_mm"]:
+            failures.append(f"{s}: MBSC does not beat the nominal values")
+        limit = RATIO[s]
+        if limit is not None and not mbsc["ratio_to_oracle"] <= limit:
+            failures.append(f"{s}: MBSC at {mbsc['ratio_to_oracle']:.2f}x the oracle (bound {limit}x)")
+        p = c["predicted_mede_mm"]
+        if p is None or not (1 / PREDICTED <= p / mbsc["mede_mm"] <= PREDICTED):
+            failures.append(f"{s}: predicted MEDE {p} not within {PREDICTED}x of the measured {mbsc['mede_mm']:.4f}")
+        if c["worst_z"] is None or abs(c["worst_z"]) > Z:
+            failures.append(f"{s}: {c['worst_parameter']} is off by {c['worst_z']} reported sigma (bound {Z})")
+    for f in failures:
+        print("FAILED:", f)
+    return 1 if failures else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
