@@ -212,7 +212,7 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
             let fresh = rest_observations(&cfg, &truth, seed + 100, 10);
             // As the daemon runs it.
             let start_up = |obs: &[mbsc::Observation], anchor: Option<&mbsc::Anchor>| {
-                self_calibrate(&cfg, obs, anchor).unwrap().values
+                self_calibrate(&cfg, obs, None, anchor).unwrap().values
             };
             let ratio =
                 |v: &gelstereo::sensor::Values| mede(&cfg.model_at(v).unwrap(), &pts) / oracle;
@@ -246,4 +246,51 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
             );
         }
     }
+}
+
+/// Issue 14, item 6: boards pressed in at shallow tilts, as a hand may press them, do not
+/// determine the gel's index, and the joint calibration must say so from the information in the
+/// data instead of returning the index with a small deviation; boards at the scene's default tilt
+/// do determine it. Tip, seed 1, 20 boards, 32 rest frames.
+#[test]
+fn the_joint_calibration_says_whether_the_boards_determine_the_gel_index() {
+    let cfg = SensorConfig::builtin("tip").unwrap();
+    let square = cfg.board.unwrap().square;
+    let (truth, obs) = true_sensor_frames(&cfg, 1, 32);
+    let mu2_true = truth.get("mu2").unwrap();
+    let gel = |tilt: f64| {
+        let views = board_views(&cfg, &truth, 20, tilt, 2.5, 1);
+        let o = ummr::calibrate_joint(
+            &cfg,
+            &views,
+            square,
+            Weights::full(&cfg),
+            &obs,
+            &UmmrOptions::default(),
+            |_, _| {},
+        )
+        .unwrap();
+        let k = o.parameterisation.names().position(|n| n == "mu2").unwrap();
+        let (_, boards_sd, determined) = ummr::board_determinacy(&o)
+            .into_iter()
+            .find(|r| r.0 == "mu2")
+            .unwrap();
+        let tilt_seen = o.residuals["boards_max_tilt_deg"];
+        eprintln!(
+            "tilt {tilt}: mu2 {:.5} (truth {mu2_true:.5}, reported std {:.5}), boards alone \
+             {boards_sd:.5}, seen tilt {tilt_seen:.1} deg, determined {determined}",
+            o.x[k], o.std[k]
+        );
+        // Whatever the boards determine, the reported deviation covers the error.
+        assert!(
+            (o.x[k] - mu2_true).abs() <= 3.0 * o.std[k],
+            "tilt {tilt}: mu2 {} vs {mu2_true}, std {}",
+            o.x[k],
+            o.std[k]
+        );
+        assert!(tilt_seen <= tilt + 1.0, "{tilt_seen} vs {tilt}");
+        determined
+    };
+    assert!(gel(10.0), "boards at 10 degrees determine the gel index");
+    assert!(!gel(1.0), "boards within 1 degree do not");
 }

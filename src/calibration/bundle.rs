@@ -110,6 +110,13 @@ pub struct Solution {
     pub std: Vec<f64>,
     /// The covariance those deviations come from.
     pub covariance: super::solve::Covariance,
+    /// The design parameters' deviations from the boards alone (the markers' rows left out), at
+    /// the same solution and noise: what the boards determine by themselves (infinite where they
+    /// leave a direction open, as behind a flat plate always for its distance).
+    pub boards_std: Vec<f64>,
+    /// The largest angle (degrees) between a board's normal and the optical axis: how far the
+    /// boards were tilted against the image plane, which is what lets them see the gel's index.
+    pub max_tilt_deg: f64,
     pub poses: Vec<Pose>,
     /// Estimated pixel noise (per axis) of the board corners and of the rest markers.
     pub board_noise_px: f64,
@@ -444,11 +451,28 @@ impl<'a> Problem<'a> {
             .jacobian(&x, &poses, 1.0 / sb, 1.0 / sm)
             .ok_or(BundleError::BadStart)?;
         let covariance = super::solve::covariance(&(j.transpose() * &j), 1.0, x.len());
+        let boards_std = match self.jacobian(&x, &poses, 1.0 / sb, 0.0) {
+            Some(jb) => super::solve::covariance(&(jb.transpose() * &jb), 1.0, x.len()).std,
+            None => vec![f64::INFINITY; x.len()],
+        };
+        let max_tilt_deg = poses
+            .iter()
+            .map(|p| {
+                (p.q * Vec3::z())
+                    .z
+                    .abs()
+                    .clamp(0.0, 1.0)
+                    .acos()
+                    .to_degrees()
+            })
+            .fold(0.0, f64::max);
         let nb = self.board_rows();
         let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
         Ok(Solution {
             std: covariance.std.clone(),
             covariance,
+            boards_std,
+            max_tilt_deg,
             board_rms_px: rms(&r[..nb]),
             marker_rms_px: rms(&r[nb..]),
             x,

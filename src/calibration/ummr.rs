@@ -16,6 +16,35 @@ use crate::sensor::params::Parameterisation;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+/// Residual keys `boards_alone_std_<parameter>`: each design parameter's deviation from the boards
+/// alone in a joint calibration (the markers' rows left out), with `boards_max_tilt_deg`.
+pub const BOARDS_ALONE_PREFIX: &str = "boards_alone_std_";
+
+/// A refractive index the boards determine to better than this (standard deviation) is
+/// determined by them: an index error of 0.005 moves a point 3 mm deep in the gel by about
+/// 0.01 mm, a fifth of a typical probe error.
+pub const INDEX_DETERMINED: f64 = 0.005;
+
+/// Whether the boards of a UMMR or joint calibration determine each refractive index by
+/// themselves: `(name, boards-alone deviation, determined)` for every index parameter (`mu*`).
+/// From boards only (no rest markers) the outcome's own deviations are the boards'.
+pub fn board_determinacy(o: &Outcome) -> Vec<(String, f64, bool)> {
+    o.parameterisation
+        .params
+        .iter()
+        .enumerate()
+        .filter(|(_, p)| p.name.starts_with("mu"))
+        .map(|(k, p)| {
+            let sd = o
+                .residuals
+                .get(&format!("{BOARDS_ALONE_PREFIX}{}", p.name))
+                .copied()
+                .unwrap_or_else(|| o.std.get(k).copied().unwrap_or(f64::INFINITY));
+            (p.name.clone(), sd, sd <= INDEX_DETERMINED)
+        })
+        .collect()
+}
+
 /// One inner corner of a board seen in both images.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BoardCorner {
@@ -547,6 +576,9 @@ pub fn calibrate_joint(
     // every board's pose, so boards held to the contact plane keep the terms' answer.
     let nd = cfg.parameterisation.len();
     let (mut x, mut std, mut bundle_terms) = (x, lm.std, None);
+    // What the boards determine by themselves (with rest markers: the bundle's boards-only
+    // information), for `board_determinacy`.
+    let mut boards_alone: Vec<(String, f64)> = Vec::new();
     let mut covariance = lm.covariance.block(nd);
     if !rest.is_empty() && opts.bundle && !opts.board_on_contact {
         match bundle::Problem::new(cfg, input_views, square, markers)
@@ -554,15 +586,40 @@ pub fn calibrate_joint(
         {
             Ok(s) => {
                 bundle_terms = Some((s.board_rms_px, s.marker_rms_px));
+                for (p, sd) in cfg.parameterisation.params.iter().zip(&s.boards_std) {
+                    boards_alone.push((p.name.clone(), *sd));
+                }
+                boards_alone.push(("max_tilt_deg".into(), s.max_tilt_deg));
                 covariance = s.covariance.block(nd);
                 (x, std) = (s.x, s.std);
             }
             Err(e) => tracing::warn!("joint calibration: bundle adjustment skipped: {e}"),
         }
+    } else if rest.is_empty() && !opts.board_on_contact {
+        // Boards alone: the UMMR terms count every corner pair as independent, so their
+        // deviations are no measure of what the boards determine; the boards' own bundle
+        // adjustment (poses free, from this answer) is. Its answer is not taken.
+        if let Ok(s) = bundle::Problem::new(cfg, input_views, square, &[])
+            .and_then(|p| p.solve(&x, &BundleOptions::default()))
+        {
+            for (p, sd) in cfg.parameterisation.params.iter().zip(&s.std) {
+                boards_alone.push((p.name.clone(), *sd));
+            }
+            boards_alone.push(("max_tilt_deg".into(), s.max_tilt_deg));
+        }
     }
     let values = params.apply(&cfg.values, &x);
     let mut residuals = BTreeMap::new();
     residuals.insert("objective".into(), objective(&x[..design_params.len()]));
+    for (k, v) in &boards_alone {
+        let key = if k == "max_tilt_deg" {
+            "boards_max_tilt_deg".to_string()
+        } else {
+            format!("{BOARDS_ALONE_PREFIX}{k}")
+        };
+        // An open direction is written as a huge deviation: JSON has no infinity.
+        residuals.insert(key, v.min(1e9));
+    }
     if let Some((b, m)) = bundle_terms {
         residuals.insert("board_reprojection_rms_px".into(), b);
         residuals.insert("marker_reprojection_rms_px".into(), m);

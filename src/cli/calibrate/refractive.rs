@@ -239,13 +239,15 @@ const MOVING_WARN: usize = 3;
 /// MBSC with a progress bar over the generations.
 pub(crate) fn run_mbsc(
     cfg: &SensorConfig,
-    obs: &[mbsc::Observation],
+    rest: &crate::track::RestMarkers,
     method: Method,
     seed: u64,
     anchor: Option<mbsc::Anchor>,
 ) -> CliResult<Outcome> {
+    let obs = &rest.observations;
     let mut opts = MbscOptions {
         anchor,
+        noise_floor_px: rest.noise_floor_px(),
         ..MbscOptions::default()
     };
     opts.de.seed = seed;
@@ -415,6 +417,48 @@ pub(crate) fn write_calibration(
     Ok(())
 }
 
+/// What the boards determine of the refractive indices by themselves, and what would if they do
+/// not (issue 14: boards pressed in at shallow tilts leave the gel's index open, and a fit must
+/// then say so rather than return it with a small deviation).
+fn determinacy_text(o: &Outcome) -> String {
+    let rows = ummr::board_determinacy(o);
+    if rows.is_empty() {
+        return String::new();
+    }
+    let tilt = o.residuals.get("boards_max_tilt_deg").copied();
+    let mut s = String::from("\nwhat the boards alone determine");
+    if let Some(t) = tilt {
+        s += &format!(" (boards tilted up to {t:.1} degrees against the image plane)");
+    }
+    s += ":\n";
+    for (name, sd, ok) in &rows {
+        let sd = if sd.is_finite() && *sd < 1e8 {
+            format!("{sd:.5}")
+        } else {
+            "inf".into()
+        };
+        s += &format!(
+            "  {name:<6} standard deviation {sd:>9}  {}\n",
+            if *ok {
+                "determined"
+            } else {
+                "NOT determined by the boards"
+            }
+        );
+    }
+    if rows.iter().any(|r| !r.2) {
+        s += &format!(
+            "  an index the boards leave open is known only as well as the rest markers (and the \
+             prior) fix it, above; to determine it press the boards in at a larger tilt (our \
+             simulator's checkerboard scene, whose boards do determine it, tilts them up to 8-10 \
+             degrees in different directions), or add poses, until its deviation here is below \
+             {}\n",
+            ummr::INDEX_DETERMINED
+        );
+    }
+    s
+}
+
 /// Prints an outcome's table and writes its calibration file, with its predicted error for
 /// detections of `noise_px` per frame.
 fn report_and_write(cfg: &SensorConfig, o: &Outcome, noise_px: f64, path: &Path) -> CliResult {
@@ -504,7 +548,9 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
         &markers.observations,
         a.seed,
     )?;
-    report_and_write(&cfg, &o, markers.noise_px, &a.out)
+    report_and_write(&cfg, &o, markers.noise_px, &a.out)?;
+    print!("{}", determinacy_text(&o));
+    Ok(())
 }
 
 pub fn mbsc(a: MbscArgs) -> CliResult {
@@ -557,7 +603,7 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         );
     }
     let rest = rest_observations(&rec, &cfg, &values, a.frames)?;
-    let mut o = run_mbsc(&cfg, &rest.observations, method, a.seed, anchor)?;
+    let mut o = run_mbsc(&cfg, &rest, method, a.seed, anchor)?;
     if let (Some(f), Some(p)) = (&near, &a.near) {
         let before = o.x.clone();
         let undecided = f.parameters.iter().any(|q| !q.alternatives.is_empty());
