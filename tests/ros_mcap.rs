@@ -148,6 +148,7 @@ fn recorded_messages_read_back_as_published() {
         .collect();
     assert_eq!(kv["calibration method"], "mbsc");
     assert_eq!(kv["calibration residual (mm)"], "0.0120");
+    assert_eq!(kv["calibration predicted error (mm)"], "0.0200");
     let tf: TfMessage = decode_cdr(&by_topic["/tf_static"][0].data).unwrap();
     assert_eq!(tf.transforms.len(), 2);
     assert_eq!(

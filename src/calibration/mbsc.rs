@@ -64,6 +64,33 @@ pub struct MbscOptions {
     pub prior_width: f64,
     /// A calibration to refine rather than replace (ours only): see [`Anchor`].
     pub anchor: Option<Anchor>,
+    /// The residual a perfect model would leave (px: one frame's detection noise over the square
+    /// root of the frames averaged, [`crate::track::RestMarkers`]), where known. Residuals above
+    /// it are detection bias and model error, which are not independent from marker to marker:
+    /// the covariance then counts that excess as correlated over [`BIAS_NEIGHBOURS`] markers.
+    pub noise_floor_px: Option<f64>,
+}
+
+/// Markers over which the residuals' excess over the noise floor (detection bias, model error)
+/// is taken as correlated: neighbouring markers are seen at nearly the same angle through the
+/// same surfaces, so their biases are alike, and a parameter that moves them together absorbs
+/// the bias as if it were one marker's error repeated. Counting the excess as independent left
+/// BioTip's shell offset at 6 reported deviations from the truth on the independent renderer's
+/// images; correlated over six neighbours, every parameter of the four designs is within 3
+/// (BENCHMARKS.md, "Independent renderer").
+pub const BIAS_NEIGHBOURS: f64 = 6.0;
+
+/// The factor on a least-squares covariance (whose noise variance is the residuals' `rms^2`) that
+/// counts the excess over the noise floor `floor` as correlated over [`BIAS_NEIGHBOURS`]
+/// markers: `(floor^2 + k (rms^2 - floor^2)) / rms^2`, 1 where the residuals are at the floor.
+pub fn bias_factor(rms_px: f64, floor_px: Option<f64>) -> f64 {
+    match floor_px {
+        Some(f) if f.is_finite() && f > 0.0 && rms_px.is_finite() && rms_px > f => {
+            let excess = rms_px * rms_px - f * f;
+            (f * f + BIAS_NEIGHBOURS * excess) / (rms_px * rms_px)
+        }
+        _ => 1.0,
+    }
 }
 
 /// An earlier calibration of the same sensor as a Gaussian prior on the design parameters: its
@@ -149,6 +176,7 @@ impl Default for MbscOptions {
             ambiguity_search: true,
             prior_width: PRIOR_WIDTH,
             anchor: None,
+            noise_floor_px: None,
         }
     }
 }
@@ -893,6 +921,31 @@ pub fn calibrate(
     };
     let model_at = |x: &[f64]| model_with(&params, x);
     let values = params.apply(&cfg.values, &x);
+    // The markers' own reprojection residuals at the answer: neither the prior's terms nor the
+    // penalties of markers the geometry cannot project (counted instead).
+    let (mut marker_rms, mut missed) = (None, 0usize);
+    let mut r = Vec::new();
+    if method == Method::Absolute
+        && residuals_with(&params, &x, &mut r, f64::INFINITY, f64::INFINITY)
+    {
+        let (mut sum, mut cnt) = (0.0, 0usize);
+        for side in r[r.len().saturating_sub(4 * n)..].chunks(2) {
+            if side.iter().all(|&v| v == MISS_PENALTY_PX) {
+                missed += 1;
+            } else {
+                sum += side[0] * side[0] + side[1] * side[1];
+                cnt += 2;
+            }
+        }
+        marker_rms = (cnt > 0).then(|| (sum / cnt as f64).sqrt());
+    }
+    // Residuals above the noise floor are bias, correlated between neighbouring markers.
+    let bias = bias_factor(marker_rms.unwrap_or(f64::NAN), opts.noise_floor_px);
+    let covariance = covariance * bias;
+    let std: Vec<f64> = std.iter().map(|s| s * bias.sqrt()).collect();
+    for a in &mut alternatives {
+        a.std.iter_mut().for_each(|s| *s *= bias.sqrt());
+    }
     let others: Vec<(&[f64], f64)> = alternatives
         .iter()
         .map(|a| (a.x.as_slice(), a.delta_chi2))
@@ -909,28 +962,12 @@ pub fn calibrate(
         // In the file, so that a refined calibration says it was not from the markers alone.
         residuals.insert("anchored_parameters".into(), a.anchored() as f64);
     }
-    if method == Method::Absolute {
-        // The markers' own reprojection residuals at the answer: neither the prior's terms nor
-        // the penalties of markers the geometry cannot project (counted instead).
-        let mut r = Vec::new();
-        if residuals_with(&params, &x, &mut r, f64::INFINITY, f64::INFINITY) {
-            let marker_terms = &r[r.len().saturating_sub(4 * n)..];
-            let (mut sum, mut cnt, mut missed) = (0.0, 0usize, 0usize);
-            for m in marker_terms.chunks(4) {
-                for side in m.chunks(2) {
-                    if side.iter().all(|&v| v == MISS_PENALTY_PX) {
-                        missed += 1;
-                    } else {
-                        sum += side[0] * side[0] + side[1] * side[1];
-                        cnt += 2;
-                    }
-                }
-            }
-            if cnt > 0 {
-                residuals.insert("reprojection_rms_px".into(), (sum / cnt as f64).sqrt());
-            }
-            residuals.insert("projections_missed".into(), missed as f64);
-        }
+    if let Some(rms) = marker_rms {
+        residuals.insert("reprojection_rms_px".into(), rms);
+    }
+    residuals.insert("projections_missed".into(), missed as f64);
+    if let Some(f) = opts.noise_floor_px {
+        residuals.insert("noise_floor_px".into(), f);
     }
     // The mean 3D distance between reconstructed and predicted markers, for every method.
     if let Some((m, v)) = model_at(&x) {

@@ -260,7 +260,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     match &rest_obs {
         Some(rest) => {
             for m in [Method::Paper, Method::Absolute] {
-                let o = run_mbsc(&cfg, &rest.observations, m, a.seed, None)?;
+                let o = run_mbsc(&cfg, rest, m, a.seed, None)?;
                 eprintln!("{}: {:.2} s", m.name(), o.seconds);
                 models.push((m.name().into(), model_at(&cfg, &o.values, m.name())?));
                 // A second solution that fits the rest markers as well gets its own row: the

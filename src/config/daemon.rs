@@ -184,7 +184,7 @@ impl Default for QualityGate {
             max_marker_distance_mm: 0.1,
             min_markers: 50,
             bound_margin: 0.005,
-            max_predicted_error_mm: 0.05,
+            max_predicted_error_mm: 0.1,
             max_residual_excess: 50.0,
         }
     }

@@ -31,11 +31,13 @@ pub struct Active {
 pub fn self_calibrate(
     cfg: &SensorConfig,
     obs: &[Observation],
+    noise_floor_px: Option<f64>,
     anchor: Option<&mbsc::Anchor>,
 ) -> Result<Outcome, String> {
     let opts = MbscOptions {
         prior: true,
         anchor: anchor.cloned(),
+        noise_floor_px,
         ..MbscOptions::default()
     };
     mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {}).map_err(|e| e.to_string())
@@ -47,8 +49,8 @@ pub enum Verdict {
     /// Good: used and saved.
     Pass,
     /// It fits the rest markers, but its predicted error is above the gate's (or a parameter is
-    /// pinned at a bound): used only where it still predicts better than the fallback, and not
-    /// saved as the last good calibration.
+    /// pinned at a bound): used (and saved) only where it still predicts better than the
+    /// fallback.
     Doubtful(String),
     /// It does not describe the markers (too few, residuals far above the noise floor): never
     /// used.
@@ -87,11 +89,7 @@ fn within(x: f64, max: f64) -> bool {
 /// its bound. Per-parameter deviations are not judged alone: a direction the markers cannot see
 /// that moves no point is harmless, one that moves points in depth shows in the prediction.
 pub fn judge(cfg: &SensorConfig, o: Outcome, rest: &RestMarkers, gate: &QualityGate) -> Judged {
-    let noise_floor_px = if rest.frames > 1 && rest.noise_px > 0.0 {
-        rest.noise_px / (rest.frames as f64).sqrt()
-    } else {
-        f64::NAN
-    };
+    let noise_floor_px = rest.noise_floor_px().unwrap_or(f64::NAN);
     let predicted = predict::of_outcome(cfg, &o, rest.noise_px);
     let verdict = verdict(&o, predicted.as_ref(), noise_floor_px, gate);
     Judged {

@@ -21,7 +21,7 @@
 //! The first `startup.rest_frames` frames are the rest shape. By policy, MBSC runs on their mean
 //! marker pixels (the front end's one averaging rule); a result passing the quality gate
 //! ([`calibrate::judge`]) is used and saved atomically. One the gate doubts (a predicted error
-//! above its limit) is used, unsaved, only where it predicts a smaller error than the fallback:
+//! above its limit) is used (and saved) only where it predicts a smaller error than the fallback:
 //! the last good calibration file, else the reference, else the nominal values, taken with a
 //! warning in the log and a `Warn` level in every health snapshot. Clouds are published from
 //! then on.

@@ -647,7 +647,7 @@ fn fresh(
         );
         &r.anchor
     });
-    let o = calibrate::self_calibrate(s, obs, anchor)?;
+    let o = calibrate::self_calibrate(s, obs, rest.noise_floor_px(), anchor)?;
     let o = if o.alternatives.is_empty() {
         o
     } else {
@@ -685,7 +685,7 @@ fn fresh(
         }
         calibrate::Verdict::Doubtful(why) => Some(format!(
             "self-calibration used although {why}: that is still below the predicted error of \
-             {fallback_name} ({fallback_mm:.4} mm); not saved as the last good calibration"
+             {fallback_name} ({fallback_mm:.4} mm), so it is the best calibration available"
         )),
     };
     let o = &judged.outcome;
@@ -702,7 +702,10 @@ fn fresh(
     )?;
     if let Some(w) = &warning {
         tracing::warn!("{w}");
-    } else if cfg.persist {
+    }
+    // Saved whenever used: a doubtful one is used only where it predicts better than the file
+    // it replaces (which is kept as `.prev`).
+    if cfg.persist {
         let path = &cfg.calibration_file;
         // A good calibration is used even when it cannot be saved; the next start-up redoes it.
         match CalibrationFile::from_outcome(&s.id, o)

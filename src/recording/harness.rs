@@ -480,12 +480,21 @@ pub fn convert(
         layout: Layout::Pair,
         scene: Some(s.scene.clone()),
         true_values: Some(true_values),
-        simulation: Some(serde_json::json!({
-            "renderer": "independent harness (../shared/harness)",
-            "harness_dir": dir.display().to_string(),
-            "seed": s.seed,
-            "render": s.render,
-        })),
+        simulation: Some({
+            let mut sim = serde_json::json!({
+                "renderer": "independent harness (../shared/harness)",
+                "harness_dir": dir.display().to_string(),
+                "seed": s.seed,
+                "render": s.render,
+            });
+            // The harness's checkerboard scene presses its boards into the gel at a pose of
+            // its own (its README), never laid on the contact: the joint calibration must free
+            // their poses rather than hold them to a flat contact plane.
+            if s.scene == "checkerboard" {
+                sim["boards_on_contact"] = serde_json::Value::Bool(false);
+            }
+            sim
+        }),
     };
     let mut w = RecordingWriter::create(out, header, overwrite)?;
     for (i, f) in s.frames.iter().take(n).enumerate() {

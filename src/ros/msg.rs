@@ -621,6 +621,7 @@ mod tests {
         assert_eq!(get("frame rate (Hz)"), "59.9");
         assert_eq!(get("latency p99 (ms)"), "4.200");
         assert_eq!(get("calibration residual (mm)"), "none");
+        assert_eq!(get("calibration predicted error (mm)"), "n/a");
         assert_eq!(get("calibration age (s)"), "100");
         assert_eq!(get("markers tracked"), "290");
         assert_eq!(s.values.len(), DIAGNOSTIC_KEYS.len());

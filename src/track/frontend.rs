@@ -140,6 +140,13 @@ pub struct RestMarkers {
 }
 
 impl RestMarkers {
+    /// The residual a perfect model would leave on the averaged pixels: one frame's noise over
+    /// the square root of the frames; `None` with a single frame (no noise estimate).
+    pub fn noise_floor_px(&self) -> Option<f64> {
+        (self.frames > 1 && self.noise_px > 0.0)
+            .then(|| self.noise_px / (self.frames as f64).sqrt())
+    }
+
     /// The averaged pixels by id (`None` for markers not at rest).
     pub fn pixels(&self) -> Vec<Option<PixelPair>> {
         let n = self.latest.len().max(

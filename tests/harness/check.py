@@ -11,9 +11,12 @@ import json
 import sys
 from pathlib import Path
 
-# design: (largest MBSC MEDE / oracle, or None where information-limited)
+# design: largest MBSC MEDE / oracle; None where information-limited (Tip: its plate and gel
+# are equally thick, and the rest markers leave two floors; its bound is the `crb` row).
 RATIO = {"tip": None, "biotip": 1.3, "palm1": 1.3, "palm2": 1.3}
 PREDICTED = 2.0  # predicted MEDE within this factor of the measured one
+# Where information-limited the prediction covers both floors and one draw can land far below
+# it: there it must only not be overconfident (predicted >= measured / PREDICTED).
 Z = 3.0  # largest |parameter error| / reported deviation
 
 
@@ -45,7 +48,13 @@ def main() -> int:
         if limit is not None and not mbsc["ratio_to_oracle"] <= limit:
             failures.append(f"{s}: MBSC at {mbsc['ratio_to_oracle']:.2f}x the oracle (bound {limit}x)")
         p = c["predicted_mede_mm"]
-        if p is None or not (1 / PREDICTED <= p / mbsc["mede_mm"] <= PREDICTED):
+        upper = PREDICTED if limit is not None else float("inf")
+        crb = checks.get("crb", {}).get("predicted_mede_mm")
+        if crb is not None:
+            print(f"{s}: Cramer-Rao bound of this data (MEDE an efficient estimator reaches): {crb:.4f} mm")
+            if limit is None and not mbsc["mede_mm"] <= max(1.5 * oracle["mede_mm"], crb):
+                failures.append(f"{s}: MBSC {mbsc['mede_mm']:.4f} mm above both 1.5x the oracle and the bound {crb:.4f}")
+        if p is None or not (1 / PREDICTED <= p / mbsc["mede_mm"] <= upper):
             failures.append(f"{s}: predicted MEDE {p} not within {PREDICTED}x of the measured {mbsc['mede_mm']:.4f}")
         if c["worst_z"] is None or abs(c["worst_z"]) > Z:
             failures.append(f"{s}: {c['worst_parameter']} is off by {c['worst_z']} reported sigma (bound {Z})")

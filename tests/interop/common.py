@@ -19,7 +19,8 @@ POINT = np.dtype({"names": [f[0] for f in FIELDS],
                   "offsets": [f[1] for f in FIELDS], "itemsize": 28})
 DIAG_KEYS = ["frame rate (Hz)", "latency p50 (ms)", "latency p99 (ms)", "frames dropped",
              "frames skipped", "markers tracked", "markers total", "calibration method",
-             "calibration source", "calibration residual (mm)", "calibration age (s)",
+             "calibration source", "calibration residual (mm)",
+             "calibration predicted error (mm)", "calibration age (s)",
              "recalibrating"]
 
 
