@@ -17,10 +17,41 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// `--version`: the crate's version, the commit, the ROS 2 distribution and the features.
+pub fn version() -> &'static str {
+    static TEXT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    TEXT.get_or_init(|| {
+        #[cfg(feature = "ros")]
+        let ros = format!("ROS 2 {}", crate::ros::distribution());
+        #[cfg(not(feature = "ros"))]
+        let ros = "no ROS 2 node (MCAP recording only)".to_string();
+        let features: Vec<&str> = [
+            ("ros-humble", cfg!(feature = "ros-humble")),
+            ("ros-iron", cfg!(feature = "ros-iron")),
+            ("ros-jazzy", cfg!(feature = "ros-jazzy")),
+            ("ros-kilted", cfg!(feature = "ros-kilted")),
+            ("v4l2", cfg!(feature = "v4l2")),
+        ]
+        .into_iter()
+        .filter_map(|(f, on)| on.then_some(f))
+        .collect();
+        format!(
+            "{} (commit {}, {ros}, features: {})",
+            env!("CARGO_PKG_VERSION"),
+            env!("GELSTEREO_COMMIT"),
+            if features.is_empty() {
+                "none".to_string()
+            } else {
+                features.join(" ")
+            }
+        )
+    })
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "gelstereo",
-    version,
+    version = version(),
     about = "Calibrated 3D tactile point clouds from GelStereo-type sensors"
 )]
 pub struct Cli {
@@ -169,14 +200,46 @@ pub(crate) fn config_text(arg: &str) -> CliResult<String> {
         .map_err(|e| Failure::usage(anyhow::anyhow!("{}: cannot read: {e}", p.display())))
 }
 
+/// The stderr log's filter, which `--ros-args --log-level` and `--disable-stdout-logs` change
+/// once the daemon has read them.
+type LogReload =
+    tracing_subscriber::reload::Handle<tracing_subscriber::EnvFilter, tracing_subscriber::Registry>;
+static LOG_FILTER: std::sync::OnceLock<(LogReload, String)> = std::sync::OnceLock::new();
+
 fn init_logging(filter: &str) {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| filter.to_string());
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new(filter))
+    let (reloadable, handle) =
+        tracing_subscriber::reload::Layer::new(tracing_subscriber::EnvFilter::new(&filter));
+    let stderr = tracing_subscriber::fmt::layer()
         // Colour only for a person at a terminal, not in journald or a test's captured stderr.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr)
-        .try_init();
+        .with_filter(reloadable);
+    let registry = tracing_subscriber::registry().with(stderr);
+    // Records for /rosout (forwarded only once a node is attached; never the DDS stack's).
+    #[cfg(feature = "ros")]
+    let registry = registry.with(crate::ros::rosout::RosoutLayer.with_filter(
+        tracing_subscriber::EnvFilter::new("info,rustdds=off,ros2_client=off"),
+    ));
+    let _ = registry.try_init();
+    let _ = LOG_FILTER.set((handle, filter));
+}
+
+/// Applies `--ros-args --log-level` (our targets at that level) and `--disable-stdout-logs`
+/// to the stderr log.
+pub(crate) fn set_log_level(level: Option<&str>, stdout: bool) {
+    let Some((handle, base)) = LOG_FILTER.get() else {
+        return;
+    };
+    let text = match (stdout, level) {
+        (false, _) => "off".to_string(),
+        (true, Some(l)) => format!("{base},gelstereo={l}"),
+        (true, None) => return,
+    };
+    let _ = handle.reload(tracing_subscriber::EnvFilter::new(text));
 }
 
 /// The error and its causes, leaving out a cause whose text the message already contains (our

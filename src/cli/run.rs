@@ -33,6 +33,11 @@ pub struct RunArgs {
     /// Replay in a loop.
     #[arg(long = "loop")]
     pub looped: bool,
+    /// Header stamps of a replay: `recorded` (the recording's own time stamps, counted from
+    /// 1970-01-01; the default with --fast) or `now` (when each frame is read; the default in
+    /// real time).
+    #[arg(long, value_parser = ["recorded", "now"])]
+    pub stamps: Option<String>,
     /// Calibration file (default: the state directory's `<sensor id>.json`).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
@@ -59,13 +64,44 @@ pub struct RunArgs {
 #[derive(clap::Args, Debug)]
 pub struct DevicesArgs {}
 
-/// The configuration from the file (or the embedded default) and the overrides; exit code 2 on any
-/// problem, naming the file and key.
+/// The `--ros-args` sections of the command line (clap takes `--ros-args` itself; RosArgs
+/// parses whole `--ros-args ...` sections).
+fn ros_args_of(args: &RunArgs) -> Vec<String> {
+    match &args.ros_args {
+        Some(tail) => std::iter::once("--ros-args".to_string())
+            .chain(tail.iter().cloned())
+            .collect(),
+        None => Vec::new(),
+    }
+}
+
+/// The configuration: the file (or the embedded default), then the ROS parameters of
+/// `--ros-args` (`--params-file`, `-p`; see `ros::params`), then this command's flags; exit code
+/// 2 on any problem, naming the file (or parameter) and key.
 pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
-    let (mut raw, path) = match &args.config {
-        Some(p) => (RawDaemonConfig::load(p).map_err(Failure::usage)?, p.clone()),
-        None => (RawDaemonConfig::default(), PathBuf::from(EMBEDDED)),
+    let ros = crate::ros::RosArgs::parse(&ros_args_of(args)).map_err(Failure::usage)?;
+    let (text, path) = match &args.config {
+        Some(p) => (
+            crate::config::error::ConfigError::read_text(p).map_err(Failure::usage)?,
+            p.clone(),
+        ),
+        None => (String::new(), PathBuf::from(EMBEDDED)),
     };
+    let mut table: toml::Table = toml::from_str(&text)
+        .map_err(|e| Failure::usage(crate::config::error::ConfigError::toml(&path, &text, &e)))?;
+    // The node's names decide which parameter-file sections are ours.
+    let raw_ros = RawDaemonConfig::from_toml(&text, &path)
+        .map_err(Failure::usage)?
+        .ros;
+    let names = crate::ros::NodeNames::resolve(&raw_ros, &ros).map_err(Failure::usage)?;
+    let overrides = crate::ros::params::overrides(&ros, &names).map_err(Failure::usage)?;
+    let (_, origins) = crate::ros::params::apply(&mut table, &overrides).map_err(Failure::usage)?;
+    let mut raw: RawDaemonConfig = toml::Value::Table(table).try_into().map_err(|e| {
+        Failure::usage(anyhow!(
+            "{}: with the ROS parameters of --ros-args: {e}",
+            path.display()
+        ))
+    })?;
     match (args.source.as_deref(), &args.dir) {
         (Some("replay"), Some(dir)) => {
             // The directory came from the command line: say so, not "<embedded default>".
@@ -118,11 +154,14 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
         }
         (None, None) => {}
     }
-    if args.fast || args.looped {
+    if args.fast || args.looped || args.stamps.is_some() {
         if raw.source.kind.as_deref() != Some("replay") {
             return Err(Failure::usage(anyhow!(
-                "--fast and --loop apply to a replay source"
+                "--fast, --loop and --stamps apply to a replay source"
             )));
+        }
+        if let Some(st) = &args.stamps {
+            raw.source.stamps = Some(st.clone());
         }
         if args.fast {
             raw.source.pace = Some("fast".into());
@@ -146,7 +185,29 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     if args.no_ros {
         raw.ros.enabled = false;
     }
-    DaemonConfig::validate(raw, &path).map_err(Failure::usage)
+    DaemonConfig::validate(raw, &path).map_err(|e| Failure::usage(with_origins(e, &origins)))
+}
+
+/// A configuration error whose keys were set by ROS parameters says so, naming where.
+fn with_origins(
+    e: crate::config::error::ConfigError,
+    origins: &[(String, String)],
+) -> crate::config::error::ConfigError {
+    match e {
+        crate::config::error::ConfigError::Invalid { file, problems } => {
+            let problems = problems
+                .into_iter()
+                .map(|mut p| {
+                    if let Some((_, o)) = origins.iter().rev().find(|(k, _)| *k == p.key) {
+                        p.reason = format!("{} (set by {o})", p.reason);
+                    }
+                    p
+                })
+                .collect();
+            crate::config::error::ConfigError::Invalid { file, problems }
+        }
+        other => other,
+    }
 }
 
 /// A replayed recording made with another sensor than the configured one: its markers may still
@@ -239,11 +300,41 @@ pub fn build_outputs(
     }
     // Parsed even when ROS is off, so a launch file's mistake is an error, not silently ignored.
     let args = crate::ros::RosArgs::parse(ros_args).map_err(Failure::usage)?;
+    let names = crate::ros::NodeNames::resolve(&cfg.ros, &args).map_err(Failure::usage)?;
+    // Remaps that match none of the node's names are refused even without a node.
+    #[cfg(feature = "ros")]
+    names
+        .resolve_remaps(&args, &crate::ros::node::TOPIC_NAMES)
+        .map_err(Failure::usage)?;
+    if let Some(logger) = args
+        .logger_levels
+        .iter()
+        .map(|(l, _)| l)
+        .find(|l| **l != names.logger_name() && **l != names.node)
+    {
+        return Err(Failure::usage(anyhow!(
+            "--ros-args --log-level {logger}:=...: no logger of that name (this node's is {})",
+            names.logger_name()
+        )));
+    }
+    let level = args
+        .logger_levels
+        .last()
+        .map(|(_, l)| *l)
+        .or(args.log_level);
+    super::set_log_level(level.map(|l| l.tracing()), args.stdout != Some(false));
     let rig = &cfg.sensor.rig;
     #[cfg(feature = "ros")]
     if cfg.ros.enabled {
-        let node = crate::ros::RosNode::new(&cfg.ros, &args, rig, cmd_tx.clone())
-            .map_err(|e| anyhow!("ROS 2 node: {e}"))?;
+        let args = crate::ros::RosArgs {
+            log_level: level,
+            ..args.clone()
+        };
+        let node = crate::ros::RosNode::new(cfg, &args, cmd_tx.clone()).map_err(|e| match e {
+            crate::ros::RosError::Dds(_) => Failure::from(anyhow!("ROS 2 node: {e}")),
+            // Names, remaps, parameters and the environment are the user's to fix.
+            _ => Failure::usage(anyhow!("ROS 2 node: {e}")),
+        })?;
         outputs.push(Box::new(node));
     }
     #[cfg(not(feature = "ros"))]
@@ -252,8 +343,6 @@ pub fn build_outputs(
         tracing::warn!("built without the `ros` feature: publishing to the log only");
     }
     if let Some(p) = &cfg.record {
-        let names = crate::ros::NodeNames::resolve(&cfg.ros, &args)
-            .map_err(|e| Failure::usage(anyhow!("{e}")))?;
         let rec = crate::ros::McapRecorder::create(p, &cfg.ros, &names, rig)
             .map_err(|e| anyhow!("{e}"))?;
         outputs.push(Box::new(rec));
@@ -266,13 +355,7 @@ pub fn run(args: RunArgs) -> CliResult {
     let cfg = load_config(&args)?;
     warn_if_other_sensor(&cfg);
     refuse_another_sensors_calibration(&cfg)?;
-    // clap takes `--ros-args` itself; RosArgs parses whole `--ros-args ...` sections.
-    let ros_args: Vec<String> = match &args.ros_args {
-        Some(tail) => std::iter::once("--ros-args".to_string())
-            .chain(tail.iter().cloned())
-            .collect(),
-        None => Vec::new(),
-    };
+    let ros_args = ros_args_of(&args);
     let (cmd_tx, cmd_rx) = mpsc::channel(16);
     let outputs = build_outputs(&cfg, &cmd_tx, &ros_args)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -372,9 +455,10 @@ fn send_notify(addr: &str, state: &str) -> std::io::Result<()> {
     Ok(())
 }
 
-/// systemd notification as an output: READY=1 with the first health snapshot (the pipeline is
-/// up), then STATUS= and WATCHDOG=1 with each (about 1 Hz, so `WatchdogSec=` must be at least
-/// 2 s); a pipeline that stops publishing health stops feeding the watchdog.
+/// systemd notification as an output: READY=1 with the first published cloud (the start-up
+/// calibration has finished, and a cloud exists for units ordered after ours), STATUS= and
+/// WATCHDOG=1 with each health snapshot (about 1 Hz, so `WatchdogSec=` must be at least 2 s);
+/// a pipeline that stops publishing health stops feeding the watchdog.
 pub struct Notifier {
     /// `NOTIFY_SOCKET`.
     addr: String,
@@ -412,15 +496,15 @@ impl Notifier {
 impl Output for Notifier {
     fn publish_cloud(&mut self, cloud: &MarkerCloud) -> Result<(), OutputError> {
         self.contact = cloud.contact;
+        if !self.ready {
+            self.ready = true;
+            let _ = send_notify(&self.addr, "READY=1\nSTATUS=publishing");
+        }
         Ok(())
     }
 
     fn publish_health(&mut self, h: &Health) -> Result<(), OutputError> {
         let mut msg = String::new();
-        if !self.ready {
-            msg.push_str("READY=1\n");
-            self.ready = true;
-        }
         if let Some(every) = self.watchdog {
             // Health comes about once a second; ping at least every half watchdog period.
             if self

@@ -6,10 +6,11 @@
 
 use super::error::{ConfigError, Problem};
 use super::SensorConfig;
+use crate::pipeline::tunables::{ImageSettings, TunableValues, Tunables};
 use crate::recording::Recording;
 use crate::ros::RosConfig;
 use crate::source::convert::PixelFormat;
-use crate::source::replay::Pace;
+use crate::source::replay::{Pace, Stamps};
 use crate::source::sim::SimSourceConfig;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -60,6 +61,9 @@ pub struct RawSource {
     pub pace: Option<String>,
     #[serde(rename = "loop")]
     pub looped: Option<bool>,
+    /// `recorded` (the recording's time stamps; default with `pace = "fast"`) or `now` (when
+    /// read; default in real time).
+    pub stamps: Option<String>,
     // v4l2
     pub left: Option<String>,
     pub right: Option<String>,
@@ -70,6 +74,8 @@ pub struct RawSource {
     pub width: Option<u32>,
     pub height: Option<u32>,
     pub pair_tolerance_ms: Option<f64>,
+    /// Added to every V4L2 buffer time stamp (ns), as v4l2_camera's `timestamp_offset`.
+    pub timestamp_offset: Option<i64>,
 }
 
 #[derive(Clone, Debug, Default, Deserialize)]
@@ -120,6 +126,7 @@ pub enum SourceConfig {
         dir: PathBuf,
         pace: Pace,
         looped: bool,
+        stamps: Stamps,
     },
     V4l2(V4l2Config),
 }
@@ -222,6 +229,9 @@ pub struct DaemonConfig {
     pub contact: ContactParams,
     pub record: Option<PathBuf>,
     pub ros: RosConfig,
+    /// What may change while running (ROS parameters); the initial values come from `gate`,
+    /// `contact`, `[ros]` and `[source]`, which stay as configured.
+    pub tunables: std::sync::Arc<Tunables>,
 }
 
 /// A reference calibration, read and checked once at start.
@@ -373,6 +383,7 @@ impl DaemonConfig {
             ("path", s.path.is_some()),
             ("pace", s.pace.is_some()),
             ("loop", s.looped.is_some()),
+            ("stamps", s.stamps.is_some()),
         ];
         let v4l2_keys = [
             ("left", s.left.is_some()),
@@ -382,6 +393,7 @@ impl DaemonConfig {
             ("width", s.width.is_some()),
             ("height", s.height.is_some()),
             ("pair_tolerance_ms", s.pair_tolerance_ms.is_some()),
+            ("timestamp_offset", s.timestamp_offset.is_some()),
         ];
         let mut recording_config = None;
         let source = match kind {
@@ -426,6 +438,20 @@ impl DaemonConfig {
                         None
                     }
                 };
+                let stamps = match (s.stamps.as_deref(), pace) {
+                    (None, Some(Pace::Fast)) => Some(Stamps::Recorded),
+                    (None, _) => Some(Stamps::Now),
+                    (Some(x), _) => match Stamps::from_name(x) {
+                        Some(st) => Some(st),
+                        None => {
+                            p.push(Problem::new(
+                                "source.stamps",
+                                format!("unknown stamps `{x}` (expected recorded or now)"),
+                            ));
+                            None
+                        }
+                    },
+                };
                 match &s.path {
                     None => {
                         p.push(Problem::new(
@@ -440,10 +466,11 @@ impl DaemonConfig {
                             Ok(r) => recording_config = Some(r.config()),
                             Err(e) => p.push(Problem::new("source.path", e.to_string())),
                         }
-                        pace.map(|pace| SourceConfig::Replay {
+                        pace.zip(stamps).map(|(pace, stamps)| SourceConfig::Replay {
                             dir,
                             pace,
                             looped: s.looped.unwrap_or(false),
+                            stamps,
                         })
                     }
                 }
@@ -608,6 +635,11 @@ impl DaemonConfig {
         if r.depth == 0 {
             p.push(Problem::new("ros.depth", "must be at least 1"));
         }
+        if let Err(crate::ros::RosError::Config { key, reason }) = r.check() {
+            if !["reliability", "depth"].contains(&key.as_str()) {
+                p.push(Problem::new(format!("ros.{key}"), reason));
+            }
+        }
         if r.node.is_empty()
             || !r
                 .node
@@ -655,7 +687,19 @@ impl DaemonConfig {
                     .as_deref()
                     .map(rel)
                     .unwrap_or_else(|| default_calibration_path(&sensor.id));
+                let tunables = std::sync::Arc::new(Tunables::new(TunableValues {
+                    images: ImageSettings {
+                        raw: raw.ros.publish_image_raw,
+                        raw_rate_hz: raw.ros.image_rate_hz,
+                        overlay: raw.ros.publish_markers_image,
+                        overlay_rate_hz: raw.ros.markers_image_rate_hz,
+                    },
+                    gate,
+                    contact,
+                    timestamp_offset_ns: raw.source.timestamp_offset.unwrap_or(0),
+                }));
                 Ok(DaemonConfig {
+                    tunables,
                     path: path.to_path_buf(),
                     sensor,
                     source,

@@ -27,6 +27,7 @@ pub mod calibrate;
 pub mod log;
 pub mod output;
 pub mod queue;
+pub mod tunables;
 mod worker;
 
 use crate::config::daemon::{DaemonConfig, SourceConfig};
@@ -106,13 +107,19 @@ pub fn open_source(
             crate::source::sim::SimSource::new(&cfg.sensor, s.clone(), stop)
                 .map_err(|e| setup(format!("simulated source: {e}")))?,
         ),
-        SourceConfig::Replay { dir, pace, looped } => Box::new(
+        SourceConfig::Replay {
+            dir,
+            pace,
+            looped,
+            stamps,
+        } => Box::new(
             crate::source::replay::ReplaySource::open(dir, *pace, *looped, stop)
-                .map_err(|e| setup(e.to_string()))?,
+                .map_err(|e| setup(e.to_string()))?
+                .with_stamps(*stamps),
         ),
         #[cfg(feature = "v4l2")]
         SourceConfig::V4l2(v) => Box::new(
-            crate::source::v4l2::V4l2Source::open(v.clone(), stop)
+            crate::source::v4l2::V4l2Source::open(v.clone(), cfg.tunables.clone(), stop)
                 .map_err(|e| setup(e.to_string()))?,
         ),
         #[cfg(not(feature = "v4l2"))]
@@ -436,9 +443,17 @@ fn publish_loop(mut outputs: Vec<Box<dyn Output>>, sh: &Shared, q: &DropQueue<Ma
                         }
                     }
                 }
+                // The markers' latency is measured before the images are handed on.
                 let latency = SystemTime::now()
                     .duration_since(c.capture)
                     .unwrap_or(Duration::ZERO);
+                if c.images.is_some() {
+                    for o in outputs.iter_mut() {
+                        if let Err(e) = o.publish_images(&c) {
+                            tracing::debug!("{e}");
+                        }
+                    }
+                }
                 w.latencies.push(latency);
                 w.tracked = c.tracked();
                 sh.published.fetch_add(1, Ordering::Relaxed);

@@ -5,11 +5,14 @@
 //! Everything here is in the library's units (mm, the left camera's optical frame); outputs
 //! convert to metres and REP 103 frames themselves.
 
+use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
 use tokio::sync::oneshot;
 
 use crate::geometry::Vec3;
+use crate::recording::GrayImage;
+use crate::track::overlay::Overlay;
 
 /// One marker of a reconstructed frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -37,9 +40,31 @@ pub struct MarkerCloud {
     pub points: Vec<MarkerPoint>,
     /// Whether the gel is judged to be in contact (displacements above the rest noise).
     pub contact: bool,
+    /// The source's own time stamp, when it is not `capture` (a replay's recorded stamps).
+    pub stamp: Option<SystemTime>,
+    /// The frame's images, when an image output is due for this frame (see
+    /// [`crate::pipeline::tunables::ImageSettings`]); other frames' images were dropped before
+    /// any copy.
+    pub images: Option<Arc<FrameImages>>,
+}
+
+/// A frame's camera images, moved (not copied) out of the frame, and what its overlay shows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameImages {
+    pub left: GrayImage,
+    pub right: GrayImage,
+    /// The raw images are due (`image_raw`, `camera_info`).
+    pub raw: bool,
+    /// The overlay is due (`markers/image`), with what it shows.
+    pub overlay: Option<Overlay>,
 }
 
 impl MarkerCloud {
+    /// The header stamp of this frame's messages: the source's own, else the capture time.
+    pub fn stamp(&self) -> SystemTime {
+        self.stamp.unwrap_or(self.capture)
+    }
+
     /// Markers with a position in this frame.
     pub fn tracked(&self) -> usize {
         self.points.iter().filter(|p| p.position.is_some()).count()
@@ -147,6 +172,12 @@ pub trait Output: Send {
     fn publish_cloud(&mut self, cloud: &MarkerCloud) -> Result<(), OutputError>;
     /// Publishes a health snapshot (about 1 Hz).
     fn publish_health(&mut self, health: &Health) -> Result<(), OutputError>;
+    /// Publishes a frame's images (called after [`Output::publish_cloud`] for clouds that
+    /// carry them). Must not block: an output that publishes them hands them to a thread of
+    /// its own.
+    fn publish_images(&mut self, _cloud: &MarkerCloud) -> Result<(), OutputError> {
+        Ok(())
+    }
     /// Flushes and closes (end of an MCAP file). Called once on shutdown.
     fn finish(&mut self) -> Result<(), OutputError> {
         Ok(())

@@ -5,7 +5,8 @@
 
 use super::calibrate::{self, Active};
 use super::output::{
-    CalibrationSource, CalibrationStatus, Command, CommandReply, MarkerCloud, MarkerPoint,
+    CalibrationSource, CalibrationStatus, Command, CommandReply, FrameImages, MarkerCloud,
+    MarkerPoint,
 };
 use super::queue::{DropQueue, Pop};
 use super::Shared;
@@ -15,6 +16,7 @@ use crate::config::daemon::{DaemonConfig, StartupPolicy};
 use crate::detect::markers::{Blob, Detector, DetectorParams};
 use crate::geometry::{PixelPair, Vec3};
 use crate::source::Frame;
+use crate::track::overlay::Overlay;
 use crate::track::{Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
@@ -65,6 +67,9 @@ pub(super) struct Worker {
     /// This frame's pixel pairs by id.
     pairs: Vec<Option<PixelPair>>,
     contact: bool,
+    /// When the raw images and the overlay were last handed on (capture times).
+    last_raw: Option<SystemTime>,
+    last_overlay: Option<SystemTime>,
     recal: Recal,
     commands: mpsc::Receiver<Command>,
     frames: Arc<DropQueue<Frame>>,
@@ -110,6 +115,8 @@ impl Worker {
             rest_pos: vec![None; n],
             pairs: vec![None; n],
             contact: false,
+            last_raw: None,
+            last_overlay: None,
             recal: Recal::Idle,
             cfg,
             shared,
@@ -157,6 +164,20 @@ impl Worker {
             let _ = thread.join();
         }
         self.clouds.close();
+    }
+
+    /// Whether an image stream limited to `rate_hz` (0: every frame) is due at `capture`,
+    /// given when it was last sent. A tenth of an interval of slack keeps a 30 fps camera's
+    /// jitter from turning 10 Hz into 7.5 Hz.
+    fn due(last: Option<SystemTime>, capture: SystemTime, rate_hz: f64) -> bool {
+        if rate_hz <= 0.0 {
+            return true;
+        }
+        last.is_none_or(|t| {
+            capture
+                .duration_since(t)
+                .is_ok_and(|d| d.as_secs_f64() >= 0.9 / rate_hz)
+        })
     }
 
     fn process(&mut self, f: Frame) {
@@ -211,8 +232,41 @@ impl Worker {
             }
             return;
         }
-        let cloud = self.cloud(&f);
+        let mut cloud = self.cloud(&f);
         self.contact = cloud.contact;
+        // Images go on only when an image output is due; otherwise they are dropped with the
+        // frame here, before any copy, so the markers path never pays for them.
+        let img = self.cfg.tunables.snapshot().images;
+        let raw = img.raw && Self::due(self.last_raw, f.capture, img.raw_rate_hz);
+        let overlay = img.overlay && Self::due(self.last_overlay, f.capture, img.overlay_rate_hz);
+        if raw || overlay {
+            if raw {
+                self.last_raw = Some(f.capture);
+            }
+            let overlay = overlay.then(|| {
+                self.last_overlay = Some(f.capture);
+                let thr = self.cfg.tunables.snapshot().contact.threshold_mm;
+                let pressed: Vec<u32> = cloud
+                    .points
+                    .iter()
+                    .filter(|p| p.displacement.is_some_and(|d| d.norm() > thr))
+                    .map(|p| p.id)
+                    .collect();
+                Overlay::capture(
+                    &self.tracker,
+                    self.tracker.markers(),
+                    &self.blobs[0],
+                    &self.blobs[1],
+                    &pressed,
+                )
+            });
+            cloud.images = Some(std::sync::Arc::new(FrameImages {
+                left: f.left,
+                right: f.right,
+                raw,
+                overlay,
+            }));
+        }
         if self.clouds.push(cloud).is_some() {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
@@ -223,7 +277,8 @@ impl Worker {
     fn cloud(&self, f: &Frame) -> MarkerCloud {
         let model = &self.active.model;
         let mut pressed = 0;
-        let thr = self.cfg.contact.threshold_mm;
+        let contact = self.cfg.tunables.snapshot().contact;
+        let thr = contact.threshold_mm;
         let points = self
             .ids
             .iter()
@@ -252,7 +307,9 @@ impl Worker {
             seq: f.seq,
             capture: f.capture,
             points,
-            contact: pressed >= self.cfg.contact.min_markers,
+            contact: pressed >= contact.min_markers,
+            stamp: f.stamp,
+            images: None,
         }
     }
 
@@ -639,7 +696,7 @@ fn fresh(
             }),
         )
     };
-    calibrate::check_gate(&o, &cfg.gate)
+    calibrate::check_gate(&o, &cfg.tunables.snapshot().gate)
         .map_err(|e| format!("the quality gate rejects it: {e}"))?;
     let a = calibrate::active(
         s,

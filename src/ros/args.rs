@@ -1,15 +1,23 @@
 //! The `--ros-args` part of the command line, as `ros2 launch` and `ros2 run` pass it.
 //!
-//! Only what the node uses is interpreted: `-r __node:=NAME` (or `__name:=`) and
-//! `-r __ns:=/NAMESPACE` override the configuration's node name and namespace, `--log-level` is
-//! kept for the caller. Everything else rcl understands (`-p`, `--params-file`, `-e`, topic
-//! remaps, the logging switches) is accepted and ignored with a debug log, so a launch file
-//! written for an rclcpp node does not make the daemon fail. Arguments outside a
+//! Everything rcl understands is either honoured or refused by name (never ignored):
+//! - `-r __node:=NAME` (or `__name:=`), `-r __ns:=/NAMESPACE`: the node's name and namespace;
+//! - `-r FROM:=TO`: topic and service remaps, resolved against the node's names by
+//!   [`NodeNames::resolve_remaps`] (a rule that matches none of them is an error there);
+//! - `-p NAME:=VALUE` (value as YAML) and `--params-file FILE`: parameters, applied above the
+//!   daemon's TOML file by [`super::params`];
+//! - `--log-level [LOGGER:=]LEVEL`, `--enable-/--disable-rosout-logs`,
+//!   `--enable-/--disable-stdout-logs`, `--disable-external-lib-logs`: logging.
+//!
+//! What cannot be honoured (`-e`/`--enclave`: no DDS security here; `--log-config-file`,
+//! `--log-file-name` and `--enable-external-lib-logs`: no log files are written) is an error
+//! naming the argument. A `NODE:` prefix limits a rule to that node; a prefix naming another
+//! node is an error, since this process has one node. Arguments outside a
 //! `--ros-args ... [--]` section are not ours and are skipped.
 
 use std::path::PathBuf;
 
-/// A malformed `--ros-args` section: which argument and why.
+/// A malformed or unsupported `--ros-args` section: which argument and why.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("--ros-args: argument {index} ({arg:?}): {reason}")]
 pub struct RosArgsError {
@@ -19,6 +27,59 @@ pub struct RosArgsError {
     pub reason: String,
 }
 
+/// One `-r FROM:=TO` rule for a topic or service, as given (not yet resolved).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Remap {
+    /// The `NODE:` prefix, if any.
+    pub node: Option<String>,
+    pub from: String,
+    pub to: String,
+    /// The rule as written, for messages.
+    pub rule: String,
+}
+
+/// One `-p [NODE:]NAME:=VALUE`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParamArg {
+    pub node: Option<String>,
+    pub name: String,
+    /// The value as written (YAML).
+    pub value: String,
+}
+
+/// A log level as rcl names them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum LogLevel {
+    Debug,
+    Info,
+    Warn,
+    Error,
+    Fatal,
+}
+
+impl LogLevel {
+    pub fn parse(s: &str) -> Option<LogLevel> {
+        Some(match s.to_ascii_lowercase().as_str() {
+            "debug" => LogLevel::Debug,
+            "info" => LogLevel::Info,
+            "warn" | "warning" => LogLevel::Warn,
+            "error" => LogLevel::Error,
+            "fatal" => LogLevel::Fatal,
+            _ => return None,
+        })
+    }
+
+    /// The `tracing` filter level (tracing has no "fatal": it is an error).
+    pub fn tracing(self) -> &'static str {
+        match self {
+            LogLevel::Debug => "debug",
+            LogLevel::Info => "info",
+            LogLevel::Warn => "warn",
+            LogLevel::Error | LogLevel::Fatal => "error",
+        }
+    }
+}
+
 /// What the `--ros-args` sections of a command line say.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RosArgs {
@@ -26,23 +87,23 @@ pub struct RosArgs {
     pub node: Option<String>,
     /// `-r __ns:=/NAMESPACE`, normalised to an absolute name without a trailing slash.
     pub namespace: Option<String>,
-    /// `--log-level LEVEL` (or `NAME:=LEVEL`), as given.
-    pub log_level: Option<String>,
-    /// `--params-file FILE`: accepted, not read (the daemon's configuration is its TOML file).
+    /// `--log-level LEVEL` (or `LOGGER:=LEVEL` for the node's own logger), the last one given.
+    pub log_level: Option<LogLevel>,
+    /// `--log-level LOGGER:=LEVEL` rules, checked against the node's logger name later.
+    pub logger_levels: Vec<(String, LogLevel)>,
+    /// `--params-file FILE`, in order.
     pub params_files: Vec<PathBuf>,
-    /// `-p NAME:=VALUE`: accepted, not used.
-    pub params: Vec<(String, String)>,
+    /// `-p NAME:=VALUE`, in order.
+    pub params: Vec<ParamArg>,
+    /// `-r FROM:=TO` for topics and services, in order.
+    pub remaps: Vec<Remap>,
+    /// `--enable-/--disable-rosout-logs` (default: enabled).
+    pub rosout: Option<bool>,
+    /// `--enable-/--disable-stdout-logs` (default: enabled).
+    pub stdout: Option<bool>,
+    /// `NODE:` prefixes of `__node`/`__ns` rules: each must name this node.
+    pub name_rule_nodes: Vec<String>,
 }
-
-/// rcl's flags that take no value.
-const FLAGS: [&str; 6] = [
-    "--enable-rosout-logs",
-    "--disable-rosout-logs",
-    "--enable-stdout-logs",
-    "--disable-stdout-logs",
-    "--enable-external-lib-logs",
-    "--disable-external-lib-logs",
-];
 
 impl RosArgs {
     /// Parses every `--ros-args` section of `args` (a whole command line or its tail). A section
@@ -89,27 +150,63 @@ impl RosArgs {
                     let (name, val) = v
                         .split_once(":=")
                         .ok_or_else(|| err(i + 1, "expected NAME:=VALUE".into()))?;
-                    tracing::debug!("--ros-args: parameter {name} ignored (configure the daemon in its TOML file)");
-                    out.params.push((name.into(), val.into()));
+                    let (node, name) = split_node(name);
+                    if name.is_empty() {
+                        return Err(err(i + 1, "empty parameter name".into()));
+                    }
+                    out.params.push(ParamArg {
+                        node,
+                        name: name.into(),
+                        value: val.into(),
+                    });
                     i += 2;
                 }
                 "--params-file" => {
-                    let v = value(i)?;
-                    tracing::debug!("--ros-args: parameter file {v} ignored (configure the daemon in its TOML file)");
-                    out.params_files.push(v.into());
+                    out.params_files.push(value(i)?.into());
                     i += 2;
                 }
                 "--log-level" => {
-                    out.log_level = Some(value(i)?.into());
+                    let v = value(i)?;
+                    let bad = |l: &str| {
+                        err(
+                            i + 1,
+                            format!(
+                                "unknown log level {l:?} (expected debug, info, warn, error or fatal)"
+                            ),
+                        )
+                    };
+                    match v.split_once(":=") {
+                        Some((logger, level)) => {
+                            let l = LogLevel::parse(level).ok_or_else(|| bad(level))?;
+                            out.logger_levels.push((logger.into(), l));
+                        }
+                        None => out.log_level = Some(LogLevel::parse(v).ok_or_else(|| bad(v))?),
+                    }
                     i += 2;
                 }
-                "-e" | "--enclave" | "--log-config-file" | "--log-file-name" => {
-                    tracing::debug!("--ros-args: {arg} {} ignored", value(i)?);
-                    i += 2;
-                }
-                f if FLAGS.contains(&f) => {
-                    tracing::debug!("--ros-args: {f} ignored");
+                "--enable-rosout-logs" | "--disable-rosout-logs" => {
+                    out.rosout = Some(arg.starts_with("--enable"));
                     i += 1;
+                }
+                "--enable-stdout-logs" | "--disable-stdout-logs" => {
+                    out.stdout = Some(arg.starts_with("--enable"));
+                    i += 1;
+                }
+                // No log file is written, so disabling it is what already happens.
+                "--disable-external-lib-logs" => i += 1,
+                "--enable-external-lib-logs" | "--log-config-file" | "--log-file-name" => {
+                    return Err(err(
+                        i,
+                        "not supported: gelstereo logs to stderr (journald under systemd) and \
+                         /rosout, and writes no log file"
+                            .into(),
+                    ))
+                }
+                "-e" | "--enclave" => {
+                    return Err(err(
+                        i,
+                        "not supported: this node runs without DDS security (SROS2)".into(),
+                    ))
                 }
                 _ => return Err(err(i, "unknown ROS argument".into())),
             }
@@ -117,22 +214,51 @@ impl RosArgs {
         Ok(out)
     }
 
-    /// One `-r FROM:=TO` rule; a `NODE:` prefix limits it to that node, which, with one node per
-    /// process, is taken to be ours.
+    /// One `-r [NODE:]FROM:=TO` rule.
     fn remap(&mut self, rule: &str) -> Result<(), String> {
         let (from, to) = rule
             .split_once(":=")
             .ok_or_else(|| "expected FROM:=TO".to_string())?;
-        let from = from.rsplit_once(':').map_or(from, |(_, f)| f);
+        let (node, from) = split_node(from);
         match from {
             "__node" | "__name" => {
                 check_token(to).map_err(|e| format!("node name {to:?}: {e}"))?;
+                self.name_rule_nodes.extend(node);
                 self.node = Some(to.into());
             }
-            "__ns" => self.namespace = Some(normalise_namespace(to)?),
-            _ => tracing::debug!("--ros-args: remap {rule} ignored (no such name here)"),
+            "__ns" => {
+                self.name_rule_nodes.extend(node);
+                self.namespace = Some(normalise_namespace(to)?)
+            }
+            _ if from.starts_with("__") => {
+                return Err(format!(
+                    "{from}: not a remap rule this node knows (__node, __ns)"
+                ))
+            }
+            _ => {
+                if from.is_empty() || to.is_empty() {
+                    return Err("expected FROM:=TO with both names".into());
+                }
+                self.remaps.push(Remap {
+                    node,
+                    from: from.into(),
+                    to: to.into(),
+                    rule: rule.into(),
+                })
+            }
         }
         Ok(())
+    }
+}
+
+/// `node:rest` to (Some(node), rest); a name without a node prefix (or starting with `~`/`/`
+/// before any `:`) is returned whole.
+fn split_node(s: &str) -> (Option<String>, &str) {
+    match s.split_once(':') {
+        Some((node, rest)) if !node.is_empty() && !node.contains(['/', '~']) => {
+            (Some(node.to_string()), rest)
+        }
+        _ => (None, s),
     }
 }
 
@@ -179,19 +305,27 @@ pub struct NodeNames {
 
 impl NodeNames {
     pub fn resolve(cfg: &super::RosConfig, args: &RosArgs) -> Result<NodeNames, super::RosError> {
-        let node = args.node.clone().unwrap_or_else(|| cfg.node.clone());
-        check_token(&node).map_err(|reason| super::RosError::Config {
-            key: "ros.node".into(),
+        let bad = |key: &str, reason: String| super::RosError::Config {
+            key: key.into(),
             reason,
-        })?;
+        };
+        for n in &args.name_rule_nodes {
+            if *n != cfg.node {
+                return Err(super::RosError::Args(RosArgsError {
+                    index: 0,
+                    arg: format!("{n}:__node / {n}:__ns"),
+                    reason: format!(
+                        "the rule is for node {n:?}, and this process's node is {:?}",
+                        cfg.node
+                    ),
+                }));
+            }
+        }
+        let node = args.node.clone().unwrap_or_else(|| cfg.node.clone());
+        check_token(&node).map_err(|reason| bad("ros.node", reason))?;
         let namespace = match &args.namespace {
             Some(ns) => ns.clone(),
-            None => {
-                normalise_namespace(&cfg.namespace).map_err(|reason| super::RosError::Config {
-                    key: "ros.namespace".into(),
-                    reason,
-                })?
-            }
+            None => normalise_namespace(&cfg.namespace).map_err(|r| bad("ros.namespace", r))?,
         };
         Ok(NodeNames { node, namespace })
     }
@@ -209,6 +343,128 @@ impl NodeNames {
     pub fn private_name(&self, name: &str) -> String {
         format!("{}/{name}", self.private())
     }
+
+    /// The fully qualified node name (`/ns/node`).
+    pub fn fully_qualified(&self) -> String {
+        self.private()
+    }
+
+    /// rcl's logger name of the node: namespace tokens and node joined by dots (`hand.thumb`).
+    pub fn logger_name(&self) -> String {
+        self.tokens().join(".")
+    }
+
+    /// The prefix of the default tf frame ids: namespace tokens and node joined by `_`
+    /// (`gelstereo` for the default node, `hand_thumb` for `/hand/thumb`), so that two sensors
+    /// never share a frame.
+    pub fn frame_prefix(&self) -> String {
+        self.tokens().join("_")
+    }
+
+    fn tokens(&self) -> Vec<&str> {
+        self.namespace
+            .split('/')
+            .filter(|t| !t.is_empty())
+            .chain(std::iter::once(self.node.as_str()))
+            .collect()
+    }
+
+    /// A topic or service name as rcl expands it: absolute as is, `~` and `~/x` in the
+    /// private namespace, anything else relative to the node's namespace.
+    pub fn expand(&self, name: &str) -> String {
+        if name.starts_with('/') {
+            name.trim_end_matches('/').to_string()
+        } else if name == "~" {
+            self.private()
+        } else if let Some(rest) = name.strip_prefix("~/") {
+            self.private_name(rest)
+        } else if self.namespace == "/" {
+            format!("/{name}")
+        } else {
+            format!("{}/{name}", self.namespace)
+        }
+    }
+
+    /// The final names of this node's topics and services (`names`, as the node declares them:
+    /// `~/markers`, `/diagnostics`) after the `-r FROM:=TO` rules of `args`: the first rule
+    /// whose FROM expands to a name's expansion renames it, as in rcl; in addition a relative
+    /// FROM also matches the private name of that spelling (`markers` is `~/markers`), since
+    /// this node's topics are private. A rule that renames none of them, or is meant for
+    /// another node, is an error naming it.
+    pub fn resolve_remaps(
+        &self,
+        args: &RosArgs,
+        names: &[&str],
+    ) -> Result<Vec<String>, RosArgsError> {
+        let full: Vec<String> = names.iter().map(|n| self.expand(n)).collect();
+        let mut out = full.clone();
+        let mut renamed = vec![false; names.len()];
+        for r in &args.remaps {
+            let refuse = |reason: String| RosArgsError {
+                index: 0,
+                arg: format!("-r {}", r.rule),
+                reason,
+            };
+            if let Some(n) = &r.node {
+                if *n != self.node {
+                    return Err(refuse(format!(
+                        "the rule is for node {n:?}, and this process's node is {:?}",
+                        self.node
+                    )));
+                }
+            }
+            let from = self.expand(&r.from);
+            let private_from =
+                (!r.from.starts_with(['/', '~'])).then(|| self.private_name(&r.from));
+            let to = self.expand(&r.to);
+            crate::ros::args::check_name(&to).map_err(|e| refuse(format!("{to:?}: {e}")))?;
+            let mut matched = false;
+            for (k, f) in full.iter().enumerate() {
+                if *f == from || private_from.as_deref() == Some(f.as_str()) {
+                    matched = true;
+                    if !renamed[k] {
+                        out[k] = to.clone();
+                        renamed[k] = true;
+                    }
+                }
+            }
+            if !matched {
+                return Err(refuse(format!(
+                    "no topic or service of this node is named {:?} (its names: {})",
+                    r.from,
+                    full.join(", ")
+                )));
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// A fully qualified topic or service name: `/` then tokens separated by single `/`.
+pub fn check_name(name: &str) -> Result<(), String> {
+    let rest = name
+        .strip_prefix('/')
+        .ok_or_else(|| "not an absolute name".to_string())?;
+    if rest.is_empty() {
+        return Err("empty name".into());
+    }
+    for tok in rest.split('/') {
+        if tok.is_empty() {
+            return Err("empty token ('//')".into());
+        }
+        if let Some(c) = tok
+            .chars()
+            .find(|c| !(c.is_ascii_alphanumeric() || *c == '_'))
+        {
+            return Err(format!(
+                "{c:?} is not allowed (letters, digits, '_' and '/')"
+            ));
+        }
+        if tok.starts_with(|c: char| c.is_ascii_digit()) {
+            return Err(format!("token {tok:?} starts with a digit"));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -238,8 +494,17 @@ mod tests {
         .unwrap();
         assert_eq!(a.node.as_deref(), Some("tip"));
         assert_eq!(a.namespace.as_deref(), Some("/hand"));
-        assert_eq!(a.log_level.as_deref(), Some("debug"));
-        assert_eq!(a.params, [("rate".to_string(), "30".to_string())]);
+        assert_eq!(a.log_level, Some(LogLevel::Debug));
+        assert_eq!(a.name_rule_nodes, ["gelstereo"]);
+        assert_eq!(
+            a.params,
+            [ParamArg {
+                node: None,
+                name: "rate".into(),
+                value: "30".into()
+            }]
+        );
+        assert_eq!(a.rosout, Some(true));
     }
 
     #[test]
@@ -258,10 +523,62 @@ mod tests {
     }
 
     #[test]
-    fn topic_remaps_are_ignored_and_root_namespace_normalised() {
-        let a = RosArgs::parse(&args("--ros-args -r markers:=cloud -r __ns:=/")).unwrap();
-        assert_eq!(a.namespace.as_deref(), Some("/"));
-        assert_eq!(a.node, None);
+    fn topic_remaps_resolve_against_the_node_names() {
+        let a = RosArgs::parse(&args(
+            "--ros-args -r __ns:=/hand -r __node:=thumb -r markers:=/hand/thumb/points \
+             -r /diagnostics:=/diag -r thumb:~/recalibrate:=recal",
+        ))
+        .unwrap();
+        let cfg = crate::ros::RosConfig::default();
+        let n = NodeNames::resolve(&cfg, &a).unwrap();
+        let names = ["~/markers", "/diagnostics", "~/recalibrate", "/tf_static"];
+        assert_eq!(
+            n.resolve_remaps(&a, &names).unwrap(),
+            ["/hand/thumb/points", "/diag", "/hand/recal", "/tf_static"]
+        );
+        // A rule that renames nothing, or is for another node, is refused by name.
+        let a = RosArgs::parse(&args("--ros-args -r markerz:=/x")).unwrap();
+        let e = n.resolve_remaps(&a, &names).unwrap_err();
+        assert!(
+            e.to_string().contains("markerz") && e.reason.contains("no topic"),
+            "{e}"
+        );
+        let a = RosArgs::parse(&args("--ros-args -r other:markers:=/x")).unwrap();
+        assert!(n
+            .resolve_remaps(&a, &names)
+            .unwrap_err()
+            .reason
+            .contains("other"));
+        let a = RosArgs::parse(&args("--ros-args -r markers:=/bad//name")).unwrap();
+        assert!(n.resolve_remaps(&a, &names).is_err());
+        assert_eq!(
+            (n.logger_name(), n.frame_prefix()),
+            ("hand.thumb".into(), "hand_thumb".into())
+        );
+        let root = RosArgs::parse(&args("--ros-args -r __ns:=/")).unwrap();
+        assert_eq!(root.namespace.as_deref(), Some("/"));
+        assert_eq!(
+            NodeNames::resolve(&cfg, &root).unwrap().frame_prefix(),
+            "gelstereo"
+        );
+    }
+
+    #[test]
+    fn unsupported_arguments_are_refused_by_name() {
+        for a in [
+            "-e /enclave",
+            "--log-config-file x.conf",
+            "--enable-external-lib-logs",
+        ] {
+            let e = RosArgs::parse(&args(&format!("--ros-args {a}"))).unwrap_err();
+            assert!(e.reason.contains("not supported"), "{a}: {e}");
+        }
+        let e = RosArgs::parse(&args("--ros-args --log-level loud")).unwrap_err();
+        assert!(e.reason.contains("loud"), "{e}");
+        let a = RosArgs::parse(&args("--ros-args --log-level warn --disable-stdout-logs")).unwrap();
+        assert_eq!((a.log_level, a.stdout), (Some(LogLevel::Warn), Some(false)));
+        let e = RosArgs::parse(&args("--ros-args -r __frob:=x")).unwrap_err();
+        assert!(e.reason.contains("__frob"), "{e}");
     }
 
     #[test]

@@ -4,8 +4,10 @@
 //! schema encoding `ros2msg` (definitions with their dependencies, [`super::msg::schema`]),
 //! message encoding `cdr` (the bytes DDS sends, [`super::msg::encode_cdr`]). Channels carry
 //! the live topic names: `<node>/markers`, `/diagnostics` and `/tf_static` (written once at the
-//! start so a viewer can place the optical frames). Log and publish times are the capture time
-//! for clouds and the wall clock for the rest. Chunks are uncompressed (no C libraries).
+//! start so a viewer can place the optical frames). Each channel's metadata holds
+//! `offered_qos_profiles` as rosbag2 writes it ([`offered_qos_yaml`]), so that a replay keeps
+//! `/tf_static` transient local. Log and publish times are the header stamps of clouds and the
+//! wall clock for the rest. Chunks are uncompressed (no C libraries).
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -22,6 +24,30 @@ use super::msg::{encode_cdr, schema, DiagnosticArray, PointCloud2, TfMessage, Ti
 use super::RosConfig;
 use crate::geometry::camera::StereoRig;
 use crate::pipeline::output::{Health, MarkerCloud, Output, OutputError};
+
+/// The QoS a channel's writer offers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Qos {
+    pub reliable: bool,
+    pub transient_local: bool,
+    pub depth: usize,
+}
+
+/// A writer's QoS as rosbag2 stores it in `offered_qos_profiles`: a YAML list of one profile
+/// with rmw's numeric policies (history 1 keep last; reliability 1 reliable, 2 best effort;
+/// durability 1 transient local, 2 volatile; liveliness 1 automatic) and "infinite" durations,
+/// as Humble to Kilted's rosbag2 read them.
+pub fn offered_qos_yaml(q: Qos) -> String {
+    let inf = "\n    sec: 2147483647\n    nsec: 4294967295";
+    format!(
+        "- history: 1\n  depth: {}\n  reliability: {}\n  durability: {}\n  deadline:{inf}\n  \
+         lifespan:{inf}\n  liveliness: 1\n  liveliness_lease_duration:{inf}\n  \
+         avoid_ros_namespace_conventions: false\n",
+        q.depth,
+        if q.reliable { 1 } else { 2 },
+        if q.transient_local { 1 } else { 2 },
+    )
+}
 
 #[derive(Clone, Copy)]
 struct Channel {
@@ -64,39 +90,59 @@ impl McapRecorder {
             .compression(None)
             .create(BufWriter::new(file))
             .map_err(|e| err(e.to_string()))?;
-        let mut channel = |topic: &str, type_name: &str| -> Result<Channel, OutputError> {
-            let text =
-                schema(type_name).ok_or_else(|| err(format!("no schema for {type_name}")))?;
-            let schema_id = writer
-                .add_schema(type_name, "ros2msg", text.as_bytes())
-                .map_err(|e| err(e.to_string()))?;
-            let id = writer
-                .add_channel(schema_id, topic, "cdr", &BTreeMap::new())
-                .map_err(|e| err(e.to_string()))?;
-            Ok(Channel { id, sequence: 0 })
+        let mut channel =
+            |topic: &str, type_name: &str, qos: Qos| -> Result<Channel, OutputError> {
+                let text =
+                    schema(type_name).ok_or_else(|| err(format!("no schema for {type_name}")))?;
+                let schema_id = writer
+                    .add_schema(type_name, "ros2msg", text.as_bytes())
+                    .map_err(|e| err(e.to_string()))?;
+                let meta =
+                    BTreeMap::from([("offered_qos_profiles".to_string(), offered_qos_yaml(qos))]);
+                let id = writer
+                    .add_channel(schema_id, topic, "cdr", &meta)
+                    .map_err(|e| err(e.to_string()))?;
+                Ok(Channel { id, sequence: 0 })
+            };
+        let markers_qos = Qos {
+            reliable: cfg.reliability != "best_effort",
+            transient_local: cfg.durability == "transient_local",
+            depth: cfg.depth,
         };
         let markers = channel(
             &names.private_name("markers"),
             "sensor_msgs/msg/PointCloud2",
+            markers_qos,
         )?;
-        let diagnostics = channel("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray")?;
-        let tf = channel("/tf_static", "tf2_msgs/msg/TFMessage")?;
+        let diagnostics = channel(
+            "/diagnostics",
+            "diagnostic_msgs/msg/DiagnosticArray",
+            Qos {
+                reliable: true,
+                transient_local: false,
+                depth: 10,
+            },
+        )?;
+        let tf = channel(
+            "/tf_static",
+            "tf2_msgs/msg/TFMessage",
+            Qos {
+                reliable: true,
+                transient_local: true,
+                depth: 1,
+            },
+        )?;
+        let frames = cfg.frames(names);
         let mut rec = McapRecorder {
             path,
             writer: Some(writer),
-            frame_id: cfg.frame_id.clone(),
-            status_name: format!("{}: pipeline", names.node),
+            frame_id: frames.left.clone(),
+            status_name: format!("{}: pipeline", names.fully_qualified()),
             channels: [markers, diagnostics, tf],
             messages: 0,
         };
         let now = SystemTime::now();
-        let msg = TfMessage::sensor_frames(
-            rig,
-            &cfg.sensor_frame,
-            &cfg.frame_id,
-            &cfg.right_frame_id,
-            now,
-        );
+        let msg = TfMessage::sensor_frames(rig, &frames.sensor, &frames.left, &frames.right, now);
         rec.write(TF_STATIC, Time::from_system(now), &msg)?;
         Ok(rec)
     }

@@ -1,10 +1,13 @@
 //! ROS 2 output (ros2-client) and MCAP recording of the same messages.
 //!
 //! - [`RosConfig`] is the `[ros]` table of the daemon configuration;
-//! - [`RosArgs`] reads `--ros-args` (node name and namespace remaps from `ros2 launch`);
+//! - [`RosArgs`] reads `--ros-args` (names, remaps, parameters, logging, as `ros2 launch`
+//!   passes them); [`params`] maps the daemon's configuration to ROS parameters;
+//! - [`discovery`] reads `ROS_AUTOMATIC_DISCOVERY_RANGE` and `ROS_LOCALHOST_ONLY`;
 //! - [`msg`] owns the ROS wire types, their CDR encoding and `ros2msg` schemas, shared by
-//! - `RosNode` (cargo feature `ros`), the live node: `~/markers`, `/diagnostics`,
-//!   `/tf_static`, and the `~/recalibrate` and `~/reset_reference` services, and by
+//! - `RosNode` (cargo feature `ros`), the live node: `~/markers`, the images, `/diagnostics`,
+//!   `/tf_static`, the parameters, `/rosout` (`rosout`) and the `~/recalibrate` and
+//!   `~/reset_reference` services, and by
 //! - [`McapRecorder`], which writes the same messages into an MCAP file.
 //!
 //! Inside the library everything is mm in the left camera's optical frame; only here do values
@@ -13,10 +16,14 @@
 use serde::Deserialize;
 
 pub mod args;
+pub mod discovery;
 pub mod mcap;
 pub mod msg;
 #[cfg(feature = "ros")]
 pub mod node;
+pub mod params;
+#[cfg(feature = "ros")]
+pub mod rosout;
 
 pub use args::{NodeNames, RosArgs, RosArgsError};
 pub use mcap::McapRecorder;
@@ -31,6 +38,8 @@ pub enum RosError {
     Config { key: String, reason: String },
     #[error(transparent)]
     Args(#[from] RosArgsError),
+    #[error(transparent)]
+    Param(#[from] params::ParamError),
     #[error("{0}")]
     Domain(String),
     /// The DDS layer refused (participant, topic, writer or service creation).
@@ -48,12 +57,14 @@ pub struct RosConfig {
     pub node: String,
     /// Namespace; `--ros-args -r __ns:=...` overrides it.
     pub namespace: String,
-    /// frame_id of the point clouds (default: the left camera's optical frame).
-    pub frame_id: String,
-    /// The sensor's body frame, parent of the camera optical frames in /tf_static.
-    pub sensor_frame: String,
-    /// frame_id of the right camera's optical frame in /tf_static.
-    pub right_frame_id: String,
+    /// frame_id of the point clouds and left images (default: `<prefix>_left_optical_frame`,
+    /// the prefix from the node's namespace and name, [`NodeNames::frame_prefix`]).
+    pub frame_id: Option<String>,
+    /// The sensor's body frame, parent of the camera optical frames in /tf_static (default
+    /// `<prefix>_sensor`).
+    pub sensor_frame: Option<String>,
+    /// frame_id of the right camera's optical frame (default `<prefix>_right_optical_frame`).
+    pub right_frame_id: Option<String>,
     /// QoS reliability of `~/markers`: "reliable" (seen by RViz and by best-effort
     /// subscribers alike) or "best_effort".
     pub reliability: String,
@@ -65,6 +76,32 @@ pub struct RosConfig {
     /// How long a service call waits for the pipeline's answer before answering
     /// `success=false` (s). A recalibration answers when it has finished.
     pub service_timeout_s: f64,
+    /// Publish `~/left/image_raw`, `~/right/image_raw` and their `camera_info`.
+    pub publish_image_raw: bool,
+    /// Largest rate of the raw images (Hz; 0: every frame).
+    pub image_rate_hz: f64,
+    /// Publish `~/markers/image`, the marker overlay.
+    pub publish_markers_image: bool,
+    /// Largest rate of the overlay (Hz; 0: every frame).
+    pub markers_image_rate_hz: f64,
+}
+
+/// The tf frame ids the node publishes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Frames {
+    pub sensor: String,
+    pub left: String,
+    pub right: String,
+}
+
+/// A tf2 frame id: non-empty, no leading '/', no spaces.
+pub fn check_frame_id(v: &str) -> Result<(), String> {
+    if v.is_empty() || v.starts_with('/') || v.contains(char::is_whitespace) {
+        return Err(format!(
+            "{v:?}: a tf2 frame id is non-empty, without a leading '/' or spaces"
+        ));
+    }
+    Ok(())
 }
 
 impl RosConfig {
@@ -109,14 +146,32 @@ impl RosConfig {
             ("sensor_frame", &self.sensor_frame),
             ("right_frame_id", &self.right_frame_id),
         ] {
-            if v.is_empty() || v.starts_with('/') || v.contains(char::is_whitespace) {
-                return Err(bad(
-                    key,
-                    format!("{v:?}: a tf2 frame id is non-empty, without a leading '/' or spaces"),
-                ));
+            if let Some(v) = v {
+                check_frame_id(v).map_err(|r| bad(key, r))?;
+            }
+        }
+        for (key, v) in [
+            ("image_rate_hz", self.image_rate_hz),
+            ("markers_image_rate_hz", self.markers_image_rate_hz),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(bad(key, format!("{v}: expected a rate in Hz, 0 or more")));
             }
         }
         Ok(())
+    }
+
+    /// The frame ids: the configured ones, else derived from the node's names, so that two
+    /// sensors on one host never publish the same frames.
+    pub fn frames(&self, names: &NodeNames) -> Frames {
+        let p = names.frame_prefix();
+        let or =
+            |v: &Option<String>, suffix: &str| v.clone().unwrap_or_else(|| format!("{p}_{suffix}"));
+        Frames {
+            sensor: or(&self.sensor_frame, "sensor"),
+            left: or(&self.frame_id, "left_optical_frame"),
+            right: or(&self.right_frame_id, "right_optical_frame"),
+        }
     }
 
     /// The QoS of `~/markers`. A reliable writer never waits on a full send window: the frame
@@ -146,13 +201,17 @@ impl Default for RosConfig {
             enabled: true,
             node: "gelstereo".into(),
             namespace: "/".into(),
-            frame_id: "gelstereo_left_optical_frame".into(),
-            sensor_frame: "gelstereo_sensor".into(),
-            right_frame_id: "gelstereo_right_optical_frame".into(),
+            frame_id: None,
+            sensor_frame: None,
+            right_frame_id: None,
             reliability: "reliable".into(),
             depth: 5,
             durability: "volatile".into(),
             service_timeout_s: 30.0,
+            publish_image_raw: true,
+            image_rate_hz: 10.0,
+            publish_markers_image: true,
+            markers_image_rate_hz: 5.0,
         }
     }
 }
@@ -172,7 +231,7 @@ mod tests {
         .unwrap_err();
         assert!(e.to_string().contains("reliability"), "{e}");
         let e = RosConfig {
-            frame_id: "/left".into(),
+            frame_id: Some("/left".into()),
             ..RosConfig::default()
         }
         .check()

@@ -123,6 +123,11 @@ impl PointCloud2 {
     /// left camera's optical frame, so nothing is rotated), lost markers as NaN with
     /// `is_dense = false`.
     pub fn from_markers(cloud: &MarkerCloud, frame_id: &str) -> PointCloud2 {
+        Self::from_markers_at(cloud, frame_id, cloud.stamp())
+    }
+
+    /// [`Self::from_markers`] with the header stamp `stamp` (a ROS clock's time of the capture).
+    pub fn from_markers_at(cloud: &MarkerCloud, frame_id: &str, stamp: SystemTime) -> PointCloud2 {
         let n = cloud.points.len();
         let mut data = Vec::with_capacity(n * MARKER_POINT_STEP as usize);
         let mut dense = true;
@@ -148,7 +153,7 @@ impl PointCloud2 {
         };
         PointCloud2 {
             header: Header {
-                stamp: Time::from_system(cloud.capture),
+                stamp: Time::from_system(stamp),
                 frame_id: frame_id.into(),
             },
             height: 1,
@@ -168,6 +173,115 @@ impl PointCloud2 {
             data: ByteSeq(data),
             is_dense: dense,
         }
+    }
+}
+
+/// `sensor_msgs/Image`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Image {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: String,
+    pub is_bigendian: u8,
+    pub step: u32,
+    pub data: ByteSeq,
+}
+
+impl Image {
+    /// An 8-bit grey image as `mono8` (one copy, into the message).
+    pub fn mono8(img: &crate::recording::GrayImage, header: Header) -> Image {
+        Image {
+            header,
+            height: img.height(),
+            width: img.width(),
+            encoding: "mono8".into(),
+            is_bigendian: 0,
+            step: img.width(),
+            data: ByteSeq(img.as_raw().clone()),
+        }
+    }
+
+    /// An RGB image as `rgb8`, taking its buffer.
+    pub fn rgb8(img: image::RgbImage, header: Header) -> Image {
+        let (width, height) = img.dimensions();
+        Image {
+            header,
+            height,
+            width,
+            encoding: "rgb8".into(),
+            is_bigendian: 0,
+            step: 3 * width,
+            data: ByteSeq(img.into_raw()),
+        }
+    }
+}
+
+/// `sensor_msgs/RegionOfInterest`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RegionOfInterest {
+    pub x_offset: u32,
+    pub y_offset: u32,
+    pub height: u32,
+    pub width: u32,
+    pub do_rectify: bool,
+}
+
+/// `sensor_msgs/CameraInfo`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraInfo {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+    pub binning_x: u32,
+    pub binning_y: u32,
+    pub roi: RegionOfInterest,
+}
+
+impl CameraInfo {
+    /// The `camera_info` of both cameras of `rig`, as a stereo calibration gives them to
+    /// `stereo_image_proc`: K and plumb_bob D as configured; R the rectifying rotations (both
+    /// cameras turned so that the baseline is their x axis, the left one's optical axis as
+    /// little as possible); P the common projection `[f 0 cx Tx; 0 f cy 0; 0 0 1 0]` with the
+    /// left camera's focal length and principal point, `Tx = 0` on the left and `-f B` on the
+    /// right (B the baseline in metres). `load_ros_pair` reads the rig back from them.
+    pub fn stereo(rig: &StereoRig, left: Header, right: Header) -> [CameraInfo; 2] {
+        // X_left = R X_right + T: the right camera's centre is at T in the left frame.
+        let e1 = rig.translation.normalize();
+        let z = Vec3::new(0.0, 0.0, 1.0);
+        let e2 = z.cross(&e1).normalize();
+        let e3 = e1.cross(&e2);
+        let r_rect = Mat3::from_rows(&[e1.transpose(), e2.transpose(), e3.transpose()]);
+        let rotations = [r_rect, r_rect * rig.rotation];
+        let l = &rig.left;
+        let f = 0.5 * (l.fx + l.fy);
+        let b = rig.baseline() * MM_TO_M;
+        let info = |cam: &crate::geometry::camera::Camera, r: &Mat3, tx: f64, header: Header| {
+            let k = cam.k();
+            let d = &cam.distortion;
+            CameraInfo {
+                header,
+                height: cam.height,
+                width: cam.width,
+                distortion_model: "plumb_bob".into(),
+                d: vec![d.k1, d.k2, d.p1, d.p2, d.k3],
+                k: std::array::from_fn(|i| k[(i / 3, i % 3)]),
+                r: std::array::from_fn(|i| r[(i / 3, i % 3)]),
+                p: [f, 0.0, l.cx, tx, 0.0, f, l.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+                binning_x: 0,
+                binning_y: 0,
+                roi: RegionOfInterest::default(),
+            }
+        };
+        [
+            info(&rig.left, &rotations[0], 0.0, left),
+            info(&rig.right, &rotations[1], -f * b, right),
+        ]
     }
 }
 
@@ -424,6 +538,13 @@ const POINT_CLOUD2: &str = "std_msgs/Header header\nuint32 height\nuint32 width\
 sensor_msgs/PointField[] fields\nbool is_bigendian\nuint32 point_step\nuint32 row_step\n\
 uint8[] data\nbool is_dense\n";
 const KEY_VALUE: &str = "string key\nstring value\n";
+const IMAGE: &str = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n\
+uint8 is_bigendian\nuint32 step\nuint8[] data\n";
+const REGION_OF_INTEREST: &str =
+    "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n";
+const CAMERA_INFO: &str = "std_msgs/Header header\nuint32 height\nuint32 width\n\
+string distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\n\
+uint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi\n";
 const DIAGNOSTIC_STATUS: &str = "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\n\
 byte level\nstring name\nstring message\nstring hardware_id\n\
 diagnostic_msgs/KeyValue[] values\n";
@@ -447,6 +568,21 @@ pub fn schema(type_name: &str) -> Option<String> {
                 ("std_msgs/Header", HEADER),
                 ("builtin_interfaces/Time", TIME),
                 ("sensor_msgs/PointField", POINT_FIELD),
+            ],
+        ),
+        "sensor_msgs/msg/Image" => (
+            IMAGE,
+            &[
+                ("std_msgs/Header", HEADER),
+                ("builtin_interfaces/Time", TIME),
+            ],
+        ),
+        "sensor_msgs/msg/CameraInfo" => (
+            CAMERA_INFO,
+            &[
+                ("std_msgs/Header", HEADER),
+                ("builtin_interfaces/Time", TIME),
+                ("sensor_msgs/RegionOfInterest", REGION_OF_INTEREST),
             ],
         ),
         "diagnostic_msgs/msg/DiagnosticArray" => (
@@ -649,6 +785,34 @@ mod tests {
         let via_tf = qr * p_right + Vec3::new(t.x, t.y, t.z);
         let via_rig = optical_to_body() * (rig.rotation * p_right + rig.translation * 1e-3);
         assert!((via_tf - via_rig).norm() < 1e-12);
+    }
+
+    #[test]
+    fn camera_info_reads_back_as_the_rig() {
+        let rig = crate::config::SensorConfig::builtin("tip").unwrap().rig;
+        let h = |f: &str| Header {
+            stamp: Time::default(),
+            frame_id: f.into(),
+        };
+        let [l, r] = CameraInfo::stereo(&rig, h("l"), h("r"));
+        assert_eq!(
+            (l.width, l.height, l.d.len()),
+            (rig.left.width, rig.left.height, 5)
+        );
+        assert_eq!(l.k[0], rig.left.fx);
+        // The baseline from P, as stereo_image_proc computes it.
+        let b = -r.p[3] / r.p[0];
+        assert!((b - rig.baseline() * 1e-3).abs() < 1e-12, "{b}");
+        // R is a rotation, and the rectified baseline is the x axis of both.
+        let r1 = Mat3::from_row_slice(&l.r);
+        let r2 = Mat3::from_row_slice(&r.r);
+        assert!((r1 * r1.transpose() - Mat3::identity()).norm() < 1e-12);
+        let t = r1 * rig.translation;
+        assert!(t.y.abs() < 1e-12 && t.z.abs() < 1e-12 && t.x > 0.0);
+        // The ROS importer recovers the rig from the pair.
+        assert!((r1.transpose() * r2 - rig.rotation).norm() < 1e-12);
+        let back: CameraInfo = decode_cdr(&encode_cdr(&r).unwrap()).unwrap();
+        assert_eq!(back, r);
     }
 
     #[test]

@@ -36,6 +36,15 @@ impl PixelFormat {
     }
 
     /// Name as in configuration files.
+    pub fn name(self) -> &'static str {
+        match self {
+            PixelFormat::Grey => "grey",
+            PixelFormat::Yuyv => "yuyv",
+            PixelFormat::Mjpeg => "mjpeg",
+        }
+    }
+
+    /// From its name in configuration files.
     pub fn from_name(s: &str) -> Option<Self> {
         match s.to_ascii_lowercase().as_str() {
             "grey" | "gray" => Some(PixelFormat::Grey),

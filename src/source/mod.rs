@@ -29,8 +29,12 @@ pub struct Frame {
     /// index (plus the recording's length per completed loop), skipped frames included, so
     /// `seq % len` is the frame's index in the recording.
     pub seq: u64,
-    /// When the frame was captured (read, rendered); the stamp every downstream message keeps.
+    /// When the frame was captured (read, rendered): what latency is measured from, and the
+    /// stamp of every downstream message unless `stamp` gives another.
     pub capture: SystemTime,
+    /// The source's own time stamp for the messages, when it has one that is not the capture
+    /// time (a replay's recorded stamps).
+    pub stamp: Option<SystemTime>,
     pub left: GrayImage,
     pub right: GrayImage,
 }

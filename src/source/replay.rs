@@ -18,6 +18,34 @@ pub enum Pace {
     Fast,
 }
 
+/// What a replayed frame is stamped with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stamps {
+    /// The recording's own time stamps (seconds from its start, as times from the Unix epoch,
+    /// plus one pass per completed loop), so that published stamps can be compared with the
+    /// recording.
+    Recorded,
+    /// When the frame is read.
+    Now,
+}
+
+impl Stamps {
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "recorded" => Some(Stamps::Recorded),
+            "now" => Some(Stamps::Now),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stamps::Recorded => "recorded",
+            Stamps::Now => "now",
+        }
+    }
+}
+
 /// A recording played as a source.
 #[derive(Debug)]
 pub struct ReplaySource {
@@ -25,6 +53,7 @@ pub struct ReplaySource {
     rec: Recording,
     pace: Pace,
     looped: bool,
+    stamps: Stamps,
     /// Next frame index and completed loops.
     index: usize,
     loops: u64,
@@ -54,11 +83,18 @@ impl ReplaySource {
             rec,
             pace,
             looped,
+            stamps: Stamps::Now,
             index: 0,
             loops: 0,
             start: None,
             stop,
         })
+    }
+
+    /// Stamps frames with the recording's time stamps instead of when they are read.
+    pub fn with_stamps(mut self, stamps: Stamps) -> Self {
+        self.stamps = stamps;
+        self
     }
 
     pub fn recording(&self) -> &Recording {
@@ -134,10 +170,15 @@ impl Source for ReplaySource {
         } else {
             self.rec.frame(i).map(|f| (f.left, f.right))
         };
+        let stamp = (self.stamps == Stamps::Recorded).then(|| {
+            let t = self.rec.stamp(i).unwrap_or(0.0) + self.loops as f64 * self.pass_seconds();
+            SystemTime::UNIX_EPOCH + Duration::from_secs_f64(t.max(0.0))
+        });
         match read {
             Ok((left, right)) => Ok(Next::Frame(Frame {
                 seq,
                 capture: SystemTime::now(),
+                stamp,
                 left,
                 right,
             })),

@@ -185,6 +185,7 @@ impl Source for SimSource {
         Ok(Next::Frame(Frame {
             seq: k,
             capture: SystemTime::now(),
+            stamp: None,
             left: pair.left,
             right: pair.right,
         }))

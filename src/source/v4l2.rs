@@ -1,15 +1,24 @@
-//! Video4Linux cameras (cargo feature `v4l2`): two devices paired by buffer timestamp within a
-//! tolerance, or one side-by-side device; MJPEG, YUYV or GREY; the size and rate asked for are
-//! read back from the device and a difference is warned about. Devices are named by path
-//! (`/dev/video0`) or stable link (`/dev/v4l/by-id/...`). A read error fails the source; the
-//! pipeline reopens it with backoff.
+//! Video4Linux cameras (cargo feature `v4l2`, on by default): two devices paired by buffer
+//! timestamp within a tolerance, or one side-by-side device; MJPEG, YUYV or GREY. The format,
+//! size and rate asked for are read back from the device: another pixel format it offers
+//! instead is converted if gelstereo reads it, another size is an error (the calibration is for
+//! the configured size), another rate a warning. Devices are named by path (`/dev/video0`) or
+//! stable link (`/dev/v4l/by-id/...`). A read error fails the source; the pipeline reopens it
+//! with backoff.
 //!
-//! Buffer timestamps are the driver's monotonic clock; they are mapped to the system clock with
-//! one offset taken at open, so every frame keeps the time it was exposed, not when we read it.
+//! Everything above the device goes through the [`Camera`] and [`Devices`] traits: [`V4lDevices`]
+//! is the kernel's (the `v4l` crate), and a test can put a fake device behind the same
+//! interface (`tests/v4l2.rs` runs the whole source and pipeline on one).
+//!
+//! Buffer timestamps are the driver's monotonic clock. Each is mapped to the system clock with
+//! the offset between the two clocks at the time it is read (so a clock step or slew is
+//! followed), plus `source.timestamp_offset` (ns, settable at run time), so every frame keeps
+//! the time it was exposed, not when we read it.
 
 use super::convert::{split_side_by_side, to_gray, Pairer, PixelFormat, Stamped};
 use super::{Frame, Next, Source, SourceError};
 use crate::config::daemon::{V4l2Config, V4l2Devices};
+use crate::pipeline::tunables::Tunables;
 use crate::recording::GrayImage;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -28,9 +37,19 @@ const BUFFERS: u32 = 4;
 const READ_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// The system time of a buffer stamped `mono` on the monotonic clock, given
-/// `offset = system now - monotonic now` taken once; `None` for drivers that leave it zero.
-pub fn capture_time(offset: Duration, mono: Duration) -> Option<SystemTime> {
-    (!mono.is_zero()).then(|| SystemTime::UNIX_EPOCH + offset + mono)
+/// `offset = system now - monotonic now` and the configured extra offset (ns); `None` for
+/// drivers that leave the stamp zero.
+pub fn capture_time(offset: Duration, mono: Duration, extra_ns: i64) -> Option<SystemTime> {
+    if mono.is_zero() {
+        return None;
+    }
+    let t = SystemTime::UNIX_EPOCH + offset + mono;
+    let d = Duration::from_nanos(extra_ns.unsigned_abs());
+    Some(if extra_ns >= 0 {
+        t + d
+    } else {
+        t.checked_sub(d).unwrap_or(t)
+    })
 }
 
 /// The monotonic clock now (the clock V4L2 stamps buffers with).
@@ -47,7 +66,8 @@ fn monotonic_now() -> Duration {
     )
 }
 
-fn clock_offset() -> Duration {
+/// The system clock minus the monotonic clock, now.
+pub fn clock_offset() -> Duration {
     let now = SystemTime::now()
         .duration_since(SystemTime::UNIX_EPOCH)
         .unwrap_or_default();
@@ -60,69 +80,157 @@ pub fn resolve(name: &str) -> Result<PathBuf, String> {
     std::fs::canonicalize(p).map_err(|e| format!("{name}: {e}"))
 }
 
-/// One open camera.
-struct Camera {
+/// A capture format: size, four-character code and bytes per row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CaptureFormat {
+    pub width: u32,
+    pub height: u32,
+    pub fourcc: [u8; 4],
+    /// Bytes per row (0 for compressed formats).
+    pub stride: u32,
+}
+
+/// One capture device as the source uses it (VIDIOC_S_FMT, VIDIOC_S_PARM, streaming).
+pub trait Camera: Send {
+    /// Asks for `want`; returns what the device gives (which may differ, as with S_FMT).
+    fn set_format(&mut self, want: CaptureFormat) -> Result<CaptureFormat, String>;
+    /// Asks for `fps` frames per second; returns the rate the device gives.
+    fn set_rate(&mut self, fps: u32) -> Result<f64, String>;
+    /// Starts streaming.
+    fn start(&mut self) -> Result<(), String>;
+    /// The next filled buffer (its used bytes) and its monotonic time stamp; waits for it.
+    fn next(&mut self) -> Result<(&[u8], Duration), String>;
+}
+
+/// Opens capture devices by name.
+pub trait Devices: Send + Sync {
+    fn open(&self, name: &str) -> Result<Box<dyn Camera>, String>;
+}
+
+/// The kernel's Video4Linux devices.
+pub struct V4lDevices;
+
+struct V4lCamera {
+    dev: Device,
+    stream: Option<MmapStream<'static>>,
+}
+
+impl Devices for V4lDevices {
+    fn open(&self, name: &str) -> Result<Box<dyn Camera>, String> {
+        let node = resolve(name)?;
+        let dev = Device::with_path(&node).map_err(|e| format!("cannot open: {e}"))?;
+        Ok(Box::new(V4lCamera { dev, stream: None }))
+    }
+}
+
+impl Camera for V4lCamera {
+    fn set_format(&mut self, want: CaptureFormat) -> Result<CaptureFormat, String> {
+        let f = Format::new(want.width, want.height, FourCC::new(&want.fourcc));
+        let got = self
+            .dev
+            .set_format(&f)
+            .map_err(|e| format!("cannot set the format: {e}"))?;
+        Ok(CaptureFormat {
+            width: got.width,
+            height: got.height,
+            fourcc: got.fourcc.repr,
+            stride: got.stride,
+        })
+    }
+
+    fn set_rate(&mut self, fps: u32) -> Result<f64, String> {
+        let p = self
+            .dev
+            .set_params(&Parameters::with_fps(fps))
+            .map_err(|e| format!("cannot set {fps} fps: {e}"))?;
+        Ok(p.interval.denominator as f64 / p.interval.numerator.max(1) as f64)
+    }
+
+    fn start(&mut self) -> Result<(), String> {
+        let mut s = MmapStream::with_buffers(&self.dev, Type::VideoCapture, BUFFERS)
+            .map_err(|e| format!("cannot start streaming: {e}"))?;
+        s.set_timeout(READ_TIMEOUT);
+        self.stream = Some(s);
+        Ok(())
+    }
+
+    fn next(&mut self) -> Result<(&[u8], Duration), String> {
+        let s = self.stream.as_mut().ok_or("not streaming")?;
+        let (buf, meta) = s.next().map_err(|e| e.to_string())?;
+        let used = (meta.bytesused as usize).min(buf.len());
+        Ok((&buf[..used], Duration::from(meta.timestamp)))
+    }
+}
+
+fn fourcc_text(c: [u8; 4]) -> String {
+    String::from_utf8_lossy(&c).into_owned()
+}
+
+/// One open, streaming camera.
+struct OpenCamera {
     name: String,
-    stream: MmapStream<'static>,
+    cam: Box<dyn Camera>,
     format: PixelFormat,
     width: u32,
     height: u32,
     stride: usize,
 }
 
-impl Camera {
+impl OpenCamera {
     fn open(
+        devices: &dyn Devices,
         name: &str,
         format: PixelFormat,
         width: u32,
         height: u32,
         rate: f64,
     ) -> Result<Self, String> {
-        let node = resolve(name)?;
-        let dev = Device::with_path(&node).map_err(|e| format!("{name}: cannot open: {e}"))?;
-        let want = Format::new(width, height, FourCC::new(&format.fourcc()));
-        let got = dev
-            .set_format(&want)
-            .map_err(|e| format!("{name}: cannot set the format: {e}"))?;
-        let got_format = PixelFormat::from_fourcc(&got.fourcc.repr).ok_or_else(|| {
+        let mut cam = devices.open(name).map_err(|e| format!("{name}: {e}"))?;
+        let want = CaptureFormat {
+            width,
+            height,
+            fourcc: format.fourcc(),
+            stride: 0,
+        };
+        let got = cam.set_format(want).map_err(|e| format!("{name}: {e}"))?;
+        let got_format = PixelFormat::from_fourcc(&got.fourcc).ok_or_else(|| {
             format!(
-                "{name}: the device offers {} instead of {}, which gelstereo does not read",
-                got.fourcc, want.fourcc
+                "{name}: the device offers {} instead of {}, which gelstereo does not read                  (it reads MJPG, YUYV and GREY)",
+                fourcc_text(got.fourcc),
+                fourcc_text(want.fourcc)
             )
         })?;
-        if (got.width, got.height) != (width, height) || got_format != format {
+        if (got.width, got.height) != (width, height) {
+            return Err(format!(
+                "{name}: asked for {width}x{height}, the device gives {}x{}: the sensor's                  calibration is for {width}x{height} (`gelstereo devices` lists its sizes)",
+                got.width, got.height
+            ));
+        }
+        if got_format != format {
             tracing::warn!(
-                "{name}: asked for {width}x{height} {}, the device gives {}x{} {}",
-                want.fourcc,
-                got.width,
-                got.height,
-                got.fourcc
+                "{name}: asked for {}, the device gives {}: converting that instead",
+                fourcc_text(want.fourcc),
+                fourcc_text(got.fourcc)
             );
         }
         let fps = rate.round().max(1.0) as u32;
-        match dev.set_params(&Parameters::with_fps(fps)) {
-            Ok(p) => {
-                let i = p.interval;
-                let got_fps = i.denominator as f64 / i.numerator.max(1) as f64;
-                if (got_fps - rate).abs() > 0.5 {
-                    tracing::warn!("{name}: asked for {rate} fps, the device gives {got_fps:.2}");
-                }
+        match cam.set_rate(fps) {
+            Ok(got_fps) if (got_fps - rate).abs() > 0.5 => {
+                tracing::warn!("{name}: asked for {rate} fps, the device gives {got_fps:.2}")
             }
-            Err(e) => tracing::warn!("{name}: cannot set {fps} fps: {e}"),
+            Ok(_) => {}
+            Err(e) => tracing::warn!("{name}: {e}"),
         }
-        let mut stream = MmapStream::with_buffers(&dev, Type::VideoCapture, BUFFERS)
-            .map_err(|e| format!("{name}: cannot start streaming: {e}"))?;
-        stream.set_timeout(READ_TIMEOUT);
+        cam.start().map_err(|e| format!("{name}: {e}"))?;
         tracing::info!(
-            "{name} ({}): {}x{} {}",
-            node.display(),
+            "{name}: {}x{} {}",
             got.width,
             got.height,
-            got.fourcc
+            fourcc_text(got.fourcc)
         );
         Ok(Self {
             name: name.to_string(),
-            stream,
+            cam,
             format: got_format,
             width: got.width,
             height: got.height,
@@ -133,40 +241,45 @@ impl Camera {
     /// The next buffer as grey with its monotonic stamp; `Ok(Err)` for a buffer that does not
     /// convert (a corrupt JPEG), skipped without failing the camera.
     fn read(&mut self, out: &mut GrayImage) -> Result<Result<Duration, String>, String> {
-        let (buf, meta) = self
-            .stream
-            .next()
-            .map_err(|e| format!("{}: {e}", self.name))?;
-        let used = (meta.bytesused as usize).min(buf.len());
-        let stamp = Duration::from(meta.timestamp);
-        Ok(to_gray(
-            self.format,
-            &buf[..used],
-            self.width,
-            self.height,
-            self.stride,
-            out,
-        )
-        .map(|()| stamp)
-        .map_err(|e| format!("{}: {e}", self.name)))
+        let (format, w, h, stride) = (self.format, self.width, self.height, self.stride);
+        let (buf, stamp) = self.cam.next().map_err(|e| format!("{}: {e}", self.name))?;
+        Ok(to_gray(format, buf, w, h, stride, out)
+            .map(|()| stamp)
+            .map_err(|e| format!("{}: {e}", self.name)))
     }
 }
 
 /// See the module documentation.
 pub struct V4l2Source {
     cfg: V4l2Config,
-    cams: Vec<Camera>,
+    devices: Arc<dyn Devices>,
+    cams: Vec<OpenCamera>,
     pairer: Pairer<GrayImage>,
-    offset: Duration,
+    tunables: Arc<Tunables>,
     seq: u64,
     name: String,
-    /// Images the cameras convert into (reused).
-    scratch: [GrayImage; 2],
+    /// The side-by-side image the camera converts into (reused).
+    scratch: GrayImage,
     _stop: Arc<AtomicBool>,
 }
 
 impl V4l2Source {
-    pub fn open(cfg: V4l2Config, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
+    /// Opens the configured cameras of the kernel.
+    pub fn open(
+        cfg: V4l2Config,
+        tunables: Arc<Tunables>,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, SourceError> {
+        Self::open_with(cfg, Arc::new(V4lDevices), tunables, stop)
+    }
+
+    /// Opens the configured cameras of `devices` (the kernel's, or a test's).
+    pub fn open_with(
+        cfg: V4l2Config,
+        devices: Arc<dyn Devices>,
+        tunables: Arc<Tunables>,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, SourceError> {
         let name = match &cfg.devices {
             V4l2Devices::Pair { left, right } => format!("v4l2 {left}+{right}"),
             V4l2Devices::SideBySide(d) => format!("v4l2 {d}"),
@@ -174,37 +287,46 @@ impl V4l2Source {
         let mut s = Self {
             pairer: Pairer::new(cfg.pair_tolerance),
             cfg,
+            devices,
             cams: Vec::new(),
-            offset: clock_offset(),
+            tunables,
             seq: 0,
             name,
-            scratch: [GrayImage::new(1, 1), GrayImage::new(1, 1)],
+            scratch: GrayImage::new(1, 1),
             _stop: stop,
         };
         s.open_cameras()?;
         Ok(s)
     }
 
+    /// Buffers dropped because their partner from the other camera never came.
+    pub fn unpaired(&self) -> u64 {
+        self.pairer.unpaired
+    }
+
     fn open_cameras(&mut self) -> Result<(), SourceError> {
         self.cams.clear();
         self.pairer.clear();
         let c = &self.cfg;
+        let devices = self.devices.as_ref();
         let open = |d: &str, w: u32| {
-            Camera::open(d, c.format, w, c.height, c.rate_hz).map_err(|reason| SourceError::Open {
-                source_name: self.name.clone(),
-                reason,
+            OpenCamera::open(devices, d, c.format, w, c.height, c.rate_hz).map_err(|reason| {
+                SourceError::Open {
+                    source_name: self.name.clone(),
+                    reason,
+                }
             })
         };
         self.cams = match &c.devices {
             V4l2Devices::Pair { left, right } => vec![open(left, c.width)?, open(right, c.width)?],
             V4l2Devices::SideBySide(d) => vec![open(d, 2 * c.width)?],
         };
-        self.offset = clock_offset();
         Ok(())
     }
 
     fn stamp(&self, mono: Duration) -> SystemTime {
-        capture_time(self.offset, mono).unwrap_or_else(SystemTime::now)
+        let extra = self.tunables.snapshot().timestamp_offset_ns;
+        capture_time(clock_offset(), mono, extra).unwrap_or_else(SystemTime::now)
     }
 
     fn fail(&self, reason: String) -> SourceError {
@@ -226,23 +348,34 @@ impl Source for V4l2Source {
 
     fn next(&mut self) -> Result<Next, SourceError> {
         let seq = self.seq;
+        if self.cams.is_empty() {
+            return Err(self.fail("not open".into()));
+        }
         if self.cams.len() == 1 {
-            let mut both = std::mem::replace(&mut self.scratch[0], GrayImage::new(1, 1));
-            let r = self.cams[0].read(&mut both).map_err(|e| self.fail(e))?;
+            let mut both = std::mem::replace(&mut self.scratch, GrayImage::new(1, 1));
+            let r = self.cams[0].read(&mut both);
+            let r = match r {
+                Ok(r) => r,
+                Err(e) => {
+                    self.scratch = both;
+                    return Err(self.fail(e));
+                }
+            };
             self.seq += 1;
             let stamp = match r {
                 Ok(s) => s,
                 Err(reason) => {
-                    self.scratch[0] = both;
+                    self.scratch = both;
                     return Ok(Next::Skipped { seq, reason });
                 }
             };
             let (mut l, mut r) = (GrayImage::new(1, 1), GrayImage::new(1, 1));
             split_side_by_side(&both, &mut l, &mut r);
-            self.scratch[0] = both;
+            self.scratch = both;
             return Ok(Next::Frame(Frame {
                 seq,
                 capture: self.stamp(stamp),
+                stamp: None,
                 left: l,
                 right: r,
             }));
@@ -250,7 +383,8 @@ impl Source for V4l2Source {
         // Alternate between the cameras until two buffers pair up.
         for k in (0..2).cycle() {
             let mut img = GrayImage::new(self.cfg.width, self.cfg.height);
-            match self.cams[k].read(&mut img).map_err(|e| self.fail(e))? {
+            let r = self.cams[k].read(&mut img);
+            match r.map_err(|e| self.fail(e))? {
                 Ok(time) => {
                     if let Some((l, r)) = self.pairer.push(k, Stamped { time, item: img }) {
                         self.seq += 1;
@@ -259,6 +393,7 @@ impl Source for V4l2Source {
                         return Ok(Next::Frame(Frame {
                             seq,
                             capture,
+                            stamp: None,
                             left: l.item,
                             right: r.item,
                         }));
@@ -274,6 +409,7 @@ impl Source for V4l2Source {
     }
 
     fn reopen(&mut self) -> Result<(), SourceError> {
+        self.cams.clear();
         self.open_cameras()
     }
 }
@@ -369,11 +505,16 @@ mod tests {
     fn buffer_stamps_map_to_the_system_clock() {
         let offset = clock_offset();
         let mono = monotonic_now();
-        let t = capture_time(offset, mono).unwrap();
+        let t = capture_time(offset, mono, 0).unwrap();
         let now = SystemTime::now();
         let d = now.duration_since(t).unwrap_or_else(|e| e.duration());
         assert!(d < Duration::from_millis(50), "{d:?}");
-        assert_eq!(capture_time(offset, Duration::ZERO), None);
+        assert_eq!(capture_time(offset, Duration::ZERO, 0), None);
+        // The configured offset moves the stamp, either way.
+        let later = capture_time(offset, mono, 5_000_000).unwrap();
+        assert_eq!(later.duration_since(t).unwrap(), Duration::from_millis(5));
+        let earlier = capture_time(offset, mono, -5_000_000).unwrap();
+        assert_eq!(t.duration_since(earlier).unwrap(), Duration::from_millis(5));
     }
 
     #[test]
@@ -407,7 +548,8 @@ mod tests {
             rate_hz: 30.0,
             pair_tolerance: Duration::from_millis(8),
         };
-        let e = V4l2Source::open(cfg, Arc::new(AtomicBool::new(false)))
+        let tunables = crate::config::daemon::DaemonConfig::embedded().tunables;
+        let e = V4l2Source::open(cfg, tunables, Arc::new(AtomicBool::new(false)))
             .err()
             .unwrap()
             .to_string();

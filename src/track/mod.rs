@@ -13,6 +13,7 @@ pub mod bias;
 pub mod fit;
 pub mod grid;
 pub mod identify;
+pub mod overlay;
 pub mod tracker;
 
 pub use bias::RimBias;
