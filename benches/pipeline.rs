@@ -186,11 +186,12 @@ fn main() {
     let cfg = config(&work, &rec, "[startup]\ncalibration = \"last_good\"\n");
     let cfg = DaemonConfig {
         source: match cfg.source {
-            gelstereo::config::daemon::SourceConfig::Replay { dir, .. } => {
+            gelstereo::config::daemon::SourceConfig::Replay { dir, stamps, .. } => {
                 gelstereo::config::daemon::SourceConfig::Replay {
                     dir,
                     pace: gelstereo::source::replay::Pace::Fast,
                     looped: true,
+                    stamps,
                 }
             }
             other => other,

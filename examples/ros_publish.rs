@@ -25,7 +25,8 @@ use gelstereo::pipeline::output::{
     MarkerPoint, Output,
 };
 use gelstereo::recording::Recording;
-use gelstereo::ros::{McapRecorder, NodeNames, RosArgs, RosConfig, RosNode};
+use gelstereo::config::daemon::DaemonConfig;
+use gelstereo::ros::{McapRecorder, NodeNames, RosArgs, RosNode};
 use tokio::signal::unix::{signal, SignalKind};
 use tokio::sync::mpsc;
 
@@ -145,6 +146,8 @@ fn cloud(
         capture: SystemTime::now(),
         points,
         contact: frame.contact,
+        stamp: None,
+        images: None,
     }
 }
 
@@ -187,10 +190,15 @@ fn main() -> ExitCode {
     };
     let rate = args.rate.unwrap_or(rec.frame_rate());
     let rig = rec.config_ref().rig;
-    let cfg = RosConfig::default();
+    // The daemon's defaults for the recording's sensor (the node's parameters describe it).
+    let daemon = DaemonConfig {
+        sensor: rec.config(),
+        ..DaemonConfig::embedded()
+    };
+    let cfg = daemon.ros.clone();
     let (tx, rx) = mpsc::channel(8);
     let mut outputs: Vec<Box<dyn Output>> = Vec::new();
-    match RosNode::new(&cfg, &args.ros, &rig, tx) {
+    match RosNode::new(&daemon, &args.ros, tx) {
         Ok(node) => outputs.push(Box::new(node)),
         Err(e) => {
             eprintln!("ros_publish: {e}");

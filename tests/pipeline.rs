@@ -238,6 +238,7 @@ impl Source for FakeSource {
         Ok(Next::Frame(Frame {
             seq,
             capture: SystemTime::now(),
+            stamp: None,
             left: l.clone(),
             right: r.clone(),
         }))

@@ -38,6 +38,8 @@ fn cloud(cfg: &SensorConfig, k: u64) -> MarkerCloud {
         capture: UNIX_EPOCH + Duration::from_millis(1_765_000_000_000 + 33 * k),
         points,
         contact: depth > 0.0,
+        stamp: None,
+        images: None,
     }
 }
 

@@ -12,6 +12,7 @@
 use std::process::Command as Process;
 use std::time::{Duration, Instant, SystemTime};
 
+use gelstereo::config::daemon::DaemonConfig;
 use gelstereo::config::SensorConfig;
 use gelstereo::pipeline::output::{Command, CommandReply, MarkerCloud, MarkerPoint, Output};
 use gelstereo::ros::msg::{PointCloud2, TfMessage, TriggerRequest, TriggerResponse};
@@ -104,6 +105,8 @@ fn cloud(cfg: &SensorConfig, seq: u64) -> MarkerCloud {
         capture: SystemTime::now(),
         points,
         contact: false,
+        stamp: None,
+        images: None,
     }
 }
 
@@ -151,7 +154,11 @@ fn markers_tf_static_and_services_reach_another_participant() {
             ])
             .unwrap();
             let (tx, mut rx) = mpsc::channel(4);
-            let mut node = RosNode::new(&ros, &args, &cfg.rig, tx).unwrap();
+            let daemon = DaemonConfig {
+                ros,
+                ..DaemonConfig::embedded()
+            };
+            let mut node = RosNode::new(&daemon, &args, tx).unwrap();
             // The pipeline: recalibrations succeed, reference resets are never answered.
             let pipeline = rt.spawn(async move {
                 let mut held = Vec::new();
@@ -283,7 +290,12 @@ fn bad_ros_configuration_is_an_error_not_a_node() {
         reliability: "mostly".into(),
         ..RosConfig::default()
     };
-    let e = RosNode::new(&bad, &RosArgs::default(), &cfg.rig, tx.clone())
+    let daemon = |ros: RosConfig| DaemonConfig {
+        ros,
+        sensor: cfg.clone(),
+        ..DaemonConfig::embedded()
+    };
+    let e = RosNode::new(&daemon(bad), &RosArgs::default(), tx.clone())
         .err()
         .unwrap()
         .to_string();
@@ -292,7 +304,7 @@ fn bad_ros_configuration_is_an_error_not_a_node() {
         node: Some("bad name".into()),
         ..RosArgs::default()
     };
-    let e = RosNode::new(&RosConfig::default(), &args, &cfg.rig, tx)
+    let e = RosNode::new(&daemon(RosConfig::default()), &args, tx)
         .err()
         .unwrap()
         .to_string();

@@ -578,12 +578,22 @@ mod tests {
             last_ping: None,
             contact: false,
         };
+        // Health during the start-up is a status, not readiness.
         n.publish_health(&health()).unwrap();
         let first = recv(&sock);
-        assert!(
-            first.starts_with("READY=1\nWATCHDOG=1\nSTATUS=30.0 fps"),
-            "{first}"
-        );
+        assert!(first.starts_with("WATCHDOG=1\nSTATUS=30.0 fps"), "{first}");
+        // READY=1 comes with the first published cloud, once.
+        let cloud = MarkerCloud {
+            seq: 0,
+            capture: std::time::SystemTime::now(),
+            points: vec![],
+            contact: false,
+            stamp: None,
+            images: None,
+        };
+        n.publish_cloud(&cloud).unwrap();
+        assert_eq!(recv(&sock), "READY=1\nSTATUS=publishing");
+        n.publish_cloud(&cloud).unwrap();
         n.publish_health(&health()).unwrap();
         let second = recv(&sock);
         // A half period below the health interval: every snapshot pings.

@@ -642,6 +642,8 @@ mod tests {
                 },
             ],
             contact: true,
+            stamp: None,
+            images: None,
         }
     }
 

@@ -1160,6 +1160,7 @@ impl Output for RosNode {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ros::RosConfig;
 
     #[test]
     fn domain_id_follows_rcl() {
