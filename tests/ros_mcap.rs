@@ -125,7 +125,7 @@ fn recorded_messages_read_back_as_published() {
         let pc: PointCloud2 = decode_cdr(&m.data).unwrap();
         assert_eq!(
             pc,
-            PointCloud2::from_markers(c, "gelstereo_left_optical_frame")
+            PointCloud2::from_markers(c, "hand_gelstereo_left_optical_frame")
         );
         assert_eq!(m.log_time, pc.header.stamp.nanos());
         assert_eq!(pc.is_dense, c.seq % 2 == 0);
