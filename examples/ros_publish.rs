@@ -19,13 +19,13 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant, SystemTime};
 
+use gelstereo::config::daemon::DaemonConfig;
 use gelstereo::geometry::Vec3;
 use gelstereo::pipeline::output::{
     CalibrationSource, CalibrationStatus, Command, CommandReply, Health, Level, MarkerCloud,
     MarkerPoint, Output,
 };
 use gelstereo::recording::Recording;
-use gelstereo::config::daemon::DaemonConfig;
 use gelstereo::ros::{McapRecorder, NodeNames, RosArgs, RosNode};
 use tokio::signal::unix::{signal, SignalKind};
 use tokio::sync::mpsc;

@@ -141,7 +141,7 @@ fn recorded_messages_read_back_as_published() {
     let diags = &by_topic["/diagnostics"];
     assert_eq!(diags.len(), 2);
     let d: DiagnosticArray = decode_cdr(&diags[0].data).unwrap();
-    assert_eq!(d.status[0].name, "gelstereo: pipeline");
+    assert_eq!(d.status[0].name, "/hand/gelstereo: pipeline");
     let kv: HashMap<_, _> = d.status[0]
         .values
         .iter()
@@ -153,8 +153,16 @@ fn recorded_messages_read_back_as_published() {
     assert_eq!(tf.transforms.len(), 2);
     assert_eq!(
         tf.transforms[1].child_frame_id,
-        "gelstereo_right_optical_frame"
+        "hand_gelstereo_right_optical_frame"
     );
+    // Each channel says what QoS its writer offers, as ros2 bag writes it.
+    let qos = |t: &str| by_topic[t][0].channel.metadata["offered_qos_profiles"].clone();
+    assert!(
+        qos("/tf_static").contains("durability: 1"),
+        "{}",
+        qos("/tf_static")
+    );
+    assert!(qos("/hand/gelstereo/markers").contains("durability: 2"));
     std::fs::remove_dir_all(&dir).ok();
 }
 

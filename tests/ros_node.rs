@@ -231,7 +231,7 @@ fn markers_tf_static_and_services_reach_another_participant() {
 
             rt.block_on(async {
                 let (pc, _) = within("~/markers", 30, markers.async_take()).await.unwrap();
-                assert_eq!(pc.header.frame_id, "gelstereo_left_optical_frame");
+                assert_eq!(pc.header.frame_id, "t_gs_left_optical_frame");
                 assert_eq!(pc.width as usize, cfg.reference_markers.len());
                 assert!(pc.is_dense);
                 let want = PointCloud2::from_markers(&cloud(&cfg, 0), "x");
@@ -240,7 +240,7 @@ fn markers_tf_static_and_services_reach_another_participant() {
 
                 let (t, _) = within("/tf_static", 30, tf.async_take()).await.unwrap();
                 assert_eq!(t.transforms.len(), 2);
-                assert_eq!(t.transforms[0].header.frame_id, "gelstereo_sensor");
+                assert_eq!(t.transforms[0].header.frame_id, "t_gs_sensor");
 
                 within("~/recalibrate discovery", 30, recal.wait_for_service(&peer)).await;
                 let r = within(
