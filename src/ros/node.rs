@@ -4,7 +4,7 @@
 //! Topics (names relative to the node as `~/` is in rcl; every one can be remapped with
 //! `-r FROM:=TO`, [`NodeNames::resolve_remaps`]):
 //! - `~/markers`, `sensor_msgs/PointCloud2` ([`PointCloud2::from_markers`]), the QoS of
-//!   [`RosConfig`] (default reliable, volatile, keep last 5: RViz and best-effort sensor-data
+//!   [`super::RosConfig`] (default reliable, volatile, keep last 5: RViz and best-effort sensor-data
 //!   subscribers both match a reliable writer);
 //! - `~/left/image_raw`, `~/right/image_raw` (`sensor_msgs/Image`, mono8) with
 //!   `~/left/camera_info`, `~/right/camera_info` ([`CameraInfo::stereo`]), and
