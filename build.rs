@@ -14,16 +14,19 @@ fn git(args: &[&str]) -> Option<String> {
 fn main() {
     let commit = git(&["rev-parse", "--short=12", "HEAD"]).unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=GELSTEREO_COMMIT={commit}");
-    // Rebuilt when HEAD moves: HEAD itself (a checkout) and the branch it points at (a commit).
-    for path in ["HEAD", "packed-refs"] {
-        if let Some(p) = git(&["rev-parse", "--git-path", path]) {
-            println!("cargo:rerun-if-changed={p}");
-        }
-    }
-    if let Some(r) = git(&["symbolic-ref", "-q", "HEAD"]) {
-        if let Some(p) = git(&["rev-parse", "--git-path", &r]) {
-            println!("cargo:rerun-if-changed={p}");
-        }
+    // Rebuilt when HEAD moves: HEAD itself (a checkout) and the branch it points at (a commit),
+    // loose or packed. Only paths that exist: cargo reruns a build script on every build while a
+    // watched path is missing, and rebuilds the crate with it (minutes with LTO). A packed branch
+    // is watched through its folder, where the next commit writes it loose.
+    let path = |p: &str| git(&["rev-parse", "--git-path", p]).map(std::path::PathBuf::from);
+    let branch = git(&["symbolic-ref", "-q", "HEAD"]).and_then(|r| path(&r));
+    let branch = match branch {
+        Some(b) if !b.exists() => b.parent().map(|p| p.to_path_buf()),
+        b => b,
+    };
+    let watched = [path("HEAD"), path("packed-refs"), branch];
+    for p in watched.into_iter().flatten().filter(|p| p.exists()) {
+        println!("cargo:rerun-if-changed={}", p.display());
     }
     println!("cargo:rerun-if-changed=build.rs");
 }

@@ -207,7 +207,8 @@ fn main() -> ExitCode {
     }
     if let Some(path) = &args.record {
         let names = NodeNames::resolve(&cfg, &args.ros).expect("checked by RosNode::new");
-        match McapRecorder::create(path, &cfg, &names, &rig) {
+        let topics = names.topics(&args.ros).expect("checked by RosNode::new");
+        match McapRecorder::create(path, &cfg, &names, &topics, &rig) {
             Ok(r) => outputs.push(Box::new(r)),
             Err(e) => {
                 eprintln!("ros_publish: {e}");

@@ -79,7 +79,8 @@ fn recorded_messages_read_back_as_published() {
         ..RosConfig::default()
     };
     let names = NodeNames::resolve(&ros, &RosArgs::default()).unwrap();
-    let mut rec = McapRecorder::create(&path, &ros, &names, &cfg.rig).unwrap();
+    let topics = names.topics(&RosArgs::default()).unwrap();
+    let mut rec = McapRecorder::create(&path, &ros, &names, &topics, &cfg.rig).unwrap();
     let clouds: Vec<_> = (0..8).map(|k| cloud(&cfg, k)).collect();
     for (k, c) in clouds.iter().enumerate() {
         rec.publish_cloud(c).unwrap();
@@ -171,7 +172,8 @@ fn a_file_that_cannot_be_created_is_an_error_naming_it() {
     let cfg = SensorConfig::builtin("tip").unwrap();
     let ros = RosConfig::default();
     let names = NodeNames::resolve(&ros, &RosArgs::default()).unwrap();
-    let e = McapRecorder::create("/nonexistent-dir/x.mcap", &ros, &names, &cfg.rig)
+    let topics = names.topics(&RosArgs::default()).unwrap();
+    let e = McapRecorder::create("/nonexistent-dir/x.mcap", &ros, &names, &topics, &cfg.rig)
         .err()
         .unwrap()
         .to_string();
@@ -187,10 +189,149 @@ fn a_file_that_cannot_be_created_is_an_error_naming_it() {
         std::env::temp_dir().join("never.mcap"),
         &bad,
         &names,
+        &topics,
         &cfg.rig,
     )
     .err()
     .unwrap()
     .to_string();
     assert!(e.contains("durability"), "{e}");
+}
+
+#[test]
+fn images_and_camera_info_are_recorded_under_the_remapped_names() {
+    use gelstereo::pipeline::output::FrameImages;
+    use gelstereo::recording::GrayImage;
+    use gelstereo::ros::msg::{CameraInfo, Header, Image, Time};
+    use std::sync::Arc;
+
+    let cfg = SensorConfig::builtin("tip").unwrap();
+    let dir = std::env::temp_dir().join(format!("gelstereo-ros-mcap-img-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("images.mcap");
+    let ros = RosConfig::default();
+    let args = RosArgs::parse(
+        &[
+            "--ros-args",
+            "-r",
+            "__ns:=/hand",
+            "-r",
+            "__node:=thumb",
+            "-r",
+            "markers:=/hand/thumb/points",
+            "-r",
+            "left/image_raw:=/cameras/left",
+        ]
+        .map(String::from),
+    )
+    .unwrap();
+    let names = NodeNames::resolve(&ros, &args).unwrap();
+    let topics = names.topics(&args).unwrap();
+    let mut rec = McapRecorder::create(&path, &ros, &names, &topics, &cfg.rig).unwrap();
+    let (w, h) = (cfg.rig.left.width, cfg.rig.left.height);
+    let image = |k: u64, side: u8| {
+        GrayImage::from_fn(w, h, |x, y| {
+            image::Luma([(x as u64 + 3 * y as u64 + 7 * k + side as u64) as u8])
+        })
+    };
+    // Images on every other frame, as a rate limit leaves them.
+    let clouds: Vec<MarkerCloud> = (0..6)
+        .map(|k| MarkerCloud {
+            images: (k % 2 == 0).then(|| {
+                Arc::new(FrameImages {
+                    left: image(k, 0),
+                    right: image(k, 1),
+                    raw: true,
+                    overlay: None,
+                    drawn: Default::default(),
+                })
+            }),
+            ..cloud(&cfg, k)
+        })
+        .collect();
+    for c in &clouds {
+        rec.publish_cloud(c).unwrap();
+        if c.images.is_some() {
+            rec.publish_images(c).unwrap();
+        }
+    }
+    rec.finish().unwrap();
+    assert_eq!(rec.images_dropped(), 0);
+    // tf, 6 clouds, 3 frames of 2 images and 2 camera_info.
+    assert_eq!(rec.messages(), 1 + 6 + 3 * 4);
+
+    let bytes = std::fs::read(&path).unwrap();
+    let mut by_topic: HashMap<String, Vec<mcap::Message>> = HashMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        by_topic.entry(m.channel.topic.clone()).or_default().push(m);
+    }
+    let mut got: Vec<_> = by_topic.keys().cloned().collect();
+    got.sort();
+    assert_eq!(
+        got,
+        [
+            "/cameras/left",
+            "/hand/thumb/left/camera_info",
+            "/hand/thumb/points",
+            "/hand/thumb/right/camera_info",
+            "/hand/thumb/right/image_raw",
+            "/tf_static"
+        ]
+    );
+    let frames = ros.frames(&names);
+    assert_eq!(frames.left, "hand_thumb_left_optical_frame");
+    let with_images: Vec<&MarkerCloud> = clouds.iter().filter(|c| c.images.is_some()).collect();
+    for (side, (img_topic, info_topic, frame)) in [
+        (
+            "/cameras/left",
+            "/hand/thumb/left/camera_info",
+            &frames.left,
+        ),
+        (
+            "/hand/thumb/right/image_raw",
+            "/hand/thumb/right/camera_info",
+            &frames.right,
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let imgs = &by_topic[img_topic];
+        let infos = &by_topic[info_topic];
+        assert_eq!((imgs.len(), infos.len()), (3, 3));
+        for ((m, i), c) in imgs.iter().zip(infos).zip(&with_images) {
+            assert_eq!(
+                m.channel.schema.as_ref().unwrap().name,
+                "sensor_msgs/msg/Image"
+            );
+            let header = Header {
+                stamp: Time::from_system(c.stamp()),
+                frame_id: frame.clone(),
+            };
+            let img: Image = decode_cdr(&m.data).unwrap();
+            let src = c.images.as_ref().unwrap();
+            let want = if side == 0 { &src.left } else { &src.right };
+            assert_eq!(img, Image::mono8(want, header.clone()));
+            assert_eq!(m.log_time, Time::from_system(c.stamp()).nanos());
+            let info: CameraInfo = decode_cdr(&i.data).unwrap();
+            let (lh, rh) = (
+                Header {
+                    frame_id: frames.left.clone(),
+                    ..header.clone()
+                },
+                Header {
+                    frame_id: frames.right.clone(),
+                    ..header.clone()
+                },
+            );
+            assert_eq!(info, CameraInfo::stereo(&cfg.rig, lh, rh)[side].clone());
+        }
+        let q = &imgs[0].channel.metadata["offered_qos_profiles"];
+        assert!(
+            q.contains("depth: 2") && q.contains("reliability: 1") && q.contains("durability: 2"),
+            "{q}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }

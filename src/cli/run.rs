@@ -295,17 +295,12 @@ pub fn build_outputs(
     ros_args: &[String],
 ) -> CliResult<Vec<Box<dyn Output>>> {
     let mut outputs: Vec<Box<dyn Output>> = vec![Box::new(LogOutput::new())];
-    if let Some(n) = Notifier::from_env() {
-        outputs.push(Box::new(n));
-    }
     // Parsed even when ROS is off, so a launch file's mistake is an error, not silently ignored.
     let args = crate::ros::RosArgs::parse(ros_args).map_err(Failure::usage)?;
     let names = crate::ros::NodeNames::resolve(&cfg.ros, &args).map_err(Failure::usage)?;
-    // Remaps that match none of the node's names are refused even without a node.
-    #[cfg(feature = "ros")]
-    names
-        .resolve_remaps(&args, &crate::ros::node::TOPIC_NAMES)
-        .map_err(Failure::usage)?;
+    // Remaps that match none of the node's names are refused even without a node; the
+    // recording uses the remapped names.
+    let topics = names.topics(&args).map_err(Failure::usage)?;
     if let Some(logger) = args
         .logger_levels
         .iter()
@@ -343,11 +338,15 @@ pub fn build_outputs(
         tracing::warn!("built without the `ros` feature: publishing to the log only");
     }
     if let Some(p) = &cfg.record {
-        let rec = crate::ros::McapRecorder::create(p, &cfg.ros, &names, rig)
+        let rec = crate::ros::McapRecorder::create(p, &cfg.ros, &names, &topics, rig)
             .map_err(|e| anyhow!("{e}"))?;
         outputs.push(Box::new(rec));
     }
     // ---- end of the ROS 2 and MCAP outputs ----
+    // Last, so that READY=1 follows the first cloud's publication by every other output.
+    if let Some(n) = Notifier::from_env() {
+        outputs.push(Box::new(n));
+    }
     Ok(outputs)
 }
 

@@ -332,7 +332,7 @@ fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<Frame>) {
                             break;
                         }
                         Err(e) => {
-                            tracing::warn!("{e}; next attempt in {:?}", backoff.next_delay());
+                            tracing::warn!("{e}; next attempt in {:?}", backoff.upcoming());
                             *lock(&sh.source_error) = Some(e.to_string());
                         }
                     }

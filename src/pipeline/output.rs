@@ -5,8 +5,10 @@
 //! Everything here is in the library's units (mm, the left camera's optical frame); outputs
 //! convert to metres and REP 103 frames themselves.
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, SystemTime};
+
+use image::RgbImage;
 
 use tokio::sync::oneshot;
 
@@ -57,6 +59,20 @@ pub struct FrameImages {
     pub raw: bool,
     /// The overlay is due (`markers/image`), with what it shows.
     pub overlay: Option<Overlay>,
+    /// The overlay once drawn ([`FrameImages::overlay_image`]): drawn once for every output.
+    pub drawn: OnceLock<RgbImage>,
+}
+
+impl FrameImages {
+    /// The overlay drawn (on the first call; the calling output's thread pays for it), titled
+    /// with the frame's sequence number; `None` when it is not due.
+    pub fn overlay_image(&self, seq: u64) -> Option<&RgbImage> {
+        let o = self.overlay.as_ref()?;
+        Some(
+            self.drawn
+                .get_or_init(|| o.draw(&format!("FRAME {seq}"), &self.left, &self.right)),
+        )
+    }
 }
 
 impl MarkerCloud {

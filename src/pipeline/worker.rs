@@ -265,6 +265,7 @@ impl Worker {
                 right: f.right,
                 raw,
                 overlay,
+                drawn: std::sync::OnceLock::new(),
             }));
         }
         if self.clouds.push(cloud).is_some() {

@@ -440,6 +440,60 @@ impl NodeNames {
     }
 }
 
+/// The node's topics and services, fully qualified, after the `-r FROM:=TO` rules
+/// ([`NodeNames::topics`]); the MCAP recorder records under the same names.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Topics {
+    pub markers: String,
+    pub diagnostics: String,
+    pub tf_static: String,
+    pub left_image: String,
+    pub left_info: String,
+    pub right_image: String,
+    pub right_info: String,
+    pub markers_image: String,
+    pub recalibrate: String,
+    pub reset_reference: String,
+}
+
+impl Topics {
+    /// The names as the node declares them, before remapping, in the order of the fields.
+    pub const DECLARED: [&'static str; 10] = [
+        "~/markers",
+        "/diagnostics",
+        "/tf_static",
+        "~/left/image_raw",
+        "~/left/camera_info",
+        "~/right/image_raw",
+        "~/right/camera_info",
+        "~/markers/image",
+        "~/recalibrate",
+        "~/reset_reference",
+    ];
+}
+
+impl NodeNames {
+    /// This node's [`Topics`] under the remaps of `args` (an error names a rule that renames
+    /// nothing, [`NodeNames::resolve_remaps`]).
+    pub fn topics(&self, args: &RosArgs) -> Result<Topics, RosArgsError> {
+        let [markers, diagnostics, tf_static, left_image, left_info, right_image, right_info, markers_image, recalibrate, reset_reference] =
+            <[String; 10]>::try_from(self.resolve_remaps(args, &Topics::DECLARED)?)
+                .unwrap_or_else(|_| unreachable!("one name per declared name"));
+        Ok(Topics {
+            markers,
+            diagnostics,
+            tf_static,
+            left_image,
+            left_info,
+            right_image,
+            right_info,
+            markers_image,
+            recalibrate,
+            reset_reference,
+        })
+    }
+}
+
 /// A fully qualified topic or service name: `/` then tokens separated by single `/`.
 pub fn check_name(name: &str) -> Result<(), String> {
     let rest = name

@@ -25,7 +25,7 @@ pub mod params;
 #[cfg(feature = "ros")]
 pub mod rosout;
 
-pub use args::{NodeNames, RosArgs, RosArgsError};
+pub use args::{NodeNames, RosArgs, RosArgsError, Topics};
 pub use mcap::McapRecorder;
 #[cfg(feature = "ros")]
 pub use node::{distribution, domain_id_from_env, RosNode};

@@ -217,6 +217,43 @@ impl Image {
     }
 }
 
+/// One frame's image messages, as the node publishes them and the recorder writes them: the
+/// raw images with their camera_info (when due) and the overlay (when due), stamped `stamp`, in
+/// the optical frames.
+pub struct ImageMessages {
+    /// Left and right.
+    pub raw: Option<[(Image, CameraInfo); 2]>,
+    pub overlay: Option<Image>,
+}
+
+impl ImageMessages {
+    /// The messages of `cloud`'s images, `None` when it carries none.
+    pub fn of(
+        cloud: &MarkerCloud,
+        stamp: SystemTime,
+        frames: &super::Frames,
+        rig: &StereoRig,
+    ) -> Option<ImageMessages> {
+        let img = cloud.images.as_ref()?;
+        let header = |frame: &str| Header {
+            stamp: Time::from_system(stamp),
+            frame_id: frame.into(),
+        };
+        let raw = img.raw.then(|| {
+            let (l, r) = (header(&frames.left), header(&frames.right));
+            let [li, ri] = CameraInfo::stereo(rig, l.clone(), r.clone());
+            [
+                (Image::mono8(&img.left, l), li),
+                (Image::mono8(&img.right, r), ri),
+            ]
+        });
+        let overlay = img
+            .overlay_image(cloud.seq)
+            .map(|rgb| Image::rgb8(rgb.clone(), header(&frames.left)));
+        Some(ImageMessages { raw, overlay })
+    }
+}
+
 /// `sensor_msgs/RegionOfInterest`.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RegionOfInterest {

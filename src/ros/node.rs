@@ -51,7 +51,7 @@ use tokio::sync::{mpsc, oneshot};
 use super::args::{NodeNames, RosArgs};
 use super::discovery::DiscoveryRange;
 use super::msg::{
-    CameraInfo, DiagnosticArray, Header, Image, KeyValue, PointCloud2, TfMessage, Time,
+    CameraInfo, DiagnosticArray, Image, ImageMessages, KeyValue, PointCloud2, TfMessage,
     TriggerRequest, TriggerResponse,
 };
 use super::params::{self, Param, Value};
@@ -116,31 +116,6 @@ fn participant(domain: u16, range: DiscoveryRange) -> Result<Context, RosError> 
         .map_err(|e| dds("creating the DDS participant", e))?;
     Context::from_domain_participant(dp).map_err(|e| dds("creating the ROS context", e))
 }
-
-/// Indices of the node's topic and service names in [`TOPIC_NAMES`].
-const MARKERS: usize = 0;
-const DIAGNOSTICS: usize = 1;
-const TF_STATIC: usize = 2;
-const LEFT_IMAGE: usize = 3;
-const LEFT_INFO: usize = 4;
-const RIGHT_IMAGE: usize = 5;
-const RIGHT_INFO: usize = 6;
-const MARKERS_IMAGE: usize = 7;
-const RECALIBRATE: usize = 8;
-const RESET: usize = 9;
-/// The node's topics and services as declared, before remapping.
-pub const TOPIC_NAMES: [&str; 10] = [
-    "~/markers",
-    "/diagnostics",
-    "/tf_static",
-    "~/left/image_raw",
-    "~/left/camera_info",
-    "~/right/image_raw",
-    "~/right/camera_info",
-    "~/markers/image",
-    "~/recalibrate",
-    "~/reset_reference",
-];
 
 /// What the node's threads share: what parameters change.
 struct Shared {
@@ -287,12 +262,8 @@ struct ImagePublishers {
 
 impl ImagePublishers {
     fn publish(&self, job: ImageJob) {
-        let Some(img) = job.cloud.images.as_ref() else {
+        let Some(msgs) = ImageMessages::of(&job.cloud, job.stamp, &job.frames, &self.rig) else {
             return;
-        };
-        let header = |frame: &str| Header {
-            stamp: Time::from_system(job.stamp),
-            frame_id: frame.into(),
         };
         fn send<T>(r: Result<(), WriteError<T>>, what: &str) {
             match r {
@@ -300,25 +271,14 @@ impl ImagePublishers {
                 Err(e) => tracing::debug!("ros: {what}: {e}"),
             }
         }
-        if img.raw {
-            let (l, r) = (header(&job.frames.left), header(&job.frames.right));
-            let [li, ri] = CameraInfo::stereo(&self.rig, l.clone(), r.clone());
-            send(self.left.publish(Image::mono8(&img.left, l)), "left image");
+        if let Some([(l, li), (r, ri)]) = msgs.raw {
+            send(self.left.publish(l), "left image");
             send(self.left_info.publish(li), "left camera_info");
-            send(
-                self.right.publish(Image::mono8(&img.right, r)),
-                "right image",
-            );
+            send(self.right.publish(r), "right image");
             send(self.right_info.publish(ri), "right camera_info");
         }
-        if let Some(o) = &img.overlay {
-            let title = format!("FRAME {}", job.cloud.seq);
-            let rgb = o.draw(&title, &img.left, &img.right);
-            send(
-                self.overlay
-                    .publish(Image::rgb8(rgb, header(&job.frames.left))),
-                "markers image",
-            );
+        if let Some(o) = msgs.overlay {
+            send(self.overlay.publish(o), "markers image");
         }
     }
 }
@@ -375,7 +335,7 @@ impl RosNode {
         let cfg = &daemon.ros;
         cfg.check()?;
         let names = NodeNames::resolve(cfg, args)?;
-        let topics = names.resolve_remaps(args, &TOPIC_NAMES)?;
+        let topics = names.topics(args)?;
         let node_overrides =
             params::apply(&mut toml::Table::new(), &only_node_params(args, &names)?)?.0;
         let use_sim_time = node_overrides.use_sim_time.unwrap_or(false);
@@ -407,20 +367,19 @@ impl RosNode {
         });
 
         // `topics` holds fully qualified names: split each into namespace and base name.
-        let name = |k: usize| -> Result<Name, RosError> {
-            let full = &topics[k];
+        let name = |full: &str| -> Result<Name, RosError> {
             let (ns, base) = full.rsplit_once('/').unwrap_or(("", full));
             let ns = if ns.is_empty() { "/" } else { ns };
             Name::new(ns, base).map_err(|e| dds(full, e))
         };
         let markers_qos = cfg.markers_qos();
-        let topic = |node: &mut Node, k: usize, ty: (&str, &str), qos: &QosProfile| {
-            node.create_topic(&name(k)?, MessageTypeName::new(ty.0, ty.1), qos)
-                .map_err(|e| dds(&topics[k], e))
+        let topic = |node: &mut Node, full: &str, ty: (&str, &str), qos: &QosProfile| {
+            node.create_topic(&name(full)?, MessageTypeName::new(ty.0, ty.1), qos)
+                .map_err(|e| dds(full, e))
         };
         let t = topic(
             &mut node,
-            MARKERS,
+            &topics.markers,
             ("sensor_msgs", "PointCloud2"),
             &markers_qos,
         )?;
@@ -434,7 +393,7 @@ impl RosNode {
             .history(History::KeepLast { depth: 10 });
         let t = topic(
             &mut node,
-            DIAGNOSTICS,
+            &topics.diagnostics,
             ("diagnostic_msgs", "DiagnosticArray"),
             &diag_qos,
         )?;
@@ -444,7 +403,7 @@ impl RosNode {
 
         let t = topic(
             &mut node,
-            TF_STATIC,
+            &topics.tf_static,
             ("tf2_msgs", "TFMessage"),
             &tf_static_qos(),
         )?;
@@ -466,22 +425,20 @@ impl RosNode {
             .reliability_reliable(WhenFull::Fail)
             .durability(Durability::Volatile)
             .history(History::KeepLast { depth: 2 });
-        let mut image_pub = |k: usize| -> Result<Publisher<Image>, RosError> {
-            let t = topic(&mut node, k, ("sensor_msgs", "Image"), &image_qos)?;
-            node.create_publisher(&t, None)
-                .map_err(|e| dds(&topics[k], e))
+        let mut image_pub = |full: &str| -> Result<Publisher<Image>, RosError> {
+            let t = topic(&mut node, full, ("sensor_msgs", "Image"), &image_qos)?;
+            node.create_publisher(&t, None).map_err(|e| dds(full, e))
         };
         let (left, right, overlay) = (
-            image_pub(LEFT_IMAGE)?,
-            image_pub(RIGHT_IMAGE)?,
-            image_pub(MARKERS_IMAGE)?,
+            image_pub(&topics.left_image)?,
+            image_pub(&topics.right_image)?,
+            image_pub(&topics.markers_image)?,
         );
-        let mut info_pub = |k: usize| -> Result<Publisher<CameraInfo>, RosError> {
-            let t = topic(&mut node, k, ("sensor_msgs", "CameraInfo"), &image_qos)?;
-            node.create_publisher(&t, None)
-                .map_err(|e| dds(&topics[k], e))
+        let mut info_pub = |full: &str| -> Result<Publisher<CameraInfo>, RosError> {
+            let t = topic(&mut node, full, ("sensor_msgs", "CameraInfo"), &image_qos)?;
+            node.create_publisher(&t, None).map_err(|e| dds(full, e))
         };
-        let (left_info, right_info) = (info_pub(LEFT_INFO)?, info_pub(RIGHT_INFO)?);
+        let (left_info, right_info) = (info_pub(&topics.left_info)?, info_pub(&topics.right_info)?);
         let pubs = ImagePublishers {
             left,
             right,
@@ -503,8 +460,15 @@ impl RosNode {
 
         // /rosout, published by our own writer (the node's would log every record again).
         if args.rosout != Some(false) {
+            // rcl's rosout QoS: a late rqt_console still gets the last 1000 records of the
+            // last 10 s (ros2-client's topic default keeps one).
+            let rosout_qos = QosProfile::publisher_default()
+                .reliability_reliable(WhenFull::Fail)
+                .durability(Durability::TransientLocal)
+                .history(History::KeepLast { depth: 1000 })
+                .lifespan(Some(Duration::from_secs(10)));
             let rosout = node
-                .create_publisher(&context.get_rosout_topic(), None)
+                .create_publisher(&context.get_rosout_topic(), Some(rosout_qos))
                 .map_err(|e| dds("/rosout publisher", e))?;
             let level = match args.log_level {
                 Some(l) if l > super::args::LogLevel::Warn => tracing::Level::ERROR,
@@ -527,21 +491,21 @@ impl RosNode {
         let recalibrate = node
             .create_server(
                 ServiceMapping::Enhanced,
-                &name(RECALIBRATE)?,
+                &name(&topics.recalibrate)?,
                 &trigger,
                 srv_qos.clone(),
                 srv_qos.clone(),
             )
-            .map_err(|e| dds(&topics[RECALIBRATE], e))?;
+            .map_err(|e| dds(&topics.recalibrate, e))?;
         let reset = node
             .create_server(
                 ServiceMapping::Enhanced,
-                &name(RESET)?,
+                &name(&topics.reset_reference)?,
                 &trigger,
                 srv_qos.clone(),
                 srv_qos.clone(),
             )
-            .map_err(|e| dds(&topics[RESET], e))?;
+            .map_err(|e| dds(&topics.reset_reference, e))?;
         let param_servers = ParamServers::new(&mut node, &names, &srv_qos)?;
 
         let (stop, stopped) = oneshot::channel();
@@ -607,12 +571,12 @@ impl RosNode {
             distribution(),
             range.name(),
             if use_sim_time { ", sim time" } else { "" },
-            topics[MARKERS],
-            topics[LEFT_IMAGE],
-            topics[RIGHT_IMAGE],
-            topics[MARKERS_IMAGE],
-            topics[RECALIBRATE],
-            topics[RESET],
+            topics.markers,
+            topics.left_image,
+            topics.right_image,
+            topics.markers_image,
+            topics.recalibrate,
+            topics.reset_reference,
         );
         Ok(RosNode {
             status_name: format!("{}: pipeline", names.fully_qualified()),

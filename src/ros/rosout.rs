@@ -6,7 +6,7 @@
 //! of their own through a bounded queue, so logging never waits on DDS; the DDS stack's own
 //! records (`rustdds`, `ros2_client`) are not forwarded.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
 use std::sync::Mutex;
 
@@ -27,6 +27,8 @@ struct Sink {
 
 static SINK: Mutex<Option<Sink>> = Mutex::new(None);
 static STARTUP_DONE: AtomicBool = AtomicBool::new(false);
+/// Records dropped since the last one sent.
+static DROPPED: AtomicU64 = AtomicU64::new(0);
 
 /// Sends records to `publisher` from now on, named `name` (the node's logger name). `level` is
 /// the most verbose level forwarded after the start-up: warn, unless the log level is higher.
@@ -95,6 +97,12 @@ impl<S: Subscriber> Layer<S> for RosoutLayer {
         }
         let mut msg = Message(String::new());
         event.record(&mut msg);
+        let dropped = DROPPED.swap(0, Ordering::Relaxed);
+        if dropped > 0 {
+            msg.0.push_str(&format!(
+                " ({dropped} earlier records not sent: queue full)"
+            ));
+        }
         let log = Log {
             stamp: ros2_client::builtin_interfaces::Time::now(),
             level: match level {
@@ -109,9 +117,15 @@ impl<S: Subscriber> Layer<S> for RosoutLayer {
             function: target.to_string(),
             line: meta.line().unwrap_or(0),
         };
-        if let Err(TrySendError::Disconnected(_)) = sink.tx.try_send(log) {
-            drop(guard);
-            detach();
+        match sink.tx.try_send(log) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_)) => {
+                DROPPED.fetch_add(dropped + 1, Ordering::Relaxed);
+            }
+            Err(TrySendError::Disconnected(_)) => {
+                drop(guard);
+                detach();
+            }
         }
     }
 }

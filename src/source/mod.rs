@@ -113,6 +113,11 @@ impl Backoff {
         d
     }
 
+    /// The wait [`Backoff::next_delay`] will give, without advancing.
+    pub fn upcoming(&self) -> Duration {
+        self.current
+    }
+
     /// After a success.
     pub fn reset(&mut self) {
         self.current = self.initial;

@@ -195,14 +195,16 @@ impl OpenCamera {
         let got = cam.set_format(want).map_err(|e| format!("{name}: {e}"))?;
         let got_format = PixelFormat::from_fourcc(&got.fourcc).ok_or_else(|| {
             format!(
-                "{name}: the device offers {} instead of {}, which gelstereo does not read                  (it reads MJPG, YUYV and GREY)",
+                "{name}: the device offers {} instead of {}, which gelstereo does not read \
+                 (it reads MJPG, YUYV and GREY)",
                 fourcc_text(got.fourcc),
                 fourcc_text(want.fourcc)
             )
         })?;
         if (got.width, got.height) != (width, height) {
             return Err(format!(
-                "{name}: asked for {width}x{height}, the device gives {}x{}: the sensor's                  calibration is for {width}x{height} (`gelstereo devices` lists its sizes)",
+                "{name}: asked for {width}x{height}, the device gives {}x{}: the sensor's \
+                 calibration is for {width}x{height} (`gelstereo devices` lists its sizes)",
                 got.width, got.height
             ));
         }
