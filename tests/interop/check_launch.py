@@ -1,48 +1,82 @@
 #!/usr/bin/env python3
-"""Static checks of launch/gelstereo.launch.py and .xml (the `launch` package is not on PyPI).
+"""launch/gelstereo.launch.py and .xml run by the real `launch` 3.7.1 (tests/interop/ros2_launch.py,
+as `ros2 launch` runs them), with a stand-in executable that records its command line: both
+files must give the daemon exactly the command a robotics engineer asked for, including the
+issue's `-p image_rate_hz:=5 -r markers:=/hand/thumb/points` through `ros_args`. (The real
+daemon started through the launch file is checked by ros_interop.py.)
 
-The Python file must compile, define generate_launch_description(), declare the `config` and
-`namespace` arguments and run `gelstereo run --config ... --ros-args -r __ns:=... -r __node:=...`;
-the XML file must parse and say the same. Ends with 'launch: N passed, N failed'.
+    .venv-ros/bin/python tests/interop/check_launch.py     # a python with launch installed
+
+Ends with 'launch: N passed, N failed'.
 """
-import ast
+import json
+import os
+import shutil
+import stat
+import subprocess
 import sys
-import xml.etree.ElementTree as ET
+import tempfile
 from pathlib import Path
 
 from common import Report
 
-root = Path(__file__).resolve().parents[2] / "launch"
-r = Report()
+ROOT = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve().parent
+FILES = [ROOT / "launch" / "gelstereo.launch.py", ROOT / "launch" / "gelstereo.launch.xml"]
+RUN = ["run", "--config"]
 
 
-def python_file():
-    src = (root / "gelstereo.launch.py").read_text()
-    tree = ast.parse(src)
-    compile(tree, "gelstereo.launch.py", "exec")
-    funcs = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
-    assert "generate_launch_description" in funcs, funcs
-    declared = {n.args[0].value for n in ast.walk(tree)
-                if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "DeclareLaunchArgument"}
-    assert {"config", "namespace"} <= declared, declared
-    strings = [n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)]
-    for s in ["run", "--config", "--ros-args", "-r", "__ns:=", "__node:="]:
-        assert s in strings, f"{s!r} not in the command"
-    return f"arguments {sorted(declared)}"
+def launch(file, args, work, timeout=60):
+    """Runs `file` with `args` (NAME:=VALUE); returns (exit status, output, recorded argv)."""
+    out = work / "argv.json"
+    out.unlink(missing_ok=True)
+    fake = work / "fake-gelstereo"
+    fake.write_text(f"#!{sys.executable}\nimport json, sys\n"
+                    f"open({str(out)!r}, 'w').write(json.dumps(sys.argv[1:]))\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IXUSR)
+    p = subprocess.run([sys.executable, str(HERE / "ros2_launch.py"), str(file), f"executable:={fake}"] + args,
+                       capture_output=True, text=True, timeout=timeout, cwd=work)
+    argv = json.loads(out.read_text()) if out.exists() else None
+    return p.returncode, p.stdout + p.stderr, argv
 
 
-def xml_file():
-    doc = ET.parse(root / "gelstereo.launch.xml").getroot()
-    assert doc.tag == "launch", doc.tag
-    args = {a.get("name"): a.get("default") for a in doc.findall("arg")}
-    assert {"config", "namespace"} <= set(args), args
-    (ex,) = doc.findall("executable")
-    cmd = ex.get("cmd")
-    for s in ["run --config $(var config)", "--ros-args -r __ns:=$(var namespace)", "-r __node:=$(var node)"]:
-        assert s in cmd, f"{s!r} not in {cmd!r}"
-    return cmd
+def main():
+    r = Report()
+    work = Path(tempfile.mkdtemp(prefix="gelstereo-launch-"))
+    params = work / "thumb.yaml"
+    cases = [
+        ("defaults", [],
+         RUN + ["/etc/gelstereo/daemon.toml", "--ros-args", "-r", "__ns:=/", "-r", "__node:=gelstereo"]),
+        ("the issue's command line",
+         ["config:=/etc/gelstereo/thumb.toml", "namespace:=/hand", "node:=thumb",
+          f"params_file:={params}", "ros_args:=-p image_rate_hz:=5 -r markers:=/hand/thumb/points"],
+         RUN + ["/etc/gelstereo/thumb.toml", "--ros-args", "-r", "__ns:=/hand", "-r", "__node:=thumb",
+                "--params-file", str(params), "-p", "image_rate_hz:=5", "-r", "markers:=/hand/thumb/points"]),
+        ("ros_args split as a shell splits it, a leading --ros-args dropped",
+         ["ros_args:=--ros-args -p 'gate.min_markers:=40' --log-level \"warn\""],
+         RUN + ["/etc/gelstereo/daemon.toml", "--ros-args", "-r", "__ns:=/", "-r", "__node:=gelstereo",
+                "-p", "gate.min_markers:=40", "--log-level", "warn"]),
+    ]
+    for file in FILES:
+        for what, args, want in cases:
+            def check(file=file, args=args, want=want):
+                code, out, argv = launch(file, args, work)
+                assert code == 0, f"exit {code}: {out[-800:]}"
+                assert argv == want, f"command {argv}\n   wanted {want}"
+                return " ".join(argv[2:])
+            r.check(f"{file.name}: {what}", check)
+
+        def bad_quotes(file=file):
+            code, out, argv = launch(file, ["ros_args:=-p 'unclosed"], work)
+            assert code != 0 and argv is None, f"exit {code}, command {argv}"
+            line = next((x for x in out.splitlines() if "ros_args" in x and "quotation" in x), None)
+            assert line, out[-800:]
+            return "refused: " + line.strip()
+        r.check(f"{file.name}: unbalanced quotes in ros_args are an error", bad_quotes)
+    shutil.rmtree(work, ignore_errors=True)
+    sys.exit(r.finish("launch"))
 
 
-r.check("gelstereo.launch.py", python_file)
-r.check("gelstereo.launch.xml", xml_file)
-sys.exit(r.finish("launch"))
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONDONTWRITEBYTECODE", "1")
+    main()
