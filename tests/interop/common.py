@@ -121,3 +121,93 @@ def in_loopback_namespace():
     except OSError:
         return False
     return names == ["lo"]
+
+
+class Sensor:
+    """The cameras of a recording's sensor configuration (its manifest's TOML), in ROS units."""
+
+    def __init__(self, recording):
+        import tomllib
+        manifest = json.loads((Path(recording) / "manifest.json").read_text())
+        cams = tomllib.loads(manifest["sensor_config"])["cameras"]
+        self.cameras = [cams["left"], cams["right"]]
+        # The stereo extrinsics' translation is in mm: the baseline in metres.
+        self.translation = np.array(cams["extrinsics"]["translation"], dtype=float)
+        self.baseline_m = float(np.linalg.norm(self.translation)) * 1e-3
+        self.recording = Path(recording)
+        self._frames = None
+
+    def frames(self):
+        """The recording's images as bytes: [(left, right)] per frame (PNG decoded once)."""
+        if self._frames is None:
+            from PIL import Image as Pil
+            d = self.recording / "frames"
+            n = len(list(d.glob("*_left.png")))
+            self._frames = [tuple(Pil.open(d / f"{i:06d}_{s}.png").convert("L").tobytes()
+                                  for s in ("left", "right")) for i in range(n)]
+        return self._frames
+
+
+def check_camera_info(left, right, sensor, frames):
+    """camera_info of both cameras against the configuration: size, K, plumb_bob D, R a
+    rotation, P of the rectified pair with Tx = -f B on the right (B the baseline in m), as
+    stereo_image_proc reads it. `frames` are the expected (left, right) frame ids."""
+    for info, cam, frame in zip((left, right), sensor.cameras, frames):
+        assert info.header.frame_id == frame, f"frame_id {info.header.frame_id!r} != {frame!r}"
+        assert (info.width, info.height) == (cam["width"], cam["height"]), \
+            f"size {info.width}x{info.height}"
+        k = np.array(info.k, dtype=float).reshape(3, 3)
+        want = np.array([[cam["fx"], 0, cam["cx"]], [0, cam["fy"], cam["cy"]], [0, 0, 1]])
+        assert np.allclose(k, want, atol=1e-9), f"K {k.tolist()} != {want.tolist()}"
+        assert info.distortion_model == "plumb_bob", info.distortion_model
+        assert np.allclose(list(info.d), cam["distortion"], atol=1e-12), f"D {list(info.d)}"
+        r = np.array(info.r, dtype=float).reshape(3, 3)
+        assert np.allclose(r @ r.T, np.eye(3), atol=1e-9) and np.linalg.det(r) > 0, "R"
+    pl = np.array(left.p, dtype=float).reshape(3, 4)
+    pr = np.array(right.p, dtype=float).reshape(3, 4)
+    assert np.allclose(pl[:, :3], pr[:, :3]) and pl[0, 3] == 0 and pr[1, 3] == 0, "P"
+    base = -pr[0, 3] / pr[0, 0]
+    assert abs(base - sensor.baseline_m) < 1e-9, \
+        f"baseline from P {base * 1e3:.6f} mm != {sensor.baseline_m * 1e3:.6f} mm"
+    # Rectified, the baseline (the right camera's centre in the left frame) is the x axis.
+    along = np.array(left.r, dtype=float).reshape(3, 3) @ (sensor.translation
+                                                         / np.linalg.norm(sensor.translation))
+    assert np.allclose(along, [1, 0, 0], atol=1e-9), f"left R turns the baseline to {along}"
+    return base
+
+
+def check_mono8(msg, sensor, frame_id, side):
+    """An image_raw: mono8 of the camera's size in its optical frame, whose pixels are exactly
+    one of the recording's frames (replayed images are not altered). Returns the frame index."""
+    cam = sensor.cameras[side]
+    assert msg.encoding == "mono8", msg.encoding
+    assert (msg.width, msg.height, msg.step) == (cam["width"], cam["height"], cam["width"]), \
+        f"{msg.width}x{msg.height} step {msg.step}"
+    assert not msg.is_bigendian and msg.header.frame_id == frame_id, \
+        f"frame_id {msg.header.frame_id!r}"
+    data = bytes(msg.data)
+    assert len(data) == msg.step * msg.height, f"{len(data)} bytes"
+    hits = [i for i, f in enumerate(sensor.frames()) if f[side] == data]
+    assert hits, "the pixels are none of the recording's frames"
+    return hits[0]
+
+
+def check_overlay(msg, frame_id):
+    """~/markers/image: rgb8 in the left optical frame, with coloured drawing on the grey
+    camera images (the marker ellipses, ids and match lines)."""
+    assert msg.encoding == "rgb8" and msg.step == 3 * msg.width, f"{msg.encoding} step {msg.step}"
+    assert msg.header.frame_id == frame_id, msg.header.frame_id
+    px = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.width, 3)
+    coloured = float(np.mean((px.max(axis=2).astype(int) - px.min(axis=2)) > 40))
+    assert 0.001 < coloured < 0.5, f"{coloured:.4f} of the pixels coloured"
+    return f"{msg.width}x{msg.height}, {coloured * 100:.1f}% drawn in colour"
+
+
+def rate_hz(stamps):
+    """Messages per second from their header stamps (s)."""
+    s = sorted(stamps)
+    return (len(s) - 1) / (s[-1] - s[0]) if len(s) > 1 and s[-1] > s[0] else 0.0
+
+
+def stamp_s(header):
+    return header.stamp.sec + header.stamp.nanosec * 1e-9

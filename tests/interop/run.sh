@@ -20,6 +20,10 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/pip" install --quiet --disable-pip-version-check -r tests/interop/requirements.txt \
   || fail "cannot install the ROS 2 wheels (tests/interop/requirements.txt)"
+# The real `launch` (no wheel on PyPI): vendored, its dependencies are in requirements.txt.
+"$venv/bin/pip" install --quiet --disable-pip-version-check --no-deps \
+  tests/interop/vendor/launch tests/interop/vendor/launch_xml \
+  || fail "cannot install the vendored launch and launch_xml (tests/interop/vendor)"
 
 tgt="${CARGO_TARGET_DIR:-target}"
 # The wheels are Kilted: build the daemon for the same distribution.
@@ -32,6 +36,10 @@ mkdir -p "$out"
 # 45 frames: the 0.5 s rest lead-in (15 frames) for the start-up, then 30 frames of presses.
 "$tgt/release/gelstereo" simulate --config palm2 --scene press --frames 45 --fast --force --out "$rec" >/dev/null \
   || fail "simulate"
+# The second daemon's: a gel at rest, so that a recalibration at run time succeeds.
+rest="$out/tip-rest"
+"$tgt/release/gelstereo" simulate --config tip --scene rest --frames 45 --fast --force --out "$rest" >/dev/null \
+  || fail "simulate (rest)"
 
 # The daemon self-calibrates on the recording's first (rest) frames, then replays it in a loop;
 # The tolerance bounds calibration plus detection error on every marker of a cloud: typically under
@@ -42,9 +50,18 @@ publisher="${INTEROP_PUBLISHER:-$default_publisher}"
 publisher="${publisher//\{rec\}/$rec}"
 tol="${INTEROP_TOLERANCE_MM:-1.0}"
 # shellcheck disable=SC2086  # the publisher command line is split into words on purpose
-timeout -k 10 240 "${netns[@]}" "$venv/bin/python" tests/interop/ros_interop.py \
-  --recording "$rec" --tolerance-mm "$tol" --timeout 30 -- $publisher \
+# With another publisher, only what any publisher of ~/markers must do (--basic).
+basic=(); [ -z "${INTEROP_PUBLISHER:-}" ] || basic=(--basic)
+timeout -k 10 300 "${netns[@]}" "$venv/bin/python" tests/interop/ros_interop.py \
+  --recording "$rec" --rest-recording "$rest" --work "$out/b" --tolerance-mm "$tol" --timeout 30 \
+  "${basic[@]}" -- $publisher \
   || fail "rclpy interop (tests/interop/ros_interop.py), see the FAIL lines above"
+
+# Discovery range on the wire: a veth pair in an empty namespace (its own, not the loopback-only
+# one: the check builds the "Ethernet" interface itself). About 20 s.
+timeout -k 10 120 unshare -n "$venv/bin/python" tests/interop/check_discovery.py -- \
+  "$tgt/release/gelstereo" run --source replay --loop "$rec" --calibration "$out/calibration.json" \
+  || fail "discovery range (tests/interop/check_discovery.py)"
 
 rm -f "$out/markers.mcap"
 # Real-time replay in a loop for 6 s, then SIGTERM: the daemon drains and closes the file (timeout
