@@ -7,14 +7,21 @@
 //! 2. **as fast as possible** (looped, the last good calibration from run 1): clouds published per
 //!    second, sustained over `--seconds`;
 //! 3. resident memory: the process's high-water mark (VmHWM) after both runs. The recording is
-//!    rendered by a child process, so the simulator's memory is not counted.
+//!    rendered by a child process, so the simulator's memory is not counted. Runs 1 and 2 have
+//!    the images off;
+//! 4. **real time with images on** (issue 15): the markers' latency while a thread builds and
+//!    CDR-encodes the image messages as the ROS node's image thread does (without DDS), at the
+//!    default rates and with every frame's images and overlay.
 //!
 //! `cargo bench --bench pipeline [-- --seconds S --frames N]`. Targets (issue 7): latency p50
-//! <= 2 ms, p99 <= 5 ms; >= 300 fps; <= 80 MB; first cloud <= 2 s.
+//! <= 2 ms, p99 <= 5 ms; >= 300 fps; <= 80 MB; first cloud <= 2 s; issue 15: p99 <= 5 ms with
+//! images on.
 
 use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig};
 use gelstereo::config::SensorConfig;
 use gelstereo::pipeline::output::{Health, MarkerCloud, Output, OutputError};
+use gelstereo::ros::msg::{encode_cdr, ImageMessages};
+use gelstereo::ros::Frames;
 use gelstereo::source::sim::{SimScript, SimSourceConfig};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -26,12 +33,79 @@ const FPS: f64 = 60.0;
 /// Clouds that can be waiting when the start-up calibration ends: the default queue depths
 /// (2 frames, 4 clouds) and the frame in hand.
 const STARTUP_BACKLOG: usize = 7;
+/// `[ros]` keys: no images (runs 1 and 2: the markers path alone).
+const IMAGES_OFF: &str = "publish_image_raw = false\npublish_markers_image = false\n";
+/// `[ros]` keys of run 3: the default image rates, then every frame's images and overlay.
+const IMAGES_ON: [(&str, &str); 2] = [
+    (
+        "the defaults (image_raw 10 Hz, markers/image 5 Hz)",
+        "publish_image_raw = true\nimage_rate_hz = 10.0\npublish_markers_image = true\n\
+         markers_image_rate_hz = 5.0\n",
+    ),
+    (
+        "every frame (image_raw and markers/image at 60 Hz)",
+        "publish_image_raw = true\nimage_rate_hz = 0.0\npublish_markers_image = true\n\
+         markers_image_rate_hz = 0.0\n",
+    ),
+];
 
 #[derive(Clone, Default)]
 struct Probe {
     latencies: Arc<Mutex<Vec<Duration>>>,
     first: Arc<Mutex<Option<Instant>>>,
     markers: Arc<Mutex<usize>>,
+    /// Images handed to the image thread, as the ROS node hands them to its own.
+    images: Option<ImageThread>,
+}
+
+/// What the ROS node's image thread does with a frame's images, without DDS: the messages built
+/// (the overlay drawn) and CDR-encoded. Frames are dropped while it is busy, as the node drops
+/// them.
+#[derive(Clone)]
+struct ImageThread {
+    tx: std::sync::mpsc::SyncSender<MarkerCloud>,
+    /// Frames whose images were encoded, messages, bytes, and frames dropped.
+    done: Arc<Mutex<(u64, u64, u64, u64)>>,
+}
+
+impl ImageThread {
+    fn start() -> ImageThread {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<MarkerCloud>(2);
+        let done = Arc::new(Mutex::new((0, 0, 0, 0)));
+        let d = done.clone();
+        let rig = SensorConfig::builtin("tip").unwrap().rig;
+        let frames = Frames {
+            sensor: "gelstereo_sensor".into(),
+            left: "gelstereo_left_optical_frame".into(),
+            right: "gelstereo_right_optical_frame".into(),
+        };
+        std::thread::spawn(move || {
+            for c in rx {
+                let Some(m) = ImageMessages::of(&c, c.stamp(), &frames, &rig) else {
+                    continue;
+                };
+                let (mut n, mut bytes) = (0, 0);
+                let mut add = |b: Vec<u8>| {
+                    n += 1;
+                    bytes += b.len() as u64;
+                };
+                if let Some([(l, li), (r, ri)]) = &m.raw {
+                    add(encode_cdr(l).unwrap());
+                    add(encode_cdr(li).unwrap());
+                    add(encode_cdr(r).unwrap());
+                    add(encode_cdr(ri).unwrap());
+                }
+                if let Some(o) = &m.overlay {
+                    add(encode_cdr(o).unwrap());
+                }
+                let mut d = d.lock().unwrap();
+                d.0 += 1;
+                d.1 += n;
+                d.2 += bytes;
+            }
+        });
+        ImageThread { tx, done }
+    }
 }
 
 impl Output for Probe {
@@ -45,6 +119,14 @@ impl Output for Probe {
         Ok(())
     }
     fn publish_health(&mut self, _: &Health) -> Result<(), OutputError> {
+        Ok(())
+    }
+    fn publish_images(&mut self, c: &MarkerCloud) -> Result<(), OutputError> {
+        if let Some(t) = &self.images {
+            if t.tx.try_send(c.clone()).is_err() {
+                t.done.lock().unwrap().3 += 1;
+            }
+        }
         Ok(())
     }
 }
@@ -146,7 +228,7 @@ fn main() {
 
     // 1. Real time with the start-up self-calibration.
     let probe = Probe::default();
-    let cfg = config(&work, &rec, "[startup]\ncalibration = \"self\"\n");
+    let cfg = config(&work, &rec, &format!("{IMAGES_OFF}[startup]\ncalibration = \"self\"\n"));
     let (_tx, rx) = tokio::sync::mpsc::channel(1);
     let t0 = Instant::now();
     let s = rt
@@ -183,7 +265,11 @@ fn main() {
 
     // 2. As fast as possible, looped, for `seconds`.
     let probe = Probe::default();
-    let cfg = config(&work, &rec, "[startup]\ncalibration = \"last_good\"\n");
+    let cfg = config(
+        &work,
+        &rec,
+        &format!("{IMAGES_OFF}[startup]\ncalibration = \"last_good\"\n"),
+    );
     let cfg = DaemonConfig {
         source: match cfg.source {
             gelstereo::config::daemon::SourceConfig::Replay { dir, stamps, .. } => {
@@ -243,8 +329,54 @@ fn main() {
         "resident memory high-water mark (VmHWM): {:.1} MB (target 80)",
         vm_hwm_kb() as f64 / 1024.0
     );
+    images_on(&rt, &work, &rec);
     stages(&rec);
     let _ = std::fs::remove_dir_all(&work);
+}
+
+/// 3. Real time with images on (the last good calibration from run 1): the markers' latency while
+///    an image thread builds and encodes the image messages as the ROS node's does.
+fn images_on(rt: &tokio::runtime::Runtime, work: &Path, rec: &Path) {
+    for (what, keys) in IMAGES_ON {
+        let images = ImageThread::start();
+        let probe = Probe {
+            images: Some(images.clone()),
+            ..Probe::default()
+        };
+        let cfg = config(
+            work,
+            rec,
+            &format!("{keys}[startup]\ncalibration = \"last_good\"\n"),
+        );
+        let (_tx, rx) = tokio::sync::mpsc::channel(1);
+        let s = rt
+            .block_on(gelstereo::pipeline::run(
+                cfg,
+                vec![Box::new(probe.clone())],
+                rx,
+                std::future::pending(),
+            ))
+            .unwrap();
+        // Let the image thread finish its last frames.
+        drop(probe.images);
+        std::thread::sleep(Duration::from_millis(200));
+        let mut lat = probe.latencies.lock().unwrap().clone();
+        let mut steady: Vec<Duration> = lat.iter().skip(STARTUP_BACKLOG).copied().collect();
+        let (frames, msgs, bytes, dropped) = *images.done.lock().unwrap();
+        println!(
+            "real time, images on, {what}: {} published, {} dropped\n  markers latency after \
+             the start-up backlog: p50 {:.3} ms, p99 {:.3} ms (target 5), max {:.3} ms; all \
+             clouds p99 {:.3} ms\n  images of {frames} frames encoded ({msgs} messages, {:.1} MB), \
+             {dropped} frames' images dropped by the busy image thread",
+            s.frames_published,
+            s.frames_dropped,
+            pct(&mut steady, 0.5),
+            pct(&mut steady, 0.99),
+            pct(&mut steady, 1.0),
+            pct(&mut lat, 0.99),
+            bytes as f64 / 1e6,
+        );
+    }
 }
 
 /// Where a frame's time goes, stage by stage on one thread (medians over the recording).
