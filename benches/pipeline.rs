@@ -228,7 +228,11 @@ fn main() {
 
     // 1. Real time with the start-up self-calibration.
     let probe = Probe::default();
-    let cfg = config(&work, &rec, &format!("{IMAGES_OFF}[startup]\ncalibration = \"self\"\n"));
+    let cfg = config(
+        &work,
+        &rec,
+        &format!("{IMAGES_OFF}[startup]\ncalibration = \"self\"\n"),
+    );
     let (_tx, rx) = tokio::sync::mpsc::channel(1);
     let t0 = Instant::now();
     let s = rt
