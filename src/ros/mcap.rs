@@ -95,11 +95,18 @@ enum Job {
 /// Jobs waiting for the writer: about a second of clouds at 60 fps plus diagnostics.
 const QUEUE: usize = 64;
 
+/// One stream's topic, type and QoS, and its channel id and next sequence once added.
+struct StreamSlot {
+    topic: String,
+    type_name: &'static str,
+    qos: Qos,
+    channel: Option<(u16, u32)>,
+}
+
 /// What the writer thread owns.
 struct FileWriter {
     writer: Writer<BufWriter<File>>,
-    /// Each stream's topic, type and QoS, and its channel id and sequence once added.
-    streams: [(String, &'static str, Qos, Option<(u16, u32)>); STREAMS],
+    streams: [StreamSlot; STREAMS],
     frames: Frames,
     rig: StereoRig,
     messages: u64,
@@ -107,7 +114,12 @@ struct FileWriter {
 
 impl FileWriter {
     fn write(&mut self, stream: Stream, time: Time, bytes: &[u8]) -> Result<(), String> {
-        let (topic, type_name, qos, channel) = &mut self.streams[stream as usize];
+        let StreamSlot {
+            topic,
+            type_name,
+            qos,
+            channel,
+        } = &mut self.streams[stream as usize];
         let (id, sequence) = match channel {
             Some(c) => c,
             None => {
@@ -258,7 +270,12 @@ impl McapRecorder {
             (&topics.right_info, info, qos(false, 2)),
             (&topics.markers_image, image, qos(false, 2)),
         ]
-        .map(|(t, ty, q)| (t.clone(), ty, q, None));
+        .map(|(t, type_name, qos)| StreamSlot {
+            topic: t.clone(),
+            type_name,
+            qos,
+            channel: None,
+        });
         let frames = cfg.frames(names);
         let mut fw = FileWriter {
             writer,
