@@ -410,8 +410,13 @@ def diagnostics(a, node, t, name):
     status = f"{name}: pipeline"
 
     def mine():
-        return [s for d in t["diag"] for s in d.status if s.name == status
-                and int({kv.key: kv.value for kv in s.values}.get("frames published", "0")) > 0]
+        # From the running pipeline: frames published, and some in the last interval (B's
+        # recalibration can starve its pipeline for a second on a loaded machine).
+        def running(s):
+            kv = {kv.key: kv.value for kv in s.values}
+            return (int(kv.get("frames published", "0")) > 0
+                    and float(kv.get("frame rate (Hz)", "0")) > 0)
+        return [s for d in t["diag"] for s in d.status if s.name == status and running(s)]
     if not spin_until(node, lambda: bool(mine()), max(a.timeout, 5.0)):
         names = sorted({s.name for d in t["diag"] for s in d.status})
         raise AssertionError(f"no status named {status!r} from the running pipeline in "
