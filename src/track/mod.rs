@@ -16,6 +16,7 @@ pub mod fit;
 pub mod frontend;
 pub mod grid;
 pub mod identify;
+pub mod overlay;
 pub mod tracker;
 
 pub use bias::RimBias;
