@@ -288,7 +288,10 @@ fn the_joint_calibration_says_whether_the_boards_determine_the_gel_index() {
             o.x[k],
             o.std[k]
         );
-        assert!(tilt_seen <= tilt + 1.0, "{tilt_seen} vs {tilt}");
+        assert!(
+            tilt_seen <= 2.0 * tilt + 1.0 && tilt_seen >= 0.5 * tilt,
+            "{tilt_seen} vs {tilt}"
+        );
         determined
     };
     assert!(gel(10.0), "boards at 10 degrees determine the gel index");

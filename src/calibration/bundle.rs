@@ -114,8 +114,8 @@ pub struct Solution {
     /// the same solution and noise: what the boards determine by themselves (infinite where they
     /// leave a direction open, as behind a flat plate always for its distance).
     pub boards_std: Vec<f64>,
-    /// The largest angle (degrees) between a board's normal and the optical axis: how far the
-    /// boards were tilted against the image plane, which is what lets them see the gel's index.
+    /// The largest angle (degrees) between a board's normal and the boards' mean normal: how far
+    /// the boards were tilted against the gel's surface, which is what lets them see its index.
     pub max_tilt_deg: f64,
     pub poses: Vec<Pose>,
     /// Estimated pixel noise (per axis) of the board corners and of the rest markers.
@@ -455,16 +455,15 @@ impl<'a> Problem<'a> {
             Some(jb) => super::solve::covariance(&(jb.transpose() * &jb), 1.0, x.len()).std,
             None => vec![f64::INFINITY; x.len()],
         };
-        let max_tilt_deg = poses
+        // Against the boards' mean normal (the contact's, for boards pressed into a flat gel).
+        let normals: Vec<Vec3> = poses.iter().map(|p| p.q * Vec3::z()).collect();
+        let mean = normals
             .iter()
-            .map(|p| {
-                (p.q * Vec3::z())
-                    .z
-                    .abs()
-                    .clamp(0.0, 1.0)
-                    .acos()
-                    .to_degrees()
-            })
+            .fold(Vec3::zeros(), |a, n| a + n * n.z.signum());
+        let mean = mean.try_normalize(1e-12).unwrap_or_else(Vec3::z);
+        let max_tilt_deg = normals
+            .iter()
+            .map(|n| n.dot(&mean).abs().clamp(0.0, 1.0).acos().to_degrees())
             .fold(0.0, f64::max);
         let nb = self.board_rows();
         let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();

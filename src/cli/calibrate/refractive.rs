@@ -428,7 +428,7 @@ fn determinacy_text(o: &Outcome) -> String {
     let tilt = o.residuals.get("boards_max_tilt_deg").copied();
     let mut s = String::from("\nwhat the boards alone determine");
     if let Some(t) = tilt {
-        s += &format!(" (boards tilted up to {t:.1} degrees against the image plane)");
+        s += &format!(" (boards tilted up to {t:.1} degrees against their mean plane)");
     }
     s += ":\n";
     for (name, sd, ok) in &rows {
