@@ -103,7 +103,12 @@ fn jacobians(
     x: &[f64],
     points: &[PixelPair],
 ) -> Option<Vec<(DMatrix<f64>, SMatrix<f64, 3, 4>)>> {
-    let model_at = |x: &[f64]| -> Option<StereoModel> { cfg.model_at(&params.apply(base, x)).ok() };
+    // One set of undistortion tables for all the perturbed models (a model of its own each
+    // would build 2n + 1 sets: tens of megabytes at the daemon's start).
+    let cameras = cfg.model();
+    let model_at = |x: &[f64]| -> Option<StereoModel> {
+        Some(cameras.with_stack(cfg.design.stack(&params.apply(base, x)).ok()?))
+    };
     let n = params.len();
     let mut plus_minus = Vec::with_capacity(n);
     for (k, p) in params.params.iter().enumerate() {
