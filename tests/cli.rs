@@ -833,3 +833,20 @@ fn calibrate_ummr_refuses_recordings_of_the_wrong_scene() {
         stderr(&out)
     );
 }
+
+#[test]
+fn convert_names_a_directory_that_is_not_a_harness_run() {
+    let dir = tmp("not-a-harness-run");
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = run(bin()
+        .arg("convert")
+        .arg(&dir)
+        .arg("-o")
+        .arg(tmp("not-a-harness-run.rec")));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("not-a-harness-run") && e.contains("not a run of the harness"),
+        "{e}"
+    );
+}

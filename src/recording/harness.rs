@@ -451,6 +451,14 @@ pub fn convert(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Converted, HarnessError> {
     let scene_path = dir.join("scene.json");
+    if !dir.is_dir() || !scene_path.is_file() {
+        return Err(HarnessError::Scene {
+            path: dir.to_path_buf(),
+            reason: "not a run of the harness (a directory with scene.json, frames/ and truth/, \
+                     from `sim.py --out DIR`)"
+                .into(),
+        });
+    }
     let s: Scene = read_json(&scene_path)?;
     let config = config_toml(&s, &scene_path)?;
     // Our own reader must take what we wrote.
