@@ -157,6 +157,7 @@ def stop(proc, sig, name):
 
 def prepare_b(a, work):
     """B's recording (REST with one frame truncated), configuration and parameter file."""
+    work = work.resolve()
     rec = work / "rest-truncated"
     shutil.rmtree(rec, ignore_errors=True)
     shutil.copytree(a.rest_recording, rec)
@@ -192,7 +193,8 @@ def main():
     if not (in_loopback_namespace() or a.allow_host_network):
         sys.exit("ros_interop: not in a loopback-only network namespace (see .ci/run)")
     truth = Truth(a.recording)
-    work = Path(a.work or "/tmp/gelstereo-interop")
+    # Absolute: the configuration's paths are read relative to its own folder.
+    work = Path(a.work or "/tmp/gelstereo-interop").resolve()
     work.mkdir(parents=True, exist_ok=True)
 
     # Socket buffers large enough for the images (tests/interop/fastdds.xml), as users of any
