@@ -144,12 +144,17 @@ fn jacobians(
 /// The mean length of a zero-mean 3D Gaussian of covariance `c`, over fixed standard normal
 /// draws (the same for every call, so predictions are repeatable).
 fn mean_length(c: &Matrix3<f64>, draws: &[Vec3]) -> f64 {
-    // A symmetric square root, which exists for a semi-definite matrix (Cholesky may not).
-    let e = nalgebra::SymmetricEigen::new(*c);
-    let root = e.eigenvectors
-        * Matrix3::from_diagonal(&e.eigenvalues.map(|l| l.max(0.0).sqrt()))
-        * e.eigenvectors.transpose();
+    let root = sqrt_psd(c);
     draws.iter().map(|z| (root * z).norm()).sum::<f64>() / draws.len() as f64
+}
+
+/// The symmetric square root of a covariance, which exists for a semi-definite matrix (Cholesky
+/// may not): what turns standard normal draws into draws of that covariance.
+fn sqrt_psd(c: &Matrix3<f64>) -> Matrix3<f64> {
+    let e = nalgebra::SymmetricEigen::new(*c);
+    e.eigenvectors
+        * Matrix3::from_diagonal(&e.eigenvalues.map(|l| l.max(0.0).sqrt()))
+        * e.eigenvectors.transpose()
 }
 
 fn standard_draws() -> Vec<Vec3> {
@@ -246,10 +251,7 @@ pub fn predicted_mede(
     let mut sum = 0.0;
     for ((g, _), e) in jac.iter().zip(oracle) {
         let c: Matrix3<f64> = (g * &cov * g.transpose()).fixed_view::<3, 3>(0, 0).into();
-        let e_sym = nalgebra::SymmetricEigen::new(c);
-        let root = e_sym.eigenvectors
-            * Matrix3::from_diagonal(&e_sym.eigenvalues.map(|l| l.max(0.0).sqrt()))
-            * e_sym.eigenvectors.transpose();
+        let root = sqrt_psd(&c);
         sum += draws.iter().map(|z| (e + root * z).norm()).sum::<f64>() / draws.len() as f64;
     }
     Some(sum / jac.len() as f64)

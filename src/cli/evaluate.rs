@@ -405,7 +405,11 @@ fn self_checks(
     truth: Option<&crate::sensor::Values>,
 ) -> Vec<SelfCheck> {
     use crate::calibration::predict;
-    let oracle = methods.iter().find(|m| m.name == "oracle");
+    // The oracle's errors and their pixels, once for every calibration.
+    let oracle = methods
+        .iter()
+        .find(|m| m.name == "oracle")
+        .map(|or| oracle_samples(samples, or));
     let nd = cfg.parameterisation.len();
     outcomes
         .iter()
@@ -415,14 +419,9 @@ fn self_checks(
                 .iter()
                 .find(|m| &m.name == name)
                 .map(|m| m.summary().mede);
-            let predicted_mede = oracle.and_then(|or| {
-                let (px, err): (Vec<_>, Vec<_>) = samples
-                    .iter()
-                    .zip(&or.errors)
-                    .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
-                    .unzip();
+            let predicted_mede = oracle.as_ref().and_then(|(px, err)| {
                 let x = o.x.get(..nd)?;
-                predict::predicted_mede(cfg, &cfg.parameterisation, x, &o.covariance, &px, &err)
+                predict::predicted_mede(cfg, &cfg.parameterisation, x, &o.covariance, px, err)
             });
             let worst = truth.and_then(|t| {
                 cfg.parameterisation
@@ -474,12 +473,7 @@ fn bound_check(
         .ok()?
         .view((0, 0), (nd, nd))
         .into_owned();
-    let oracle = methods.iter().find(|m| m.name == "oracle")?;
-    let (px, err): (Vec<_>, Vec<_>) = samples
-        .iter()
-        .zip(&oracle.errors)
-        .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
-        .unzip();
+    let (px, err) = oracle_samples(samples, methods.iter().find(|m| m.name == "oracle")?);
     let mede = predict::predicted_mede(cfg, &cfg.parameterisation, &x, &cov, &px, &err)?;
     let points = predict::gel_points(cfg, &values);
     let p = predict::predicted_error(cfg, &values, &cfg.parameterisation, &x, &cov, 0.0, &points);
@@ -491,6 +485,19 @@ fn bound_check(
         worst_parameter: None,
         worst_z: None,
     })
+}
+
+/// The probe samples the oracle reconstructs: their pixels and the oracle's error there (the
+/// probe's detection error, which a calibration's predicted MEDE adds its own error to).
+fn oracle_samples(
+    samples: &[crate::eval::ProbeSample],
+    oracle: &MethodErrors,
+) -> (Vec<[f64; 4]>, Vec<crate::geometry::Vec3>) {
+    samples
+        .iter()
+        .zip(&oracle.errors)
+        .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
+        .unzip()
 }
 
 fn self_check_table(rows: &[SelfCheck]) -> String {
