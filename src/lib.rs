@@ -22,6 +22,7 @@ pub mod config;
 pub mod detect;
 pub mod eval;
 pub mod geometry;
+pub mod limits;
 pub mod pipeline;
 pub mod recording;
 pub mod ros;

@@ -3,6 +3,8 @@
 //! the directory) and the previous good file is kept beside it as `<name>.prev`, so a crash or a
 //! power cut never leaves a torn file and a bad calibration can be rolled back by hand.
 
+use crate::config::SensorConfig;
+use crate::limits::MAX_LENGTH_MM;
 use crate::sensor::params::Parameterisation;
 use crate::sensor::values::Values;
 use serde::{Deserialize, Serialize};
@@ -63,6 +65,13 @@ pub enum CalibrationFileError {
         path: PathBuf,
         found: String,
         expected: String,
+    },
+    /// The file does not fit the configuration it is applied to.
+    #[error("{}: does not fit the sensor configuration {}: {}", path.display(), config.display(), problems.join("; "))]
+    Mismatch {
+        path: PathBuf,
+        config: PathBuf,
+        problems: Vec<String>,
     },
     #[error("{}: cannot write: {source}", path.display())]
     Write {
@@ -146,11 +155,16 @@ impl CalibrationFile {
         self
     }
 
+    /// Reads a calibration file (a regular file of at most [`crate::limits::MAX_CONFIG_BYTES`])
+    /// and checks its format. Fields this build does not know are ignored, so that files of a
+    /// newer minor revision (more figures) stay readable.
     pub fn read(path: &Path) -> Result<Self, CalibrationFileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::limits::read_to_string(path, crate::limits::MAX_CONFIG_BYTES).map_err(
+            |source| CalibrationFileError::Read {
+                path: path.to_path_buf(),
+                source,
+            },
+        )?;
         let f: CalibrationFile =
             serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse {
                 path: path.to_path_buf(),
@@ -185,6 +199,107 @@ impl CalibrationFile {
             });
         }
         Ok(f)
+    }
+
+    /// Reads a calibration file for `cfg`'s sensor and checks it against that configuration
+    /// ([`check`](Self::check)); each value outside the configuration's bounds is warned about in
+    /// the log, naming it. Returns the file and the configuration's values with the file's over
+    /// them.
+    pub fn read_checked(
+        path: &Path,
+        cfg: &SensorConfig,
+    ) -> Result<(Self, Values), CalibrationFileError> {
+        let f = Self::read_for(path, &cfg.id)?;
+        let (values, warnings) =
+            f.check(cfg)
+                .map_err(|problems| CalibrationFileError::Mismatch {
+                    path: path.to_path_buf(),
+                    config: cfg.path.clone(),
+                    problems,
+                })?;
+        for w in warnings {
+            tracing::warn!("{}: {w}", path.display());
+        }
+        Ok((f, values))
+    }
+
+    /// Checks the file against the configuration it is applied to: a non-empty set of values,
+    /// every one a name the configuration (or its calibration's extra terms) knows, within
+    /// [`MAX_LENGTH_MM`], giving a valid sensor that sees some marker in both cameras; every
+    /// parameter's bounds ordered and its deviation, where given, finite and positive. Returns
+    /// the values over the configuration's nominal ones and the warnings: each value outside the
+    /// configuration's bounds. `Err` lists every problem.
+    pub fn check(&self, cfg: &SensorConfig) -> Result<(Values, Vec<String>), Vec<String>> {
+        let mut problems = Vec::new();
+        let mut warnings = Vec::new();
+        if self.values.0.is_empty() {
+            problems.push("it holds no values (`\"values\": {}`)".to_string());
+        }
+        let known = known_value_names(cfg);
+        let unknown: Vec<&str> = self
+            .values
+            .0
+            .keys()
+            .filter(|k| !known.contains(k.as_str()))
+            .map(String::as_str)
+            .collect();
+        if !unknown.is_empty() {
+            problems.push(format!(
+                "unknown value name{} {} (the configuration's values are {})",
+                if unknown.len() == 1 { "" } else { "s" },
+                unknown.join(", "),
+                cfg.values.0.keys().cloned().collect::<Vec<_>>().join(", ")
+            ));
+        }
+        for (k, v) in self.values.iter() {
+            if !(v.abs() <= MAX_LENGTH_MM) {
+                problems.push(format!(
+                    "value `{k}` = {v} is outside -{MAX_LENGTH_MM} to {MAX_LENGTH_MM}"
+                ));
+            }
+        }
+        for p in &self.parameters {
+            if !(p.lower < p.upper) {
+                problems.push(format!(
+                    "parameter `{}`: lower bound {} is not below upper bound {}",
+                    p.name, p.lower, p.upper
+                ));
+            }
+            if let Some(sd) = p.std.filter(|sd| !(*sd > 0.0 && sd.is_finite())) {
+                problems.push(format!(
+                    "parameter `{}`: standard deviation {sd} is not a positive number",
+                    p.name
+                ));
+            }
+        }
+        for p in cfg.parameterisation.params.iter().chain(
+            cfg.shell_deviation
+                .iter()
+                .flat_map(|d| d.parameters())
+                .collect::<Vec<_>>()
+                .iter(),
+        ) {
+            if let Some(v) = self.values.0.get(&p.name) {
+                if !(*v >= p.lower && *v <= p.upper) {
+                    warnings.push(format!(
+                        "{} = {v} is outside the configuration's bounds [{}, {}]: the sensor is \
+                         not what the configuration describes, or the calibration is wrong",
+                        p.name, p.lower, p.upper
+                    ));
+                }
+            }
+        }
+        if !problems.is_empty() {
+            return Err(problems);
+        }
+        let mut values = cfg.values.clone();
+        for (k, x) in self.values.iter() {
+            values.set(k, *x);
+        }
+        if let Err(e) = cfg.check_values(&values) {
+            return Err(vec![e]);
+        }
+        Ok((values, warnings))
     }
 
     /// Writes atomically, keeping the previous file as `<path>.prev`.
@@ -232,6 +347,33 @@ impl CalibrationFile {
         }
         Ok(())
     }
+}
+
+/// The value names a calibration of `cfg` may hold: the configuration's values, its free
+/// parameters, the shape-deviation terms of its curved surfaces and dome contact (which
+/// `calibrate mbsc --shell-deviation` adds), and MBSC's layout nuisance terms.
+fn known_value_names(cfg: &SensorConfig) -> std::collections::BTreeSet<String> {
+    use crate::geometry::deviation::TERMS;
+    use crate::sensor::design::{contact_value_name, deviation_value_name};
+    let mut known: std::collections::BTreeSet<String> = cfg.values.0.keys().cloned().collect();
+    known.extend(cfg.parameterisation.names().map(String::from));
+    known.extend(["x_y".to_string(), "x_z".to_string()]);
+    for i in cfg.curved_surfaces() {
+        known.extend((0..TERMS).map(|k| deviation_value_name(i, k)));
+    }
+    if matches!(
+        cfg.design.contact,
+        crate::sensor::shape::ShapeSpec::Sphere { .. }
+            | crate::sensor::shape::ShapeSpec::Ellipsoid { .. }
+    ) {
+        known.extend((0..TERMS).map(contact_value_name));
+    }
+    known.extend(
+        crate::calibration::mbsc::nuisance_parameters(cfg)
+            .into_iter()
+            .map(|p| p.name),
+    );
+    known
 }
 
 /// Current UTC time as RFC 3339, without a date-time dependency.

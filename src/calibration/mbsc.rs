@@ -91,7 +91,9 @@ impl Anchor {
         cfg: &SensorConfig,
         path: &std::path::Path,
     ) -> Result<(super::CalibrationFile, Self), String> {
-        let f = super::CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+        let f = super::CalibrationFile::read_checked(path, cfg)
+            .map_err(|e| e.to_string())?
+            .0;
         let a = Self::from_file(cfg, &f).map_err(|e| format!("{}: {e}", path.display()))?;
         Ok((f, a))
     }

@@ -115,7 +115,7 @@ const BUILT_IN_ROWS: [&str; 9] = [
 /// The `--calibration NAME=FILE` arguments, read: each name its own row, each file this sensor's.
 fn calibration_args(
     specs: &[String],
-    sensor_id: &str,
+    cfg: &crate::config::SensorConfig,
 ) -> CliResult<Vec<(String, String, CalibrationFile)>> {
     let mut out: Vec<(String, String, CalibrationFile)> = Vec::new();
     for spec in specs {
@@ -134,7 +134,9 @@ fn calibration_args(
                 "--calibration `{spec}`: the name `{name}` is given twice"
             )));
         }
-        let f = CalibrationFile::read_for(Path::new(file), sensor_id).map_err(Failure::usage)?;
+        let f = CalibrationFile::read_checked(Path::new(file), cfg)
+            .map_err(Failure::usage)?
+            .0;
         out.push((name.to_string(), file.to_string(), f));
     }
     Ok(out)
@@ -155,7 +157,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let rec = open(&a.recording)?;
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
     // Checked before the minutes of detection and calibration.
-    let extra = calibration_args(&a.calibrations, &cfg.id)?;
+    let extra = calibration_args(&a.calibrations, &cfg)?;
     let (samples, missed) = probe_samples(&rec)?;
     if samples.is_empty() {
         return Err(Failure::usage(anyhow!(

@@ -112,14 +112,9 @@ impl SensorArgs {
     pub fn values(&self, cfg: &SensorConfig) -> CliResult<Values> {
         match &self.calibration {
             None => Ok(cfg.values.clone()),
-            Some(p) => {
-                let f = CalibrationFile::read_for(p, &cfg.id).map_err(Failure::usage)?;
-                let mut v = cfg.values.clone();
-                for (k, x) in f.values.iter() {
-                    v.set(k, *x);
-                }
-                Ok(v)
-            }
+            Some(p) => Ok(CalibrationFile::read_checked(p, cfg)
+                .map_err(Failure::usage)?
+                .1),
         }
     }
 
@@ -140,10 +135,13 @@ impl SensorArgs {
     }
 }
 
-/// A count of frames that must be at least 1 (clap's parser for `--frames`-like flags).
+/// A count of rest frames to average, 1 to [`crate::limits::MAX_REST_FRAMES`] (clap's parser for
+/// `--frames`-like flags): each frame held costs memory per marker.
 pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
+    let max = crate::limits::MAX_REST_FRAMES;
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1".into()),
+        Ok(n) if n > max => Err(format!("{n} is more than {max}")),
         Ok(n) => Ok(n),
         Err(e) => Err(e.to_string()),
     }
@@ -165,7 +163,7 @@ pub(crate) fn config_text(arg: &str) -> CliResult<String> {
             return Ok(t.to_string());
         }
     }
-    std::fs::read_to_string(p)
+    crate::limits::read_to_string(p, crate::limits::MAX_CONFIG_BYTES)
         .map_err(|e| Failure::usage(anyhow::anyhow!("{}: cannot read: {e}", p.display())))
 }
 

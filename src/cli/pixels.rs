@@ -2,6 +2,7 @@
 
 use super::{CliResult, Failure, SensorArgs};
 use crate::geometry::{PixelPair, Side, StereoModel, StereoPoint, Vec3};
+use crate::limits::MAX_CSV_VALUE;
 use anyhow::{anyhow, Context};
 use std::io::{BufRead, BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -52,14 +53,12 @@ pub struct InfoArgs {
 /// aligned through a chain of commands. Errors name the file and line.
 pub fn read_csv(path: &Path, n: usize) -> CliResult<Vec<Option<Vec<f64>>>> {
     let name = path.display().to_string();
-    let reader: Box<dyn BufRead> = if path == Path::new("-") {
-        Box::new(std::io::stdin().lock())
-    } else {
-        let f = std::fs::File::open(path)
+    // `-` is standard input; a device or a directory is refused, lines are capped.
+    let reader: Box<dyn BufRead> = Box::new(std::io::BufReader::new(
+        crate::limits::open_stream(path)
             .with_context(|| format!("{name}: cannot open"))
-            .map_err(Failure::usage)?;
-        Box::new(std::io::BufReader::new(f))
-    };
+            .map_err(Failure::usage)?,
+    ));
     let mut rows = Vec::new();
     for (i, line) in reader.lines().enumerate() {
         // Unreadable input (not text, say) is the user's to fix, like a bad row.
@@ -86,7 +85,9 @@ pub fn read_csv(path: &Path, n: usize) -> CliResult<Vec<Option<Vec<f64>>>> {
         }
         let parsed: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
         match parsed {
-            Ok(v) if v.len() == n && v.iter().all(|x| x.is_finite()) => rows.push(Some(v)),
+            Ok(v) if v.len() == n && v.iter().all(|x| x.abs() <= MAX_CSV_VALUE) => {
+                rows.push(Some(v))
+            }
             Ok(v) if v.len() != n => {
                 return Err(Failure::usage(anyhow!(
                     "{name}:{}: expected {n} columns, found {}",
@@ -96,7 +97,7 @@ pub fn read_csv(path: &Path, n: usize) -> CliResult<Vec<Option<Vec<f64>>>> {
             }
             Ok(_) => {
                 return Err(Failure::usage(anyhow!(
-                    "{name}:{}: values must be finite numbers",
+                    "{name}:{}: values must be finite numbers within +-{MAX_CSV_VALUE}",
                     i + 1
                 )))
             }

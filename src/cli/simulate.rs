@@ -2,6 +2,7 @@
 
 use super::{CliResult, Failure};
 use crate::config::SensorConfig;
+use crate::limits::MAX_RECORDING_FRAMES;
 use crate::recording::{Layout, RecordingWriter};
 use crate::sim::{RenderOptions, Scene, SimConfig, Simulation};
 use anyhow::{anyhow, Context};
@@ -110,25 +111,35 @@ pub struct SimulateArgs {
 
 /// Rest before a simulated press recording's first press (s).
 const DEFAULT_LEAD_IN_S: f64 = 0.5;
+/// Longest lead-in (s) and widest blur (px): the blur's kernel grows with it, per pixel.
+const MAX_LEAD_IN_S: f64 = 600.0;
+const MAX_BLUR_PX: f64 = 20.0;
 
 pub fn simulate(a: SimulateArgs) -> CliResult {
     let cfg = SensorConfig::load_or_builtin(&a.config).map_err(Failure::usage)?;
     let text = super::config_text(&a.config)?;
-    for (name, v) in [
-        ("--noise", a.noise),
-        ("--blur", a.blur),
-        ("--shell-error", a.shell_error),
-        ("--exposure-jitter", a.exposure_jitter),
+    for (name, v, max, unit) in [
+        ("--noise", a.noise, 255.0, "grey levels"),
+        ("--blur", a.blur, MAX_BLUR_PX, "px"),
+        ("--shell-error", a.shell_error, 10.0, "mm"),
+        ("--exposure-jitter", a.exposure_jitter, 1.0, ""),
     ] {
-        if !(v >= 0.0 && v.is_finite()) {
+        if !(v >= 0.0 && v <= max) {
             return Err(Failure::usage(anyhow!(
-                "{name} must be a non-negative number"
+                "{name} {v} is outside 0 to {max} {unit}"
             )));
         }
     }
-    if !(a.exposure > 0.0 && a.exposure.is_finite() && a.fps > 0.0 && a.fps.is_finite()) {
+    for (name, v, max) in [("--exposure", a.exposure, 100.0), ("--fps", a.fps, 1000.0)] {
+        if !(v > 0.0 && v <= max) {
+            return Err(Failure::usage(anyhow!(
+                "{name} {v} must be above 0, at most {max}"
+            )));
+        }
+    }
+    if let Some(n) = a.frames.filter(|&n| n > MAX_RECORDING_FRAMES) {
         return Err(Failure::usage(anyhow!(
-            "--exposure and --fps must be positive"
+            "--frames {n} is more than the {MAX_RECORDING_FRAMES} frames a recording may have"
         )));
     }
     if a.supersample == 0 || a.supersample > 8 {
@@ -140,9 +151,9 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         )));
     }
     let lead_in_s = a.lead_in.unwrap_or(DEFAULT_LEAD_IN_S);
-    if !(lead_in_s >= 0.0 && lead_in_s.is_finite()) {
+    if !(0.0..=MAX_LEAD_IN_S).contains(&lead_in_s) {
         return Err(Failure::usage(anyhow!(
-            "--lead-in must be a non-negative number of seconds"
+            "--lead-in {lead_in_s} is outside 0 to {MAX_LEAD_IN_S} s"
         )));
     }
     if a.board_tilt.is_some() && !matches!(a.scene, SceneArg::Checkerboard) {

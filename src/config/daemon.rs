@@ -6,6 +6,7 @@
 
 use super::error::{ConfigError, Problem};
 use super::SensorConfig;
+use crate::limits::{MAX_IMAGE_SIDE, MAX_MARKERS, MAX_REST_FRAMES, MAX_SCRIPT_FRAMES};
 use crate::recording::Recording;
 use crate::ros::RosConfig;
 use crate::source::convert::PixelFormat;
@@ -245,6 +246,11 @@ pub const STARTUP_MAX_WAIT_S: f64 = 10.0;
 /// Default queue depths: short, so latency stays bounded under overload.
 pub const FRAME_QUEUE: usize = 2;
 pub const CLOUD_QUEUE: usize = 4;
+/// Caps of the daemon's keys (the limits README lists, with [`crate::limits`]'s).
+pub const MAX_RATE_HZ: f64 = 1000.0;
+pub const MAX_WAIT_S: f64 = 3600.0;
+pub const MAX_FRAME_QUEUE: usize = 16;
+pub const MAX_CLOUD_QUEUE: usize = 64;
 /// Name of the embedded default configuration in messages.
 pub const EMBEDDED: &str = "<embedded default>";
 
@@ -339,19 +345,39 @@ impl DaemonConfig {
         };
         let s = &raw.source;
         let kind = s.kind.as_deref().unwrap_or("sim");
-        let positive = |p: &mut Vec<Problem>, key: &str, v: Option<f64>| {
+        let range = |p: &mut Vec<Problem>, key: &str, v: Option<f64>, hi: f64, unit: &str| {
             if let Some(x) = v {
-                if !(x.is_finite() && x >= 0.0) {
-                    p.push(Problem::new(
-                        key,
-                        format!("{x} is not a non-negative number"),
-                    ));
-                }
+                p.extend(Problem::range(key, x, 0.0, hi, unit));
             }
         };
-        positive(&mut p, "source.rate_hz", s.rate_hz);
-        positive(&mut p, "source.noise_sigma", s.noise_sigma);
-        positive(&mut p, "source.pair_tolerance_ms", s.pair_tolerance_ms);
+        range(&mut p, "source.rate_hz", s.rate_hz, MAX_RATE_HZ, "Hz");
+        range(
+            &mut p,
+            "source.noise_sigma",
+            s.noise_sigma,
+            255.0,
+            "grey levels",
+        );
+        range(
+            &mut p,
+            "source.pair_tolerance_ms",
+            s.pair_tolerance_ms,
+            1000.0,
+            "ms",
+        );
+        for (k, v) in [("source.width", s.width), ("source.height", s.height)] {
+            if let Some(n) = v {
+                p.extend(Problem::count(k, n as usize, 1, MAX_IMAGE_SIDE as usize));
+            }
+        }
+        for (k, v) in [
+            ("source.rest_frames", s.rest_frames),
+            ("source.press_frames", s.press_frames),
+        ] {
+            if let Some(n) = v {
+                p.extend(Problem::count(k, n, 0, MAX_SCRIPT_FRAMES));
+            }
+        }
         let unused = |p: &mut Vec<Problem>, keys: &[(&str, bool)]| {
             for (k, set) in keys {
                 if *set {
@@ -487,8 +513,12 @@ impl DaemonConfig {
                         width: s.width.unwrap_or(0),
                         height: s.height.unwrap_or(0),
                         rate_hz: s.rate_hz.unwrap_or(30.0),
+                        // In range (checked above), or the default.
                         pair_tolerance: Duration::from_secs_f64(
-                            s.pair_tolerance_ms.unwrap_or(8.0).max(0.0) / 1e3,
+                            s.pair_tolerance_ms
+                                .filter(|t| (0.0..=1000.0).contains(t))
+                                .unwrap_or(8.0)
+                                / 1e3,
                         ),
                     })),
                     _ => None,
@@ -535,28 +565,37 @@ impl DaemonConfig {
             }
         };
         let startup_rest_frames = raw.startup.rest_frames.unwrap_or(STARTUP_REST_FRAMES);
-        if startup_rest_frames == 0 {
-            p.push(Problem::new("startup.rest_frames", "must be at least 1"));
-        }
+        p.extend(Problem::count(
+            "startup.rest_frames",
+            startup_rest_frames,
+            1,
+            MAX_REST_FRAMES,
+        ));
         let max_wait_s = raw.startup.max_wait_s.unwrap_or(STARTUP_MAX_WAIT_S);
-        if !(max_wait_s.is_finite() && max_wait_s >= 0.0) {
-            p.push(Problem::new(
-                "startup.max_wait_s",
-                format!("{max_wait_s} is not a number of seconds (0 or more)"),
-            ));
-        }
+        p.extend(Problem::range(
+            "startup.max_wait_s",
+            max_wait_s,
+            0.0,
+            MAX_WAIT_S,
+            "s",
+        ));
         let (frame_queue, cloud_queue) = (
             raw.queues.frames.unwrap_or(FRAME_QUEUE),
             raw.queues.clouds.unwrap_or(CLOUD_QUEUE),
         );
-        for (k, v) in [
-            ("queues.frames", frame_queue),
-            ("queues.clouds", cloud_queue),
-        ] {
-            if v == 0 {
-                p.push(Problem::new(k, "must be at least 1"));
-            }
-        }
+        // Checked before any queue exists: each slot of the frame queue may hold a whole frame.
+        p.extend(Problem::count(
+            "queues.frames",
+            frame_queue,
+            1,
+            MAX_FRAME_QUEUE,
+        ));
+        p.extend(Problem::count(
+            "queues.clouds",
+            cloud_queue,
+            1,
+            MAX_CLOUD_QUEUE,
+        ));
         let dg = QualityGate::default();
         let g = &raw.gate;
         let gate = QualityGate {
@@ -568,56 +607,64 @@ impl DaemonConfig {
             bound_margin: g.bound_margin.unwrap_or(dg.bound_margin),
             max_std_fraction: g.max_std_fraction.unwrap_or(dg.max_std_fraction),
         };
-        for (k, v) in [
-            ("gate.max_reprojection_px", gate.max_reprojection_px),
-            ("gate.max_marker_distance_mm", gate.max_marker_distance_mm),
-            ("gate.bound_margin", gate.bound_margin),
-            ("gate.max_std_fraction", gate.max_std_fraction),
+        for (k, v, hi, unit) in [
+            (
+                "gate.max_reprojection_px",
+                gate.max_reprojection_px,
+                100.0,
+                "px",
+            ),
+            (
+                "gate.max_marker_distance_mm",
+                gate.max_marker_distance_mm,
+                100.0,
+                "mm",
+            ),
+            ("gate.max_std_fraction", gate.max_std_fraction, 1.0, ""),
         ] {
-            if !(v.is_finite() && v >= 0.0) {
-                p.push(Problem::new(k, format!("{v} is not a non-negative number")));
-            }
+            p.extend(Problem::range(k, v, 0.0, hi, unit));
         }
-        if gate.bound_margin >= 0.5 {
+        if !(gate.bound_margin >= 0.0 && gate.bound_margin < 0.5) {
             p.push(Problem::new(
                 "gate.bound_margin",
-                "must be below 0.5 (a fraction of the bound interval)",
-            ));
-        }
-        let dc = ContactParams::default();
-        let contact = ContactParams {
-            threshold_mm: raw.contact.threshold_mm.unwrap_or(dc.threshold_mm),
-            min_markers: raw.contact.min_markers.unwrap_or(dc.min_markers).max(1),
-        };
-        if !(contact.threshold_mm.is_finite() && contact.threshold_mm > 0.0) {
-            p.push(Problem::new(
-                "contact.threshold_mm",
-                format!("{} is not a positive number", contact.threshold_mm),
-            ));
-        }
-        let r = &raw.ros;
-        if !["reliable", "best_effort"].contains(&r.reliability.as_str()) {
-            p.push(Problem::new(
-                "ros.reliability",
                 format!(
-                    "unknown reliability `{}` (expected reliable or best_effort)",
-                    r.reliability
+                    "{} is outside 0 to 0.5 (a fraction of the bound interval, below 0.5)",
+                    gate.bound_margin
                 ),
             ));
         }
-        if r.depth == 0 {
-            p.push(Problem::new("ros.depth", "must be at least 1"));
+        p.extend(Problem::count(
+            "gate.min_markers",
+            gate.min_markers,
+            0,
+            MAX_MARKERS,
+        ));
+        let dc = ContactParams::default();
+        let contact = ContactParams {
+            threshold_mm: raw.contact.threshold_mm.unwrap_or(dc.threshold_mm),
+            min_markers: raw.contact.min_markers.unwrap_or(dc.min_markers),
+        };
+        p.extend(Problem::positive(
+            "contact.threshold_mm",
+            contact.threshold_mm,
+            100.0,
+            "mm",
+        ));
+        p.extend(Problem::count(
+            "contact.min_markers",
+            contact.min_markers,
+            1,
+            MAX_MARKERS,
+        ));
+        // Checked here, with or without ROS (`--no-ros` today, ROS tomorrow), so that a bad
+        // value is a configuration error naming this file, exit code 2.
+        for (k, reason) in raw.ros.problems() {
+            p.push(Problem::new(format!("ros.{k}"), reason));
         }
-        if r.node.is_empty()
-            || !r
-                .node
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '_')
+        if let Err(crate::ros::RosError::Config { key, reason }) =
+            crate::ros::NodeNames::resolve(&raw.ros, &crate::ros::RosArgs::default())
         {
-            p.push(Problem::new(
-                "ros.node",
-                format!("`{}` is not a ROS node name (letters, digits, _)", r.node),
-            ));
+            p.push(Problem::new(key, reason));
         }
 
         let reference = match (&raw.startup.reference, &sensor) {
@@ -662,7 +709,7 @@ impl DaemonConfig {
                     calibration_file,
                     startup,
                     startup_rest_frames,
-                    startup_max_wait: Duration::from_secs_f64(max_wait_s.clamp(0.0, 1e6)),
+                    startup_max_wait: Duration::from_secs_f64(max_wait_s),
                     persist: raw.startup.persist.unwrap_or(true),
                     reference,
                     frame_queue,

@@ -17,6 +17,36 @@ impl Problem {
             reason: reason.into(),
         }
     }
+
+    /// `v` must be finite and in `[lo, hi]` (`unit` after the range in the message, may be empty).
+    pub fn range(key: impl Into<String>, v: f64, lo: f64, hi: f64, unit: &str) -> Option<Self> {
+        (!(v >= lo && v <= hi)).then(|| Self::new(key, out_of(v, &format!("{lo} to {hi}"), unit)))
+    }
+
+    /// `v` must be finite, above 0 and at most `hi`.
+    pub fn positive(key: impl Into<String>, v: f64, hi: f64, unit: &str) -> Option<Self> {
+        (!(v > 0.0 && v <= hi))
+            .then(|| Self::new(key, out_of(v, &format!("above 0, at most {hi}"), unit)))
+    }
+
+    /// A count must be in `[lo, hi]`.
+    pub fn count(key: impl Into<String>, n: usize, lo: usize, hi: usize) -> Option<Self> {
+        (!(lo..=hi).contains(&n)).then(|| Self::new(key, format!("{n} is outside {lo} to {hi}")))
+    }
+}
+
+/// "`v` is outside `range` unit", or that it is not a number at all.
+fn out_of(v: f64, range: &str, unit: &str) -> String {
+    let unit = if unit.is_empty() {
+        String::new()
+    } else {
+        format!(" {unit}")
+    };
+    if v.is_finite() {
+        format!("{v} is outside {range}{unit}")
+    } else {
+        format!("{v} is not a finite number (expected {range}{unit})")
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -59,11 +89,14 @@ impl fmt::Display for Invalid<'_> {
 }
 
 impl ConfigError {
-    /// Reads a configuration file's text; an I/O failure names the file.
+    /// Reads a configuration file's text (a regular file of at most
+    /// [`crate::limits::MAX_CONFIG_BYTES`]); an I/O failure names the file.
     pub fn read_text(path: &std::path::Path) -> Result<String, ConfigError> {
-        std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            file: path.to_path_buf(),
-            source,
+        crate::limits::read_to_string(path, crate::limits::MAX_CONFIG_BYTES).map_err(|source| {
+            ConfigError::Read {
+                file: path.to_path_buf(),
+                source,
+            }
         })
     }
 

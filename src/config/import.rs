@@ -485,10 +485,12 @@ struct Doc {
 
 impl Doc {
     fn load(path: &Path) -> Result<Doc, ImportError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ImportError::Read {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::limits::read_to_string(path, crate::limits::MAX_CONFIG_BYTES).map_err(
+            |source| ImportError::Read {
+                file: path.to_path_buf(),
+                source,
+            },
+        )?;
         Self::parse(path, &text)
     }
 

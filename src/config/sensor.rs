@@ -8,6 +8,10 @@ use crate::geometry::camera::{Camera, Distortion, StereoRig};
 use crate::geometry::math::{Iso3, Mat3, Real, Rot3, Vec3};
 use crate::geometry::stereo::StereoModel;
 use crate::geometry::surface::Surface;
+use crate::limits::{
+    MAX_BOARD_SQUARES, MAX_DISTORTION, MAX_FOCAL_PX, MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE, MAX_INDEX,
+    MAX_LENGTH_MM, MAX_MARKERS, MAX_PARAMETERS, MAX_SURFACES, MAX_VALUES, MIN_PITCH_MM,
+};
 use crate::sensor::design::{Design, DesignError, FrameKind, SurfaceSpec};
 use crate::sensor::markers::{Marker, MarkerSpec};
 use crate::sensor::params::{PaperDesign, Parameter, Parameterisation};
@@ -196,6 +200,17 @@ pub struct SensorConfig {
     pub shell_deviation: Option<ShellDeviationSpec>,
 }
 
+/// Largest dot radius of a marker (mm).
+const MAX_DOT_RADIUS_MM: Real = 10.0;
+/// Largest checkerboard square (mm).
+const MAX_SQUARE_MM: Real = 100.0;
+/// Largest bound of a shell-deviation coefficient (mm): a shape error, not a new shape.
+const MAX_SHELL_DEVIATION_MM: Real = 10.0;
+/// Largest UMMR weight (they are relative).
+const MAX_UMMR_WEIGHT: Real = 1e3;
+/// Longest sensor id.
+const MAX_ID_LEN: usize = 128;
+
 /// Tolerance on the orthonormality of a rotation matrix given in a file.
 const ROTATION_TOL: Real = 1e-6;
 
@@ -255,22 +270,23 @@ impl SensorConfig {
     /// flag of `calibrate mbsc`): for the surfaces the configuration's `shell_deviation` lists,
     /// or else every curved refracting surface and a dome-shaped contact.
     pub fn enable_shell_deviation(&mut self, bound: Real) -> Result<(), ConfigError> {
+        if let Some(p) = Problem::positive("--shell-deviation", bound, MAX_SHELL_DEVIATION_MM, "mm")
+        {
+            return Err(ConfigError::Invalid {
+                file: self.path.clone(),
+                problems: vec![p],
+            });
+        }
         if let Some(spec) = &mut self.shell_deviation {
-            if bound > 0.0 && bound.is_finite() {
-                spec.bound = bound;
-                return Ok(());
-            }
+            spec.bound = bound;
+            return Ok(());
         }
         let surfaces = self.curved_surfaces();
-        if surfaces.is_empty() || !(bound > 0.0 && bound.is_finite()) {
+        if surfaces.is_empty() {
             return Err(ConfigError::invalid(
                 self.path.clone(),
                 "--shell-deviation",
-                if surfaces.is_empty() {
-                    "the design has no curved (sphere or ellipsoid) refracting surface".to_string()
-                } else {
-                    format!("bound {bound} must be positive and finite (mm)")
-                },
+                "the design has no curved (sphere or ellipsoid) refracting surface",
             ));
         }
         self.shell_deviation = Some(ShellDeviationSpec {
@@ -278,6 +294,31 @@ impl SensorConfig {
             bound,
             contact: contact_is_dome(&self.design),
         });
+        Ok(())
+    }
+
+    /// Whether geometry values (a calibration's, over the nominal ones) give a sensor: its layer
+    /// stack and contact surface build, and some marker is visible in both cameras. Why not,
+    /// otherwise.
+    pub fn check_values(&self, values: &Values) -> Result<(), String> {
+        self.design
+            .stack(values)
+            .map_err(|e| format!("the values do not give a valid sensor: {e}"))?;
+        self.design
+            .contact_surface(values)
+            .map_err(|e| format!("the values do not give a valid contact surface: {e}"))?;
+        let markers = self.markers_at(values).map_err(|e| e.to_string())?;
+        let model = self.model_at(values).map_err(|e| e.to_string())?;
+        if !markers.iter().any(|m| {
+            let (l, r) = model.project_pair(&m.position);
+            l.is_some() && r.is_some()
+        }) {
+            return Err(format!(
+                "at these values none of the {} markers is visible in both cameras (every \
+                 reconstruction would be empty)",
+                markers.len()
+            ));
+        }
         Ok(())
     }
 
@@ -345,14 +386,22 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         Some(c) => cameras(c, base, &mut problems),
     };
 
+    check_id(&raw.sensor, &mut problems);
     let values = Values(raw.refraction.values);
+    problems.extend(Problem::count(
+        "refraction.values",
+        values.0.len(),
+        0,
+        MAX_VALUES,
+    ));
     for (k, v) in values.iter() {
-        if !v.is_finite() {
-            problems.push(Problem::new(
-                format!("refraction.values.{k}"),
-                "not a finite number",
-            ));
-        }
+        problems.extend(Problem::range(
+            format!("refraction.values.{k}"),
+            *v,
+            -MAX_LENGTH_MM,
+            MAX_LENGTH_MM,
+            "",
+        ));
     }
     if raw.refraction.surfaces.is_empty() {
         problems.push(Problem::new(
@@ -360,6 +409,12 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
             "at least one refracting surface is required",
         ));
     }
+    problems.extend(Problem::count(
+        "refraction.surfaces",
+        raw.refraction.surfaces.len(),
+        1,
+        MAX_SURFACES,
+    ));
     let design = Design {
         frame: raw.refraction.frame,
         surfaces: raw.refraction.surfaces,
@@ -385,25 +440,17 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
                     key,
                     format!("names `{n}`, which is not in [refraction.values]"),
                 )),
-                x if x < 1.0 => problems.push(Problem::new(
-                    format!("refraction.values.{n}"),
-                    format!("refractive index {x} is below 1"),
-                )),
-                _ => {}
+                x => problems.extend(index_problem(format!("refraction.values.{n}"), x)),
             },
-            crate::sensor::shape::Num::Lit(x) if *x < 1.0 => problems.push(Problem::new(
-                key,
-                format!("refractive index {x} is below 1"),
-            )),
-            _ => {}
+            crate::sensor::shape::Num::Lit(x) => problems.extend(index_problem(key, *x)),
         }
-        check_clip_normals(
+        check_shape(
             &s.shape,
             &format!("refraction.surfaces[{i}].shape"),
             &mut problems,
         );
     }
-    check_clip_normals(&design.contact, "contact.shape", &mut problems);
+    check_shape(&design.contact, "contact.shape", &mut problems);
     if problems.is_empty() {
         if let Err(e) = design.stack(&values) {
             problems.push(Problem::new("refraction", e.to_string()));
@@ -413,15 +460,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         }
     }
 
-    if raw.markers.dot_radius() <= 0.0 {
-        problems.push(Problem::new("markers.dot_radius", "must be positive"));
-    }
-    match &raw.markers {
-        MarkerSpec::Grid { pitch, .. } | MarkerSpec::Dome { pitch, .. } if *pitch <= 0.0 => {
-            problems.push(Problem::new("markers.pitch", "must be positive"))
-        }
-        _ => {}
-    }
+    check_markers(&raw.markers, &mut problems);
 
     // Calibration bounds: explicit, or the paper's for a paper design.
     let parameterisation = match (&raw.calibration.bounds, design_kind) {
@@ -443,8 +482,17 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         Some(k) => reorder_like(parameterisation, &k.parameterisation()),
         None => parameterisation,
     };
+    problems.extend(Problem::count(
+        "calibration.bounds",
+        parameterisation.params.len(),
+        0,
+        MAX_PARAMETERS,
+    ));
     for p in &parameterisation.params {
         let key = format!("calibration.bounds.{}", p.name);
+        for x in [p.lower, p.upper] {
+            problems.extend(Problem::range(&key, x, -MAX_LENGTH_MM, MAX_LENGTH_MM, ""));
+        }
         if p.lower.is_nan() || p.upper.is_nan() || p.lower >= p.upper {
             problems.push(Problem::new(
                 &key,
@@ -479,29 +527,55 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         .map(|[a, b]| (a, b))
         .or(design_kind.map(|k| k.ummr_weights()))
         .unwrap_or((0.5, 0.5));
+    for (k, w) in ["calibration.ummr_weights[0]", "calibration.ummr_weights[1]"]
+        .into_iter()
+        .zip([ummr_weights.0, ummr_weights.1])
+    {
+        problems.extend(Problem::range(k, w, 0.0, MAX_UMMR_WEIGHT, ""));
+    }
+    if ummr_weights.0 + ummr_weights.1 <= 0.0 {
+        problems.push(Problem::new(
+            "calibration.ummr_weights",
+            "at least one of the two weights must be above 0",
+        ));
+    }
     for (key, b) in [
         ("calibration.board", raw.calibration.board),
         ("calibration.air_board", raw.calibration.air_board),
     ] {
         if let Some(b) = b {
-            if b.cols < 3 || b.rows < 3 || !(b.square > 0.0 && b.square.is_finite()) {
-                problems.push(Problem::new(
-                    key,
-                    "needs at least 3 x 3 squares and a positive square size",
+            for (k, n) in [("cols", b.cols), ("rows", b.rows)] {
+                problems.extend(Problem::count(
+                    format!("{key}.{k}"),
+                    n as usize,
+                    3,
+                    MAX_BOARD_SQUARES as usize,
                 ));
             }
+            problems.extend(Problem::positive(
+                format!("{key}.square"),
+                b.square,
+                MAX_SQUARE_MM,
+                "mm",
+            ));
         }
     }
 
     let shell_deviation = raw.calibration.shell_deviation.map(|d| {
         let curved = curved_surfaces(&design);
-        if !(d.bound > 0.0 && d.bound.is_finite()) {
+        problems.extend(Problem::positive(
+            "calibration.shell_deviation.bound",
+            d.bound,
+            MAX_SHELL_DEVIATION_MM,
+            "mm",
+        ));
+        let surfaces = d.surfaces.unwrap_or_else(|| curved.clone());
+        if (1..surfaces.len()).any(|i| surfaces[..i].contains(&surfaces[i])) {
             problems.push(Problem::new(
-                "calibration.shell_deviation.bound",
-                format!("{} must be positive and finite (mm)", d.bound),
+                "calibration.shell_deviation.surfaces",
+                format!("{surfaces:?} lists a surface twice"),
             ));
         }
-        let surfaces = d.surfaces.unwrap_or_else(|| curved.clone());
         for &i in &surfaces {
             if !curved.contains(&i) {
                 problems.push(Problem::new(
@@ -640,6 +714,188 @@ fn reorder_like(p: Parameterisation, canonical: &Parameterisation) -> Parameteri
     Parameterisation { params }
 }
 
+/// A refractive index (of a medium) must be in [1, MAX_INDEX].
+fn index_problem(key: String, x: Real) -> Option<Problem> {
+    if x < 1.0 {
+        return Some(Problem::new(
+            key,
+            format!("refractive index {x} is below 1"),
+        ));
+    }
+    Problem::range(key, x, 1.0, MAX_INDEX, "(a refractive index)")
+}
+
+/// The sensor id names its calibration file (`<id>.json` in the state directory): a path
+/// separator or a leading dot there would put the file elsewhere, or hide it.
+fn check_id(s: &RawSensor, problems: &mut Vec<Problem>) {
+    let (key, id) = match &s.id {
+        Some(id) => ("sensor.id", id),
+        None => ("sensor.name", &s.name),
+    };
+    let ok = !id.is_empty()
+        && id.len() <= MAX_ID_LEN
+        && !id.starts_with('.')
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | ' '));
+    if !ok {
+        problems.push(Problem::new(
+            key,
+            format!(
+                "{id:?}: the sensor id names its calibration file, so it must be 1 to \
+                 {MAX_ID_LEN} letters, digits, spaces, `-`, `_` or `.`, not beginning with `.`{}",
+                if s.id.is_none() {
+                    " (without `id`, the name is the id: give an `id`)"
+                } else {
+                    ""
+                }
+            ),
+        ));
+    }
+}
+
+/// Every number of a shape is finite and within [`MAX_LENGTH_MM`] (a quadric's coefficients,
+/// which carry up to mm^2, within its square); lists of patches and clips are bounded; clip
+/// normals are unit vectors.
+fn check_shape(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>) {
+    match toml::Value::try_from(shape) {
+        Ok(v) => check_numbers(&v, key, problems),
+        Err(e) => problems.push(Problem::new(key, e.to_string())),
+    }
+    check_clip_normals(shape, key, problems);
+}
+
+fn check_numbers(v: &toml::Value, key: &str, problems: &mut Vec<Problem>) {
+    let max = if key.contains("coefficients") {
+        MAX_LENGTH_MM * MAX_LENGTH_MM
+    } else {
+        MAX_LENGTH_MM
+    };
+    match v {
+        toml::Value::Float(x) => problems.extend(Problem::range(key, *x, -max, max, "")),
+        toml::Value::Integer(x) => problems.extend(Problem::range(key, *x as f64, -max, max, "")),
+        toml::Value::Array(a) => {
+            if !key.ends_with("coefficients") {
+                problems.extend(Problem::count(key, a.len(), 0, MAX_SURFACES));
+            }
+            for (i, x) in a.iter().enumerate() {
+                check_numbers(x, &format!("{key}[{i}]"), problems);
+            }
+        }
+        toml::Value::Table(t) => {
+            for (k, x) in t {
+                check_numbers(x, &format!("{key}.{k}"), problems);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// The layout's numbers, and its marker count before any is generated.
+fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
+    let length = |problems: &mut Vec<Problem>, key: &str, xs: &[Real]| {
+        for (i, x) in xs.iter().enumerate() {
+            let k = if xs.len() > 1 {
+                format!("markers.{key}[{i}]")
+            } else {
+                format!("markers.{key}")
+            };
+            problems.extend(Problem::range(k, *x, -MAX_LENGTH_MM, MAX_LENGTH_MM, "mm"));
+        }
+    };
+    let before = problems.len();
+    let dot = m.dot_radius();
+    problems.extend(Problem::positive(
+        "markers.dot_radius",
+        dot,
+        MAX_DOT_RADIUS_MM,
+        "mm",
+    ));
+    match m {
+        MarkerSpec::Grid {
+            pitch,
+            half_extent,
+            center,
+            ..
+        } => {
+            problems.extend(Problem::range(
+                "markers.pitch",
+                *pitch,
+                MIN_PITCH_MM,
+                MAX_LENGTH_MM,
+                "mm",
+            ));
+            for (i, h) in half_extent.iter().enumerate() {
+                problems.extend(Problem::range(
+                    format!("markers.half_extent[{i}]"),
+                    *h,
+                    0.0,
+                    MAX_LENGTH_MM,
+                    "mm",
+                ));
+            }
+            length(problems, "center", center);
+        }
+        MarkerSpec::Dome {
+            pitch,
+            max_angle_deg,
+            center,
+            reference_radius,
+            ..
+        } => {
+            problems.extend(Problem::range(
+                "markers.pitch",
+                *pitch,
+                MIN_PITCH_MM,
+                MAX_LENGTH_MM,
+                "mm",
+            ));
+            problems.extend(Problem::positive(
+                "markers.max_angle_deg",
+                *max_angle_deg,
+                180.0,
+                "degrees",
+            ));
+            problems.extend(Problem::positive(
+                "markers.reference_radius",
+                *reference_radius,
+                MAX_LENGTH_MM,
+                "mm",
+            ));
+            length(problems, "center", center);
+        }
+        MarkerSpec::List { positions, .. } => {
+            problems.extend(Problem::count(
+                "markers.positions",
+                positions.len(),
+                1,
+                MAX_MARKERS,
+            ));
+            for (i, p) in positions.iter().enumerate().take(MAX_MARKERS) {
+                length(problems, &format!("positions[{i}]"), p);
+            }
+        }
+    }
+    if let MarkerSpec::Grid { pitch, .. } | MarkerSpec::Dome { pitch, .. } = m {
+        if dot > pitch / 2.0 {
+            problems.push(Problem::new(
+                "markers.dot_radius",
+                format!("{dot} mm is more than half the pitch {pitch} mm: the dots would touch"),
+            ));
+        }
+    }
+    let n = m.candidates();
+    if problems.len() == before && !(n <= MAX_MARKERS as f64) {
+        problems.push(Problem::new(
+            "markers",
+            format!(
+                "the layout gives {n} markers, more than the {MAX_MARKERS} allowed (a larger \
+                 pitch, or a smaller extent)"
+            ),
+        ));
+    }
+}
+
 fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>) {
     let clips = match shape {
         ShapeSpec::Sphere { clips, .. }
@@ -647,7 +903,7 @@ fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>)
         | ShapeSpec::Cylinder { clips, .. }
         | ShapeSpec::Quadric { clips, .. } => clips.as_slice(),
         ShapeSpec::Patches { patches } => {
-            for (i, p) in patches.iter().enumerate() {
+            for (i, p) in patches.iter().enumerate().take(MAX_SURFACES) {
                 check_clip_normals(p, &format!("{key}.patches[{i}]"), problems);
             }
             return;
@@ -706,7 +962,10 @@ pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) ->
             "expected up to five finite plumb_bob coefficients k1, k2, p1, p2, k3",
         ));
     }
-    (problems.len() == before).then(|| Camera {
+    if problems.len() > before {
+        return None;
+    }
+    let cam = Camera {
         width: c.width,
         height: c.height,
         fx: c.fx,
@@ -714,7 +973,65 @@ pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) ->
         cx: c.cx,
         cy: c.cy,
         distortion: Distortion::from_slice(&c.distortion),
-    })
+    };
+    camera_bounds(&cam, key, problems);
+    (problems.len() == before).then_some(cam)
+}
+
+/// The caps every camera must meet however it was given (inline, imported): image size (which
+/// scales the undistortion tables, the detector's buffers and every frame), focal length and
+/// distortion coefficients. Checked before any table is built.
+pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
+    for (k, n) in [("width", cam.width), ("height", cam.height)] {
+        problems.extend(Problem::count(
+            format!("{key}.{k}"),
+            n as usize,
+            1,
+            MAX_IMAGE_SIDE as usize,
+        ));
+    }
+    let pixels = cam.width as u64 * cam.height as u64;
+    if pixels > MAX_IMAGE_PIXELS {
+        problems.push(Problem::new(
+            format!("{key}.width"),
+            format!(
+                "{} x {} is {pixels} pixels, more than the {MAX_IMAGE_PIXELS} allowed",
+                cam.width, cam.height
+            ),
+        ));
+    }
+    for (k, f) in [("fx", cam.fx), ("fy", cam.fy)] {
+        problems.extend(Problem::positive(
+            format!("{key}.{k}"),
+            f,
+            MAX_FOCAL_PX,
+            "px",
+        ));
+    }
+    for (i, d) in cam.distortion.to_array().iter().enumerate() {
+        problems.extend(Problem::range(
+            format!("{key}.distortion[{i}]"),
+            *d,
+            -MAX_DISTORTION,
+            MAX_DISTORTION,
+            "",
+        ));
+    }
+}
+
+/// An imported rig's baseline: non-zero, finite, within [`MAX_LENGTH_MM`].
+fn extrinsics_bounds(rig: &StereoRig, problems: &mut Vec<Problem>) {
+    let t = rig.translation;
+    if !(t.norm() > 0.0 && t.iter().all(|x| x.abs() <= MAX_LENGTH_MM)) {
+        problems.push(Problem::new(
+            "cameras (imported extrinsics)",
+            format!(
+                "translation [{}, {}, {}] mm: the stereo baseline must be non-zero, each \
+                 component at most {MAX_LENGTH_MM} mm",
+                t.x, t.y, t.z
+            ),
+        ));
+    }
 }
 
 /// Checks a rotation matrix is orthonormal with determinant +1.
@@ -789,7 +1106,13 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
             }
         };
         return match result {
-            Ok(rig) => Some(rig),
+            Ok(rig) => {
+                let before = problems.len();
+                camera_bounds(&rig.left, "cameras (imported left camera)", problems);
+                camera_bounds(&rig.right, "cameras (imported right camera)", problems);
+                extrinsics_bounds(&rig, problems);
+                (problems.len() == before).then_some(rig)
+            }
             Err(e) => {
                 problems.push(Problem::new("cameras", e.to_string()));
                 None
@@ -838,12 +1161,25 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
     } else {
         Mat3::identity()
     };
+    for (k, v) in [
+        ("rotation_rpy_deg", ex.rotation_rpy_deg),
+        ("rodrigues", ex.rodrigues),
+    ] {
+        if v.is_some_and(|v| v.iter().any(|x| !(x.abs() <= 1e4))) {
+            problems.push(Problem::new(
+                format!("cameras.extrinsics.{k}"),
+                format!("{v:?}: the angles must be finite (at most 1e4 in magnitude)"),
+            ));
+        }
+    }
     let translation = match ex.translation {
-        Some(t) if Vec3::from(t).norm() > 0.0 && t.iter().all(|x| x.is_finite()) => Vec3::from(t),
+        Some(t) if Vec3::from(t).norm() > 0.0 && t.iter().all(|x| x.abs() <= MAX_LENGTH_MM) => {
+            Vec3::from(t)
+        }
         Some(_) => {
             problems.push(Problem::new(
                 "cameras.extrinsics.translation",
-                "the stereo baseline must be non-zero and finite",
+                format!("the stereo baseline must be non-zero, each component at most {MAX_LENGTH_MM} mm"),
             ));
             Vec3::x()
         }

@@ -327,14 +327,14 @@ pub fn last_good_file(
     cfg: &SensorConfig,
     path: &Path,
 ) -> Result<(Active, CalibrationFile), String> {
-    let f = CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+    let (f, values) = CalibrationFile::read_checked(path, cfg).map_err(|e| e.to_string())?;
     let status = file_status(
         path,
         &f.method,
         residual_of(&f.residuals),
         CalibrationSource::LastGood,
     );
-    let a = active(cfg, &f.values, status).map_err(|e| format!("{}: {e}", path.display()))?;
+    let a = active(cfg, &values, status).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((a, f))
 }
 

@@ -76,6 +76,7 @@
 
 use crate::config::{ConfigError, SensorConfig};
 use crate::geometry::math::{Mat3, Real, Vec2, Vec3};
+use crate::limits;
 use crate::sensor::Values;
 use image::ImageEncoder;
 use serde::{Deserialize, Serialize};
@@ -300,12 +301,15 @@ impl Recording {
                 reason: "no such directory".into(),
             });
         }
-        let text = match std::fs::read_to_string(&file) {
+        let text = match limits::read_to_string(&file, limits::MAX_MANIFEST_BYTES) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return Err(RecordingError::NotARecording {
                     dir,
-                    reason: "manifest.json is missing".into(),
+                    reason: match limits::not_a_file(&file) {
+                        Some(why) if why != "file is missing" => format!("manifest.json {why}"),
+                        _ => "manifest.json is missing".into(),
+                    },
                 })
             }
             Err(source) => return Err(RecordingError::Io { path: file, source }),
@@ -331,10 +335,29 @@ impl Recording {
         if manifest.image.width == 0 || manifest.image.height == 0 {
             return Err(bad("image size must be positive".into()));
         }
+        // The embedded configuration caps its cameras, and the sizes must agree (below); this
+        // says so before that configuration is parsed.
+        if manifest.image.width > limits::MAX_IMAGE_SIDE
+            || manifest.image.height > limits::MAX_IMAGE_SIDE
+        {
+            return Err(bad(format!(
+                "image size {}x{} is larger than {} pixels a side",
+                manifest.image.width,
+                manifest.image.height,
+                limits::MAX_IMAGE_SIDE
+            )));
+        }
         if !(manifest.frame_rate > 0.0 && manifest.frame_rate.is_finite()) {
             return Err(bad(format!(
                 "frame_rate {} must be positive",
                 manifest.frame_rate
+            )));
+        }
+        if manifest.frames.len() > limits::MAX_RECORDING_FRAMES {
+            return Err(bad(format!(
+                "{} frames, more than the {} a recording may have",
+                manifest.frames.len(),
+                limits::MAX_RECORDING_FRAMES
             )));
         }
         for (k, f) in manifest.frames.iter().enumerate() {
@@ -373,11 +396,11 @@ impl Recording {
         };
         for i in 0..rec.len() {
             for p in rec.frame_files(i) {
-                if !p.is_file() {
+                if let Some(reason) = limits::not_a_file(&p) {
                     return Err(RecordingError::Frame {
                         index: i,
                         file: p,
-                        reason: "file is missing".into(),
+                        reason,
                     });
                 }
             }
@@ -466,13 +489,13 @@ impl Recording {
         let (left, right) = match self.manifest.layout {
             Layout::Pair => {
                 let files = self.frame_files(index);
-                let l = read_gray(index, &files[0], width, height)?;
-                let r = read_gray(index, &files[1], width, height)?;
+                let l = read_frame_png(index, &files[0], width, height)?;
+                let r = read_frame_png(index, &files[1], width, height)?;
                 (l, r)
             }
             Layout::SideBySide => {
                 let file = frame_path(&self.dir, index, None);
-                let img = read_gray(index, &file, 2 * width, height)?;
+                let img = read_frame_png(index, &file, 2 * width, height)?;
                 split_side_by_side(&img, width)
             }
         };
@@ -488,9 +511,15 @@ impl Recording {
     pub fn truth(&self, index: usize) -> Result<Option<FrameTruth>, RecordingError> {
         self.entry(index)?;
         let file = truth_path(&self.dir, index);
-        let text = match std::fs::read_to_string(&file) {
+        let text = match limits::read_to_string(&file, limits::MAX_TRUTH_BYTES) {
             Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            // No truth for this frame; a link to nothing is a broken truth file, said below.
+            Err(e)
+                if e.kind() == std::io::ErrorKind::NotFound
+                    && std::fs::symlink_metadata(&file).is_err() =>
+            {
+                return Ok(None)
+            }
             Err(e) => {
                 return Err(RecordingError::Truth {
                     index,
@@ -530,36 +559,39 @@ fn split_side_by_side(img: &GrayImage, width: u32) -> (GrayImage, GrayImage) {
     (l, r)
 }
 
-/// Reads a PNG as 8-bit grey and checks its size.
-fn read_gray(
+/// Reads frame `index`'s PNG `file` as 8-bit grey of `width` x `height`: a regular file of at
+/// most [`limits::png_file_cap`] bytes whose header declares that size, checked before the
+/// image is decoded (so a small file claiming a huge image allocates nothing).
+pub fn read_frame_png(
     index: usize,
     file: &Path,
     width: u32,
     height: u32,
 ) -> Result<GrayImage, RecordingError> {
+    use image::ImageDecoder;
     let err = |reason: String| RecordingError::Frame {
         index,
         file: file.to_path_buf(),
         reason,
     };
-    let bytes = std::fs::read(file).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            err("file is missing".into())
-        } else {
-            err(format!("cannot read: {e}"))
-        }
+    let cap = limits::png_file_cap(u64::from(width) * u64::from(height));
+    let bytes = limits::read(file, cap).map_err(|e| match limits::not_a_file(file) {
+        Some(why) => err(why),
+        None => err(format!("cannot read: {e}")),
     })?;
-    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-        .map_err(|e| err(format!("not a readable PNG: {e}")))?;
-    let gray = img.into_luma8();
-    if (gray.width(), gray.height()) != (width, height) {
-        return Err(err(format!(
-            "image is {}x{}, expected {width}x{height}",
-            gray.width(),
-            gray.height()
-        )));
+    let not_png = |e: image::ImageError| err(format!("not a readable PNG: {e}"));
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    let mut decoder =
+        image::codecs::png::PngDecoder::new(std::io::Cursor::new(&bytes)).map_err(not_png)?;
+    let (w, h) = decoder.dimensions();
+    if (w, h) != (width, height) {
+        return Err(err(format!("image is {w}x{h}, expected {width}x{height}")));
     }
-    Ok(gray)
+    decoder.set_limits(limits).map_err(not_png)?;
+    let img = image::DynamicImage::from_decoder(decoder).map_err(not_png)?;
+    Ok(img.into_luma8())
 }
 
 /// Encodes an 8-bit grey image as PNG bytes.

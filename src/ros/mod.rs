@@ -67,15 +67,18 @@ pub struct RosConfig {
     pub service_timeout_s: f64,
 }
 
+/// Deepest history of `~/markers` (each kept cloud costs a DDS writer's memory).
+pub const MAX_DEPTH: usize = 1000;
+/// Longest wait for the pipeline's answer to a service call (s).
+pub const MAX_SERVICE_TIMEOUT_S: f64 = 3600.0;
+
 impl RosConfig {
-    /// Checks the values that have a fixed set of meanings.
-    pub fn check(&self) -> Result<(), RosError> {
-        let bad = |key: &str, reason: String| RosError::Config {
-            key: key.into(),
-            reason,
-        };
+    /// Every value outside its range or set of meanings, as (key in the `[ros]` table, reason):
+    /// the daemon configuration reports them all with its file.
+    pub fn problems(&self) -> Vec<(&'static str, String)> {
+        let mut out = Vec::new();
         if !["reliable", "best_effort"].contains(&self.reliability.as_str()) {
-            return Err(bad(
+            out.push((
                 "reliability",
                 format!(
                     "{:?}: expected \"reliable\" or \"best_effort\"",
@@ -84,7 +87,7 @@ impl RosConfig {
             ));
         }
         if !["volatile", "transient_local"].contains(&self.durability.as_str()) {
-            return Err(bad(
+            out.push((
                 "durability",
                 format!(
                     "{:?}: expected \"volatile\" or \"transient_local\"",
@@ -92,14 +95,18 @@ impl RosConfig {
                 ),
             ));
         }
-        if self.depth == 0 || self.depth > 1000 {
-            return Err(bad("depth", format!("{}: expected 1 to 1000", self.depth)));
+        if !(1..=MAX_DEPTH).contains(&self.depth) {
+            out.push((
+                "depth",
+                format!("{}: expected 1 to {MAX_DEPTH}", self.depth),
+            ));
         }
-        if !(self.service_timeout_s.is_finite() && self.service_timeout_s > 0.0) {
-            return Err(bad(
+        // Also keeps Duration::from_secs_f64 from panicking on a huge or NaN value.
+        if !(self.service_timeout_s > 0.0 && self.service_timeout_s <= MAX_SERVICE_TIMEOUT_S) {
+            out.push((
                 "service_timeout_s",
                 format!(
-                    "{}: expected a positive number of seconds",
+                    "{}: expected a number of seconds above 0, at most {MAX_SERVICE_TIMEOUT_S}",
                     self.service_timeout_s
                 ),
             ));
@@ -110,13 +117,24 @@ impl RosConfig {
             ("right_frame_id", &self.right_frame_id),
         ] {
             if v.is_empty() || v.starts_with('/') || v.contains(char::is_whitespace) {
-                return Err(bad(
+                out.push((
                     key,
                     format!("{v:?}: a tf2 frame id is non-empty, without a leading '/' or spaces"),
                 ));
             }
         }
-        Ok(())
+        out
+    }
+
+    /// The first of [`problems`](Self::problems), as an error.
+    pub fn check(&self) -> Result<(), RosError> {
+        match self.problems().into_iter().next() {
+            Some((key, reason)) => Err(RosError::Config {
+                key: key.into(),
+                reason,
+            }),
+            None => Ok(()),
+        }
     }
 
     /// The QoS of `~/markers`. A reliable writer never waits on a full send window: the frame

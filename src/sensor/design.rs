@@ -62,6 +62,8 @@ pub enum DesignError {
         name: String,
         source: DeviationError,
     },
+    #[error("the marker layout gives {count} markers, more than the {max} allowed")]
+    TooManyMarkers { count: Real, max: usize },
     #[error("refractive index {name} = {value} must be at least 1")]
     Index { name: String, value: Real },
     #[error("the {what} ({x}, {y}) has length {len} >= 1; it must lie inside the unit disk")]

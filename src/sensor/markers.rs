@@ -3,6 +3,7 @@
 use super::design::{Design, DesignError};
 use super::values::Values;
 use crate::geometry::math::{Ray, Real, Vec3};
+use crate::limits::MAX_MARKERS;
 use serde::{Deserialize, Serialize};
 
 /// How the reference markers are laid out.
@@ -54,8 +55,37 @@ impl MarkerSpec {
         }
     }
 
+    /// How many points the layout casts onto the contact surface (an upper bound on its markers),
+    /// computed without generating them; infinite or NaN for a layout whose numbers are not
+    /// finite or positive. The configuration refuses more than [`MAX_MARKERS`].
+    pub fn candidates(&self) -> f64 {
+        match self {
+            MarkerSpec::Grid {
+                pitch, half_extent, ..
+            } => half_extent
+                .iter()
+                .map(|h| 2.0 * (h / pitch).floor() + 1.0)
+                .product(),
+            MarkerSpec::Dome {
+                pitch,
+                max_angle_deg,
+                reference_radius,
+                ..
+            } => dome_count(*pitch, *max_angle_deg, *reference_radius),
+            MarkerSpec::List { positions, .. } => positions.len() as f64,
+        }
+    }
+
     /// The markers in {S}. Points whose cast misses the contact surface are left out.
     pub fn generate(&self, design: &Design, values: &Values) -> Result<Vec<Marker>, DesignError> {
+        let candidates = self.candidates();
+        // NaN fails this too: nothing is allocated for a layout that is not bounded.
+        if !(candidates <= MAX_MARKERS as f64) {
+            return Err(DesignError::TooManyMarkers {
+                count: candidates,
+                max: MAX_MARKERS,
+            });
+        }
         let contact = design.contact_in_s(values)?;
         let mut out = Vec::new();
         let mut push = |p: Vec3| {
@@ -94,12 +124,7 @@ impl MarkerSpec {
                 ..
             } => {
                 let cos_max = max_angle_deg.to_radians().cos();
-                let r = *reference_radius;
-                let area = 2.0 * std::f64::consts::PI * r * r * (1.0 - cos_max);
-                // Hexagonal packing density: one point per (sqrt(3)/2) pitch^2.
-                let n = (area / (pitch * pitch * 3f64.sqrt() / 2.0))
-                    .round()
-                    .max(1.0) as usize;
+                let n = dome_count(*pitch, *max_angle_deg, *reference_radius) as usize;
                 let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
                 let c = Vec3::from(*center);
                 for i in 0..n {
@@ -119,5 +144,20 @@ impl MarkerSpec {
             }
         }
         Ok(out)
+    }
+}
+
+/// Points of a dome layout: the cap's area out to `max_angle_deg` on a sphere of the reference
+/// radius, at the hexagonal packing density of one point per (sqrt(3)/2) pitch^2.
+fn dome_count(pitch: Real, max_angle_deg: Real, reference_radius: Real) -> f64 {
+    let cos_max = max_angle_deg.to_radians().cos();
+    let r = reference_radius;
+    let area = 2.0 * std::f64::consts::PI * r * r * (1.0 - cos_max);
+    let n = area / (pitch * pitch * 3f64.sqrt() / 2.0);
+    // `max` would turn NaN into 1: an unbounded layout must stay unbounded.
+    if n.is_finite() {
+        n.round().max(1.0)
+    } else {
+        Real::INFINITY
     }
 }

@@ -3,7 +3,7 @@
 //! (truncated, corrupt, wrong size) is skipped with its reason, not fatal.
 
 use super::{sleep_until, Frame, Next, Source, SourceError};
-use crate::recording::{GrayImage, ImageSize, Layout, Recording, RecordingError};
+use crate::recording::{read_frame_png, Layout, Recording, RecordingError};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -127,8 +127,8 @@ impl Source for ReplaySource {
             let files = self.rec.frame_files(i);
             let size = self.rec.image_size();
             let (l, r) = rayon::join(
-                || read_png(i, &files[0], size),
-                || read_png(i, &files[1], size),
+                || read_frame_png(i, &files[0], size.width, size.height),
+                || read_frame_png(i, &files[1], size.width, size.height),
             );
             l.and_then(|l| r.map(|r| (l, r)))
         } else {
@@ -163,28 +163,4 @@ impl Source for ReplaySource {
         }
         Ok(())
     }
-}
-
-/// One camera's PNG as 8-bit grey of the recording's size, with the errors
-/// [`Recording::frame`] gives.
-fn read_png(index: usize, file: &Path, size: ImageSize) -> Result<GrayImage, RecordingError> {
-    let err = |reason: String| RecordingError::Frame {
-        index,
-        file: file.to_path_buf(),
-        reason,
-    };
-    let bytes = std::fs::read(file).map_err(|e| err(format!("cannot read: {e}")))?;
-    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
-        .map_err(|e| err(format!("not a readable PNG: {e}")))?
-        .into_luma8();
-    if (img.width(), img.height()) != (size.width, size.height) {
-        return Err(err(format!(
-            "image is {}x{}, expected {}x{}",
-            img.width(),
-            img.height(),
-            size.width,
-            size.height
-        )));
-    }
-    Ok(img)
 }

@@ -485,8 +485,9 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
     // Read before the minutes of calibration, so that a wrong path fails at once.
     let near = match &a.near {
         Some(p) => Some(
-            CalibrationFile::read_for(p, &cfg.id)
-                .map_err(|e| Failure::usage(anyhow!("--near: {e}")))?,
+            CalibrationFile::read_checked(p, &cfg)
+                .map_err(|e| Failure::usage(anyhow!("--near: {e}")))?
+                .0,
         ),
         None => None,
     };
