@@ -301,6 +301,7 @@ async fn publish(
                         created: started,
                     },
                     recalibrating: false,
+                    log_writes_dropped: 0,
                     starting: false,
                 };
                 latencies.clear();

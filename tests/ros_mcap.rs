@@ -62,6 +62,7 @@ fn health(k: u64) -> Health {
             created: SystemTime::now(),
         },
         recalibrating: false,
+        log_writes_dropped: 0,
         starting: false,
     }
 }

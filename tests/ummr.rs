@@ -211,7 +211,9 @@ fn pressed_boards_and_enough_rest_frames_match_the_oracle_on_flat_designs() {
             let fresh = rest_observations(&cfg, &truth, seed + 100, 10);
             // As the daemon runs it.
             let start_up = |obs: &[mbsc::Observation], anchor: Option<&mbsc::Anchor>| {
-                self_calibrate(&cfg, obs, anchor).unwrap().values
+                self_calibrate(&cfg, obs, anchor, &Default::default())
+                    .unwrap()
+                    .values
             };
             let ratio =
                 |v: &gelstereo::sensor::Values| mede(&cfg.model_at(v).unwrap(), &pts) / oracle;

@@ -21,6 +21,8 @@ pub struct DeOptions {
     /// Mutation factor drawn uniformly in this range each generation (dithering).
     pub mutation: (f64, f64),
     pub seed: u64,
+    /// Checked once per generation.
+    pub cancel: super::Cancel,
 }
 
 impl Default for DeOptions {
@@ -33,6 +35,7 @@ impl Default for DeOptions {
             crossover: 0.9,
             mutation: (0.5, 0.9),
             seed: 1,
+            cancel: super::Cancel::default(),
         }
     }
 }
@@ -47,6 +50,8 @@ pub struct DeResult {
     pub converged: bool,
     /// Smallest and largest objective value seen in the initial population (a sample of the box).
     pub initial_range: (f64, f64),
+    /// Stopped by [`DeOptions::cancel`]: `x` is the best so far, not a converged answer.
+    pub cancelled: bool,
 }
 
 /// Minimises `f` over the box `[lower, upper]`. `f` must be pure (it runs on several threads);
@@ -97,7 +102,12 @@ where
     let mut converged = false;
     let mut generations = 0;
     let mut trials: Vec<Vec<f64>> = vec![vec![0.0; dim]; np];
+    let mut cancelled = false;
     for g in 0..opts.max_generations {
+        if opts.cancel.is_cancelled() {
+            cancelled = true;
+            break;
+        }
         generations = g + 1;
         let fm = rng.range(opts.mutation.0, opts.mutation.1);
         for (i, trial) in trials.iter_mut().enumerate() {
@@ -139,6 +149,7 @@ where
         evaluations,
         converged,
         initial_range,
+        cancelled,
     }
 }
 

@@ -302,7 +302,8 @@ impl CalibrationFile {
         Ok((values, warnings))
     }
 
-    /// Writes atomically, keeping the previous file as `<path>.prev`.
+    /// Writes atomically, keeping the previous file as `<path>.prev` (itself written atomically:
+    /// a crash at any moment leaves the calibration and its predecessor whole).
     pub fn write_atomic(&self, path: &Path) -> Result<(), CalibrationFileError> {
         let err = |source| CalibrationFileError::Write {
             path: path.to_path_buf(),
@@ -318,35 +319,46 @@ impl CalibrationFile {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "calibration.json".into());
-        let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-        {
-            let mut f = std::fs::File::create(&tmp).map_err(err)?;
-            f.write_all(text.as_bytes()).map_err(err)?;
-            f.sync_all().map_err(err)?;
-        }
         if path.exists() {
-            // Keep the last good file; a hard link would be cheaper but a copy works everywhere.
-            let prev = dir.join(format!("{name}.prev"));
+            // Keep the last good file (a copy, not a link: the new file must not share it).
+            let old = crate::limits::read(path, crate::limits::MAX_CONFIG_BYTES).map_err(err)?;
             if Self::read(path).is_ok() {
-                std::fs::copy(path, &prev).map_err(err)?;
+                replace_file(&dir, &format!("{name}.prev"), &old).map_err(err)?;
             } else {
                 // Not a calibration (a wrong path, someone's notes): not the last good one, but
                 // not ours to destroy either.
-                let keep = dir.join(format!("{name}.unreadable"));
-                std::fs::copy(path, &keep).map_err(err)?;
+                let keep = format!("{name}.unreadable");
+                replace_file(&dir, &keep, &old).map_err(err)?;
                 tracing::warn!(
                     "{}: was not a calibration file; kept as {}",
                     path.display(),
-                    keep.display()
+                    dir.join(keep).display()
                 );
             }
         }
-        std::fs::rename(&tmp, path).map_err(err)?;
-        if let Ok(d) = std::fs::File::open(&dir) {
-            let _ = d.sync_all(); // directory fsync makes the rename durable; not all filesystems allow it
-        }
-        Ok(())
+        replace_file(&dir, &name, text.as_bytes()).map_err(err)
     }
+}
+
+/// Writes `dir/name` atomically: a temporary file in the same directory, fsync, rename over the
+/// old one, fsync of the directory (which makes the rename durable; not every filesystem allows
+/// it, so its failure is ignored).
+fn replace_file(dir: &Path, name: &str, bytes: &[u8]) -> std::io::Result<()> {
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let written = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, dir.join(name))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
 }
 
 /// The value names a calibration of `cfg` may hold: the configuration's values, its free

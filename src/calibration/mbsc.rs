@@ -15,6 +15,7 @@
 
 use super::evolution::{self, DeOptions};
 use super::polish::{self, LmOptions};
+use super::Cancel;
 use crate::config::SensorConfig;
 use crate::geometry::deviation::{basis, TERMS};
 use crate::geometry::math::{Iso3, Rot3};
@@ -69,6 +70,23 @@ pub struct MbscOptions {
     pub prior_width: f64,
     /// A calibration to refine rather than replace (ours only): see [`Anchor`].
     pub anchor: Option<Anchor>,
+    /// Ends the calibration early with [`MbscError::Cancelled`] (the daemon's shutdown); set
+    /// with [`MbscOptions::with_cancel`], which hands it to the global search and the polishes.
+    pub cancel: Cancel,
+}
+
+impl MbscOptions {
+    /// These options, cancelled by `cancel` at every stage.
+    pub fn with_cancel(mut self, cancel: &Cancel) -> Self {
+        self.cancel = cancel.clone();
+        self.de.cancel = cancel.clone();
+        self.lm.cancel = cancel.clone();
+        self
+    }
+
+    fn cancelled(&self) -> bool {
+        self.cancel.is_cancelled() || self.de.cancel.is_cancelled() || self.lm.cancel.is_cancelled()
+    }
 }
 
 /// An earlier calibration of the same sensor as a Gaussian prior on the design parameters: its
@@ -157,6 +175,7 @@ impl Default for MbscOptions {
             ambiguity_search: true,
             prior_width: PRIOR_WIDTH,
             anchor: None,
+            cancel: Cancel::default(),
         }
     }
 }
@@ -220,6 +239,9 @@ pub enum MbscError {
     NoParameters,
     #[error("marker id {0} is not in the configuration's layout")]
     UnknownMarker(u32),
+    /// Stopped by [`MbscOptions::cancel`]: there is no result.
+    #[error("the calibration was cancelled")]
+    Cancelled,
 }
 
 /// Nuisance parameters of the layout placement, by frame and contact shape.
@@ -606,6 +628,15 @@ pub fn calibrate(
         }
     };
     let de = evolution::minimise(objective, &lo, &hi, &opts.de, &mut progress);
+    // Each stage below may be cut short; none of its result is then worth anything.
+    let check = || {
+        if opts.cancelled() {
+            Err(MbscError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
+    check()?;
 
     // Local polish on a smooth least-squares form of the objective.
     // `noise` weighs the prior; infinite means no prior (before the noise is estimated).
@@ -688,8 +719,10 @@ pub fn calibrate(
         let first = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
         let m = first.residuals.saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
+        check()?;
     }
     let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &de.x, &lo, &hi, &opts.lm);
+    check()?;
     if let Some(a) = anchor {
         // The anchor's basin, which the global search (blind to the anchor) may not have found.
         let from: Vec<f64> = (0..lo.len())
@@ -699,6 +732,7 @@ pub fn calibrate(
         if near.cost < lm.cost {
             lm = near;
         }
+        check()?;
     }
     // The global search ranks basins by 3D distances, the polish by reprojection: look along the
     // weak direction for other floors of the reprojection cost and report them. One that fits
@@ -717,6 +751,7 @@ pub fn calibrate(
             AMBIGUITY_CHI2,
         );
         search_evaluations = spent;
+        check()?;
         let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
         if others
             .first()
@@ -759,6 +794,7 @@ pub fn calibrate(
                 |p, x, o| residuals_with(p, x, o, noise, dev_noise),
                 &opts.lm,
             );
+            check()?;
             lm_cost = stage.cost;
             lm_residuals = stage.residuals;
             std = stage.std;

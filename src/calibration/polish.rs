@@ -14,6 +14,8 @@ pub struct LmOptions {
     pub fd_step: f64,
     /// Stop when the relative decrease of the cost is below this.
     pub ftol: f64,
+    /// Checked once per iteration (and between the ambiguity scan's polishes).
+    pub cancel: super::Cancel,
 }
 
 impl Default for LmOptions {
@@ -22,6 +24,7 @@ impl Default for LmOptions {
             max_iterations: 50,
             fd_step: 1e-7,
             ftol: 1e-12,
+            cancel: super::Cancel::default(),
         }
     }
 }
@@ -37,6 +40,8 @@ pub struct LmResult {
     /// Standard deviations from sigma^2 (J^T J)^-1 with sigma^2 = cost / (m - n); infinite for
     /// a direction the data does not determine.
     pub std: Vec<f64>,
+    /// Stopped by [`LmOptions::cancel`]: `x` is where it was, not a minimum.
+    pub cancelled: bool,
 }
 
 /// Minimises `|r(x)|^2` from `x0` inside `[lower, upper]`. `r` writes its residuals into the
@@ -57,6 +62,7 @@ where
             iterations: 0,
             evaluations,
             std: vec![f64::INFINITY; n],
+            cancelled: false,
         };
     }
     let m = res.len();
@@ -68,7 +74,12 @@ where
         .collect();
     let mut jac = jacobian(&r, &x, &res, &scale, opts.fd_step, lower, upper);
     evaluations += n;
+    let mut cancelled = false;
     for it in 0..opts.max_iterations {
+        if opts.cancel.is_cancelled() {
+            cancelled = true;
+            break;
+        }
         iterations = it + 1;
         let Some(j) = &jac else { break };
         let jt = j.transpose();
@@ -120,6 +131,7 @@ where
         iterations,
         evaluations,
         std,
+        cancelled,
     }
 }
 
@@ -214,6 +226,9 @@ where
         x.insert(pivot, held);
         x
     };
+    if opts.cancel.is_cancelled() {
+        return (Vec::new(), 1 + n);
+    }
     let (lo_p, hi_p) = (lower[pivot], upper[pivot]);
     let grid: Vec<f64> = (0..PROFILE_POINTS)
         .map(|g| lo_p + (g as f64 + 0.5) / PROFILE_POINTS as f64 * (hi_p - lo_p))
@@ -248,6 +263,9 @@ where
         })
         .collect();
     let mut evaluations = 1 + n + starts.iter().map(|p| p.evaluations).sum::<usize>();
+    if opts.cancel.is_cancelled() {
+        return (Vec::new(), evaluations);
+    }
     // Floors that could fit, lowest first, one per basin.
     let mut floors: Vec<&LmResult> = starts
         .iter()

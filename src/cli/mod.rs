@@ -173,7 +173,8 @@ fn init_logging(filter: &str) {
         .with_env_filter(tracing_subscriber::EnvFilter::new(filter))
         // Colour only for a person at a terminal, not in journald or a test's captured stderr.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
+        .with_writer(|| crate::pipeline::log::LogWriter)
+        .log_internal_errors(false)
         .try_init();
 }
 
@@ -246,7 +247,7 @@ pub fn main() -> ExitCode {
         // The reader went away (only seen by the daemon, which ignores SIGPIPE): nothing to say.
         Err(f) if broken_pipe(&f.error) => ExitCode::from(f.code),
         Err(f) => {
-            eprintln!("error: {}", error_text(&f.error));
+            crate::pipeline::log::print_err(&format!("error: {}", error_text(&f.error)));
             ExitCode::from(f.code)
         }
     }

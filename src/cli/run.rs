@@ -48,6 +48,10 @@ pub struct RunArgs {
     /// Do not start the ROS 2 node (publish to the log, and to `--record`, only).
     #[arg(long)]
     pub no_ros: bool,
+    /// Print the documented example configuration (config/daemon.toml: every key with its
+    /// default and range) and exit.
+    #[arg(long, exclusive = true)]
+    pub print_config: bool,
     /// The recording directory for `--source replay`.
     pub dir: Option<PathBuf>,
     /// ROS 2 arguments as launch passes them (`--ros-args -r __ns:=/left -r __node:=tip`);
@@ -63,7 +67,10 @@ pub struct DevicesArgs {}
 /// problem, naming the file and key.
 pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     let (mut raw, path) = match &args.config {
-        Some(p) => (RawDaemonConfig::load(p).map_err(Failure::usage)?, p.clone()),
+        Some(p) => (
+            RawDaemonConfig::load(p).map_err(|e| Failure::usage(config_hint(e, p)))?,
+            p.clone(),
+        ),
         None => (RawDaemonConfig::default(), PathBuf::from(EMBEDDED)),
     };
     match (args.source.as_deref(), &args.dir) {
@@ -80,6 +87,10 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
                     }
                 )));
             }
+            // Its problems are the argument's, not the configuration file's `source.path`.
+            if let Err(e) = crate::recording::Recording::open(dir) {
+                return Err(Failure::usage(anyhow!("--source replay: {e}")));
+            }
             // Keys of the old kind would be "does not apply"; a new source starts clean.
             raw.source = crate::config::daemon::RawSource {
                 kind: Some("replay".into()),
@@ -89,7 +100,13 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
         }
         (Some("replay"), None) => {
             return Err(Failure::usage(anyhow!(
-                "--source replay needs a recording directory"
+                "--source replay needs a recording directory{}",
+                if args.ros_args.as_ref().is_some_and(|a| !a.is_empty()) {
+                    " (everything after --ros-args goes to ROS: give the directory before \
+                     --ros-args)"
+                } else {
+                    ""
+                }
             )))
         }
         (Some("sim"), None) => {
@@ -148,6 +165,27 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     }
     DaemonConfig::validate(raw, &path).map_err(Failure::usage)
 }
+
+/// A daemon configuration that cannot be found: `config/daemon.toml` is README's example, which
+/// exists only in a checkout; say where else the documented example comes from.
+fn config_hint(e: crate::config::ConfigError, p: &Path) -> anyhow::Error {
+    match &e {
+        crate::config::ConfigError::Read { source, .. }
+            if source.kind() == std::io::ErrorKind::NotFound =>
+        {
+            anyhow!(
+                "{e} ({} is not there; `config/daemon.toml` is the example in a gelstereo \
+                 checkout: `gelstereo run --print-config > daemon.toml` writes the same documented \
+                 example, and `gelstereo run` without --config runs the embedded default)",
+                p.display()
+            )
+        }
+        _ => e.into(),
+    }
+}
+
+/// The documented example configuration (`config/daemon.toml`), built in.
+pub const EXAMPLE_CONFIG: &str = include_str!("../../config/daemon.toml");
 
 /// A replayed recording made with another sensor than the configured one: its markers may still
 /// be "identified", wrongly, and the clouds would mislead without a word.
@@ -263,6 +301,31 @@ pub fn build_outputs(
 }
 
 pub fn run(args: RunArgs) -> CliResult {
+    if args.print_config {
+        use std::io::Write;
+        std::io::stdout().write_all(EXAMPLE_CONFIG.as_bytes())?;
+        return Ok(());
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .map_err(|e| anyhow!("cannot start the async runtime: {e}"))?;
+    // The handlers come first: from here on a SIGTERM or SIGINT, however early (reading the
+    // configuration, starting ROS), is held and drains the pipeline as soon as it runs, exit 0.
+    let (mut term, mut int) = {
+        use tokio::signal::unix::{signal, SignalKind};
+        let _in_runtime = rt.enter();
+        match (
+            signal(SignalKind::terminate()),
+            signal(SignalKind::interrupt()),
+        ) {
+            (Ok(t), Ok(i)) => (t, i),
+            (Err(e), _) | (_, Err(e)) => {
+                return Err(Failure::from(anyhow!("cannot handle SIGTERM/SIGINT: {e}")))
+            }
+        }
+    };
     let cfg = load_config(&args)?;
     warn_if_other_sensor(&cfg);
     refuse_another_sensors_calibration(&cfg)?;
@@ -275,25 +338,7 @@ pub fn run(args: RunArgs) -> CliResult {
     };
     let (cmd_tx, cmd_rx) = mpsc::channel(16);
     let outputs = build_outputs(&cfg, &cmd_tx, &ros_args)?;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .map_err(|e| anyhow!("cannot start the async runtime: {e}"))?;
     let summary = rt.block_on(async move {
-        use tokio::signal::unix::{signal, SignalKind};
-        // Installed before the pipeline starts, so an early SIGTERM drains instead of killing.
-        let (mut term, mut int) = match (
-            signal(SignalKind::terminate()),
-            signal(SignalKind::interrupt()),
-        ) {
-            (Ok(t), Ok(i)) => (t, i),
-            (Err(e), _) | (_, Err(e)) => {
-                return Err(PipelineError::Internal(format!(
-                    "cannot handle SIGTERM/SIGINT: {e}"
-                )))
-            }
-        };
         let shutdown = async move {
             tokio::select! {
                 _ = int.recv() => tracing::info!("SIGINT"),
@@ -305,6 +350,8 @@ pub fn run(args: RunArgs) -> CliResult {
         drop(cmd_tx);
         r
     });
+    // A thread the drain gave up on must not hold the exit (the runtime would wait for it).
+    rt.shutdown_timeout(Duration::from_millis(100));
     match summary {
         Ok(s) if s.source_ended && s.frames_published == 0 => {
             // A robot stack waiting for clouds must see that none will come, and why.
@@ -320,7 +367,7 @@ pub fn run(args: RunArgs) -> CliResult {
             )))
         }
         Ok(s) => {
-            eprintln!(
+            crate::pipeline::log::print_err(&format!(
                 "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({})",
                 s.frames_captured,
                 s.frames_published,
@@ -328,7 +375,7 @@ pub fn run(args: RunArgs) -> CliResult {
                 s.frames_skipped,
                 s.calibration.method,
                 source_text(s.calibration.source)
-            );
+            ));
             Ok(())
         }
         Err(e @ PipelineError::Setup(_)) => Err(Failure::usage(e)),
@@ -469,6 +516,7 @@ mod tests {
                 created: std::time::SystemTime::now(),
             },
             recalibrating: false,
+            log_writes_dropped: 0,
             starting: false,
         }
     }

@@ -505,6 +505,13 @@ impl DaemonConfig {
                         }
                     },
                 };
+                if s.rate_hz == Some(0.0) {
+                    p.push(Problem::new(
+                        "source.rate_hz",
+                        "0 (as fast as possible) is for the simulator; a camera needs its frame \
+                         rate, above 0",
+                    ));
+                }
                 match (devices, format) {
                     (Some(devices), Some(format)) => Some(SourceConfig::V4l2(V4l2Config {
                         devices,

@@ -3,7 +3,7 @@
 //! persisting a good result atomically.
 
 use crate::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
-use crate::calibration::CalibrationFile;
+use crate::calibration::{CalibrationFile, Cancel};
 use crate::config::daemon::QualityGate;
 use crate::config::SensorConfig;
 use crate::geometry::{PixelPair, StereoModel, Vec2};
@@ -100,17 +100,20 @@ pub fn observations(rest: &[Option<PixelPair>]) -> Vec<Observation> {
 /// (mu1, mu2, d) is barely seen by the markers, and without the prior it runs into a bound,
 /// where the gate would reject the calibration for a pinned parameter.
 /// With an `anchor` (the daemon's `[startup] reference`) it refines that calibration.
+/// `cancel` ends it early (the daemon's shutdown) with [`mbsc::MbscError::Cancelled`].
 pub fn self_calibrate(
     cfg: &SensorConfig,
     obs: &[Observation],
     anchor: Option<&mbsc::Anchor>,
-) -> Result<Outcome, String> {
+    cancel: &Cancel,
+) -> Result<Outcome, mbsc::MbscError> {
     let opts = MbscOptions {
         prior: true,
         anchor: anchor.cloned(),
         ..MbscOptions::default()
-    };
-    mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {}).map_err(|e| e.to_string())
+    }
+    .with_cancel(cancel);
+    mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {})
 }
 
 /// `x <= max`, false for NaN (a missing figure fails the gate).

@@ -1,9 +1,46 @@
-//! An output that logs one line per health snapshot (about once a second), so a daemon without ROS
-//! still shows that it is alive: frame rate, markers, latency, drops, calibration.
+//! The log: an output that logs one line per health snapshot (about once a second), so a daemon
+//! without ROS still shows that it is alive (frame rate, markers, latency, drops, calibration),
+//! and the writer every log line goes through ([`LogWriter`]), which never fails.
 
 use super::output::{
     CalibrationSource, CalibrationStatus, Health, Level, MarkerCloud, Output, OutputError,
 };
+
+/// Log writes that failed (standard error closed, `| head`, a full disk) since start: dropped and
+/// counted rather than stopping, or panicking in, the thread that logged.
+static DROPPED_WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// How many log writes have failed and been dropped.
+pub fn dropped_writes() -> u64 {
+    DROPPED_WRITES.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Standard error for the log, whose writes always succeed: a write that fails is dropped and
+/// counted ([`dropped_writes`]). A closed log must not stop a sensor (and tracing's own fallback,
+/// `eprintln!`, would panic on it).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LogWriter;
+
+impl std::io::Write for LogWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if std::io::stderr().write_all(buf).is_err() {
+            DROPPED_WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stderr().flush();
+        Ok(())
+    }
+}
+
+/// A line for a person on standard error, outside the log (a summary, an error at exit): like
+/// `eprintln!`, but a closed standard error is counted, not a panic.
+pub fn print_err(line: &str) {
+    use std::io::Write;
+    let _ = LogWriter.write_all(format!("{line}\n").as_bytes());
+}
 
 /// See the module documentation.
 #[derive(Debug, Default)]

@@ -42,8 +42,10 @@ use worker::lock;
 
 /// Health snapshots are this far apart.
 pub const HEALTH_INTERVAL: Duration = Duration::from_secs(1);
-/// After shutdown, the threads get this long to drain before `run` gives up on them.
-pub const DRAIN_DEADLINE: Duration = Duration::from_secs(10);
+/// After shutdown, the threads get this long to drain before `run` gives up on them: the daemon
+/// must be gone within 2 s of a SIGTERM, well inside systemd's `TimeoutStopSec` (the start-up
+/// calibration is cancelled at once, the queues hold a few frames, sources wake every 50 ms).
+pub const DRAIN_DEADLINE: Duration = Duration::from_millis(1500);
 
 /// Why the pipeline could not run.
 #[derive(Debug, thiserror::Error)]
@@ -93,6 +95,9 @@ pub(crate) struct Shared {
     starting: AtomicBool,
     recalibrating: AtomicBool,
     markers_total: AtomicUsize,
+    /// The source waits for the pipeline (a replay as fast as possible): then no stage drops
+    /// anything, the clouds wait for the publisher as the frames wait for the worker.
+    lossless: bool,
 }
 
 /// Opens the configured frame source; `stop` interrupts its waits at shutdown.
@@ -178,6 +183,7 @@ pub async fn run_with_source(
         starting: AtomicBool::new(true),
         recalibrating: AtomicBool::new(false),
         markers_total: AtomicUsize::new(0),
+        lossless: source.can_wait(),
     });
     let frames = Arc::new(DropQueue::new(cfg.frame_queue));
     let clouds = Arc::new(DropQueue::new(cfg.cloud_queue));
@@ -254,8 +260,8 @@ pub async fn run_with_source(
         Ok(_) => return Err(PipelineError::Internal("a pipeline thread panicked".into())),
         Err(_) => {
             return Err(PipelineError::Internal(format!(
-                "the pipeline did not drain within {} s",
-                DRAIN_DEADLINE.as_secs()
+                "the pipeline did not drain within {:.1} s",
+                DRAIN_DEADLINE.as_secs_f64()
             )))
         }
     }
@@ -397,6 +403,7 @@ impl Shared {
             markers_total: self.markers_total.load(Ordering::Relaxed),
             calibration,
             recalibrating: self.recalibrating.load(Ordering::Relaxed),
+            log_writes_dropped: log::dropped_writes(),
             starting: startup.is_some(),
         };
         w.latencies.clear();

@@ -104,6 +104,9 @@ pub struct Health {
     pub markers_total: usize,
     pub calibration: CalibrationStatus,
     pub recalibrating: bool,
+    /// Log writes dropped because standard error could not be written (see
+    /// [`super::log::LogWriter`]).
+    pub log_writes_dropped: u64,
     /// The start-up has not finished (no rest shape, no calibration yet): `message` says what
     /// it is doing, and the rates and markers mean nothing yet.
     pub starting: bool,

@@ -35,7 +35,7 @@ enum Recal {
     /// MBSC running on another thread.
     Running {
         reply: tokio::sync::oneshot::Sender<CommandReply>,
-        result: mpsc::Receiver<Result<(Active, Outcome), String>>,
+        result: mpsc::Receiver<Result<(Active, Outcome), NotFresh>>,
         thread: std::thread::JoinHandle<()>,
     },
 }
@@ -213,7 +213,13 @@ impl Worker {
         }
         let cloud = self.cloud(&f);
         self.contact = cloud.contact;
-        if self.clouds.push(cloud).is_some() {
+        let dropped = if self.shared.lossless {
+            // Only a shutdown while the publisher is behind loses a cloud here.
+            self.clouds.push_wait(cloud, &self.shared.stop).is_err()
+        } else {
+            self.clouds.push(cloud).is_some()
+        };
+        if dropped {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
         self.collect_recalibration();
@@ -424,7 +430,7 @@ impl Worker {
             },
             (StartupPolicy::SelfCalibrate, None) => {
                 let obs = calibrate::observations(&rest);
-                match fresh(&cfg, &obs) {
+                match fresh(&cfg, &obs, &self.shared.stop) {
                     Ok((a, o)) => {
                         tracing::info!(
                             "self-calibration passed the gate: residual {:.4} mm, reprojection \
@@ -438,6 +444,12 @@ impl Worker {
                             o.seconds
                         );
                         (a, None)
+                    }
+                    Err(NotFresh::Cancelled) => {
+                        tracing::info!(
+                            "start-up self-calibration cancelled by shutdown: nothing saved"
+                        );
+                        (calibrate::nominal(s), None)
                     }
                     Err(e) => fallback(format!("self-calibration failed: {e}")),
                 }
@@ -537,11 +549,12 @@ impl Worker {
         };
         let obs = calibrate::observations(&calibrate::average_rest(&frames));
         let cfg = self.cfg.clone();
+        let stop = self.shared.stop.clone();
         let (tx, rx) = mpsc::channel();
         let spawned = std::thread::Builder::new()
             .name("gelstereo-recal".into())
             .spawn(move || {
-                let _ = tx.send(fresh(&cfg, &obs));
+                let _ = tx.send(fresh(&cfg, &obs, &stop));
             });
         match spawned {
             Ok(thread) => {
@@ -566,7 +579,9 @@ impl Worker {
         let r = match result.try_recv() {
             Ok(r) => r,
             Err(mpsc::TryRecvError::Empty) => return,
-            Err(mpsc::TryRecvError::Disconnected) => Err("the calibration thread died".into()),
+            Err(mpsc::TryRecvError::Disconnected) => {
+                Err(NotFresh::Failed("the calibration thread died".into()))
+            }
         };
         let Recal::Running { reply, thread, .. } = std::mem::replace(&mut self.recal, Recal::Idle)
         else {
@@ -603,11 +618,36 @@ impl Worker {
     }
 }
 
-/// MBSC, the gate, and persisting a good result: the active calibration it gives.
+/// Why a fresh calibration gave nothing.
+#[derive(Debug)]
+enum NotFresh {
+    /// Shutdown cancelled it: nothing to use, nothing saved, nothing to warn about.
+    Cancelled,
+    Failed(String),
+}
+
+impl std::fmt::Display for NotFresh {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NotFresh::Cancelled => write!(f, "cancelled by shutdown"),
+            NotFresh::Failed(why) => write!(f, "{why}"),
+        }
+    }
+}
+
+impl From<String> for NotFresh {
+    fn from(why: String) -> Self {
+        NotFresh::Failed(why)
+    }
+}
+
+/// MBSC, the gate, and persisting a good result: the active calibration it gives. The daemon's
+/// stop flag cancels it.
 fn fresh(
     cfg: &DaemonConfig,
     obs: &[crate::calibration::mbsc::Observation],
-) -> Result<(Active, Outcome), String> {
+    stop: &Arc<std::sync::atomic::AtomicBool>,
+) -> Result<(Active, Outcome), NotFresh> {
     let s = &cfg.sensor;
     let anchor = cfg.reference.as_ref().map(|r| {
         tracing::info!(
@@ -617,7 +657,12 @@ fn fresh(
         );
         &r.anchor
     });
-    let o = calibrate::self_calibrate(s, obs, anchor)?;
+    let cancel = crate::calibration::Cancel::on(stop.clone());
+    let o = match calibrate::self_calibrate(s, obs, anchor, &cancel) {
+        Ok(o) => o,
+        Err(crate::calibration::mbsc::MbscError::Cancelled) => return Err(NotFresh::Cancelled),
+        Err(e) => return Err(NotFresh::Failed(e.to_string())),
+    };
     let o = if o.alternatives.is_empty() {
         o
     } else {
@@ -641,6 +686,11 @@ fn fresh(
     };
     calibrate::check_gate(&o, &cfg.gate)
         .map_err(|e| format!("the quality gate rejects it: {e}"))?;
+    // A shutdown that came during the last stage: the result is whole, but the daemon is
+    // leaving; it is not saved, so no file is written while the process is being stopped.
+    if cancel.is_cancelled() {
+        return Err(NotFresh::Cancelled);
+    }
     let a = calibrate::active(
         s,
         &o.values,

@@ -197,7 +197,7 @@ pub struct DiagnosticArray {
 }
 
 /// The key-value keys of the pipeline's diagnostic status, in the order published.
-pub const DIAGNOSTIC_KEYS: [&str; 15] = [
+pub const DIAGNOSTIC_KEYS: [&str; 16] = [
     "source",
     "frame rate (Hz)",
     "latency p50 (ms)",
@@ -213,6 +213,7 @@ pub const DIAGNOSTIC_KEYS: [&str; 15] = [
     "calibration residual (mm)",
     "calibration age (s)",
     "recalibrating",
+    "log writes dropped",
 ];
 
 impl DiagnosticArray {
@@ -252,6 +253,7 @@ impl DiagnosticArray {
             residual,
             age,
             health.recalibrating.to_string(),
+            health.log_writes_dropped.to_string(),
         ];
         DiagnosticArray {
             header: Header {
@@ -607,6 +609,7 @@ mod tests {
                 created: UNIX_EPOCH + Duration::from_secs(1_700_000_000),
             },
             recalibrating: false,
+            log_writes_dropped: 0,
             starting: false,
         };
         let a = DiagnosticArray::from_health(&h, "gelstereo: pipeline", now);

@@ -26,6 +26,8 @@ use v4l::{Format, FourCC};
 const BUFFERS: u32 = 4;
 /// A read waits this long for a frame before the camera counts as failed.
 const READ_TIMEOUT: Duration = Duration::from_secs(2);
+/// A read wakes this often to look at the stop flag, so a shutdown never waits on a camera.
+const STOP_POLL: Duration = Duration::from_millis(50);
 
 /// The system time of a buffer stamped `mono` on the monotonic clock, given
 /// `offset = system now - monotonic now` taken once; `None` for drivers that leave it zero.
@@ -68,6 +70,15 @@ struct Camera {
     width: u32,
     height: u32,
     stride: usize,
+    /// Streaming has begun (the first read queues the buffers and starts it).
+    started: bool,
+    stop: Arc<AtomicBool>,
+}
+
+/// What waiting for a camera's next buffer gave.
+enum Wait {
+    Ready,
+    Stopped,
 }
 
 impl Camera {
@@ -77,6 +88,7 @@ impl Camera {
         width: u32,
         height: u32,
         rate: f64,
+        stop: Arc<AtomicBool>,
     ) -> Result<Self, String> {
         let node = resolve(name)?;
         let dev = Device::with_path(&node).map_err(|e| format!("{name}: cannot open: {e}"))?;
@@ -127,28 +139,68 @@ impl Camera {
             width: got.width,
             height: got.height,
             stride: got.stride as usize,
+            started: false,
+            stop,
         })
+    }
+
+    /// Waits until a filled buffer is ready, in slices of [`STOP_POLL`] so that the stop flag
+    /// is seen; fails after [`READ_TIMEOUT`]. Before streaming starts there is nothing to wait
+    /// on: the first read starts it and waits in the driver (with the stream's own timeout).
+    fn wait(&self) -> Result<Wait, String> {
+        if !self.started {
+            return Ok(Wait::Ready);
+        }
+        let handle = self.stream.handle();
+        let until = std::time::Instant::now() + READ_TIMEOUT;
+        loop {
+            if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
+                return Ok(Wait::Stopped);
+            }
+            let now = std::time::Instant::now();
+            if now >= until {
+                return Err(format!(
+                    "{}: no frame within {} s",
+                    self.name,
+                    READ_TIMEOUT.as_secs_f64()
+                ));
+            }
+            let slice = STOP_POLL.min(until - now).as_millis() as i32;
+            match handle.poll(libc::POLLIN, slice.max(1)) {
+                Ok(0) => {}
+                Ok(_) => return Ok(Wait::Ready),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(format!("{}: {e}", self.name)),
+            }
+        }
     }
 
     /// The next buffer as grey with its monotonic stamp; `Ok(Err)` for a buffer that does not
     /// convert (a corrupt JPEG), skipped without failing the camera.
-    fn read(&mut self, out: &mut GrayImage) -> Result<Result<Duration, String>, String> {
+    /// `None` when stopped while waiting.
+    fn read(&mut self, out: &mut GrayImage) -> Result<Option<Result<Duration, String>>, String> {
+        if let Wait::Stopped = self.wait()? {
+            return Ok(None);
+        }
+        self.started = true;
         let (buf, meta) = self
             .stream
             .next()
             .map_err(|e| format!("{}: {e}", self.name))?;
         let used = (meta.bytesused as usize).min(buf.len());
         let stamp = Duration::from(meta.timestamp);
-        Ok(to_gray(
-            self.format,
-            &buf[..used],
-            self.width,
-            self.height,
-            self.stride,
-            out,
-        )
-        .map(|()| stamp)
-        .map_err(|e| format!("{}: {e}", self.name)))
+        Ok(Some(
+            to_gray(
+                self.format,
+                &buf[..used],
+                self.width,
+                self.height,
+                self.stride,
+                out,
+            )
+            .map(|()| stamp)
+            .map_err(|e| format!("{}: {e}", self.name)),
+        ))
     }
 }
 
@@ -162,7 +214,7 @@ pub struct V4l2Source {
     name: String,
     /// Images the cameras convert into (reused).
     scratch: [GrayImage; 2],
-    _stop: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
 }
 
 impl V4l2Source {
@@ -179,7 +231,7 @@ impl V4l2Source {
             seq: 0,
             name,
             scratch: [GrayImage::new(1, 1), GrayImage::new(1, 1)],
-            _stop: stop,
+            stop,
         };
         s.open_cameras()?;
         Ok(s)
@@ -190,9 +242,11 @@ impl V4l2Source {
         self.pairer.clear();
         let c = &self.cfg;
         let open = |d: &str, w: u32| {
-            Camera::open(d, c.format, w, c.height, c.rate_hz).map_err(|reason| SourceError::Open {
-                source_name: self.name.clone(),
-                reason,
+            Camera::open(d, c.format, w, c.height, c.rate_hz, self.stop.clone()).map_err(|reason| {
+                SourceError::Open {
+                    source_name: self.name.clone(),
+                    reason,
+                }
             })
         };
         self.cams = match &c.devices {
@@ -229,6 +283,10 @@ impl Source for V4l2Source {
         if self.cams.len() == 1 {
             let mut both = std::mem::replace(&mut self.scratch[0], GrayImage::new(1, 1));
             let r = self.cams[0].read(&mut both).map_err(|e| self.fail(e))?;
+            let Some(r) = r else {
+                self.scratch[0] = both;
+                return Ok(Next::End);
+            };
             self.seq += 1;
             let stamp = match r {
                 Ok(s) => s,
@@ -250,7 +308,10 @@ impl Source for V4l2Source {
         // Alternate between the cameras until two buffers pair up.
         for k in (0..2).cycle() {
             let mut img = GrayImage::new(self.cfg.width, self.cfg.height);
-            match self.cams[k].read(&mut img).map_err(|e| self.fail(e))? {
+            let Some(r) = self.cams[k].read(&mut img).map_err(|e| self.fail(e))? else {
+                return Ok(Next::End);
+            };
+            match r {
                 Ok(time) => {
                     if let Some((l, r)) = self.pairer.push(k, Stamped { time, item: img }) {
                         self.seq += 1;

@@ -20,7 +20,7 @@ POINT = np.dtype({"names": [f[0] for f in FIELDS],
 DIAG_KEYS = ["frame rate (Hz)", "latency p50 (ms)", "latency p99 (ms)", "frames dropped",
              "frames skipped", "markers tracked", "markers total", "calibration method",
              "calibration source", "calibration residual (mm)", "calibration age (s)",
-             "recalibrating"]
+             "recalibrating", "log writes dropped"]
 
 
 class Truth:

@@ -60,7 +60,7 @@ timeout 120 "$venv/bin/python" tests/interop/check_mcap.py "$out/markers.mcap" -
 "$venv/bin/python" tests/interop/check_launch.py || fail "launch files (tests/interop/check_launch.py)"
 
 if command -v systemd-analyze >/dev/null; then
-  systemd/verify.sh || fail "systemd-analyze verify of systemd/*.service"
+  systemd/verify.sh || fail "systemd-analyze verify or security of systemd/*.service"
 else
   echo "systemd-analyze not installed: the units were not verified"
 fi
