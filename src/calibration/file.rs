@@ -252,14 +252,14 @@ impl CalibrationFile {
             ));
         }
         for (k, v) in self.values.iter() {
-            if !(v.abs() <= MAX_LENGTH_MM) {
+            if v.is_nan() || v.abs() > MAX_LENGTH_MM {
                 problems.push(format!(
                     "value `{k}` = {v} is outside -{MAX_LENGTH_MM} to {MAX_LENGTH_MM}"
                 ));
             }
         }
         for p in &self.parameters {
-            if !(p.lower < p.upper) {
+            if p.lower.partial_cmp(&p.upper) != Some(std::cmp::Ordering::Less) {
                 problems.push(format!(
                     "parameter `{}`: lower bound {} is not below upper bound {}",
                     p.name, p.lower, p.upper

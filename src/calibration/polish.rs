@@ -72,7 +72,7 @@ where
     let scale: Vec<f64> = (0..n)
         .map(|i| (upper[i] - lower[i]).abs().max(1e-12))
         .collect();
-    let mut jac = jacobian(&r, &x, &res, &scale, opts.fd_step, lower, upper);
+    let mut jac = jacobian(&r, &x, &res, &scale, lower, upper, opts);
     evaluations += n;
     let mut cancelled = false;
     for it in 0..opts.max_iterations {
@@ -117,7 +117,7 @@ where
         if !improved {
             break;
         }
-        jac = jacobian(&r, &x, &res, &scale, opts.fd_step, lower, upper);
+        jac = jacobian(&r, &x, &res, &scale, lower, upper, opts);
         evaluations += n;
     }
     let std = match &jac {
@@ -131,7 +131,8 @@ where
         iterations,
         evaluations,
         std,
-        cancelled,
+        // Also a cancellation seen inside the last Jacobian.
+        cancelled: cancelled || opts.cancel.is_cancelled(),
     }
 }
 
@@ -180,7 +181,7 @@ where
     let scale: Vec<f64> = (0..n)
         .map(|i| (upper[i] - lower[i]).abs().max(1e-12))
         .collect();
-    let Some(j) = jacobian(&r, &best.x, &r0, &scale, opts.fd_step, lower, upper) else {
+    let Some(j) = jacobian(&r, &best.x, &r0, &scale, lower, upper, opts) else {
         return (Vec::new(), 1 + n);
     };
     let js = j * DMatrix::from_diagonal(&DVector::from_column_slice(&scale));
@@ -297,14 +298,16 @@ where
     (out, evaluations)
 }
 
+/// Forward differences of `opts.fd_step` times each parameter's scale; `None` where a column
+/// cannot be evaluated or `opts.cancel` is set.
 fn jacobian<R>(
     r: &R,
     x: &[f64],
     r0: &[f64],
     scale: &[f64],
-    step: f64,
     lower: &[f64],
     upper: &[f64],
+    opts: &LmOptions,
 ) -> Option<DMatrix<f64>>
 where
     R: Fn(&[f64], &mut Vec<f64>) -> bool + Sync,
@@ -314,7 +317,12 @@ where
     let cols: Vec<Option<Vec<f64>>> = (0..n)
         .into_par_iter()
         .map(|i| {
-            let mut h = step * scale[i];
+            // A Jacobian of many parameters (shell deviations) is seconds of work: a column is
+            // where a cancellation is seen soonest.
+            if opts.cancel.is_cancelled() {
+                return None;
+            }
+            let mut h = opts.fd_step * scale[i];
             // Step away from a bound rather than across it.
             if x[i] + h > upper[i] && x[i] - h >= lower[i] {
                 h = -h;

@@ -42,10 +42,11 @@ fn out_of(v: f64, range: &str, unit: &str) -> String {
     } else {
         format!(" {unit}")
     };
+    // `{:?}`: shortest round-trip digits, exponents for the huge and the tiny (1e20, 1e-6).
     if v.is_finite() {
-        format!("{v} is outside {range}{unit}")
+        format!("{v:?} is outside {range}{unit}")
     } else {
-        format!("{v} is not a finite number (expected {range}{unit})")
+        format!("{v:?} is not a finite number (expected {range}{unit})")
     }
 }
 

@@ -885,7 +885,7 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
         }
     }
     let n = m.candidates();
-    if problems.len() == before && !(n <= MAX_MARKERS as f64) {
+    if problems.len() == before && (n.is_nan() || n > MAX_MARKERS as f64) {
         problems.push(Problem::new(
             "markers",
             format!(
@@ -993,7 +993,7 @@ pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
     let pixels = cam.width as u64 * cam.height as u64;
     if pixels > MAX_IMAGE_PIXELS {
         problems.push(Problem::new(
-            format!("{key}.width"),
+            key,
             format!(
                 "{} x {} is {pixels} pixels, more than the {MAX_IMAGE_PIXELS} allowed",
                 cam.width, cam.height
@@ -1165,7 +1165,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
         ("rotation_rpy_deg", ex.rotation_rpy_deg),
         ("rodrigues", ex.rodrigues),
     ] {
-        if v.is_some_and(|v| v.iter().any(|x| !(x.abs() <= 1e4))) {
+        if v.is_some_and(|v| v.iter().any(|x| x.is_nan() || x.abs() > 1e4)) {
             problems.push(Problem::new(
                 format!("cameras.extrinsics.{k}"),
                 format!("{v:?}: the angles must be finite (at most 1e4 in magnitude)"),

@@ -106,7 +106,7 @@ impl RosConfig {
             out.push((
                 "service_timeout_s",
                 format!(
-                    "{}: expected a number of seconds above 0, at most {MAX_SERVICE_TIMEOUT_S}",
+                    "{:?}: expected a number of seconds above 0, at most {MAX_SERVICE_TIMEOUT_S}",
                     self.service_timeout_s
                 ),
             ));

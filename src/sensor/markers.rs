@@ -79,8 +79,8 @@ impl MarkerSpec {
     /// The markers in {S}. Points whose cast misses the contact surface are left out.
     pub fn generate(&self, design: &Design, values: &Values) -> Result<Vec<Marker>, DesignError> {
         let candidates = self.candidates();
-        // NaN fails this too: nothing is allocated for a layout that is not bounded.
-        if !(candidates <= MAX_MARKERS as f64) {
+        // Nothing is allocated for a layout that is not bounded (NaN included).
+        if candidates.is_nan() || candidates > MAX_MARKERS as f64 {
             return Err(DesignError::TooManyMarkers {
                 count: candidates,
                 max: MAX_MARKERS,
