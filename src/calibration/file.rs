@@ -254,7 +254,7 @@ impl CalibrationFile {
         for (k, v) in self.values.iter() {
             if v.is_nan() || v.abs() > MAX_LENGTH_MM {
                 problems.push(format!(
-                    "value `{k}` = {v} is outside -{MAX_LENGTH_MM} to {MAX_LENGTH_MM}"
+                    "value `{k}` = {v:?} is outside -{MAX_LENGTH_MM} to {MAX_LENGTH_MM}"
                 ));
             }
         }
@@ -267,7 +267,7 @@ impl CalibrationFile {
             }
             if let Some(sd) = p.std.filter(|sd| !(*sd > 0.0 && sd.is_finite())) {
                 problems.push(format!(
-                    "parameter `{}`: standard deviation {sd} is not a positive number",
+                    "parameter `{}`: standard deviation {sd:?} is not a positive number",
                     p.name
                 ));
             }

@@ -41,7 +41,7 @@ pub struct EvaluateArgs {
     #[arg(long)]
     pub rest: Option<PathBuf>,
     /// Average the rest markers over at most this many frames.
-    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::rest_frame_count)]
     pub rest_frames: usize,
     /// In-air checkerboard recording: TTM with cameras calibrated from it (default: the
     /// configuration's in-air cameras).

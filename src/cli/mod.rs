@@ -135,15 +135,23 @@ impl SensorArgs {
     }
 }
 
-/// A count of rest frames to average, 1 to [`crate::limits::MAX_REST_FRAMES`] (clap's parser for
-/// `--frames`-like flags): each frame held costs memory per marker.
+/// A count of frames that must be at least 1 (clap's parser for `--frames`-like flags).
 pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
-    let max = crate::limits::MAX_REST_FRAMES;
     match s.parse::<usize>() {
         Ok(0) => Err("must be at least 1".into()),
-        Ok(n) if n > max => Err(format!("{n} is more than {max}")),
         Ok(n) => Ok(n),
         Err(e) => Err(e.to_string()),
+    }
+}
+
+/// A count of rest frames to average, 1 to [`crate::limits::MAX_REST_FRAMES`] (clap's parser for
+/// `--frames`, `--rest-frames`): every frame is held until the average, each costing memory per
+/// marker.
+pub(crate) fn rest_frame_count(s: &str) -> Result<usize, String> {
+    let max = crate::limits::MAX_REST_FRAMES;
+    match frame_count(s)? {
+        n if n > max => Err(format!("{n} is more than {max}")),
+        n => Ok(n),
     }
 }
 

@@ -301,6 +301,14 @@ impl SensorConfig {
     /// stack and contact surface build, and some marker is visible in both cameras. Why not,
     /// otherwise.
     pub fn check_values(&self, values: &Values) -> Result<(), String> {
+        for s in &self.design.surfaces {
+            if let Some(n) = s.medium.name() {
+                let x = values.get_or(n, Real::NAN);
+                if let Some(p) = index_problem(n.to_string(), x) {
+                    return Err(format!("{}: {}", p.key, p.reason));
+                }
+            }
+        }
         self.design
             .stack(values)
             .map_err(|e| format!("the values do not give a valid sensor: {e}"))?;

@@ -36,7 +36,7 @@ pub struct UmmrArgs {
     pub rest: Option<PathBuf>,
     /// Average the rest markers over at most this many frames (the flat designs need about
     /// 256 to pin the plate's distance against its index).
-    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::rest_frame_count)]
     pub rest_frames: usize,
     /// Use recordings whose manifests name another scene (the boards' not `checkerboard`, the
     /// rest's not `rest`).
@@ -65,7 +65,7 @@ pub struct MbscArgs {
     #[arg(long, default_value = "ours")]
     pub method: String,
     /// Average the markers over at most this many frames (more pin a flat design better).
-    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::rest_frame_count)]
     pub frames: usize,
     /// Where the rest markers fit several solutions equally well (behind a flat plate, or
     /// Palm1.0's two indices), take the one nearest this calibration file (an earlier
