@@ -13,12 +13,13 @@ use std::io::{self, Read};
 use std::path::Path;
 
 /// Largest camera image side (px), for inline, imported and V4L2 cameras, recordings and the
-/// simulator alike: four times a 1080p sensor's width, far above what a tactile sensor's cameras
-/// give, yet every per-pixel table, detector buffer and rendered frame of it stays within memory.
+/// simulator alike (with [`MAX_IMAGE_PIXELS`] in all).
 pub const MAX_IMAGE_SIDE: u32 = 4096;
-/// Largest camera image (pixels, width x height): a 16:9 4K frame fits (8.3 MP). One camera's
-/// undistortion table, detector and rendering at this size stay well below 1 GB together.
-pub const MAX_IMAGE_PIXELS: u64 = 4096 * 2160;
+/// Largest camera image (pixels, width x height): 2048 x 1536 (3.1 MP; 1080p fits). The daemon on
+/// the simulated sensor, the most memory per pixel (renderer, undistortion tables, detectors,
+/// queued frames), peaks at 0.7 GB there (BENCHMARKS.md, "Bounded inputs"); 4096 x 2160 took
+/// 1.9 GB.
+pub const MAX_IMAGE_PIXELS: u64 = 2048 * 1536;
 /// Largest focal length (px): a 0.1 degree field of view on the largest image.
 pub const MAX_FOCAL_PX: f64 = 1e7;
 /// Largest |coefficient| of the plumb_bob distortion model: real lenses stay within a few units.

@@ -299,7 +299,7 @@ fn sensor_configurations() {
     fuzz(
         "sensor TOML",
         in_process_cases(),
-        seeded(seeds.len(), 4),
+        seeded(seeds.len(), 3),
         |(k, list)| {
             let text = mutated(&seeds[*k], list, Syntax::Toml);
             match SensorConfig::from_toml(&text, Path::new("fuzz.toml")) {
@@ -335,7 +335,7 @@ fn daemon_configurations() {
     fuzz(
         "daemon TOML",
         in_process_cases(),
-        seeded(seeds.len(), 4),
+        seeded(seeds.len(), 3),
         |(k, list)| {
             let text = mutated(&seeds[*k], list, Syntax::Toml);
             let p = Path::new("fuzz-daemon.toml");
@@ -359,7 +359,7 @@ fn calibration_files() {
     fuzz(
         "calibration JSON",
         in_process_cases(),
-        seeded(seeds.len(), 4),
+        seeded(seeds.len(), 3),
         |(k, list)| {
             std::fs::write(&file, mutated(&seeds[*k], list, Syntax::Json)).unwrap();
             match CalibrationFile::read_checked(&file, &cfgs[*k]) {
@@ -393,7 +393,7 @@ fn manifests_and_truth() {
     fuzz(
         "manifest and truth JSON",
         in_process_cases(),
-        (any::<bool>(), ops(4)),
+        (any::<bool>(), ops(3)),
         |(of_truth, list)| {
             let case = dir.join(n.fetch_add(1, Ordering::Relaxed).to_string());
             std::fs::create_dir_all(&case).unwrap();
@@ -421,29 +421,51 @@ fn manifests_and_truth() {
     );
 }
 
+/// PNG bytes of a grey image in another encoding (16-bit RGBA, a size of its own).
+fn png_of(img: &image::DynamicImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+        .unwrap();
+    out
+}
+
 #[test]
 fn png_frames() {
     let png = std::fs::read(recording().join("frames/000000_left.png")).unwrap();
+    let grey = image::load_from_memory(&png).unwrap();
+    let seeds = [
+        png.clone(),
+        png_of(&image::DynamicImage::ImageRgba16(grey.to_rgba16())),
+        png_of(&grey.crop_imm(0, 0, 320, 240)),
+    ];
     let dir = scratch("png");
     let file = dir.join("frame.png");
     let (w, h) = (tip().rig.left.width, tip().rig.left.height);
-    fuzz("PNG frames", in_process_cases(), ops(6), |list| {
-        let mut bytes = png.clone();
-        for op in list {
-            mutate_bytes(&mut bytes, *op);
-        }
-        std::fs::write(&file, &bytes).unwrap();
-        match gelstereo::recording::read_frame_png(0, &file, w, h) {
-            Ok(img) => {
-                assert_eq!((img.width(), img.height()), (w, h));
-                true
+    fuzz(
+        "PNG frames",
+        in_process_cases(),
+        (0..seeds.len(), ops(4), any::<bool>()),
+        |(k, list, fix)| {
+            let mut bytes = seeds[*k].clone();
+            for op in list {
+                mutate_bytes(&mut bytes, *op);
             }
-            Err(e) => {
-                assert!(e.to_string().contains("frame.png"), "{e}");
-                false
+            if *fix {
+                mutate::fix_png_crcs(&mut bytes);
             }
-        }
-    });
+            std::fs::write(&file, &bytes).unwrap();
+            match gelstereo::recording::read_frame_png(0, &file, w, h) {
+                Ok(img) => {
+                    assert_eq!((img.width(), img.height()), (w, h));
+                    true
+                }
+                Err(e) => {
+                    assert!(e.to_string().contains("frame.png"), "{e}");
+                    false
+                }
+            }
+        },
+    );
 }
 
 /// tip.toml with its cameras taken from `cameras` (an import table).
@@ -505,7 +527,7 @@ fn camera_imports() {
     fuzz(
         "OpenCV, ROS and Kalibr imports",
         in_process_cases(),
-        (0..kinds.len(), any::<u8>(), ops(4)),
+        (0..kinds.len(), any::<u8>(), ops(3)),
         |(k, which, list)| {
             let (table, files) = &kinds[*k];
             let target = *which as usize % files.len();
@@ -652,7 +674,7 @@ fn cli_sensor_and_calibration() {
     let csv = "ul,vl,ur,vr\n300.5,240.25,220.0,241.0\n";
     fuzz_cli(
         "sensor and calibration files",
-        (any::<bool>(), seeded(4, 4)),
+        (any::<bool>(), seeded(4, 3)),
         None,
         |(calibration, (k, list)), dir| {
             if *calibration {

@@ -25,7 +25,8 @@ pub struct Op {
     pub pick: u32,
 }
 
-/// Lists of 1 to `max` operators.
+/// Lists of 0 to `max` operators (none: the seed itself, whose acceptance drives the code behind
+/// the reader).
 pub fn ops(max: usize) -> impl Strategy<Value = Vec<Op>> {
     proptest::collection::vec(
         (any::<u8>(), any::<u32>(), any::<u32>()).prop_map(|(kind, at, pick)| Op {
@@ -33,7 +34,7 @@ pub fn ops(max: usize) -> impl Strategy<Value = Vec<Op>> {
             at,
             pick,
         }),
-        1..=max,
+        0..=max,
     )
 }
 
@@ -563,4 +564,36 @@ pub fn mutate_bytes(bytes: &mut Vec<u8>, op: Op) {
             bytes.splice(at..at, chunk);
         }
     }
+}
+
+/// Recomputes the CRC of every chunk of a PNG (after the 8-byte signature), so that mutated
+/// headers and data reach the decoder instead of stopping at its checksum test.
+pub fn fix_png_crcs(bytes: &mut [u8]) {
+    let mut at = 8;
+    while at + 12 <= bytes.len() {
+        let len = u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap()) as usize;
+        let end = at + 8 + len;
+        if end + 4 > bytes.len() {
+            break;
+        }
+        let crc = crc32(&bytes[at + 4..end]);
+        bytes[end..end + 4].copy_from_slice(&crc.to_be_bytes());
+        at = end + 4;
+    }
+}
+
+/// CRC-32 (IEEE 802.3), as PNG chunks carry it.
+fn crc32(data: &[u8]) -> u32 {
+    let mut c = 0xffff_ffffu32;
+    for &b in data {
+        c ^= u32::from(b);
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                0xedb8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
 }
