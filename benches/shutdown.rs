@@ -8,7 +8,7 @@
 //! the largest time from the signal to the exit, and every exit code.
 
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
