@@ -32,8 +32,9 @@ const TIP: &str = include_str!("../config/tip.toml");
 const REST: usize = 8;
 /// Rest frames the tests' daemons average at start-up.
 const STARTUP_REST: usize = 6;
-/// Queues deep enough that a fast replay drops nothing, for comparing every frame with its truth.
-const LOSSLESS: &str = "[queues]\nframes = 100\nclouds = 100\n";
+/// A fast replay drops nothing whatever the queue depths (the source and the worker wait): the
+/// default queues, so that every frame's cloud can be compared with its truth.
+const LOSSLESS: &str = "";
 /// Every run must end within this (a hang is a failure, not a stuck CI).
 const RUN_LIMIT: Duration = Duration::from_secs(120);
 
@@ -331,12 +332,10 @@ async fn replayed_points_match_the_truth() {
     let rec = Recording::open(rec_dir).unwrap();
     assert_eq!(s.frames_captured, rec.len() as u64);
     assert_eq!(s.frames_skipped, 0);
+    assert_eq!(s.frames_dropped, 0, "a fast replay loses nothing");
     assert!(out.finished.load(Ordering::SeqCst));
     let clouds = out.clouds();
-    assert_eq!(
-        clouds.len() as u64 + s.frames_dropped + STARTUP_REST as u64,
-        rec.len() as u64
-    );
+    assert_eq!(clouds.len() as u64 + STARTUP_REST as u64, rec.len() as u64);
     assert!(clouds.len() >= 20, "{} clouds", clouds.len());
     assert!(s.markers_total >= 250, "{} markers", s.markers_total);
     assert!(clouds.iter().any(|c| c.0.contact), "no press seen");
@@ -344,6 +343,42 @@ async fn replayed_points_match_the_truth() {
     let (p50, p99) = (quantile(&mut e, 0.5), quantile(&mut e, 0.99));
     eprintln!("{} points: error p50 {p50:.4} mm, p99 {p99:.4} mm", e.len());
     assert!(p50 < 0.01 && p99 < 0.05, "p50 {p50} p99 {p99}");
+}
+
+/// An output slower than the worker, on the default (short) queues: a fast replay waits for it
+/// instead of dropping clouds (issue 16: 1 of 12 fast replays reported "1 dropped").
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fast_replay_waits_for_a_slow_output_and_drops_nothing() {
+    #[derive(Clone, Default)]
+    struct Slow(Collect);
+    impl Output for Slow {
+        fn publish_cloud(&mut self, c: &MarkerCloud) -> Result<(), OutputError> {
+            std::thread::sleep(Duration::from_millis(15));
+            self.0.publish_cloud(c)
+        }
+        fn publish_health(&mut self, h: &Health) -> Result<(), OutputError> {
+            self.0.publish_health(h)
+        }
+    }
+    let dir = tmp("slow-output");
+    let cfg = config(&format!(
+        "{}\n[source]\nkind = \"replay\"\npath = \"{}\"\npace = \"fast\"\n",
+        base_toml(&dir, "nominal"),
+        recording().display()
+    ));
+    let out = Slow::default();
+    let (_tx, rx) = mpsc::channel(1);
+    let s = tokio::time::timeout(
+        RUN_LIMIT,
+        run(cfg, vec![Box::new(out.clone())], rx, never()),
+    )
+    .await
+    .unwrap()
+    .unwrap();
+    let frames = Recording::open(recording()).unwrap().len() as u64;
+    assert_eq!(s.frames_dropped, 0, "{s:?}");
+    assert_eq!(s.frames_published, frames - STARTUP_REST as u64, "{s:?}");
+    assert_eq!(out.0.clouds().len() as u64, s.frames_published);
 }
 
 /// The same replay with the start-up self-calibration (MBSC) instead of the nominal values: the
@@ -744,7 +779,7 @@ fn bad_configurations_name_file_and_key_with_exit_code_2() {
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("daemon.toml: source.path:"), "{err}");
     assert!(
-        err.contains("daemon.toml: queues.frames: must be at least 1"),
+        err.contains("daemon.toml: queues.frames: 0 is outside 1 to 16"),
         "{err}"
     );
     std::fs::write(&conf, "sensor = \"nonesuch\"\n[ros]\ndepth = 0\n").unwrap();
