@@ -75,7 +75,9 @@ fn the_in_air_board_defaults_to_the_pressed_board_and_is_validated_with_its_key(
     );
     let e = error_of(&bad);
     assert!(
-        e.contains("bad.toml") && e.contains("calibration.air_board") && e.contains("3 x 3"),
+        e.contains("bad.toml")
+            && e.contains("calibration.air_board.rows")
+            && e.contains("outside 3 to 64"),
         "{e}"
     );
     let e = error_of(&tip_text().replace(

@@ -14,6 +14,8 @@
 //! (`cargo test --release --test fuzz -- --nocapture`). CI runs the defaults; BENCHMARKS.md
 //! ("Bounded inputs") has a longer run.
 
+#[path = "support/configs.rs"]
+mod configs;
 #[path = "support/exec.rs"]
 mod exec;
 #[path = "support/mutate.rs"]
@@ -214,19 +216,7 @@ fn recording() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = std::env::temp_dir().join(format!("gelstereo-fuzz-rec-{}", std::process::id()));
-        let out = std::process::Command::new(exec::bin())
-            .args([
-                "simulate", "--config", "tip", "--scene", "rest", "--frames", "3",
-            ])
-            .args(["--fast", "--force", "--out"])
-            .arg(&dir)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        exec::rest_recording(&dir);
         dir
     })
 }
@@ -468,27 +458,6 @@ fn png_frames() {
     );
 }
 
-/// tip.toml with its cameras taken from `cameras` (an import table).
-fn tip_with_cameras(cameras: &str) -> String {
-    let mut out = String::new();
-    let (mut skipping, mut inserted) = (false, false);
-    for line in read("config/tip.toml").lines() {
-        if line.trim_start().starts_with('[') {
-            skipping = line.trim_start().starts_with("[cameras");
-            if skipping && !inserted {
-                out.push_str(cameras);
-                out.push('\n');
-                inserted = true;
-            }
-        }
-        if !skipping {
-            out.push_str(line);
-            out.push('\n');
-        }
-    }
-    out
-}
-
 #[test]
 fn camera_imports() {
     let data = |f: &str| read(&format!("tests/data/camera/{f}"));
@@ -540,7 +509,7 @@ fn camera_imports() {
                 std::fs::write(dir.join(name), text).unwrap();
             }
             let path = dir.join("sensor.toml");
-            match SensorConfig::from_toml(&tip_with_cameras(table), &path) {
+            match SensorConfig::from_toml(&configs::tip_toml_with(table), &path) {
                 Ok(cfg) => {
                     let _ = cfg.model();
                     true

@@ -27,19 +27,7 @@ fn scratch(name: &str) -> PathBuf {
 /// A three-frame simulated Tip recording in `dir`.
 fn recording(dir: &Path) -> PathBuf {
     let rec = dir.join("rec");
-    let out = Command::new(exec::bin())
-        .args([
-            "simulate", "--config", "tip", "--scene", "rest", "--frames", "3",
-        ])
-        .args(["--fast", "--force", "--out"])
-        .arg(&rec)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    exec::rest_recording(&rec);
     rec
 }
 

@@ -9,6 +9,10 @@ use gelstereo::geometry::math::Rot3;
 use gelstereo::geometry::{Camera, Distortion, Mat3, StereoRig, Vec3};
 use std::path::{Path, PathBuf};
 
+#[path = "support/configs.rs"]
+mod configs;
+use configs::tip_toml_with;
+
 /// The rig every sample file describes: the tip sensor's cameras (config/tip.toml) with k3 = 0,
 /// since Kalibr's radtan model has no k3.
 fn truth() -> StereoRig {
@@ -631,32 +635,6 @@ fn truncations_are_errors_naming_the_file_not_panics() {
 
 // ------------------------------------------------------------------------------------------------
 // Through the sensor configuration
-
-/// config/tip.toml with its inline [cameras.*] tables replaced by `cameras`.
-fn tip_toml_with(cameras: &str) -> String {
-    let tip =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/tip.toml"))
-            .unwrap();
-    let mut out = String::new();
-    let (mut skipping, mut inserted) = (false, false);
-    for line in tip.lines() {
-        let header = line.trim_start().starts_with('[');
-        if header {
-            skipping = line.trim_start().starts_with("[cameras");
-            if skipping && !inserted {
-                out.push_str(cameras);
-                out.push('\n');
-                inserted = true;
-            }
-        }
-        if !skipping {
-            out.push_str(line);
-            out.push('\n');
-        }
-    }
-    assert!(inserted, "config/tip.toml has no [cameras.*] tables");
-    out
-}
 
 #[test]
 fn sensor_config_imports_an_opencv_calibration_and_builds_a_model() {

@@ -723,14 +723,23 @@ fn sigterm_during_calibration_leaves_a_whole_file_and_exits_0() {
     )
     .unwrap();
     let mut saved = 0;
-    for delay_ms in [300u64, 900, 1500, 2200, 3000, 4500] {
+    // The signal at set delays (a start-up calibration cut short is cancelled and not saved),
+    // then once the calibration file has appeared, while it may be rewritten.
+    for delay_ms in [300u64, 900, 1500, 2200, 3000, 4500, 0] {
         let mut child = bin()
             .args(["run", "--config"])
             .arg(&conf)
             .stderr(std::process::Stdio::piped())
             .spawn()
             .unwrap();
-        std::thread::sleep(Duration::from_millis(delay_ms));
+        if delay_ms > 0 {
+            std::thread::sleep(Duration::from_millis(delay_ms));
+        } else {
+            let t = Instant::now();
+            while !path.exists() && t.elapsed() < RUN_LIMIT {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
         let st = std::process::Command::new("kill")
             .args(["-TERM", &child.id().to_string()])
             .status()

@@ -821,18 +821,10 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
     ));
     match m {
         MarkerSpec::Grid {
-            pitch,
             half_extent,
             center,
             ..
         } => {
-            problems.extend(Problem::range(
-                "markers.pitch",
-                *pitch,
-                MIN_PITCH_MM,
-                MAX_LENGTH_MM,
-                "mm",
-            ));
             for (i, h) in half_extent.iter().enumerate() {
                 problems.extend(Problem::range(
                     format!("markers.half_extent[{i}]"),
@@ -845,19 +837,11 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
             length(problems, "center", center);
         }
         MarkerSpec::Dome {
-            pitch,
             max_angle_deg,
             center,
             reference_radius,
             ..
         } => {
-            problems.extend(Problem::range(
-                "markers.pitch",
-                *pitch,
-                MIN_PITCH_MM,
-                MAX_LENGTH_MM,
-                "mm",
-            ));
             problems.extend(Problem::positive(
                 "markers.max_angle_deg",
                 *max_angle_deg,
@@ -885,7 +869,11 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
         }
     }
     if let MarkerSpec::Grid { pitch, .. } | MarkerSpec::Dome { pitch, .. } = m {
-        if dot > pitch / 2.0 {
+        let bad_pitch = Problem::range("markers.pitch", *pitch, MIN_PITCH_MM, MAX_LENGTH_MM, "mm");
+        // Against a pitch out of its range the dot's size says nothing more.
+        if let Some(p) = bad_pitch {
+            problems.push(p);
+        } else if dot > pitch / 2.0 {
             problems.push(Problem::new(
                 "markers.dot_radius",
                 format!("{dot} mm is more than half the pitch {pitch} mm: the dots would touch"),

@@ -158,3 +158,20 @@ pub fn run_with(
         stderr,
     }
 }
+
+/// A three-frame simulated Tip recording (rest) at `dir`, made by the binary.
+pub fn rest_recording(dir: &Path) {
+    let out = Command::new(bin())
+        .args([
+            "simulate", "--config", "tip", "--scene", "rest", "--frames", "3",
+        ])
+        .args(["--fast", "--force", "--out"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
