@@ -268,10 +268,79 @@ fn frames_that_are_not_regular_files_are_named() {
     std::fs::rename(&saved, &frame).unwrap();
 }
 
-/// Spawns the daemon with its standard error piped; returns the child and a reader of its lines.
+#[test]
+fn csv_from_standard_input_and_from_a_pipe_still_work() {
+    // Special files are refused, but `-` and a FIFO (`<(...)`) are streams the CSV tools read.
+    let dir = scratch("streams");
+    let project = Command::new(exec::bin())
+        .args(["project", "--config", "tip", "-"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    {
+        use std::io::Write;
+        let mut stdin = project.stdin.as_ref().unwrap();
+        stdin.write_all(b"x,y,z\n4.0,0.5,27.0\n").unwrap();
+    }
+    let mut project = project;
+    drop(project.stdin.take());
+    let out = project.wait_with_output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let pixels: Vec<f64> = text
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(pixels.len(), 4, "{text}");
+
+    let fifo = dir.join("pixels.fifo");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: mkfifo on a NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+    let writer = {
+        let (fifo, text) = (fifo.clone(), text.clone());
+        std::thread::spawn(move || std::fs::write(fifo, text).unwrap())
+    };
+    let out = Command::new(exec::bin())
+        .args(["reconstruct", "--config", "tip"])
+        .arg(&fifo)
+        .output()
+        .unwrap();
+    writer.join().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let xyz: Vec<f64> = text
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .take(3)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    for (got, want) in xyz.iter().zip([4.0, 0.5, 27.0]) {
+        assert!((got - want).abs() < 1e-5, "{text}");
+    }
+}
+
+/// Spawns the daemon with its standard error piped (and its standard output, when `stdout`);
+/// returns the child and a reader of its lines.
 fn daemon(
     args: &[&str],
     dir: &Path,
+    stdout: bool,
 ) -> (std::process::Child, BufReader<std::process::ChildStderr>) {
     let mut child = Command::new(exec::bin())
         .args(args)
@@ -280,7 +349,11 @@ fn daemon(
         .env_remove("NOTIFY_SOCKET")
         .env("RUST_LOG", "info")
         .stdin(Stdio::null())
-        .stdout(Stdio::null())
+        .stdout(if stdout {
+            Stdio::piped()
+        } else {
+            Stdio::null()
+        })
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
@@ -330,8 +403,10 @@ fn terminate(child: &mut std::process::Child) -> (std::process::ExitStatus, Dura
 fn the_daemon_survives_a_closed_log() {
     // `gelstereo run --no-ros 2>&1 | head -2` exited 101 ("failed printing to stderr").
     let dir = scratch("closed-log");
-    let (mut child, mut err) = daemon(&["run", "--no-ros"], &dir);
+    let (mut child, mut err) = daemon(&["run", "--no-ros"], &dir, true);
     wait_for(&mut err, "pipeline:", Duration::from_secs(20));
+    // Both ends closed, as `2>&1 | head -2` closes them.
+    drop(child.stdout.take());
     drop(err);
     // Health lines, the start-up and clouds keep coming with nobody reading.
     std::thread::sleep(Duration::from_secs(3));
@@ -351,7 +426,11 @@ fn sigterm_during_a_long_start_up_calibration_exits_0_within_2_s_and_saves_nothi
     let mut text = std::fs::read_to_string(root().join("config/palm1.toml")).unwrap();
     text.push_str("\n[calibration.shell_deviation]\nbound = 0.1\n");
     std::fs::write(dir.join("palm1-shell.toml"), text).unwrap();
-    let (mut child, mut err) = daemon(&["run", "--no-ros", "--sensor", "palm1-shell.toml"], &dir);
+    let (mut child, mut err) = daemon(
+        &["run", "--no-ros", "--sensor", "palm1-shell.toml"],
+        &dir,
+        false,
+    );
     wait_for(&mut err, "markers at rest", Duration::from_secs(60));
     // Well into the calibration (its global search, then the polishes).
     std::thread::sleep(Duration::from_secs(3));

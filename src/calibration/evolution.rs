@@ -216,6 +216,27 @@ mod tests {
     }
 
     #[test]
+    fn a_cancel_ends_the_search_at_the_next_generation() {
+        let f = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>();
+        let opts = DeOptions {
+            max_generations: 10_000,
+            tol: 0.0,
+            atol: 0.0,
+            ..Default::default()
+        };
+        let cancel = opts.cancel.clone();
+        let r = minimise(f, &[-1.0; 3], &[1.0; 3], &opts, |g, _| {
+            if g == 5 {
+                cancel.cancel();
+            }
+        });
+        assert!(r.cancelled && !r.converged, "{r:?}");
+        assert!(r.generations <= 6, "{} generations", r.generations);
+        let whole = minimise(f, &[-1.0; 3], &[1.0; 3], &DeOptions::default(), |_, _| {});
+        assert!(!whole.cancelled, "{whole:?}");
+    }
+
+    #[test]
     fn reflection_stays_inside() {
         for v in [-5.3, -1.0, 0.0, 0.5, 1.0, 2.7, 11.0] {
             let r = reflect(v, 0.0, 1.0);

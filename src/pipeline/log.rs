@@ -21,11 +21,18 @@ pub fn dropped_writes() -> u64 {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct LogWriter;
 
+/// Writes `buf` whole to `to`, or counts it in [`dropped_writes`]; says whether it was written.
+fn write_or_count(to: &mut impl std::io::Write, buf: &[u8]) -> bool {
+    let written = to.write_all(buf).is_ok();
+    if !written {
+        DROPPED_WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    written
+}
+
 impl std::io::Write for LogWriter {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        if std::io::stderr().write_all(buf).is_err() {
-            DROPPED_WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        }
+        write_or_count(&mut std::io::stderr(), buf);
         Ok(buf.len())
     }
 
@@ -125,5 +132,33 @@ impl Output for LogOutput {
             Level::Error => tracing::error!("{line}: {}", h.message),
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A log whose reader has gone: every write fails as a closed pipe does.
+    struct Closed;
+    impl std::io::Write for Closed {
+        fn write(&mut self, _: &[u8]) -> std::io::Result<usize> {
+            Err(std::io::ErrorKind::BrokenPipe.into())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_failed_log_write_is_dropped_and_counted() {
+        let before = dropped_writes();
+        assert!(!write_or_count(&mut Closed, b"a line\n"));
+        assert!(!write_or_count(&mut Closed, b"another\n"));
+        // Other tests may log through a closed stderr meanwhile: at least these two.
+        assert!(dropped_writes() >= before + 2);
+        let mut open = Vec::new();
+        assert!(write_or_count(&mut open, b"kept\n"));
+        assert_eq!(open, b"kept\n");
     }
 }
