@@ -456,6 +456,41 @@ mod tests {
     }
 
     #[test]
+    fn the_previous_file_is_replaced_by_a_rename_not_rewritten_in_place() {
+        let dir = std::env::temp_dir().join(format!("gelstereo-calprev-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = dir.join("cal.json");
+        let prev = dir.join("cal.json.prev");
+        for (method, mu1) in [("mbsc", 1.40), ("ummr", 1.45)] {
+            CalibrationFile::new("s1", method, Values::from([("mu1", mu1)]))
+                .write_atomic(&path)
+                .unwrap();
+        }
+        // A second name of the .prev file: a copy into the old file (O_TRUNC, then writing) would
+        // change it too, and a crash between the two would leave it empty.
+        let held = dir.join("held");
+        std::fs::hard_link(&prev, &held).unwrap();
+        let before = std::fs::read(&held).unwrap();
+        CalibrationFile::new("s1", "mbsc", Values::from([("mu1", 1.5)]))
+            .write_atomic(&path)
+            .unwrap();
+        assert_eq!(std::fs::read(&held).unwrap(), before);
+        assert_eq!(CalibrationFile::read(&prev).unwrap().method, "ummr");
+        assert_eq!(CalibrationFile::read(&path).unwrap().method, "mbsc");
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            ["cal.json", "cal.json.prev", "held"],
+            "no temporary left"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn timestamp_looks_like_rfc3339() {
         let t = now_rfc3339();
         assert_eq!(t.len(), 20, "{t}");
