@@ -8,11 +8,12 @@
 //! for a failure while working, 2 for bad input; never 101 or a signal). A daemon given SIGTERM
 //! must be gone within 2 s.
 //!
-//! `GELSTEREO_FUZZ_CASES` (default 256) sets the cases of each in-process reader,
+//! `GELSTEREO_FUZZ_CASES` (default 1700) sets the cases of each in-process reader,
 //! `GELSTEREO_FUZZ_CLI_CASES` (default 24) those of each binary target, `GELSTEREO_FUZZ_SEED`
 //! (default 0) the generator's seed; each target prints its cases, slowest case and peak memory
-//! (`cargo test --release --test fuzz -- --nocapture`). CI runs the defaults; BENCHMARKS.md
-//! ("Bounded inputs") has a longer run.
+//! (`cargo test --release --test fuzz -- --nocapture`). CI runs the defaults, 10,296 cases (6
+//! readers of 1700, 4 binary targets of 24; about 30 s of one core); BENCHMARKS.md ("Bounded
+//! inputs") has a longer run.
 
 #[path = "support/configs.rs"]
 mod configs;
@@ -178,7 +179,7 @@ where
 }
 
 fn in_process_cases() -> u32 {
-    env_u64("GELSTEREO_FUZZ_CASES", 256) as u32
+    env_u64("GELSTEREO_FUZZ_CASES", 1700) as u32
 }
 
 fn cli_cases() -> u32 {

@@ -370,12 +370,13 @@ impl DaemonConfig {
                 p.extend(Problem::count(k, n as usize, 1, MAX_IMAGE_SIDE as usize));
             }
         }
-        for (k, v) in [
-            ("source.rest_frames", s.rest_frames),
-            ("source.press_frames", s.press_frames),
+        // A script needs a press (a simulator without one never leaves its rest).
+        for (k, v, min) in [
+            ("source.rest_frames", s.rest_frames, 0),
+            ("source.press_frames", s.press_frames, 1),
         ] {
             if let Some(n) = v {
-                p.extend(Problem::count(k, n, 0, MAX_SCRIPT_FRAMES));
+                p.extend(Problem::count(k, n, min, MAX_SCRIPT_FRAMES));
             }
         }
         let unused = |p: &mut Vec<Problem>, keys: &[(&str, bool)]| {
@@ -416,9 +417,6 @@ impl DaemonConfig {
                 unused(&mut p, &v4l2_keys);
                 let d = SimSourceConfig::default();
                 let press = s.press_frames.unwrap_or(d.press_frames);
-                if press == 0 {
-                    p.push(Problem::new("source.press_frames", "must be at least 1"));
-                }
                 Some(SourceConfig::Sim(SimSourceConfig {
                     rest_frames: s.rest_frames.unwrap_or(d.rest_frames),
                     press_frames: press,
