@@ -383,6 +383,14 @@ fn wait_for(
     panic!("no line with {text:?} within {within:?}:\n{seen}");
 }
 
+/// Held by the tests that time a daemon's exit after SIGTERM, so that none of them is timed while
+/// another loads the machine (the long start-up calibration takes both cores).
+static TIMED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn timed() -> std::sync::MutexGuard<'static, ()> {
+    TIMED.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// SIGTERM, then the exit status and how long it took.
 fn terminate(child: &mut std::process::Child) -> (std::process::ExitStatus, Duration) {
     let t = Instant::now();
@@ -401,6 +409,7 @@ fn terminate(child: &mut std::process::Child) -> (std::process::ExitStatus, Dura
 
 #[test]
 fn the_daemon_survives_a_closed_log() {
+    let _timed = timed();
     // `gelstereo run --no-ros 2>&1 | head -2` exited 101 ("failed printing to stderr").
     let dir = scratch("closed-log");
     let (mut child, mut err) = daemon(&["run", "--no-ros"], &dir, true);
@@ -419,8 +428,60 @@ fn the_daemon_survives_a_closed_log() {
     assert!(took < Duration::from_secs(2), "{took:?}");
 }
 
+/// Whether the main thread of `pid` holds (blocks) SIGTERM, and whether it has a handler for it,
+/// from its `/proc` status.
+fn sigterm_state(pid: u32) -> (bool, bool) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let has = |field: &str| {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(field))
+            .and_then(|m| u64::from_str_radix(m.trim(), 16).ok())
+            .is_some_and(|m| m & (1 << (libc::SIGTERM - 1)) != 0)
+    };
+    (has("SigBlk:"), has("SigCgt:"))
+}
+
+#[test]
+fn sigterm_in_the_first_moments_is_a_drain_and_exit_0() {
+    let _timed = timed();
+    // Before the signal handlers are in place (parsing the arguments, starting the runtime) a
+    // SIGTERM is held, then handled: exit 0, not a death by the signal. The window is a few
+    // milliseconds: a run that finds the handler already there is signalled too, and at least
+    // 3 runs must have been signalled inside the window.
+    let dir = scratch("first-moments");
+    let mut held = 0;
+    for run in 0..40 {
+        let (mut child, _err) = daemon(&["run", "--no-ros"], &dir, false);
+        let t = Instant::now();
+        loop {
+            match sigterm_state(child.id()) {
+                (true, false) => {
+                    held += 1;
+                    break;
+                }
+                (_, true) => break,
+                _ => {}
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "run {run}: neither held nor handled SIGTERM"
+            );
+        }
+        let (status, took) = terminate(&mut child);
+        assert_eq!(status.code(), Some(0), "run {run}: {status:?}");
+        assert!(took < Duration::from_secs(2), "run {run}: {took:?}");
+        if held == 3 {
+            eprintln!("{} runs, 3 signalled while SIGTERM was held", run + 1);
+            return;
+        }
+    }
+    panic!("only {held} of 40 runs were signalled while SIGTERM was held");
+}
+
 #[test]
 fn sigterm_during_a_long_start_up_calibration_exits_0_within_2_s_and_saves_nothing() {
+    let _timed = timed();
     // Palm1.0 with shell-deviation terms: a start-up MBSC of 40 s and more.
     let dir = scratch("long-startup");
     let mut text = std::fs::read_to_string(root().join("config/palm1.toml")).unwrap();

@@ -222,12 +222,36 @@ fn broken_pipe(e: &anyhow::Error) -> bool {
     })
 }
 
+/// Holds (`true`) or releases SIGTERM and SIGINT for this thread, and for the threads it starts
+/// while they are held. The daemon holds them from its first statement until its handlers are in
+/// place ([`run::run`]), so that a stop however early is a drain and exit 0, not a death by
+/// signal; a signal that came meanwhile is delivered on release (to the handler, or, for the
+/// other commands, which release them at once, with its default action).
+pub(crate) fn hold_stop_signals(hold: bool) {
+    // SAFETY: sigemptyset/sigaddset on a local set, then pthread_sigmask of this thread with a
+    // valid set and no old-set pointer.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGTERM);
+        libc::sigaddset(&mut set, libc::SIGINT);
+        let how = if hold {
+            libc::SIG_BLOCK
+        } else {
+            libc::SIG_UNBLOCK
+        };
+        libc::pthread_sigmask(how, &set, std::ptr::null_mut());
+    }
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
+    hold_stop_signals(true);
     let inherited_sigpipe = default_sigpipe();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
+            hold_stop_signals(false);
             let _ = e.print();
             return if e.use_stderr() {
                 ExitCode::from(2)
@@ -236,6 +260,9 @@ pub fn main() -> ExitCode {
             };
         }
     };
+    if !matches!(cli.command, Command::Run(_)) {
+        hold_stop_signals(false);
+    }
     if matches!(cli.command, Command::Run(_)) {
         // The daemon keeps SIGPIPE ignored: under systemd a restarted journald closes its stdout
         // stream, which must not kill it (systemd's IgnoreSIGPIPE has the same intent).

@@ -302,6 +302,7 @@ pub fn build_outputs(
 
 pub fn run(args: RunArgs) -> CliResult {
     if args.print_config {
+        super::hold_stop_signals(false);
         use std::io::Write;
         std::io::stdout().write_all(EXAMPLE_CONFIG.as_bytes())?;
         return Ok(());
@@ -313,10 +314,12 @@ pub fn run(args: RunArgs) -> CliResult {
         .map_err(|e| anyhow!("cannot start the async runtime: {e}"))?;
     // The handlers come first: from here on a SIGTERM or SIGINT, however early (reading the
     // configuration, starting ROS), is held and drains the pipeline as soon as it runs, exit 0.
+    // One that came before them (SIGTERM and SIGINT are held from main's first statement) is
+    // delivered to them when released.
     let (mut term, mut int) = {
         use tokio::signal::unix::{signal, SignalKind};
         let _in_runtime = rt.enter();
-        match (
+        let handlers = match (
             signal(SignalKind::terminate()),
             signal(SignalKind::interrupt()),
         ) {
@@ -324,7 +327,9 @@ pub fn run(args: RunArgs) -> CliResult {
             (Err(e), _) | (_, Err(e)) => {
                 return Err(Failure::from(anyhow!("cannot handle SIGTERM/SIGINT: {e}")))
             }
-        }
+        };
+        super::hold_stop_signals(false);
+        handlers
     };
     let cfg = load_config(&args)?;
     warn_if_other_sensor(&cfg);
