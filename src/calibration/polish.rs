@@ -42,6 +42,8 @@ pub struct LmResult {
     pub std: Vec<f64>,
     /// Stopped by [`LmOptions::cancel`]: `x` is where it was, not a minimum.
     pub cancelled: bool,
+    /// The whole covariance those deviations come from ([`super::solve::covariance`]).
+    pub covariance: super::solve::Covariance,
 }
 
 /// Minimises `|r(x)|^2` from `x0` inside `[lower, upper]`. `r` writes its residuals into the
@@ -63,6 +65,7 @@ where
             evaluations,
             std: vec![f64::INFINITY; n],
             cancelled: false,
+            covariance: super::solve::Covariance::undetermined(n),
         };
     }
     let m = res.len();
@@ -120,9 +123,12 @@ where
         jac = jacobian(&r, &x, &res, &scale, lower, upper, opts);
         evaluations += n;
     }
-    let std = match &jac {
-        Some(j) => covariance_std(j, cost, m, n),
-        None => vec![f64::INFINITY; n],
+    let covariance = match &jac {
+        Some(j) => {
+            let sigma2 = cost / (m as f64 - n as f64).max(1.0);
+            super::solve::covariance(&(j.transpose() * j), sigma2, n)
+        }
+        None => super::solve::Covariance::undetermined(n),
     };
     LmResult {
         x,
@@ -130,7 +136,8 @@ where
         residuals: m,
         iterations,
         evaluations,
-        std,
+        std: covariance.std.clone(),
+        covariance,
         // Also a cancellation seen inside the last Jacobian.
         cancelled: cancelled || opts.cancel.is_cancelled(),
     }
@@ -340,35 +347,6 @@ where
         j.set_column(i, &DVector::from_vec(c));
     }
     Some(j)
-}
-
-/// Standard deviations from the Gauss-Newton covariance sigma^2 (J^T J)^+. A parameter that moves
-/// along a direction the data does not see (a singular value below 1e-12 of the largest) gets an
-/// infinite deviation rather than a silently small one.
-pub fn covariance_std(j: &DMatrix<f64>, cost: f64, m: usize, n: usize) -> Vec<f64> {
-    let sigma2 = cost / (m as f64 - n as f64).max(1.0);
-    let svd = (j.transpose() * j).svd(true, true);
-    let Some(v_t) = svd.v_t else {
-        return vec![f64::INFINITY; n];
-    };
-    let smax = svd.singular_values.max();
-    (0..n)
-        .map(|i| {
-            let mut var = 0.0;
-            for k in 0..n {
-                let s = svd.singular_values[k];
-                let w = v_t[(k, i)];
-                if s <= smax * 1e-12 {
-                    if w.abs() > 1e-6 {
-                        return f64::INFINITY;
-                    }
-                } else {
-                    var += w * w / s;
-                }
-            }
-            (var * sigma2).sqrt()
-        })
-        .collect()
 }
 
 #[cfg(test)]
