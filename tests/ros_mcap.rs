@@ -65,6 +65,7 @@ fn health(k: u64) -> Health {
             created: SystemTime::now(),
         },
         recalibrating: false,
+        log_writes_dropped: 0,
         starting: false,
     }
 }

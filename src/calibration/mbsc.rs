@@ -17,6 +17,7 @@
 
 use super::evolution::{self, DeOptions};
 use super::polish::{self, LmOptions};
+use super::Cancel;
 use crate::config::SensorConfig;
 use crate::geometry::deviation::{basis, TERMS};
 use crate::geometry::math::{Iso3, Rot3};
@@ -69,6 +70,23 @@ pub struct MbscOptions {
     /// it are detection bias and model error, which are not independent from marker to marker:
     /// the covariance then counts that excess as correlated over [`BIAS_NEIGHBOURS`] markers.
     pub noise_floor_px: Option<f64>,
+    /// Ends the calibration early with [`MbscError::Cancelled`] (the daemon's shutdown); set
+    /// with [`MbscOptions::with_cancel`], which hands it to the global search and the polishes.
+    pub cancel: Cancel,
+}
+
+impl MbscOptions {
+    /// These options, cancelled by `cancel` at every stage.
+    pub fn with_cancel(mut self, cancel: &Cancel) -> Self {
+        self.cancel = cancel.clone();
+        self.de.cancel = cancel.clone();
+        self.lm.cancel = cancel.clone();
+        self
+    }
+
+    fn cancelled(&self) -> bool {
+        self.cancel.is_cancelled() || self.de.cancel.is_cancelled() || self.lm.cancel.is_cancelled()
+    }
 }
 
 /// Markers over which the residuals' excess over the noise floor (detection bias, model error)
@@ -113,7 +131,9 @@ impl Anchor {
         cfg: &SensorConfig,
         path: &std::path::Path,
     ) -> Result<(super::CalibrationFile, Self), String> {
-        let f = super::CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+        let f = super::CalibrationFile::read_checked(path, cfg)
+            .map_err(|e| e.to_string())?
+            .0;
         let a = Self::from_file(cfg, &f).map_err(|e| format!("{}: {e}", path.display()))?;
         Ok((f, a))
     }
@@ -177,6 +197,7 @@ impl Default for MbscOptions {
             prior_width: PRIOR_WIDTH,
             anchor: None,
             noise_floor_px: None,
+            cancel: Cancel::default(),
         }
     }
 }
@@ -245,6 +266,9 @@ pub enum MbscError {
     NoParameters,
     #[error("marker id {0} is not in the configuration's layout")]
     UnknownMarker(u32),
+    /// Stopped by [`MbscOptions::cancel`]: there is no result.
+    #[error("the calibration was cancelled")]
+    Cancelled,
 }
 
 /// How far a flat gel's pattern may sit from where the design draws it (mm): a plate tilted by
@@ -730,6 +754,15 @@ pub fn calibrate(
         }
     };
     let de = evolution::minimise(objective, &de_lo, &de_hi, &opts.de, &mut progress);
+    // Each stage below may be cut short; none of its result is then worth anything.
+    let check = || {
+        if opts.cancelled() {
+            Err(MbscError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
+    check()?;
     // The polish starts from the search's answer with its fitted placement.
     let start: Vec<f64> = match placed(&de.x) {
         Some((_, _, _, placement)) if free_placement => {
@@ -825,8 +858,10 @@ pub fn calibrate(
         let first = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
         let m = first.residuals.saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
+        check()?;
     }
     let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
+    check()?;
     if let Some(a) = anchor {
         // The anchor's basin, which the global search (blind to the anchor) may not have found.
         let from: Vec<f64> = (0..lo.len())
@@ -836,6 +871,7 @@ pub fn calibrate(
         if near.cost < lm.cost {
             lm = near;
         }
+        check()?;
     }
     // The global search ranks basins by 3D distances, the polish by reprojection: look along the
     // weak direction for other floors of the reprojection cost and report them. The cost holds
@@ -854,6 +890,7 @@ pub fn calibrate(
             AMBIGUITY_CHI2,
         );
         search_evaluations = spent;
+        check()?;
         if others.first().is_some_and(|o| o.cost < lm.cost) {
             let better = others.remove(0);
             others.push(std::mem::replace(&mut lm, better));
@@ -893,6 +930,7 @@ pub fn calibrate(
                 |p, x, o| residuals_with(p, x, o, noise, dev_noise),
                 &opts.lm,
             );
+            check()?;
             std = stage.std;
             covariance = stage.covariance;
             shell_kept = Some(stage.kept);

@@ -14,6 +14,8 @@ pub struct LmOptions {
     pub fd_step: f64,
     /// Stop when the relative decrease of the cost is below this.
     pub ftol: f64,
+    /// Checked once per iteration (and between the ambiguity scan's polishes).
+    pub cancel: super::Cancel,
 }
 
 impl Default for LmOptions {
@@ -22,6 +24,7 @@ impl Default for LmOptions {
             max_iterations: 50,
             fd_step: 1e-7,
             ftol: 1e-12,
+            cancel: super::Cancel::default(),
         }
     }
 }
@@ -37,6 +40,8 @@ pub struct LmResult {
     /// Standard deviations from sigma^2 (J^T J)^-1 with sigma^2 = cost / (m - n); infinite for
     /// a direction the data does not determine.
     pub std: Vec<f64>,
+    /// Stopped by [`LmOptions::cancel`]: `x` is where it was, not a minimum.
+    pub cancelled: bool,
     /// The whole covariance those deviations come from ([`super::solve::covariance`]).
     pub covariance: super::solve::Covariance,
 }
@@ -59,6 +64,7 @@ where
             iterations: 0,
             evaluations,
             std: vec![f64::INFINITY; n],
+            cancelled: false,
             covariance: super::solve::Covariance::undetermined(n),
         };
     }
@@ -69,9 +75,14 @@ where
     let scale: Vec<f64> = (0..n)
         .map(|i| (upper[i] - lower[i]).abs().max(1e-12))
         .collect();
-    let mut jac = jacobian(&r, &x, &res, &scale, opts.fd_step, lower, upper);
+    let mut jac = jacobian(&r, &x, &res, &scale, lower, upper, opts);
     evaluations += n;
+    let mut cancelled = false;
     for it in 0..opts.max_iterations {
+        if opts.cancel.is_cancelled() {
+            cancelled = true;
+            break;
+        }
         iterations = it + 1;
         let Some(j) = &jac else { break };
         let jt = j.transpose();
@@ -109,7 +120,7 @@ where
         if !improved {
             break;
         }
-        jac = jacobian(&r, &x, &res, &scale, opts.fd_step, lower, upper);
+        jac = jacobian(&r, &x, &res, &scale, lower, upper, opts);
         evaluations += n;
     }
     let covariance = match &jac {
@@ -127,6 +138,8 @@ where
         evaluations,
         std: covariance.std.clone(),
         covariance,
+        // Also a cancellation seen inside the last Jacobian.
+        cancelled: cancelled || opts.cancel.is_cancelled(),
     }
 }
 
@@ -175,7 +188,7 @@ where
     let scale: Vec<f64> = (0..n)
         .map(|i| (upper[i] - lower[i]).abs().max(1e-12))
         .collect();
-    let Some(j) = jacobian(&r, &best.x, &r0, &scale, opts.fd_step, lower, upper) else {
+    let Some(j) = jacobian(&r, &best.x, &r0, &scale, lower, upper, opts) else {
         return (Vec::new(), 1 + n);
     };
     let js = j * DMatrix::from_diagonal(&DVector::from_column_slice(&scale));
@@ -221,6 +234,9 @@ where
         x.insert(pivot, held);
         x
     };
+    if opts.cancel.is_cancelled() {
+        return (Vec::new(), 1 + n);
+    }
     let (lo_p, hi_p) = (lower[pivot], upper[pivot]);
     let grid: Vec<f64> = (0..PROFILE_POINTS)
         .map(|g| lo_p + (g as f64 + 0.5) / PROFILE_POINTS as f64 * (hi_p - lo_p))
@@ -255,6 +271,9 @@ where
         })
         .collect();
     let mut evaluations = 1 + n + starts.iter().map(|p| p.evaluations).sum::<usize>();
+    if opts.cancel.is_cancelled() {
+        return (Vec::new(), evaluations);
+    }
     // Floors that could fit, lowest first, one per basin.
     let mut floors: Vec<&LmResult> = starts
         .iter()
@@ -286,14 +305,16 @@ where
     (out, evaluations)
 }
 
+/// Forward differences of `opts.fd_step` times each parameter's scale; `None` where a column
+/// cannot be evaluated or `opts.cancel` is set.
 fn jacobian<R>(
     r: &R,
     x: &[f64],
     r0: &[f64],
     scale: &[f64],
-    step: f64,
     lower: &[f64],
     upper: &[f64],
+    opts: &LmOptions,
 ) -> Option<DMatrix<f64>>
 where
     R: Fn(&[f64], &mut Vec<f64>) -> bool + Sync,
@@ -303,7 +324,12 @@ where
     let cols: Vec<Option<Vec<f64>>> = (0..n)
         .into_par_iter()
         .map(|i| {
-            let mut h = step * scale[i];
+            // A Jacobian of many parameters (shell deviations) is seconds of work: a column is
+            // where a cancellation is seen soonest.
+            if opts.cancel.is_cancelled() {
+                return None;
+            }
+            let mut h = opts.fd_step * scale[i];
             // Step away from a bound rather than across it.
             if x[i] + h > upper[i] && x[i] - h >= lower[i] {
                 h = -h;

@@ -147,14 +147,9 @@ impl SensorArgs {
     pub fn values(&self, cfg: &SensorConfig) -> CliResult<Values> {
         match &self.calibration {
             None => Ok(cfg.values.clone()),
-            Some(p) => {
-                let f = CalibrationFile::read_for(p, &cfg.id).map_err(Failure::usage)?;
-                let mut v = cfg.values.clone();
-                for (k, x) in f.values.iter() {
-                    v.set(k, *x);
-                }
-                Ok(v)
-            }
+            Some(p) => Ok(CalibrationFile::read_checked(p, cfg)
+                .map_err(Failure::usage)?
+                .1),
         }
     }
 
@@ -184,6 +179,17 @@ pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A count of rest frames to average, 1 to [`crate::limits::MAX_REST_FRAMES`] (clap's parser for
+/// `--frames`, `--rest-frames`): every frame is held until the average, each costing memory per
+/// marker.
+pub(crate) fn rest_frame_count(s: &str) -> Result<usize, String> {
+    let max = crate::limits::MAX_REST_FRAMES;
+    match frame_count(s)? {
+        n if n > max => Err(format!("{n} is more than {max}")),
+        n => Ok(n),
+    }
+}
+
 /// The configuration's TOML text: the file's, or the built-in one's (the same rule as
 /// [`SensorConfig::load_or_builtin`]: a file of that name wins).
 pub(crate) fn config_text(arg: &str) -> CliResult<String> {
@@ -200,7 +206,7 @@ pub(crate) fn config_text(arg: &str) -> CliResult<String> {
             return Ok(t.to_string());
         }
     }
-    std::fs::read_to_string(p)
+    crate::limits::read_to_string(p, crate::limits::MAX_CONFIG_BYTES)
         .map_err(|e| Failure::usage(anyhow::anyhow!("{}: cannot read: {e}", p.display())))
 }
 
@@ -220,7 +226,8 @@ fn init_logging(filter: &str) {
     let stderr = tracing_subscriber::fmt::layer()
         // Colour only for a person at a terminal, not in journald or a test's captured stderr.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
+        .with_writer(|| crate::pipeline::log::LogWriter)
+        .log_internal_errors(false)
         .with_filter(reloadable);
     let registry = tracing_subscriber::registry().with(stderr);
     // Records for /rosout (forwarded only once a node is attached; never the DDS stack's).
@@ -278,12 +285,36 @@ fn broken_pipe(e: &anyhow::Error) -> bool {
     })
 }
 
+/// Holds (`true`) or releases SIGTERM and SIGINT for this thread, and for the threads it starts
+/// while they are held. The daemon holds them from its first statement until its handlers are in
+/// place ([`run::run`]), so that a stop however early is a drain and exit 0, not a death by
+/// signal; a signal that came meanwhile is delivered on release (to the handler, or, for the
+/// other commands, which release them at once, with its default action).
+pub(crate) fn hold_stop_signals(hold: bool) {
+    // SAFETY: sigemptyset/sigaddset on a local set, then pthread_sigmask of this thread with a
+    // valid set and no old-set pointer.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGTERM);
+        libc::sigaddset(&mut set, libc::SIGINT);
+        let how = if hold {
+            libc::SIG_BLOCK
+        } else {
+            libc::SIG_UNBLOCK
+        };
+        libc::pthread_sigmask(how, &set, std::ptr::null_mut());
+    }
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
+    hold_stop_signals(true);
     let inherited_sigpipe = default_sigpipe();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
+            hold_stop_signals(false);
             let _ = e.print();
             return if e.use_stderr() {
                 ExitCode::from(2)
@@ -292,6 +323,9 @@ pub fn main() -> ExitCode {
             };
         }
     };
+    if !matches!(cli.command, Command::Run(_)) {
+        hold_stop_signals(false);
+    }
     if matches!(cli.command, Command::Run(_)) {
         // The daemon keeps SIGPIPE ignored: under systemd a restarted journald closes its stdout
         // stream, which must not kill it (systemd's IgnoreSIGPIPE has the same intent).
@@ -316,7 +350,7 @@ pub fn main() -> ExitCode {
         // The reader went away (only seen by the daemon, which ignores SIGPIPE): nothing to say.
         Err(f) if broken_pipe(&f.error) => ExitCode::from(f.code),
         Err(f) => {
-            eprintln!("error: {}", error_text(&f.error));
+            crate::pipeline::log::print_err(&format!("error: {}", error_text(&f.error)));
             ExitCode::from(f.code)
         }
     }

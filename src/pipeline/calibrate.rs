@@ -6,7 +6,7 @@
 
 use crate::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
 use crate::calibration::predict::{self, PredictedError};
-use crate::calibration::CalibrationFile;
+use crate::calibration::{CalibrationFile, Cancel};
 use crate::config::daemon::QualityGate;
 use crate::config::SensorConfig;
 use crate::geometry::StereoModel;
@@ -28,19 +28,22 @@ pub struct Active {
 /// (mu1, mu2, d) is barely seen by the markers, and without the prior it runs into a bound,
 /// where the gate would reject the calibration for a pinned parameter.
 /// With an `anchor` (the daemon's `[startup] reference`) it refines that calibration.
+/// `cancel` ends it early (the daemon's shutdown) with [`mbsc::MbscError::Cancelled`].
 pub fn self_calibrate(
     cfg: &SensorConfig,
     obs: &[Observation],
     noise_floor_px: Option<f64>,
     anchor: Option<&mbsc::Anchor>,
-) -> Result<Outcome, String> {
+    cancel: &Cancel,
+) -> Result<Outcome, mbsc::MbscError> {
     let opts = MbscOptions {
         prior: true,
         anchor: anchor.cloned(),
         noise_floor_px,
         ..MbscOptions::default()
-    };
-    mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {}).map_err(|e| e.to_string())
+    }
+    .with_cancel(cancel);
+    mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {})
 }
 
 /// What the gate makes of a self-calibration.
@@ -369,7 +372,7 @@ pub fn last_good_file(
     cfg: &SensorConfig,
     path: &Path,
 ) -> Result<(Active, CalibrationFile), String> {
-    let f = CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+    let (f, values) = CalibrationFile::read_checked(path, cfg).map_err(|e| e.to_string())?;
     let mut status = file_status(
         path,
         &f.method,
@@ -377,7 +380,7 @@ pub fn last_good_file(
         CalibrationSource::LastGood,
     );
     status.predicted_error_mm = f.predicted_calibration_mm();
-    let a = active(cfg, &f.values, status).map_err(|e| format!("{}: {e}", path.display()))?;
+    let a = active(cfg, &values, status).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((a, f))
 }
 

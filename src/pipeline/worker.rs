@@ -37,7 +37,7 @@ enum Recal {
     /// MBSC running on another thread.
     Running {
         reply: tokio::sync::oneshot::Sender<CommandReply>,
-        result: mpsc::Receiver<Result<Fresh, String>>,
+        result: mpsc::Receiver<Result<Fresh, NotFresh>>,
         thread: std::thread::JoinHandle<()>,
     },
 }
@@ -268,7 +268,13 @@ impl Worker {
                 drawn: std::sync::OnceLock::new(),
             }));
         }
-        if self.clouds.push(cloud).is_some() {
+        let dropped = if self.shared.lossless {
+            // Only a shutdown while the publisher is behind loses a cloud here.
+            self.clouds.push_wait(cloud, &self.shared.stop).is_err()
+        } else {
+            self.clouds.push(cloud).is_some()
+        };
+        if dropped {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
         self.collect_recalibration();
@@ -483,7 +489,12 @@ impl Worker {
                 Err(e) => fallback(format!("start-up policy `last_good`: {e}")),
             },
             (StartupPolicy::SelfCalibrate, None) => {
-                match fresh(&cfg, &found, calibrate::fallback_prediction(&cfg)) {
+                match fresh(
+                    &cfg,
+                    &found,
+                    calibrate::fallback_prediction(&cfg),
+                    &self.shared.stop,
+                ) {
                     Ok(f) => {
                         let o = &f.judged.outcome;
                         tracing::info!(
@@ -505,6 +516,12 @@ impl Worker {
                             o.seconds
                         );
                         (f.active, f.warning)
+                    }
+                    Err(NotFresh::Cancelled) => {
+                        tracing::info!(
+                            "start-up self-calibration cancelled by shutdown: nothing saved"
+                        );
+                        (calibrate::nominal(s), None)
                     }
                     Err(e) => fallback(format!("self-calibration failed: {e}")),
                 }
@@ -604,6 +621,7 @@ impl Worker {
         };
         let rest = average_rest(&frames);
         let cfg = self.cfg.clone();
+        let stop = self.shared.stop.clone();
         let current = (
             "the current calibration".to_string(),
             self.active.status.predicted_error_mm,
@@ -612,7 +630,7 @@ impl Worker {
         let spawned = std::thread::Builder::new()
             .name("gelstereo-recal".into())
             .spawn(move || {
-                let _ = tx.send(fresh(&cfg, &rest, current));
+                let _ = tx.send(fresh(&cfg, &rest, current, &stop));
             });
         match spawned {
             Ok(thread) => {
@@ -637,7 +655,9 @@ impl Worker {
         let r = match result.try_recv() {
             Ok(r) => r,
             Err(mpsc::TryRecvError::Empty) => return,
-            Err(mpsc::TryRecvError::Disconnected) => Err("the calibration thread died".into()),
+            Err(mpsc::TryRecvError::Disconnected) => {
+                Err(NotFresh::Failed("the calibration thread died".into()))
+            }
         };
         let Recal::Running { reply, thread, .. } = std::mem::replace(&mut self.recal, Recal::Idle)
         else {
@@ -680,6 +700,29 @@ impl Worker {
     }
 }
 
+/// Why a fresh calibration gave nothing.
+#[derive(Debug)]
+enum NotFresh {
+    /// Shutdown cancelled it: nothing to use, nothing saved, nothing to warn about.
+    Cancelled,
+    Failed(String),
+}
+
+impl std::fmt::Display for NotFresh {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NotFresh::Cancelled => write!(f, "cancelled by shutdown"),
+            NotFresh::Failed(why) => write!(f, "{why}"),
+        }
+    }
+}
+
+impl From<String> for NotFresh {
+    fn from(why: String) -> Self {
+        NotFresh::Failed(why)
+    }
+}
+
 /// A self-calibration the daemon uses.
 struct Fresh {
     active: Active,
@@ -689,12 +732,13 @@ struct Fresh {
 }
 
 /// MBSC, the gate, the choice against the fallback (named, with its predicted error in mm), and
-/// persisting a good result: the active calibration it gives.
+/// persisting a good result: the active calibration it gives. The daemon's stop flag cancels it.
 fn fresh(
     cfg: &DaemonConfig,
     rest: &crate::track::RestMarkers,
     fallback: (String, f64),
-) -> Result<Fresh, String> {
+    stop: &Arc<std::sync::atomic::AtomicBool>,
+) -> Result<Fresh, NotFresh> {
     let obs = &rest.observations;
     let s = &cfg.sensor;
     let anchor = cfg.reference.as_ref().map(|r| {
@@ -705,7 +749,12 @@ fn fresh(
         );
         &r.anchor
     });
-    let o = calibrate::self_calibrate(s, obs, rest.noise_floor_px(), anchor)?;
+    let cancel = crate::calibration::Cancel::on(stop.clone());
+    let o = match calibrate::self_calibrate(s, obs, rest.noise_floor_px(), anchor, &cancel) {
+        Ok(o) => o,
+        Err(crate::calibration::mbsc::MbscError::Cancelled) => return Err(NotFresh::Cancelled),
+        Err(e) => return Err(NotFresh::Failed(e.to_string())),
+    };
     let o = if o.alternatives.is_empty() {
         o
     } else {
@@ -733,19 +782,25 @@ fn fresh(
     let warning = match &judged.verdict {
         calibrate::Verdict::Pass => None,
         calibrate::Verdict::Unfit(why) => {
-            return Err(format!("the quality gate rejects it: {why}"));
+            return Err(format!("the quality gate rejects it: {why}").into());
         }
         calibrate::Verdict::Doubtful(why) if !calibrate::use_fresh(&judged, fallback_mm) => {
             return Err(format!(
                 "the quality gate doubts it ({why}), and it predicts no smaller an error \
                  ({predicted:.4} mm) than {fallback_name} ({fallback_mm:.4} mm)"
-            ));
+            )
+            .into());
         }
         calibrate::Verdict::Doubtful(why) => Some(format!(
             "self-calibration used although {why}: that is still below the predicted error of \
              {fallback_name} ({fallback_mm:.4} mm), so it is the best calibration available"
         )),
     };
+    // A shutdown that came during the last stage: the result is whole, but the daemon is
+    // leaving; it is not saved, so no file is written while the process is being stopped.
+    if cancel.is_cancelled() {
+        return Err(NotFresh::Cancelled);
+    }
     let o = &judged.outcome;
     let a = calibrate::active(
         s,

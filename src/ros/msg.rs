@@ -348,7 +348,7 @@ pub struct DiagnosticArray {
 }
 
 /// The key-value keys of the pipeline's diagnostic status, in the order published.
-pub const DIAGNOSTIC_KEYS: [&str; 16] = [
+pub const DIAGNOSTIC_KEYS: [&str; 17] = [
     "source",
     "frame rate (Hz)",
     "latency p50 (ms)",
@@ -365,6 +365,7 @@ pub const DIAGNOSTIC_KEYS: [&str; 16] = [
     "calibration predicted error (mm)",
     "calibration age (s)",
     "recalibrating",
+    "log writes dropped",
 ];
 
 impl DiagnosticArray {
@@ -407,6 +408,7 @@ impl DiagnosticArray {
                 .to_string(),
             age,
             health.recalibrating.to_string(),
+            health.log_writes_dropped.to_string(),
         ];
         DiagnosticArray {
             header: Header {
@@ -787,6 +789,7 @@ mod tests {
                 created: UNIX_EPOCH + Duration::from_secs(1_700_000_000),
             },
             recalibrating: false,
+            log_writes_dropped: 0,
             starting: false,
         };
         let a = DiagnosticArray::from_health(&h, "gelstereo: pipeline", now);

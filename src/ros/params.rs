@@ -137,6 +137,10 @@ const fn ranged(
 }
 
 use Kind::{Bool, Double, Int, Str};
+// The ranges are the daemon configuration's (config::daemon), so that a value `ros2 param set`
+// accepts at run time is one the configuration file would have accepted.
+use crate::config::daemon::MAX_RESIDUAL_EXCESS;
+use crate::limits::MAX_MARKERS;
 
 /// Every parameter but the `source.*` ones; see the module documentation.
 pub const SPECS: &[Spec] = &[
@@ -151,25 +155,25 @@ pub const SPECS: &[Spec] = &[
     spec("startup.reference", Str, false, "a calibration file the self-calibration refines (empty: none)"),
     spec("queues.frames", Int, false, "frames between source and processing (the oldest is dropped when full)"),
     spec("queues.clouds", Int, false, "clouds between processing and publishing"),
-    ranged("gate.max_reprojection_px", Double, 0.0, 1e6, "quality gate: largest RMS reprojection error of the markers (px)"),
-    ranged("gate.max_marker_distance_mm", Double, 0.0, 1e6, "quality gate: largest mean distance between reconstructed and predicted markers (mm)"),
-    ranged("gate.min_markers", Int, 0.0, 1e6, "quality gate: fewest markers a calibration must use"),
+    ranged("gate.max_reprojection_px", Double, 0.0, 100.0, "quality gate: largest RMS reprojection error of the markers (px)"),
+    ranged("gate.max_marker_distance_mm", Double, 0.0, 100.0, "quality gate: largest mean distance between reconstructed and predicted markers (mm)"),
+    ranged("gate.min_markers", Int, 0.0, MAX_MARKERS as f64, "quality gate: fewest markers a calibration must use"),
     ranged("gate.bound_margin", Double, 0.0, 0.4999, "quality gate: a parameter this close to a bound (fraction of its interval) is pinned"),
-    ranged("gate.max_predicted_error_mm", Double, 0.0, 1e6, "quality gate: largest predicted mean 3D error of a point of the gel from the calibration's uncertainty (mm)"),
-    ranged("gate.max_residual_excess", Double, 0.0, 1e6, "quality gate: the reprojection RMS at most this many times the noise floor"),
-    ranged("contact.threshold_mm", Double, 1e-6, 1e6, "a marker displaced more than this from rest is pressed (mm)"),
-    ranged("contact.min_markers", Int, 1.0, 1e6, "pressed markers that make a contact"),
+    ranged("gate.max_predicted_error_mm", Double, 0.0, 100.0, "quality gate: largest predicted mean 3D error of a point of the gel from the calibration's uncertainty (mm)"),
+    ranged("gate.max_residual_excess", Double, 0.0, MAX_RESIDUAL_EXCESS, "quality gate: the reprojection RMS at most this many times the noise floor"),
+    ranged("contact.threshold_mm", Double, 1e-6, 100.0, "a marker displaced more than this from rest is pressed (mm)"),
+    ranged("contact.min_markers", Int, 1.0, MAX_MARKERS as f64, "pressed markers that make a contact"),
     spec("frame_id", Str, true, "frame of the point clouds and the left images: the left camera's optical frame"),
     spec("right_frame_id", Str, true, "frame of the right images: the right camera's optical frame"),
     spec("sensor_frame", Str, true, "the sensor's body frame, parent of both optical frames in /tf_static"),
     spec("reliability", Str, false, "QoS reliability of ~/markers: reliable or best_effort"),
     spec("durability", Str, false, "QoS durability of ~/markers: volatile or transient_local"),
     spec("depth", Int, false, "QoS history depth of ~/markers"),
-    ranged("service_timeout_s", Double, 0.001, 1e6, "how long a service call waits for the pipeline before answering success=false (s)"),
+    ranged("service_timeout_s", Double, 0.001, super::MAX_SERVICE_TIMEOUT_S, "how long a service call waits for the pipeline before answering success=false (s)"),
     spec("publish_image_raw", Bool, true, "publish ~/left/image_raw, ~/right/image_raw and their camera_info"),
-    ranged("image_rate_hz", Double, 0.0, 1e6, "largest rate of ~/*/image_raw and camera_info (Hz; 0: every frame); frames in between are dropped before any copy"),
+    ranged("image_rate_hz", Double, 0.0, super::MAX_IMAGE_RATE_HZ, "largest rate of ~/*/image_raw and camera_info (Hz; 0: every frame); frames in between are dropped before any copy"),
     spec("publish_markers_image", Bool, true, "publish ~/markers/image, the overlay of markers and contact"),
-    ranged("markers_image_rate_hz", Double, 0.0, 1e6, "largest rate of ~/markers/image (Hz; 0: every frame)"),
+    ranged("markers_image_rate_hz", Double, 0.0, super::MAX_IMAGE_RATE_HZ, "largest rate of ~/markers/image (Hz; 0: every frame)"),
 ];
 
 /// The `source.*` parameters, with the kinds of source each applies to.
@@ -302,8 +306,8 @@ pub const SOURCE_SPECS: &[(Spec, &[&str])] = &[
         ranged(
             "source.timestamp_offset",
             Int,
-            -1e15,
-            1e15,
+            -crate::config::daemon::MAX_TIMESTAMP_OFFSET_NS,
+            crate::config::daemon::MAX_TIMESTAMP_OFFSET_NS,
             "added to the V4L2 buffer time stamps (ns), as v4l2_camera's timestamp_offset",
         ),
         &["v4l2"],

@@ -35,6 +35,8 @@ use v4l::{Format, FourCC};
 const BUFFERS: u32 = 4;
 /// A read waits this long for a frame before the camera counts as failed.
 const READ_TIMEOUT: Duration = Duration::from_secs(2);
+/// A read wakes this often to look at the stop flag, so a shutdown never waits on a camera.
+const STOP_POLL: Duration = Duration::from_millis(50);
 
 /// The system time of a buffer stamped `mono` on the monotonic clock, given
 /// `offset = system now - monotonic now` and the configured extra offset (ns); `None` for
@@ -98,6 +100,12 @@ pub trait Camera: Send {
     fn set_rate(&mut self, fps: u32) -> Result<f64, String>;
     /// Starts streaming.
     fn start(&mut self) -> Result<(), String>;
+    /// Waits at most `timeout` for a filled buffer: whether one is ready. A device that cannot
+    /// wait without reading answers `true`, and its `next` does the waiting.
+    fn ready(&mut self, timeout: Duration) -> Result<bool, String> {
+        let _ = timeout;
+        Ok(true)
+    }
     /// The next filled buffer (its used bytes) and its monotonic time stamp; waits for it.
     fn next(&mut self) -> Result<(&[u8], Duration), String>;
 }
@@ -113,13 +121,20 @@ pub struct V4lDevices;
 struct V4lCamera {
     dev: Device,
     stream: Option<MmapStream<'static>>,
+    /// The first `next` has queued the buffers and started the stream: before it, there is
+    /// nothing to poll.
+    streaming: bool,
 }
 
 impl Devices for V4lDevices {
     fn open(&self, name: &str) -> Result<Box<dyn Camera>, String> {
         let node = resolve(name)?;
         let dev = Device::with_path(&node).map_err(|e| format!("cannot open: {e}"))?;
-        Ok(Box::new(V4lCamera { dev, stream: None }))
+        Ok(Box::new(V4lCamera {
+            dev,
+            stream: None,
+            streaming: false,
+        }))
     }
 }
 
@@ -154,8 +169,22 @@ impl Camera for V4lCamera {
         Ok(())
     }
 
+    fn ready(&mut self, timeout: Duration) -> Result<bool, String> {
+        let Some(s) = self.stream.as_ref().filter(|_| self.streaming) else {
+            return Ok(true);
+        };
+        let ms = (timeout.as_millis() as i32).max(1);
+        match s.handle().poll(libc::POLLIN, ms) {
+            Ok(0) => Ok(false),
+            Ok(_) => Ok(true),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => Ok(false),
+            Err(e) => Err(e.to_string()),
+        }
+    }
+
     fn next(&mut self) -> Result<(&[u8], Duration), String> {
         let s = self.stream.as_mut().ok_or("not streaming")?;
+        self.streaming = true;
         let (buf, meta) = s.next().map_err(|e| e.to_string())?;
         let used = (meta.bytesused as usize).min(buf.len());
         Ok((&buf[..used], Duration::from(meta.timestamp)))
@@ -174,6 +203,7 @@ struct OpenCamera {
     width: u32,
     height: u32,
     stride: usize,
+    stop: Arc<AtomicBool>,
 }
 
 impl OpenCamera {
@@ -184,6 +214,7 @@ impl OpenCamera {
         width: u32,
         height: u32,
         rate: f64,
+        stop: Arc<AtomicBool>,
     ) -> Result<Self, String> {
         let mut cam = devices.open(name).map_err(|e| format!("{name}: {e}"))?;
         let want = CaptureFormat {
@@ -237,17 +268,44 @@ impl OpenCamera {
             width: got.width,
             height: got.height,
             stride: got.stride as usize,
+            stop,
         })
     }
 
     /// The next buffer as grey with its monotonic stamp; `Ok(Err)` for a buffer that does not
-    /// convert (a corrupt JPEG), skipped without failing the camera.
-    fn read(&mut self, out: &mut GrayImage) -> Result<Result<Duration, String>, String> {
+    /// convert (a corrupt JPEG), skipped without failing the camera; `None` when stopped while
+    /// waiting. Waits in slices of [`STOP_POLL`], so that the stop flag is seen, and fails after
+    /// [`READ_TIMEOUT`] without a frame.
+    fn read(&mut self, out: &mut GrayImage) -> Result<Option<Result<Duration, String>>, String> {
+        let until = std::time::Instant::now() + READ_TIMEOUT;
+        loop {
+            if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
+                return Ok(None);
+            }
+            let now = std::time::Instant::now();
+            if now >= until {
+                return Err(format!(
+                    "{}: no frame within {} s",
+                    self.name,
+                    READ_TIMEOUT.as_secs_f64()
+                ));
+            }
+            let slice = STOP_POLL.min(until - now);
+            if self
+                .cam
+                .ready(slice)
+                .map_err(|e| format!("{}: {e}", self.name))?
+            {
+                break;
+            }
+        }
         let (format, w, h, stride) = (self.format, self.width, self.height, self.stride);
         let (buf, stamp) = self.cam.next().map_err(|e| format!("{}: {e}", self.name))?;
-        Ok(to_gray(format, buf, w, h, stride, out)
-            .map(|()| stamp)
-            .map_err(|e| format!("{}: {e}", self.name)))
+        Ok(Some(
+            to_gray(format, buf, w, h, stride, out)
+                .map(|()| stamp)
+                .map_err(|e| format!("{}: {e}", self.name)),
+        ))
     }
 }
 
@@ -262,7 +320,7 @@ pub struct V4l2Source {
     name: String,
     /// The side-by-side image the camera converts into (reused).
     scratch: GrayImage,
-    _stop: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
 }
 
 impl V4l2Source {
@@ -295,7 +353,7 @@ impl V4l2Source {
             seq: 0,
             name,
             scratch: GrayImage::new(1, 1),
-            _stop: stop,
+            stop,
         };
         s.open_cameras()?;
         Ok(s)
@@ -312,11 +370,18 @@ impl V4l2Source {
         let c = &self.cfg;
         let devices = self.devices.as_ref();
         let open = |d: &str, w: u32| {
-            OpenCamera::open(devices, d, c.format, w, c.height, c.rate_hz).map_err(|reason| {
-                SourceError::Open {
-                    source_name: self.name.clone(),
-                    reason,
-                }
+            OpenCamera::open(
+                devices,
+                d,
+                c.format,
+                w,
+                c.height,
+                c.rate_hz,
+                self.stop.clone(),
+            )
+            .map_err(|reason| SourceError::Open {
+                source_name: self.name.clone(),
+                reason,
             })
         };
         self.cams = match &c.devices {
@@ -357,7 +422,11 @@ impl Source for V4l2Source {
             let mut both = std::mem::replace(&mut self.scratch, GrayImage::new(1, 1));
             let r = self.cams[0].read(&mut both);
             let r = match r {
-                Ok(r) => r,
+                Ok(Some(r)) => r,
+                Ok(None) => {
+                    self.scratch = both;
+                    return Ok(Next::End);
+                }
                 Err(e) => {
                     self.scratch = both;
                     return Err(self.fail(e));
@@ -385,8 +454,10 @@ impl Source for V4l2Source {
         // Alternate between the cameras until two buffers pair up.
         for k in (0..2).cycle() {
             let mut img = GrayImage::new(self.cfg.width, self.cfg.height);
-            let r = self.cams[k].read(&mut img);
-            match r.map_err(|e| self.fail(e))? {
+            let Some(r) = self.cams[k].read(&mut img).map_err(|e| self.fail(e))? else {
+                return Ok(Next::End);
+            };
+            match r {
                 Ok(time) => {
                     if let Some((l, r)) = self.pairer.push(k, Stamped { time, item: img }) {
                         self.seq += 1;

@@ -21,7 +21,7 @@ DIAG_KEYS = ["frame rate (Hz)", "latency p50 (ms)", "latency p99 (ms)", "frames 
              "frames skipped", "markers tracked", "markers total", "calibration method",
              "calibration source", "calibration residual (mm)",
              "calibration predicted error (mm)", "calibration age (s)",
-             "recalibrating"]
+             "recalibrating", "log writes dropped"]
 
 
 class Truth:

@@ -37,7 +37,7 @@ pub struct UmmrArgs {
     pub rest: Option<PathBuf>,
     /// Average the rest markers over at most this many frames (the flat designs need about
     /// 256 to pin the plate's distance against its index).
-    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::rest_frame_count)]
     pub rest_frames: usize,
     /// Use recordings whose manifests name another scene (the boards' not `checkerboard`, the
     /// rest's not `rest`).
@@ -66,7 +66,7 @@ pub struct MbscArgs {
     #[arg(long, default_value = "ours")]
     pub method: String,
     /// Average the markers over at most this many frames (more pin a flat design better).
-    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::rest_frame_count)]
     pub frames: usize,
     /// Where the rest markers fit several solutions equally well (behind a flat plate, or
     /// Palm1.0's two indices), take the one nearest this calibration file (an earlier
@@ -576,8 +576,9 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
     // Read before the minutes of calibration, so that a wrong path fails at once.
     let near = match &a.near {
         Some(p) => Some(
-            CalibrationFile::read_for(p, &cfg.id)
-                .map_err(|e| Failure::usage(anyhow!("--near: {e}")))?,
+            CalibrationFile::read_checked(p, &cfg)
+                .map_err(|e| Failure::usage(anyhow!("--near: {e}")))?
+                .0,
         ),
         None => None,
     };
