@@ -19,13 +19,14 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant, SystemTime};
 
+use gelstereo::config::daemon::DaemonConfig;
 use gelstereo::geometry::Vec3;
 use gelstereo::pipeline::output::{
     CalibrationSource, CalibrationStatus, Command, CommandReply, Health, Level, MarkerCloud,
     MarkerPoint, Output,
 };
 use gelstereo::recording::Recording;
-use gelstereo::ros::{McapRecorder, NodeNames, RosArgs, RosConfig, RosNode};
+use gelstereo::ros::{McapRecorder, NodeNames, RosArgs, RosNode};
 use tokio::signal::unix::{signal, SignalKind};
 use tokio::sync::mpsc;
 
@@ -145,6 +146,8 @@ fn cloud(
         capture: SystemTime::now(),
         points,
         contact: frame.contact,
+        stamp: None,
+        images: None,
     }
 }
 
@@ -187,10 +190,15 @@ fn main() -> ExitCode {
     };
     let rate = args.rate.unwrap_or(rec.frame_rate());
     let rig = rec.config_ref().rig;
-    let cfg = RosConfig::default();
+    // The daemon's defaults for the recording's sensor (the node's parameters describe it).
+    let daemon = DaemonConfig {
+        sensor: rec.config(),
+        ..DaemonConfig::embedded()
+    };
+    let cfg = daemon.ros.clone();
     let (tx, rx) = mpsc::channel(8);
     let mut outputs: Vec<Box<dyn Output>> = Vec::new();
-    match RosNode::new(&cfg, &args.ros, &rig, tx) {
+    match RosNode::new(&daemon, &args.ros, tx) {
         Ok(node) => outputs.push(Box::new(node)),
         Err(e) => {
             eprintln!("ros_publish: {e}");
@@ -199,7 +207,8 @@ fn main() -> ExitCode {
     }
     if let Some(path) = &args.record {
         let names = NodeNames::resolve(&cfg, &args.ros).expect("checked by RosNode::new");
-        match McapRecorder::create(path, &cfg, &names, &rig) {
+        let topics = names.topics(&args.ros).expect("checked by RosNode::new");
+        match McapRecorder::create(path, &cfg, &names, &topics, &rig) {
             Ok(r) => outputs.push(Box::new(r)),
             Err(e) => {
                 eprintln!("ros_publish: {e}");
@@ -302,6 +311,7 @@ async fn publish(
                         created: started,
                     },
                     recalibrating: false,
+                    log_writes_dropped: 0,
                     starting: false,
                 };
                 latencies.clear();

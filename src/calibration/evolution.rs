@@ -21,6 +21,8 @@ pub struct DeOptions {
     /// Mutation factor drawn uniformly in this range each generation (dithering).
     pub mutation: (f64, f64),
     pub seed: u64,
+    /// Checked once per generation.
+    pub cancel: super::Cancel,
 }
 
 impl Default for DeOptions {
@@ -33,6 +35,7 @@ impl Default for DeOptions {
             crossover: 0.9,
             mutation: (0.5, 0.9),
             seed: 1,
+            cancel: super::Cancel::default(),
         }
     }
 }
@@ -47,6 +50,8 @@ pub struct DeResult {
     pub converged: bool,
     /// Smallest and largest objective value seen in the initial population (a sample of the box).
     pub initial_range: (f64, f64),
+    /// Stopped by [`DeOptions::cancel`]: `x` is the best so far, not a converged answer.
+    pub cancelled: bool,
 }
 
 /// Minimises `f` over the box `[lower, upper]`. `f` must be pure (it runs on several threads);
@@ -97,7 +102,12 @@ where
     let mut converged = false;
     let mut generations = 0;
     let mut trials: Vec<Vec<f64>> = vec![vec![0.0; dim]; np];
+    let mut cancelled = false;
     for g in 0..opts.max_generations {
+        if opts.cancel.is_cancelled() {
+            cancelled = true;
+            break;
+        }
         generations = g + 1;
         let fm = rng.range(opts.mutation.0, opts.mutation.1);
         for (i, trial) in trials.iter_mut().enumerate() {
@@ -139,6 +149,7 @@ where
         evaluations,
         converged,
         initial_range,
+        cancelled,
     }
 }
 
@@ -202,6 +213,27 @@ mod tests {
             assert!((xi - 1.0).abs() < 1e-3, "{:?}", a.x);
         }
         assert!(a.x.iter().zip(&lo).all(|(x, l)| x >= l));
+    }
+
+    #[test]
+    fn a_cancel_ends_the_search_at_the_next_generation() {
+        let f = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>();
+        let opts = DeOptions {
+            max_generations: 10_000,
+            tol: 0.0,
+            atol: 0.0,
+            ..Default::default()
+        };
+        let cancel = opts.cancel.clone();
+        let r = minimise(f, &[-1.0; 3], &[1.0; 3], &opts, |g, _| {
+            if g == 5 {
+                cancel.cancel();
+            }
+        });
+        assert!(r.cancelled && !r.converged, "{r:?}");
+        assert!(r.generations <= 6, "{} generations", r.generations);
+        let whole = minimise(f, &[-1.0; 3], &[1.0; 3], &DeOptions::default(), |_, _| {});
+        assert!(!whole.cancelled, "{whole:?}");
     }
 
     #[test]

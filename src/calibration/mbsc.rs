@@ -17,6 +17,7 @@
 
 use super::evolution::{self, DeOptions};
 use super::polish::{self, LmOptions};
+use super::Cancel;
 use crate::config::SensorConfig;
 use crate::geometry::deviation::{basis, TERMS};
 use crate::geometry::math::{Iso3, Rot3};
@@ -64,6 +65,50 @@ pub struct MbscOptions {
     pub prior_width: f64,
     /// A calibration to refine rather than replace (ours only): see [`Anchor`].
     pub anchor: Option<Anchor>,
+    /// The residual a perfect model would leave (px: one frame's detection noise over the square
+    /// root of the frames averaged, [`crate::track::RestMarkers`]), where known. Residuals above
+    /// it are detection bias and model error, which are not independent from marker to marker:
+    /// the covariance then counts that excess as correlated over [`BIAS_NEIGHBOURS`] markers.
+    pub noise_floor_px: Option<f64>,
+    /// Ends the calibration early with [`MbscError::Cancelled`] (the daemon's shutdown); set
+    /// with [`MbscOptions::with_cancel`], which hands it to the global search and the polishes.
+    pub cancel: Cancel,
+}
+
+impl MbscOptions {
+    /// These options, cancelled by `cancel` at every stage.
+    pub fn with_cancel(mut self, cancel: &Cancel) -> Self {
+        self.cancel = cancel.clone();
+        self.de.cancel = cancel.clone();
+        self.lm.cancel = cancel.clone();
+        self
+    }
+
+    fn cancelled(&self) -> bool {
+        self.cancel.is_cancelled() || self.de.cancel.is_cancelled() || self.lm.cancel.is_cancelled()
+    }
+}
+
+/// Markers over which the residuals' excess over the noise floor (detection bias, model error)
+/// is taken as correlated: neighbouring markers are seen at nearly the same angle through the
+/// same surfaces, so their biases are alike, and a parameter that moves them together absorbs
+/// the bias as if it were one marker's error repeated. Counting the excess as independent left
+/// BioTip's shell offset at 6 reported deviations from the truth on the independent renderer's
+/// images; correlated over six neighbours, every parameter of the four designs is within 3
+/// (BENCHMARKS.md, "Independent renderer").
+pub const BIAS_NEIGHBOURS: f64 = 6.0;
+
+/// The factor on a least-squares covariance (whose noise variance is the residuals' `rms^2`) that
+/// counts the excess over the noise floor `floor` as correlated over [`BIAS_NEIGHBOURS`]
+/// markers: `(floor^2 + k (rms^2 - floor^2)) / rms^2`, 1 where the residuals are at the floor.
+pub fn bias_factor(rms_px: f64, floor_px: Option<f64>) -> f64 {
+    match floor_px {
+        Some(f) if f.is_finite() && f > 0.0 && rms_px.is_finite() && rms_px > f => {
+            let excess = rms_px * rms_px - f * f;
+            (f * f + BIAS_NEIGHBOURS * excess) / (rms_px * rms_px)
+        }
+        _ => 1.0,
+    }
 }
 
 /// An earlier calibration of the same sensor as a Gaussian prior on the design parameters: its
@@ -86,7 +131,9 @@ impl Anchor {
         cfg: &SensorConfig,
         path: &std::path::Path,
     ) -> Result<(super::CalibrationFile, Self), String> {
-        let f = super::CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+        let f = super::CalibrationFile::read_checked(path, cfg)
+            .map_err(|e| e.to_string())?
+            .0;
         let a = Self::from_file(cfg, &f).map_err(|e| format!("{}: {e}", path.display()))?;
         Ok((f, a))
     }
@@ -149,6 +196,8 @@ impl Default for MbscOptions {
             ambiguity_search: true,
             prior_width: PRIOR_WIDTH,
             anchor: None,
+            noise_floor_px: None,
+            cancel: Cancel::default(),
         }
     }
 }
@@ -217,6 +266,9 @@ pub enum MbscError {
     NoParameters,
     #[error("marker id {0} is not in the configuration's layout")]
     UnknownMarker(u32),
+    /// Stopped by [`MbscOptions::cancel`]: there is no result.
+    #[error("the calibration was cancelled")]
+    Cancelled,
 }
 
 /// How far a flat gel's pattern may sit from where the design draws it (mm): a plate tilted by
@@ -702,6 +754,15 @@ pub fn calibrate(
         }
     };
     let de = evolution::minimise(objective, &de_lo, &de_hi, &opts.de, &mut progress);
+    // Each stage below may be cut short; none of its result is then worth anything.
+    let check = || {
+        if opts.cancelled() {
+            Err(MbscError::Cancelled)
+        } else {
+            Ok(())
+        }
+    };
+    check()?;
     // The polish starts from the search's answer with its fitted placement.
     let start: Vec<f64> = match placed(&de.x) {
         Some((_, _, _, placement)) if free_placement => {
@@ -797,8 +858,10 @@ pub fn calibrate(
         let first = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
         let m = first.residuals.saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
+        check()?;
     }
     let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
+    check()?;
     if let Some(a) = anchor {
         // The anchor's basin, which the global search (blind to the anchor) may not have found.
         let from: Vec<f64> = (0..lo.len())
@@ -808,6 +871,7 @@ pub fn calibrate(
         if near.cost < lm.cost {
             lm = near;
         }
+        check()?;
     }
     // The global search ranks basins by 3D distances, the polish by reprojection: look along the
     // weak direction for other floors of the reprojection cost and report them. The cost holds
@@ -826,6 +890,7 @@ pub fn calibrate(
             AMBIGUITY_CHI2,
         );
         search_evaluations = spent;
+        check()?;
         if others.first().is_some_and(|o| o.cost < lm.cost) {
             let better = others.remove(0);
             others.push(std::mem::replace(&mut lm, better));
@@ -865,6 +930,7 @@ pub fn calibrate(
                 |p, x, o| residuals_with(p, x, o, noise, dev_noise),
                 &opts.lm,
             );
+            check()?;
             std = stage.std;
             covariance = stage.covariance;
             shell_kept = Some(stage.kept);
@@ -893,6 +959,31 @@ pub fn calibrate(
     };
     let model_at = |x: &[f64]| model_with(&params, x);
     let values = params.apply(&cfg.values, &x);
+    // The markers' own reprojection residuals at the answer: neither the prior's terms nor the
+    // penalties of markers the geometry cannot project (counted instead).
+    let (mut marker_rms, mut missed) = (None, 0usize);
+    let mut r = Vec::new();
+    if method == Method::Absolute
+        && residuals_with(&params, &x, &mut r, f64::INFINITY, f64::INFINITY)
+    {
+        let (mut sum, mut cnt) = (0.0, 0usize);
+        for side in r[r.len().saturating_sub(4 * n)..].chunks(2) {
+            if side.iter().all(|&v| v == MISS_PENALTY_PX) {
+                missed += 1;
+            } else {
+                sum += side[0] * side[0] + side[1] * side[1];
+                cnt += 2;
+            }
+        }
+        marker_rms = (cnt > 0).then(|| (sum / cnt as f64).sqrt());
+    }
+    // Residuals above the noise floor are bias, correlated between neighbouring markers.
+    let bias = bias_factor(marker_rms.unwrap_or(f64::NAN), opts.noise_floor_px);
+    let covariance = covariance * bias;
+    let std: Vec<f64> = std.iter().map(|s| s * bias.sqrt()).collect();
+    for a in &mut alternatives {
+        a.std.iter_mut().for_each(|s| *s *= bias.sqrt());
+    }
     let others: Vec<(&[f64], f64)> = alternatives
         .iter()
         .map(|a| (a.x.as_slice(), a.delta_chi2))
@@ -909,28 +1000,12 @@ pub fn calibrate(
         // In the file, so that a refined calibration says it was not from the markers alone.
         residuals.insert("anchored_parameters".into(), a.anchored() as f64);
     }
-    if method == Method::Absolute {
-        // The markers' own reprojection residuals at the answer: neither the prior's terms nor
-        // the penalties of markers the geometry cannot project (counted instead).
-        let mut r = Vec::new();
-        if residuals_with(&params, &x, &mut r, f64::INFINITY, f64::INFINITY) {
-            let marker_terms = &r[r.len().saturating_sub(4 * n)..];
-            let (mut sum, mut cnt, mut missed) = (0.0, 0usize, 0usize);
-            for m in marker_terms.chunks(4) {
-                for side in m.chunks(2) {
-                    if side.iter().all(|&v| v == MISS_PENALTY_PX) {
-                        missed += 1;
-                    } else {
-                        sum += side[0] * side[0] + side[1] * side[1];
-                        cnt += 2;
-                    }
-                }
-            }
-            if cnt > 0 {
-                residuals.insert("reprojection_rms_px".into(), (sum / cnt as f64).sqrt());
-            }
-            residuals.insert("projections_missed".into(), missed as f64);
-        }
+    if let Some(rms) = marker_rms {
+        residuals.insert("reprojection_rms_px".into(), rms);
+    }
+    residuals.insert("projections_missed".into(), missed as f64);
+    if let Some(f) = opts.noise_floor_px {
+        residuals.insert("noise_floor_px".into(), f);
     }
     // The mean 3D distance between reconstructed and predicted markers, for every method.
     if let Some((m, v)) = model_at(&x) {

@@ -2,19 +2,22 @@
 //! each block's rows are parsed, computed and formatted in parallel chunks, and the chunks are
 //! written in order before the next block is read. Memory stays bounded by the block size
 //! whatever the input's length, and a line longer than [`MAX_LINE`] is an error (so a file
-//! without newlines, such as `/dev/zero`, cannot grow the buffer).
+//! without newlines, a binary file or an endless pipe, cannot grow the buffer). The input is
+//! opened by [`limits::open_stream`]: `-` for standard input, a regular file or a pipe, never a
+//! device or a directory.
 //!
 //! Rows are as [`read_rows`] describes; numbers are written by [`push_fixed`], which gives the
 //! same text as `format!("{x:.N}")` several times faster.
 
 use super::{CliResult, Failure};
+use crate::limits::{self, MAX_CSV_VALUE};
 use anyhow::anyhow;
 use rayon::prelude::*;
 use std::io::{Read, Write};
 use std::path::Path;
 
 /// The longest line accepted, in bytes.
-pub const MAX_LINE: usize = 4096;
+pub const MAX_LINE: usize = limits::MAX_CSV_LINE_BYTES;
 /// Input bytes read per block: about 20,000-40,000 rows.
 const BLOCK: usize = 1 << 20;
 /// Lines per parallel task within a block.
@@ -22,7 +25,7 @@ const CHUNK_LINES: usize = 2048;
 
 /// One input line: nothing (blank, a comment or the header), a row with empty fields (a point
 /// `project` found no pixel for: it stays a row, so rows stay aligned through a chain of commands),
-/// or `N` finite numbers.
+/// or `N` finite numbers within [`MAX_CSV_VALUE`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Row<const N: usize> {
     Skip,
@@ -74,23 +77,32 @@ pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, Str
         Ok(()) if count != N => return Err(format!("expected {N} columns, found {count}")),
         Ok(()) => {}
     }
-    if !values.iter().all(|x| x.is_finite()) {
-        return Err("values must be finite numbers".into());
+    // NaN fails the comparison, as infinity does.
+    if !values.iter().all(|x| x.abs() <= MAX_CSV_VALUE) {
+        return Err(format!(
+            "values must be finite numbers within +-{MAX_CSV_VALUE}"
+        ));
     }
     Ok(Row::Values(values))
 }
 
-/// Opens `path` for reading (`-` is standard input).
-fn open(path: &Path) -> CliResult<Box<dyn Read>> {
-    if path == Path::new("-") {
-        return Ok(Box::new(std::io::stdin().lock()));
-    }
-    let f = std::fs::File::open(path)
-        .map_err(|e| Failure::usage(anyhow!("{}: cannot open: {e}", path.display())))?;
-    Ok(Box::new(f))
+/// An opened CSV input and its name for messages.
+pub struct Input {
+    name: String,
+    reader: Box<dyn Read>,
 }
 
-/// Streams a numeric CSV of `N` columns from `path` through `map`, writing its text to `w`.
+/// Opens `path` for [`stream`] ([`limits::open_stream`]; `-` is standard input), before anything
+/// is written, so that an input that cannot be read leaves no output behind.
+pub fn open(path: &Path) -> CliResult<Input> {
+    let name = path.display().to_string();
+    let reader = limits::open_stream(path)
+        .map_err(|e| Failure::usage(anyhow!("{name}: cannot open: {e}")))?;
+    Ok(Input { name, reader })
+}
+
+/// Streams a numeric CSV of `N` columns from `input` ([`open`]) through `map`, writing its text
+/// to `w`.
 ///
 /// The file's first line is a header unless it parses as numbers; blank lines and lines starting
 /// with `#` are skipped. `map` turns a chunk of rows into text appended to its buffer and returns
@@ -98,12 +110,14 @@ fn open(path: &Path) -> CliResult<Box<dyn Read>> {
 /// order, while the text is written in the input's order. Returns the number of rows and the sum
 /// of the counts. An error names the file and line; the rows before it have been written.
 pub fn stream<const N: usize, W: Write + ?Sized>(
-    path: &Path,
+    input: Input,
     w: &mut W,
     map: impl Fn(&[Row<N>], &mut Vec<u8>) -> usize + Sync,
 ) -> CliResult<(usize, usize)> {
-    let name = path.display().to_string();
-    let mut input = open(path)?;
+    let Input {
+        name,
+        reader: mut input,
+    } = input;
     // buf[..filled] is read and not yet processed; it starts with a whole line.
     let mut buf = vec![0u8; BLOCK + MAX_LINE];
     let mut filled = 0;
@@ -341,9 +355,16 @@ mod tests {
             parse_line::<2>("1,2,3", false),
             Err("expected 2 columns, found 3".to_string())
         );
+        for bad in ["1,inf", "1,NaN", "1e300,2", "1,-1000000.5"] {
+            assert_eq!(
+                parse_line::<2>(bad, false),
+                Err("values must be finite numbers within +-1000000".to_string()),
+                "{bad}"
+            );
+        }
         assert_eq!(
-            parse_line::<2>("1,inf", false),
-            Err("values must be finite numbers".to_string())
+            parse_line::<2>("1000000,-1e6", false),
+            Ok(Row::Values([1e6, -1e6]))
         );
     }
 
@@ -356,7 +377,7 @@ mod tests {
         ));
         std::fs::write(&p, text).unwrap();
         let mut out = Vec::new();
-        let r = stream::<2, _>(&p, &mut out, |rows, o| {
+        let r = stream::<2, _>(open(&p).unwrap(), &mut out, |rows, o| {
             let mut empty = 0;
             for r in rows {
                 match r {

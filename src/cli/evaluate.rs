@@ -41,7 +41,7 @@ pub struct EvaluateArgs {
     #[arg(long)]
     pub rest: Option<PathBuf>,
     /// Average the rest markers over at most this many frames.
-    #[arg(long, default_value_t = 256, value_parser = crate::cli::frame_count)]
+    #[arg(long, default_value_t = 256, value_parser = crate::cli::rest_frame_count)]
     pub rest_frames: usize,
     /// In-air checkerboard recording: TTM with cameras calibrated from it (default: the
     /// configuration's in-air cameras).
@@ -120,7 +120,7 @@ const BUILT_IN_ROWS: [&str; 10] = [
 /// The `--calibration NAME=FILE` arguments, read: each name its own row, each file this sensor's.
 fn calibration_args(
     specs: &[String],
-    sensor_id: &str,
+    cfg: &crate::config::SensorConfig,
 ) -> CliResult<Vec<(String, String, CalibrationFile)>> {
     let mut out: Vec<(String, String, CalibrationFile)> = Vec::new();
     for spec in specs {
@@ -139,7 +139,9 @@ fn calibration_args(
                 "--calibration `{spec}`: the name `{name}` is given twice"
             )));
         }
-        let f = CalibrationFile::read_for(Path::new(file), sensor_id).map_err(Failure::usage)?;
+        let f = CalibrationFile::read_checked(Path::new(file), cfg)
+            .map_err(Failure::usage)?
+            .0;
         out.push((name.to_string(), file.to_string(), f));
     }
     Ok(out)
@@ -160,7 +162,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let rec = open(&a.recording)?;
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
     // Checked before the minutes of detection and calibration.
-    let extra = calibration_args(&a.calibrations, &cfg.id)?;
+    let extra = calibration_args(&a.calibrations, &cfg)?;
     let (samples, missed) = probe_samples(&rec)?;
     if samples.is_empty() {
         return Err(Failure::usage(anyhow!(
@@ -260,7 +262,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     match &rest_obs {
         Some(rest) => {
             for m in [Method::Paper, Method::Absolute] {
-                let o = run_mbsc(&cfg, &rest.observations, m, a.seed, None)?;
+                let o = run_mbsc(&cfg, rest, m, a.seed, None)?;
                 eprintln!("{}: {:.2} s", m.name(), o.seconds);
                 models.push((m.name().into(), model_at(&cfg, &o.values, m.name())?));
                 // A second solution that fits the rest markers as well gets its own row: the
@@ -405,7 +407,11 @@ fn self_checks(
     truth: Option<&crate::sensor::Values>,
 ) -> Vec<SelfCheck> {
     use crate::calibration::predict;
-    let oracle = methods.iter().find(|m| m.name == "oracle");
+    // The oracle's errors and their pixels, once for every calibration.
+    let oracle = methods
+        .iter()
+        .find(|m| m.name == "oracle")
+        .map(|or| oracle_samples(samples, or));
     let nd = cfg.parameterisation.len();
     outcomes
         .iter()
@@ -415,14 +421,9 @@ fn self_checks(
                 .iter()
                 .find(|m| &m.name == name)
                 .map(|m| m.summary().mede);
-            let predicted_mede = oracle.and_then(|or| {
-                let (px, err): (Vec<_>, Vec<_>) = samples
-                    .iter()
-                    .zip(&or.errors)
-                    .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
-                    .unzip();
+            let predicted_mede = oracle.as_ref().and_then(|(px, err)| {
                 let x = o.x.get(..nd)?;
-                predict::predicted_mede(cfg, &cfg.parameterisation, x, &o.covariance, &px, &err)
+                predict::predicted_mede(cfg, &cfg.parameterisation, x, &o.covariance, px, err)
             });
             let worst = truth.and_then(|t| {
                 cfg.parameterisation
@@ -474,12 +475,7 @@ fn bound_check(
         .ok()?
         .view((0, 0), (nd, nd))
         .into_owned();
-    let oracle = methods.iter().find(|m| m.name == "oracle")?;
-    let (px, err): (Vec<_>, Vec<_>) = samples
-        .iter()
-        .zip(&oracle.errors)
-        .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
-        .unzip();
+    let (px, err) = oracle_samples(samples, methods.iter().find(|m| m.name == "oracle")?);
     let mede = predict::predicted_mede(cfg, &cfg.parameterisation, &x, &cov, &px, &err)?;
     let points = predict::gel_points(cfg, &values);
     let p = predict::predicted_error(cfg, &values, &cfg.parameterisation, &x, &cov, 0.0, &points);
@@ -491,6 +487,19 @@ fn bound_check(
         worst_parameter: None,
         worst_z: None,
     })
+}
+
+/// The probe samples the oracle reconstructs: their pixels and the oracle's error there (the
+/// probe's detection error, which a calibration's predicted MEDE adds its own error to).
+fn oracle_samples(
+    samples: &[crate::eval::ProbeSample],
+    oracle: &MethodErrors,
+) -> (Vec<[f64; 4]>, Vec<crate::geometry::Vec3>) {
+    samples
+        .iter()
+        .zip(&oracle.errors)
+        .filter_map(|(s, e)| e.map(|e| (s.pixels, e)))
+        .unzip()
 }
 
 fn self_check_table(rows: &[SelfCheck]) -> String {

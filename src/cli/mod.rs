@@ -19,10 +19,41 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// `--version`: the crate's version, the commit, the ROS 2 distribution and the features.
+pub fn version() -> &'static str {
+    static TEXT: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    TEXT.get_or_init(|| {
+        #[cfg(feature = "ros")]
+        let ros = format!("ROS 2 {}", crate::ros::distribution());
+        #[cfg(not(feature = "ros"))]
+        let ros = "no ROS 2 node (MCAP recording only)".to_string();
+        let features: Vec<&str> = [
+            ("ros-humble", cfg!(feature = "ros-humble")),
+            ("ros-iron", cfg!(feature = "ros-iron")),
+            ("ros-jazzy", cfg!(feature = "ros-jazzy")),
+            ("ros-kilted", cfg!(feature = "ros-kilted")),
+            ("v4l2", cfg!(feature = "v4l2")),
+        ]
+        .into_iter()
+        .filter_map(|(f, on)| on.then_some(f))
+        .collect();
+        format!(
+            "{} (commit {}, {ros}, features: {})",
+            env!("CARGO_PKG_VERSION"),
+            env!("GELSTEREO_COMMIT"),
+            if features.is_empty() {
+                "none".to_string()
+            } else {
+                features.join(" ")
+            }
+        )
+    })
+}
+
 #[derive(Parser, Debug)]
 #[command(
     name = "gelstereo",
-    version,
+    version = version(),
     about = "Calibrated 3D tactile point clouds from GelStereo-type sensors"
 )]
 pub struct Cli {
@@ -117,14 +148,9 @@ impl SensorArgs {
     pub fn values(&self, cfg: &SensorConfig) -> CliResult<Values> {
         match &self.calibration {
             None => Ok(cfg.values.clone()),
-            Some(p) => {
-                let f = CalibrationFile::read_for(p, &cfg.id).map_err(Failure::usage)?;
-                let mut v = cfg.values.clone();
-                for (k, x) in f.values.iter() {
-                    v.set(k, *x);
-                }
-                Ok(v)
-            }
+            Some(p) => Ok(CalibrationFile::read_checked(p, cfg)
+                .map_err(Failure::usage)?
+                .1),
         }
     }
 
@@ -154,6 +180,17 @@ pub(crate) fn frame_count(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A count of rest frames to average, 1 to [`crate::limits::MAX_REST_FRAMES`] (clap's parser for
+/// `--frames`, `--rest-frames`): every frame is held until the average, each costing memory per
+/// marker.
+pub(crate) fn rest_frame_count(s: &str) -> Result<usize, String> {
+    let max = crate::limits::MAX_REST_FRAMES;
+    match frame_count(s)? {
+        n if n > max => Err(format!("{n} is more than {max}")),
+        n => Ok(n),
+    }
+}
+
 /// The configuration's TOML text: the file's, or the built-in one's (the same rule as
 /// [`SensorConfig::load_or_builtin`]: a file of that name wins).
 pub(crate) fn config_text(arg: &str) -> CliResult<String> {
@@ -170,18 +207,51 @@ pub(crate) fn config_text(arg: &str) -> CliResult<String> {
             return Ok(t.to_string());
         }
     }
-    std::fs::read_to_string(p)
+    crate::limits::read_to_string(p, crate::limits::MAX_CONFIG_BYTES)
         .map_err(|e| Failure::usage(anyhow::anyhow!("{}: cannot read: {e}", p.display())))
 }
 
+/// The stderr log's filter, which `--ros-args --log-level` and `--disable-stdout-logs` change
+/// once the daemon has read them.
+type LogReload =
+    tracing_subscriber::reload::Handle<tracing_subscriber::EnvFilter, tracing_subscriber::Registry>;
+static LOG_FILTER: std::sync::OnceLock<(LogReload, String)> = std::sync::OnceLock::new();
+
 fn init_logging(filter: &str) {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
     let filter = std::env::var("RUST_LOG").unwrap_or_else(|_| filter.to_string());
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::new(filter))
+    let (reloadable, handle) =
+        tracing_subscriber::reload::Layer::new(tracing_subscriber::EnvFilter::new(&filter));
+    let stderr = tracing_subscriber::fmt::layer()
         // Colour only for a person at a terminal, not in journald or a test's captured stderr.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .with_writer(std::io::stderr)
-        .try_init();
+        .with_writer(|| crate::pipeline::log::LogWriter)
+        .log_internal_errors(false)
+        .with_filter(reloadable);
+    let registry = tracing_subscriber::registry().with(stderr);
+    // Records for /rosout (forwarded only once a node is attached; never the DDS stack's).
+    #[cfg(feature = "ros")]
+    let registry = registry.with(crate::ros::rosout::RosoutLayer.with_filter(
+        tracing_subscriber::EnvFilter::new("info,rustdds=off,ros2_client=off"),
+    ));
+    let _ = registry.try_init();
+    let _ = LOG_FILTER.set((handle, filter));
+}
+
+/// Applies `--ros-args --log-level` (our targets at that level) and `--disable-stdout-logs`
+/// to the stderr log.
+pub(crate) fn set_log_level(level: Option<&str>, stdout: bool) {
+    let Some((handle, base)) = LOG_FILTER.get() else {
+        return;
+    };
+    let text = match (stdout, level) {
+        (false, _) => "off".to_string(),
+        (true, Some(l)) => format!("{base},gelstereo={l}"),
+        (true, None) => return,
+    };
+    let _ = handle.reload(tracing_subscriber::EnvFilter::new(text));
 }
 
 /// The error and its causes, leaving out a cause whose text the message already contains (our
@@ -216,12 +286,36 @@ fn broken_pipe(e: &anyhow::Error) -> bool {
     })
 }
 
+/// Holds (`true`) or releases SIGTERM and SIGINT for this thread, and for the threads it starts
+/// while they are held. The daemon holds them from its first statement until its handlers are in
+/// place ([`run::run`]), so that a stop however early is a drain and exit 0, not a death by
+/// signal; a signal that came meanwhile is delivered on release (to the handler, or, for the
+/// other commands, which release them at once, with its default action).
+pub(crate) fn hold_stop_signals(hold: bool) {
+    // SAFETY: sigemptyset/sigaddset on a local set, then pthread_sigmask of this thread with a
+    // valid set and no old-set pointer.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGTERM);
+        libc::sigaddset(&mut set, libc::SIGINT);
+        let how = if hold {
+            libc::SIG_BLOCK
+        } else {
+            libc::SIG_UNBLOCK
+        };
+        libc::pthread_sigmask(how, &set, std::ptr::null_mut());
+    }
+}
+
 /// Entry point of the binary.
 pub fn main() -> ExitCode {
+    hold_stop_signals(true);
     let inherited_sigpipe = default_sigpipe();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
+            hold_stop_signals(false);
             let _ = e.print();
             return if e.use_stderr() {
                 ExitCode::from(2)
@@ -230,6 +324,9 @@ pub fn main() -> ExitCode {
             };
         }
     };
+    if !matches!(cli.command, Command::Run(_)) {
+        hold_stop_signals(false);
+    }
     if matches!(cli.command, Command::Run(_)) {
         // The daemon keeps SIGPIPE ignored: under systemd a restarted journald closes its stdout
         // stream, which must not kill it (systemd's IgnoreSIGPIPE has the same intent).
@@ -254,7 +351,7 @@ pub fn main() -> ExitCode {
         // The reader went away (only seen by the daemon, which ignores SIGPIPE): nothing to say.
         Err(f) if broken_pipe(&f.error) => ExitCode::from(f.code),
         Err(f) => {
-            eprintln!("error: {}", error_text(&f.error));
+            crate::pipeline::log::print_err(&format!("error: {}", error_text(&f.error)));
             ExitCode::from(f.code)
         }
     }

@@ -67,9 +67,10 @@ pub fn reconstruct(a: ReconstructArgs) -> CliResult {
         Method::Rsrt => model,
         Method::Ttm => model.without_refraction(),
     };
+    let input = csv::open(&a.pixels)?;
     let mut w = output(&a.output)?;
     writeln!(w, "x,y,z,gap")?;
-    let (rows, missing) = csv::stream::<4, _>(&a.pixels, &mut w, |chunk, text| {
+    let (rows, missing) = csv::stream::<4, _>(input, &mut w, |chunk, text| {
         let pixels: Vec<PixelPair> = chunk
             .iter()
             .map(|r| match r {
@@ -110,9 +111,10 @@ pub fn reconstruct(a: ReconstructArgs) -> CliResult {
 /// `project`: streamed like [`reconstruct`].
 pub fn project(a: ProjectArgs) -> CliResult {
     let (_cfg, model) = a.sensor.load_model()?;
+    let input = csv::open(&a.points)?;
     let mut w = output(&a.output)?;
     writeln!(w, "ul,vl,ur,vr")?;
-    let (total, unseen) = csv::stream::<3, _>(&a.points, &mut w, |chunk, text| {
+    let (total, unseen) = csv::stream::<3, _>(input, &mut w, |chunk, text| {
         text.reserve(chunk.len() * 64);
         let mut unseen = 0;
         let pixel = |text: &mut Vec<u8>, p: Option<Vec2>| {

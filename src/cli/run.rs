@@ -33,6 +33,11 @@ pub struct RunArgs {
     /// Replay in a loop.
     #[arg(long = "loop")]
     pub looped: bool,
+    /// Header stamps of a replay: `recorded` (the recording's own time stamps, counted from
+    /// 1970-01-01; the default with --fast) or `now` (when each frame is read; the default in
+    /// real time).
+    #[arg(long, value_parser = ["recorded", "now"])]
+    pub stamps: Option<String>,
     /// Calibration file (default: the state directory's `<sensor id>.json`).
     #[arg(long)]
     pub calibration: Option<PathBuf>,
@@ -48,6 +53,10 @@ pub struct RunArgs {
     /// Do not start the ROS 2 node (publish to the log, and to `--record`, only).
     #[arg(long)]
     pub no_ros: bool,
+    /// Print the documented example configuration (config/daemon.toml: every key with its
+    /// default and range) and exit.
+    #[arg(long, exclusive = true)]
+    pub print_config: bool,
     /// The recording directory for `--source replay`.
     pub dir: Option<PathBuf>,
     /// ROS 2 arguments as launch passes them (`--ros-args -r __ns:=/left -r __node:=tip`);
@@ -59,13 +68,45 @@ pub struct RunArgs {
 #[derive(clap::Args, Debug)]
 pub struct DevicesArgs {}
 
-/// The configuration from the file (or the embedded default) and the overrides; exit code 2 on any
-/// problem, naming the file and key.
+/// The `--ros-args` sections of the command line (clap takes `--ros-args` itself; RosArgs
+/// parses whole `--ros-args ...` sections).
+fn ros_args_of(args: &RunArgs) -> Vec<String> {
+    match &args.ros_args {
+        Some(tail) => std::iter::once("--ros-args".to_string())
+            .chain(tail.iter().cloned())
+            .collect(),
+        None => Vec::new(),
+    }
+}
+
+/// The configuration: the file (or the embedded default), then the ROS parameters of
+/// `--ros-args` (`--params-file`, `-p`; see `ros::params`), then this command's flags; exit code
+/// 2 on any problem, naming the file (or parameter) and key.
 pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
-    let (mut raw, path) = match &args.config {
-        Some(p) => (RawDaemonConfig::load(p).map_err(Failure::usage)?, p.clone()),
-        None => (RawDaemonConfig::default(), PathBuf::from(EMBEDDED)),
+    let ros = crate::ros::RosArgs::parse(&ros_args_of(args)).map_err(Failure::usage)?;
+    let (text, path) = match &args.config {
+        Some(p) => (
+            crate::config::error::ConfigError::read_text(p)
+                .map_err(|e| Failure::usage(config_hint(e, p)))?,
+            p.clone(),
+        ),
+        None => (String::new(), PathBuf::from(EMBEDDED)),
     };
+    let mut table: toml::Table = toml::from_str(&text)
+        .map_err(|e| Failure::usage(crate::config::error::ConfigError::toml(&path, &text, &e)))?;
+    // The node's names decide which parameter-file sections are ours.
+    let raw_ros = RawDaemonConfig::from_toml(&text, &path)
+        .map_err(Failure::usage)?
+        .ros;
+    let names = crate::ros::NodeNames::resolve(&raw_ros, &ros).map_err(Failure::usage)?;
+    let overrides = crate::ros::params::overrides(&ros, &names).map_err(Failure::usage)?;
+    let (_, origins) = crate::ros::params::apply(&mut table, &overrides).map_err(Failure::usage)?;
+    let mut raw: RawDaemonConfig = toml::Value::Table(table).try_into().map_err(|e| {
+        Failure::usage(anyhow!(
+            "{}: with the ROS parameters of --ros-args: {e}",
+            path.display()
+        ))
+    })?;
     match (args.source.as_deref(), &args.dir) {
         (Some("replay"), Some(dir)) => {
             // The directory came from the command line: say so, not "<embedded default>".
@@ -80,6 +121,10 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
                     }
                 )));
             }
+            // Its problems are the argument's, not the configuration file's `source.path`.
+            if let Err(e) = crate::recording::Recording::open(dir) {
+                return Err(Failure::usage(anyhow!("--source replay: {e}")));
+            }
             // Keys of the old kind would be "does not apply"; a new source starts clean.
             raw.source = crate::config::daemon::RawSource {
                 kind: Some("replay".into()),
@@ -89,7 +134,13 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
         }
         (Some("replay"), None) => {
             return Err(Failure::usage(anyhow!(
-                "--source replay needs a recording directory"
+                "--source replay needs a recording directory{}",
+                if args.ros_args.as_ref().is_some_and(|a| !a.is_empty()) {
+                    " (everything after --ros-args goes to ROS: give the directory before \
+                     --ros-args)"
+                } else {
+                    ""
+                }
             )))
         }
         (Some("sim"), None) => {
@@ -118,11 +169,14 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
         }
         (None, None) => {}
     }
-    if args.fast || args.looped {
+    if args.fast || args.looped || args.stamps.is_some() {
         if raw.source.kind.as_deref() != Some("replay") {
             return Err(Failure::usage(anyhow!(
-                "--fast and --loop apply to a replay source"
+                "--fast, --loop and --stamps apply to a replay source"
             )));
+        }
+        if let Some(st) = &args.stamps {
+            raw.source.stamps = Some(st.clone());
         }
         if args.fast {
             raw.source.pace = Some("fast".into());
@@ -146,8 +200,51 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     if args.no_ros {
         raw.ros.enabled = false;
     }
-    DaemonConfig::validate(raw, &path).map_err(Failure::usage)
+    DaemonConfig::validate(raw, &path).map_err(|e| Failure::usage(with_origins(e, &origins)))
 }
+
+/// A configuration error whose keys were set by ROS parameters says so, naming where.
+fn with_origins(
+    e: crate::config::error::ConfigError,
+    origins: &[(String, String)],
+) -> crate::config::error::ConfigError {
+    match e {
+        crate::config::error::ConfigError::Invalid { file, problems } => {
+            let problems = problems
+                .into_iter()
+                .map(|mut p| {
+                    if let Some((_, o)) = origins.iter().rev().find(|(k, _)| *k == p.key) {
+                        p.reason = format!("{} (set by {o})", p.reason);
+                    }
+                    p
+                })
+                .collect();
+            crate::config::error::ConfigError::Invalid { file, problems }
+        }
+        other => other,
+    }
+}
+
+/// A daemon configuration that cannot be found: `config/daemon.toml` is README's example, which
+/// exists only in a checkout; say where else the documented example comes from.
+fn config_hint(e: crate::config::ConfigError, p: &Path) -> anyhow::Error {
+    match &e {
+        crate::config::ConfigError::Read { source, .. }
+            if source.kind() == std::io::ErrorKind::NotFound =>
+        {
+            anyhow!(
+                "{e} ({} is not there; `config/daemon.toml` is the example in a gelstereo \
+                 checkout: `gelstereo run --print-config > daemon.toml` writes the same documented \
+                 example, and `gelstereo run` without --config runs the embedded default)",
+                p.display()
+            )
+        }
+        _ => e.into(),
+    }
+}
+
+/// The documented example configuration (`config/daemon.toml`), built in.
+pub const EXAMPLE_CONFIG: &str = include_str!("../../config/daemon.toml");
 
 /// A replayed recording made with another sensor than the configured one: its markers may still
 /// be "identified", wrongly, and the clouds would mislead without a word.
@@ -234,16 +331,41 @@ pub fn build_outputs(
     ros_args: &[String],
 ) -> CliResult<Vec<Box<dyn Output>>> {
     let mut outputs: Vec<Box<dyn Output>> = vec![Box::new(LogOutput::new())];
-    if let Some(n) = Notifier::from_env() {
-        outputs.push(Box::new(n));
-    }
     // Parsed even when ROS is off, so a launch file's mistake is an error, not silently ignored.
     let args = crate::ros::RosArgs::parse(ros_args).map_err(Failure::usage)?;
+    let names = crate::ros::NodeNames::resolve(&cfg.ros, &args).map_err(Failure::usage)?;
+    // Remaps that match none of the node's names are refused even without a node; the
+    // recording uses the remapped names.
+    let topics = names.topics(&args).map_err(Failure::usage)?;
+    if let Some(logger) = args
+        .logger_levels
+        .iter()
+        .map(|(l, _)| l)
+        .find(|l| **l != names.logger_name() && **l != names.node)
+    {
+        return Err(Failure::usage(anyhow!(
+            "--ros-args --log-level {logger}:=...: no logger of that name (this node's is {})",
+            names.logger_name()
+        )));
+    }
+    let level = args
+        .logger_levels
+        .last()
+        .map(|(_, l)| *l)
+        .or(args.log_level);
+    super::set_log_level(level.map(|l| l.tracing()), args.stdout != Some(false));
     let rig = &cfg.sensor.rig;
     #[cfg(feature = "ros")]
     if cfg.ros.enabled {
-        let node = crate::ros::RosNode::new(&cfg.ros, &args, rig, cmd_tx.clone())
-            .map_err(|e| anyhow!("ROS 2 node: {e}"))?;
+        let args = crate::ros::RosArgs {
+            log_level: level,
+            ..args.clone()
+        };
+        let node = crate::ros::RosNode::new(cfg, &args, cmd_tx.clone()).map_err(|e| match e {
+            crate::ros::RosError::Dds(_) => Failure::from(anyhow!("ROS 2 node: {e}")),
+            // Names, remaps, parameters and the environment are the user's to fix.
+            _ => Failure::usage(anyhow!("ROS 2 node: {e}")),
+        })?;
         outputs.push(Box::new(node));
     }
     #[cfg(not(feature = "ros"))]
@@ -252,48 +374,56 @@ pub fn build_outputs(
         tracing::warn!("built without the `ros` feature: publishing to the log only");
     }
     if let Some(p) = &cfg.record {
-        let names = crate::ros::NodeNames::resolve(&cfg.ros, &args)
-            .map_err(|e| Failure::usage(anyhow!("{e}")))?;
-        let rec = crate::ros::McapRecorder::create(p, &cfg.ros, &names, rig)
+        let rec = crate::ros::McapRecorder::create(p, &cfg.ros, &names, &topics, rig)
             .map_err(|e| anyhow!("{e}"))?;
         outputs.push(Box::new(rec));
     }
     // ---- end of the ROS 2 and MCAP outputs ----
+    // Last, so that READY=1 follows the first cloud's publication by every other output.
+    if let Some(n) = Notifier::from_env() {
+        outputs.push(Box::new(n));
+    }
     Ok(outputs)
 }
 
 pub fn run(args: RunArgs) -> CliResult {
-    let cfg = load_config(&args)?;
-    warn_if_other_sensor(&cfg);
-    refuse_another_sensors_calibration(&cfg)?;
-    // clap takes `--ros-args` itself; RosArgs parses whole `--ros-args ...` sections.
-    let ros_args: Vec<String> = match &args.ros_args {
-        Some(tail) => std::iter::once("--ros-args".to_string())
-            .chain(tail.iter().cloned())
-            .collect(),
-        None => Vec::new(),
-    };
-    let (cmd_tx, cmd_rx) = mpsc::channel(16);
-    let outputs = build_outputs(&cfg, &cmd_tx, &ros_args)?;
+    if args.print_config {
+        super::hold_stop_signals(false);
+        use std::io::Write;
+        std::io::stdout().write_all(EXAMPLE_CONFIG.as_bytes())?;
+        return Ok(());
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()
         .map_err(|e| anyhow!("cannot start the async runtime: {e}"))?;
-    let summary = rt.block_on(async move {
+    // The handlers come first: from here on a SIGTERM or SIGINT, however early (reading the
+    // configuration, starting ROS), is held and drains the pipeline as soon as it runs, exit 0.
+    // One that came before them (SIGTERM and SIGINT are held from main's first statement) is
+    // delivered to them when released.
+    let (mut term, mut int) = {
         use tokio::signal::unix::{signal, SignalKind};
-        // Installed before the pipeline starts, so an early SIGTERM drains instead of killing.
-        let (mut term, mut int) = match (
+        let _in_runtime = rt.enter();
+        let handlers = match (
             signal(SignalKind::terminate()),
             signal(SignalKind::interrupt()),
         ) {
             (Ok(t), Ok(i)) => (t, i),
             (Err(e), _) | (_, Err(e)) => {
-                return Err(PipelineError::Internal(format!(
-                    "cannot handle SIGTERM/SIGINT: {e}"
-                )))
+                return Err(Failure::from(anyhow!("cannot handle SIGTERM/SIGINT: {e}")))
             }
         };
+        super::hold_stop_signals(false);
+        handlers
+    };
+    let cfg = load_config(&args)?;
+    warn_if_other_sensor(&cfg);
+    refuse_another_sensors_calibration(&cfg)?;
+    let ros_args = ros_args_of(&args);
+    let (cmd_tx, cmd_rx) = mpsc::channel(16);
+    let outputs = build_outputs(&cfg, &cmd_tx, &ros_args)?;
+    let summary = rt.block_on(async move {
         let shutdown = async move {
             tokio::select! {
                 _ = int.recv() => tracing::info!("SIGINT"),
@@ -305,6 +435,8 @@ pub fn run(args: RunArgs) -> CliResult {
         drop(cmd_tx);
         r
     });
+    // A thread the drain gave up on must not hold the exit (the runtime would wait for it).
+    rt.shutdown_timeout(Duration::from_millis(100));
     match summary {
         Ok(s) if s.source_ended && s.frames_published == 0 => {
             // A robot stack waiting for clouds must see that none will come, and why.
@@ -320,7 +452,7 @@ pub fn run(args: RunArgs) -> CliResult {
             )))
         }
         Ok(s) => {
-            eprintln!(
+            crate::pipeline::log::print_err(&format!(
                 "{} frames captured, {} published, {} dropped, {} skipped; calibration {} ({})",
                 s.frames_captured,
                 s.frames_published,
@@ -328,7 +460,7 @@ pub fn run(args: RunArgs) -> CliResult {
                 s.frames_skipped,
                 s.calibration.method,
                 source_text(s.calibration.source)
-            );
+            ));
             Ok(())
         }
         Err(e @ PipelineError::Setup(_)) => Err(Failure::usage(e)),
@@ -372,9 +504,10 @@ fn send_notify(addr: &str, state: &str) -> std::io::Result<()> {
     Ok(())
 }
 
-/// systemd notification as an output: READY=1 with the first health snapshot (the pipeline is
-/// up), then STATUS= and WATCHDOG=1 with each (about 1 Hz, so `WatchdogSec=` must be at least
-/// 2 s); a pipeline that stops publishing health stops feeding the watchdog.
+/// systemd notification as an output: READY=1 with the first published cloud (the start-up
+/// calibration has finished, and a cloud exists for units ordered after ours), STATUS= and
+/// WATCHDOG=1 with each health snapshot (about 1 Hz, so `WatchdogSec=` must be at least 2 s);
+/// a pipeline that stops publishing health stops feeding the watchdog.
 pub struct Notifier {
     /// `NOTIFY_SOCKET`.
     addr: String,
@@ -412,15 +545,15 @@ impl Notifier {
 impl Output for Notifier {
     fn publish_cloud(&mut self, cloud: &MarkerCloud) -> Result<(), OutputError> {
         self.contact = cloud.contact;
+        if !self.ready {
+            self.ready = true;
+            let _ = send_notify(&self.addr, "READY=1\nSTATUS=publishing");
+        }
         Ok(())
     }
 
     fn publish_health(&mut self, h: &Health) -> Result<(), OutputError> {
         let mut msg = String::new();
-        if !self.ready {
-            msg.push_str("READY=1\n");
-            self.ready = true;
-        }
         if let Some(every) = self.watchdog {
             // Health comes about once a second; ping at least every half watchdog period.
             if self
@@ -470,6 +603,7 @@ mod tests {
                 created: std::time::SystemTime::now(),
             },
             recalibrating: false,
+            log_writes_dropped: 0,
             starting: false,
         }
     }
@@ -495,12 +629,22 @@ mod tests {
             last_ping: None,
             contact: false,
         };
+        // Health during the start-up is a status, not readiness.
         n.publish_health(&health()).unwrap();
         let first = recv(&sock);
-        assert!(
-            first.starts_with("READY=1\nWATCHDOG=1\nSTATUS=30.0 fps"),
-            "{first}"
-        );
+        assert!(first.starts_with("WATCHDOG=1\nSTATUS=30.0 fps"), "{first}");
+        // READY=1 comes with the first published cloud, once.
+        let cloud = MarkerCloud {
+            seq: 0,
+            capture: std::time::SystemTime::now(),
+            points: vec![],
+            contact: false,
+            stamp: None,
+            images: None,
+        };
+        n.publish_cloud(&cloud).unwrap();
+        assert_eq!(recv(&sock), "READY=1\nSTATUS=publishing");
+        n.publish_cloud(&cloud).unwrap();
         n.publish_health(&health()).unwrap();
         let second = recv(&sock);
         // A half period below the health interval: every snapshot pings.

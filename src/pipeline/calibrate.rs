@@ -6,7 +6,7 @@
 
 use crate::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
 use crate::calibration::predict::{self, PredictedError};
-use crate::calibration::CalibrationFile;
+use crate::calibration::{CalibrationFile, Cancel};
 use crate::config::daemon::QualityGate;
 use crate::config::SensorConfig;
 use crate::geometry::StereoModel;
@@ -28,17 +28,22 @@ pub struct Active {
 /// (mu1, mu2, d) is barely seen by the markers, and without the prior it runs into a bound,
 /// where the gate would reject the calibration for a pinned parameter.
 /// With an `anchor` (the daemon's `[startup] reference`) it refines that calibration.
+/// `cancel` ends it early (the daemon's shutdown) with [`mbsc::MbscError::Cancelled`].
 pub fn self_calibrate(
     cfg: &SensorConfig,
     obs: &[Observation],
+    noise_floor_px: Option<f64>,
     anchor: Option<&mbsc::Anchor>,
-) -> Result<Outcome, String> {
+    cancel: &Cancel,
+) -> Result<Outcome, mbsc::MbscError> {
     let opts = MbscOptions {
         prior: true,
         anchor: anchor.cloned(),
+        noise_floor_px,
         ..MbscOptions::default()
-    };
-    mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {}).map_err(|e| e.to_string())
+    }
+    .with_cancel(cancel);
+    mbsc::calibrate(cfg, obs, Method::Absolute, &opts, |_, _| {})
 }
 
 /// What the gate makes of a self-calibration.
@@ -47,8 +52,8 @@ pub enum Verdict {
     /// Good: used and saved.
     Pass,
     /// It fits the rest markers, but its predicted error is above the gate's (or a parameter is
-    /// pinned at a bound): used only where it still predicts better than the fallback, and not
-    /// saved as the last good calibration.
+    /// pinned at a bound): used (and saved) only where it still predicts better than the
+    /// fallback.
     Doubtful(String),
     /// It does not describe the markers (too few, residuals far above the noise floor): never
     /// used.
@@ -87,11 +92,7 @@ fn within(x: f64, max: f64) -> bool {
 /// its bound. Per-parameter deviations are not judged alone: a direction the markers cannot see
 /// that moves no point is harmless, one that moves points in depth shows in the prediction.
 pub fn judge(cfg: &SensorConfig, o: Outcome, rest: &RestMarkers, gate: &QualityGate) -> Judged {
-    let noise_floor_px = if rest.frames > 1 && rest.noise_px > 0.0 {
-        rest.noise_px / (rest.frames as f64).sqrt()
-    } else {
-        f64::NAN
-    };
+    let noise_floor_px = rest.noise_floor_px().unwrap_or(f64::NAN);
     let predicted = predict::of_outcome(cfg, &o, rest.noise_px);
     let verdict = verdict(&o, predicted.as_ref(), noise_floor_px, gate);
     Judged {
@@ -371,7 +372,7 @@ pub fn last_good_file(
     cfg: &SensorConfig,
     path: &Path,
 ) -> Result<(Active, CalibrationFile), String> {
-    let f = CalibrationFile::read_for(path, &cfg.id).map_err(|e| e.to_string())?;
+    let (f, values) = CalibrationFile::read_checked(path, cfg).map_err(|e| e.to_string())?;
     let mut status = file_status(
         path,
         &f.method,
@@ -379,7 +380,7 @@ pub fn last_good_file(
         CalibrationSource::LastGood,
     );
     status.predicted_error_mm = f.predicted_calibration_mm();
-    let a = active(cfg, &f.values, status).map_err(|e| format!("{}: {e}", path.display()))?;
+    let a = active(cfg, &values, status).map_err(|e| format!("{}: {e}", path.display()))?;
     Ok((a, f))
 }
 

@@ -1,9 +1,53 @@
-//! An output that logs one line per health snapshot (about once a second), so a daemon without ROS
-//! still shows that it is alive: frame rate, markers, latency, drops, calibration.
+//! The log: an output that logs one line per health snapshot (about once a second), so a daemon
+//! without ROS still shows that it is alive (frame rate, markers, latency, drops, calibration),
+//! and the writer every log line goes through ([`LogWriter`]), which never fails.
 
 use super::output::{
     CalibrationSource, CalibrationStatus, Health, Level, MarkerCloud, Output, OutputError,
 };
+
+/// Log writes that failed (standard error closed, `| head`, a full disk) since start: dropped and
+/// counted rather than stopping, or panicking in, the thread that logged.
+static DROPPED_WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// How many log writes have failed and been dropped.
+pub fn dropped_writes() -> u64 {
+    DROPPED_WRITES.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Standard error for the log, whose writes always succeed: a write that fails is dropped and
+/// counted ([`dropped_writes`]). A closed log must not stop a sensor (and tracing's own fallback,
+/// `eprintln!`, would panic on it).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct LogWriter;
+
+/// Writes `buf` whole to `to`, or counts it in [`dropped_writes`]; says whether it was written.
+fn write_or_count(to: &mut impl std::io::Write, buf: &[u8]) -> bool {
+    let written = to.write_all(buf).is_ok();
+    if !written {
+        DROPPED_WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+    written
+}
+
+impl std::io::Write for LogWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        write_or_count(&mut std::io::stderr(), buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let _ = std::io::stderr().flush();
+        Ok(())
+    }
+}
+
+/// A line for a person on standard error, outside the log (a summary, an error at exit): like
+/// `eprintln!`, but a closed standard error is counted, not a panic.
+pub fn print_err(line: &str) {
+    use std::io::Write;
+    let _ = LogWriter.write_all(format!("{line}\n").as_bytes());
+}
 
 /// See the module documentation.
 #[derive(Debug, Default)]
@@ -100,5 +144,33 @@ impl Output for LogOutput {
             Level::Error => tracing::error!("{line}: {}", h.message),
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A log whose reader has gone: every write fails as a closed pipe does.
+    struct Closed;
+    impl std::io::Write for Closed {
+        fn write(&mut self, _: &[u8]) -> std::io::Result<usize> {
+            Err(std::io::ErrorKind::BrokenPipe.into())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_failed_log_write_is_dropped_and_counted() {
+        let before = dropped_writes();
+        assert!(!write_or_count(&mut Closed, b"a line\n"));
+        assert!(!write_or_count(&mut Closed, b"another\n"));
+        // Other tests may log through a closed stderr meanwhile: at least these two.
+        assert!(dropped_writes() >= before + 2);
+        let mut open = Vec::new();
+        assert!(write_or_count(&mut open, b"kept\n"));
+        assert_eq!(open, b"kept\n");
     }
 }

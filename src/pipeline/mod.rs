@@ -28,7 +28,7 @@
 //! The first `startup.rest_frames` frames are the rest shape. By policy, MBSC runs on their mean
 //! marker pixels (the front end's one averaging rule); a result passing the quality gate
 //! ([`calibrate::judge`]) is used and saved atomically. One the gate doubts (a predicted error
-//! above its limit) is used, unsaved, only where it predicts a smaller error than the fallback:
+//! above its limit) is used (and saved) only where it predicts a smaller error than the fallback:
 //! the last good calibration file, else the reference, else the nominal values, taken with a
 //! warning in the log and a `Warn` level in every health snapshot. Clouds are published from
 //! then on.
@@ -38,11 +38,12 @@ mod helper;
 pub mod log;
 pub mod output;
 pub mod queue;
+pub mod tunables;
 mod worker;
 
 use crate::config::daemon::{DaemonConfig, SourceConfig};
 use crate::recording::GrayImage;
-use crate::source::{Backoff, Encoded, EncodedFrame, Frame, Images, Next, Source};
+use crate::source::{Backoff, Encoded, EncodedFrame, Frame, Next, Source};
 use output::{CalibrationStatus, Command, Health, Level, MarkerCloud, Output};
 use queue::{DropQueue, Pop};
 use std::future::Future;
@@ -54,8 +55,10 @@ use worker::lock;
 
 /// Health snapshots are this far apart.
 pub const HEALTH_INTERVAL: Duration = Duration::from_secs(1);
-/// After shutdown, the threads get this long to drain before `run` gives up on them.
-pub const DRAIN_DEADLINE: Duration = Duration::from_secs(10);
+/// After shutdown, the threads get this long to drain before `run` gives up on them: the daemon
+/// must be gone within 2 s of a SIGTERM, well inside systemd's `TimeoutStopSec` (the start-up
+/// calibration is cancelled at once, the queues hold a few frames, sources wake every 50 ms).
+pub const DRAIN_DEADLINE: Duration = Duration::from_millis(1500);
 
 /// Why the pipeline could not run.
 #[derive(Debug, thiserror::Error)]
@@ -105,6 +108,9 @@ pub(crate) struct Shared {
     starting: AtomicBool,
     recalibrating: AtomicBool,
     markers_total: AtomicUsize,
+    /// The source waits for the pipeline (a replay as fast as possible): then no stage drops
+    /// anything, the clouds wait for the publisher as the frames wait for the worker.
+    lossless: bool,
 }
 
 /// Opens the configured frame source; `stop` interrupts its waits at shutdown.
@@ -118,13 +124,19 @@ pub fn open_source(
             crate::source::sim::SimSource::new(&cfg.sensor, s.clone(), stop)
                 .map_err(|e| setup(format!("simulated source: {e}")))?,
         ),
-        SourceConfig::Replay { dir, pace, looped } => Box::new(
+        SourceConfig::Replay {
+            dir,
+            pace,
+            looped,
+            stamps,
+        } => Box::new(
             crate::source::replay::ReplaySource::open(dir, *pace, *looped, stop)
-                .map_err(|e| setup(e.to_string()))?,
+                .map_err(|e| setup(e.to_string()))?
+                .with_stamps(*stamps),
         ),
         #[cfg(feature = "v4l2")]
         SourceConfig::V4l2(v) => Box::new(
-            crate::source::v4l2::V4l2Source::open(v.clone(), stop)
+            crate::source::v4l2::V4l2Source::open(v.clone(), cfg.tunables.clone(), stop)
                 .map_err(|e| setup(e.to_string()))?,
         ),
         #[cfg(not(feature = "v4l2"))]
@@ -190,6 +202,7 @@ pub async fn run_with_source(
         starting: AtomicBool::new(true),
         recalibrating: AtomicBool::new(false),
         markers_total: AtomicUsize::new(0),
+        lossless: source.can_wait(),
     });
     let raw = Arc::new(DropQueue::new(cfg.frame_queue));
     // One decoded frame waits for the worker while it works on the one before.
@@ -200,7 +213,6 @@ pub async fn run_with_source(
         cfg.clone(),
         shared.clone(),
         size,
-        source.can_wait(),
         cmd_rx,
         frames.clone(),
         clouds.clone(),
@@ -277,8 +289,8 @@ pub async fn run_with_source(
         Ok(_) => return Err(PipelineError::Internal("a pipeline thread panicked".into())),
         Err(_) => {
             return Err(PipelineError::Internal(format!(
-                "the pipeline did not drain within {} s",
-                DRAIN_DEADLINE.as_secs()
+                "the pipeline did not drain within {:.1} s",
+                DRAIN_DEADLINE.as_secs_f64()
             )))
         }
     }
@@ -336,7 +348,7 @@ fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<EncodedFr
                             break;
                         }
                         Err(e) => {
-                            tracing::warn!("{e}; next attempt in {:?}", backoff.next_delay());
+                            tracing::warn!("{e}; next attempt in {:?}", backoff.upcoming());
                             *lock(&sh.source_error) = Some(e.to_string());
                         }
                     }
@@ -379,29 +391,14 @@ fn decode_loop(
             Pop::Empty => continue,
             Pop::Closed => break,
         };
-        let images = match f.images {
-            // Nothing to decode: no hand-over.
-            Images::Pair(Encoded::Gray(l), Encoded::Gray(r)) => Ok((l, r)),
-            Images::Pair(l, r) => {
-                right.start(r);
-                let l = l.decode(w, h);
-                let r = right.finish();
-                l.and_then(|l| Ok((l, r?)))
-            }
-            Images::SideBySide(both) => both.decode(2 * w, h).map(|both| {
-                let (mut l, mut r) = (GrayImage::new(0, 0), GrayImage::new(0, 0));
-                crate::source::convert::split_side_by_side(&both, &mut l, &mut r);
-                (l, r)
-            }),
-        };
-        match images {
-            Ok((left, right)) => {
-                let frame = Frame {
-                    seq: f.seq,
-                    capture: f.capture,
-                    left,
-                    right,
-                };
+        let seq = f.seq;
+        let decoded = f.decode((w, h), |l, r| {
+            right.start(r);
+            let l = l.decode(w, h);
+            (l, right.finish())
+        });
+        match decoded {
+            Ok(frame) => {
                 if output.push_until_closed(frame).is_err() {
                     break;
                 }
@@ -409,7 +406,7 @@ fn decode_loop(
             Err(reason) => {
                 // A frame that does not decode was not captured after all, as one the source
                 // could not read.
-                tracing::warn!("{}: frame {} skipped: {reason}", sh.source_name, f.seq);
+                tracing::warn!("{}: frame {seq} skipped: {reason}", sh.source_name);
                 sh.captured.fetch_sub(1, Ordering::Relaxed);
                 sh.skipped.fetch_add(1, Ordering::Relaxed);
             }
@@ -478,6 +475,7 @@ impl Shared {
             markers_total: self.markers_total.load(Ordering::Relaxed),
             calibration,
             recalibrating: self.recalibrating.load(Ordering::Relaxed),
+            log_writes_dropped: log::dropped_writes(),
             starting: startup.is_some(),
         };
         w.latencies.clear();
@@ -518,9 +516,17 @@ fn publish_loop(mut outputs: Vec<Box<dyn Output>>, sh: &Shared, q: &DropQueue<Ma
                         }
                     }
                 }
+                // The markers' latency is measured before the images are handed on.
                 let latency = SystemTime::now()
                     .duration_since(c.capture)
                     .unwrap_or(Duration::ZERO);
+                if c.images.is_some() {
+                    for o in outputs.iter_mut() {
+                        if let Err(e) = o.publish_images(&c) {
+                            tracing::debug!("{e}");
+                        }
+                    }
+                }
                 w.latencies.push(latency);
                 w.tracked = c.tracked();
                 sh.published.fetch_add(1, Ordering::Relaxed);

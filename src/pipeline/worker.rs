@@ -6,7 +6,8 @@
 use super::calibrate::{self, Active};
 use super::helper::Helper;
 use super::output::{
-    CalibrationSource, CalibrationStatus, Command, CommandReply, MarkerCloud, MarkerPoint,
+    CalibrationSource, CalibrationStatus, Command, CommandReply, FrameImages, MarkerCloud,
+    MarkerPoint,
 };
 use super::queue::{DropQueue, Pop};
 use super::Shared;
@@ -17,6 +18,7 @@ use crate::detect::markers::{Blob, DetectError, Detector, DetectorParams};
 use crate::geometry::{PixelPair, StereoPoint, Vec3};
 use crate::recording::GrayImage;
 use crate::source::Frame;
+use crate::track::overlay::Overlay;
 use crate::track::{average_rest, Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
@@ -37,7 +39,7 @@ enum Recal {
     /// MBSC running on another thread.
     Running {
         reply: tokio::sync::oneshot::Sender<CommandReply>,
-        result: mpsc::Receiver<Result<Fresh, String>>,
+        result: mpsc::Receiver<Result<Fresh, NotFresh>>,
         thread: std::thread::JoinHandle<()>,
     },
 }
@@ -78,10 +80,10 @@ pub(super) struct Worker {
     batch_pixels: Vec<PixelPair>,
     batch_slots: Vec<usize>,
     batch_points: Vec<Option<StereoPoint>>,
-    /// Wait for room in the cloud queue instead of dropping (a source that waits for the
-    /// pipeline, such as a recording played as fast as possible, loses nothing).
-    wait_for_publisher: bool,
     contact: bool,
+    /// When the raw images and the overlay were last handed on (capture times).
+    last_raw: Option<SystemTime>,
+    last_overlay: Option<SystemTime>,
     recal: Recal,
     commands: mpsc::Receiver<Command>,
     frames: Arc<DropQueue<Frame>>,
@@ -93,7 +95,6 @@ impl Worker {
         cfg: Arc<DaemonConfig>,
         shared: Arc<Shared>,
         size: (u32, u32),
-        wait_for_publisher: bool,
         commands: mpsc::Receiver<Command>,
         frames: Arc<DropQueue<Frame>>,
         clouds: Arc<DropQueue<MarkerCloud>>,
@@ -134,8 +135,9 @@ impl Worker {
             batch_pixels: Vec::with_capacity(n),
             batch_slots: Vec::with_capacity(n),
             batch_points: Vec::with_capacity(n),
-            wait_for_publisher,
             contact: false,
+            last_raw: None,
+            last_overlay: None,
             recal: Recal::Idle,
             cfg,
             shared,
@@ -188,6 +190,20 @@ impl Worker {
         self.clouds.close();
     }
 
+    /// Whether an image stream limited to `rate_hz` (0: every frame) is due at `capture`,
+    /// given when it was last sent. A tenth of an interval of slack keeps a 30 fps camera's
+    /// jitter from turning 10 Hz into 7.5 Hz.
+    fn due(last: Option<SystemTime>, capture: SystemTime, rate_hz: f64) -> bool {
+        if rate_hz <= 0.0 {
+            return true;
+        }
+        last.is_none_or(|t| {
+            capture
+                .duration_since(t)
+                .is_ok_and(|d| d.as_secs_f64() >= 0.9 / rate_hz)
+        })
+    }
+
     fn process(&mut self, mut f: Frame) {
         // The right image on the helper thread, not rayon's pool: the sim source keeps that busy
         // rendering, and a frame's detection must not queue behind it.
@@ -235,12 +251,49 @@ impl Worker {
             }
             return;
         }
-        let cloud = self.cloud(&f);
+        let mut cloud = self.cloud(&f);
         self.contact = cloud.contact;
-        if self.wait_for_publisher {
-            // An error means the publisher has ended; the pipeline is going down.
-            let _ = self.clouds.push_until_closed(cloud);
-        } else if self.clouds.push(cloud).is_some() {
+        // Images go on only when an image output is due; otherwise they are dropped with the
+        // frame here, before any copy, so the markers path never pays for them.
+        let img = self.cfg.tunables.snapshot().images;
+        let raw = img.raw && Self::due(self.last_raw, f.capture, img.raw_rate_hz);
+        let overlay = img.overlay && Self::due(self.last_overlay, f.capture, img.overlay_rate_hz);
+        if raw || overlay {
+            if raw {
+                self.last_raw = Some(f.capture);
+            }
+            let overlay = overlay.then(|| {
+                self.last_overlay = Some(f.capture);
+                let thr = self.cfg.tunables.snapshot().contact.threshold_mm;
+                let pressed: Vec<u32> = cloud
+                    .points
+                    .iter()
+                    .filter(|p| p.displacement.is_some_and(|d| d.norm() > thr))
+                    .map(|p| p.id)
+                    .collect();
+                Overlay::capture(
+                    &self.tracker,
+                    self.tracker.markers(),
+                    &self.blobs[0],
+                    &self.blobs[1],
+                    &pressed,
+                )
+            });
+            cloud.images = Some(std::sync::Arc::new(FrameImages {
+                left: f.left,
+                right: f.right,
+                raw,
+                overlay,
+                drawn: std::sync::OnceLock::new(),
+            }));
+        }
+        let dropped = if self.shared.lossless {
+            // Only a shutdown while the publisher is behind loses a cloud here.
+            self.clouds.push_wait(cloud, &self.shared.stop).is_err()
+        } else {
+            self.clouds.push(cloud).is_some()
+        };
+        if dropped {
             self.shared.dropped.fetch_add(1, Ordering::Relaxed);
         }
         self.collect_recalibration();
@@ -265,7 +318,8 @@ impl Worker {
         out.clear();
         out.resize(px.len(), None);
         self.active.model.reconstruct_batch(px, out);
-        let thr = self.cfg.contact.threshold_mm;
+        let contact = self.cfg.tunables.snapshot().contact;
+        let thr = contact.threshold_mm;
         let mut points: Vec<MarkerPoint> = self
             .ids
             .iter()
@@ -296,7 +350,9 @@ impl Worker {
             seq: f.seq,
             capture: f.capture,
             points,
-            contact: pressed >= self.cfg.contact.min_markers,
+            contact: pressed >= contact.min_markers,
+            stamp: f.stamp,
+            images: None,
         }
     }
 
@@ -472,7 +528,12 @@ impl Worker {
                 Err(e) => fallback(format!("start-up policy `last_good`: {e}")),
             },
             (StartupPolicy::SelfCalibrate, None) => {
-                match fresh(&cfg, &found, calibrate::fallback_prediction(&cfg)) {
+                match fresh(
+                    &cfg,
+                    &found,
+                    calibrate::fallback_prediction(&cfg),
+                    &self.shared.stop,
+                ) {
                     Ok(f) => {
                         let o = &f.judged.outcome;
                         tracing::info!(
@@ -494,6 +555,12 @@ impl Worker {
                             o.seconds
                         );
                         (f.active, f.warning)
+                    }
+                    Err(NotFresh::Cancelled) => {
+                        tracing::info!(
+                            "start-up self-calibration cancelled by shutdown: nothing saved"
+                        );
+                        (calibrate::nominal(s), None)
                     }
                     Err(e) => fallback(format!("self-calibration failed: {e}")),
                 }
@@ -593,6 +660,7 @@ impl Worker {
         };
         let rest = average_rest(&frames);
         let cfg = self.cfg.clone();
+        let stop = self.shared.stop.clone();
         let current = (
             "the current calibration".to_string(),
             self.active.status.predicted_error_mm,
@@ -601,7 +669,7 @@ impl Worker {
         let spawned = std::thread::Builder::new()
             .name("gelstereo-recal".into())
             .spawn(move || {
-                let _ = tx.send(fresh(&cfg, &rest, current));
+                let _ = tx.send(fresh(&cfg, &rest, current, &stop));
             });
         match spawned {
             Ok(thread) => {
@@ -626,7 +694,9 @@ impl Worker {
         let r = match result.try_recv() {
             Ok(r) => r,
             Err(mpsc::TryRecvError::Empty) => return,
-            Err(mpsc::TryRecvError::Disconnected) => Err("the calibration thread died".into()),
+            Err(mpsc::TryRecvError::Disconnected) => {
+                Err(NotFresh::Failed("the calibration thread died".into()))
+            }
         };
         let Recal::Running { reply, thread, .. } = std::mem::replace(&mut self.recal, Recal::Idle)
         else {
@@ -669,6 +739,29 @@ impl Worker {
     }
 }
 
+/// Why a fresh calibration gave nothing.
+#[derive(Debug)]
+enum NotFresh {
+    /// Shutdown cancelled it: nothing to use, nothing saved, nothing to warn about.
+    Cancelled,
+    Failed(String),
+}
+
+impl std::fmt::Display for NotFresh {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            NotFresh::Cancelled => write!(f, "cancelled by shutdown"),
+            NotFresh::Failed(why) => write!(f, "{why}"),
+        }
+    }
+}
+
+impl From<String> for NotFresh {
+    fn from(why: String) -> Self {
+        NotFresh::Failed(why)
+    }
+}
+
 /// A self-calibration the daemon uses.
 struct Fresh {
     active: Active,
@@ -678,12 +771,13 @@ struct Fresh {
 }
 
 /// MBSC, the gate, the choice against the fallback (named, with its predicted error in mm), and
-/// persisting a good result: the active calibration it gives.
+/// persisting a good result: the active calibration it gives. The daemon's stop flag cancels it.
 fn fresh(
     cfg: &DaemonConfig,
     rest: &crate::track::RestMarkers,
     fallback: (String, f64),
-) -> Result<Fresh, String> {
+    stop: &Arc<std::sync::atomic::AtomicBool>,
+) -> Result<Fresh, NotFresh> {
     let obs = &rest.observations;
     let s = &cfg.sensor;
     let anchor = cfg.reference.as_ref().map(|r| {
@@ -694,7 +788,12 @@ fn fresh(
         );
         &r.anchor
     });
-    let o = calibrate::self_calibrate(s, obs, anchor)?;
+    let cancel = crate::calibration::Cancel::on(stop.clone());
+    let o = match calibrate::self_calibrate(s, obs, rest.noise_floor_px(), anchor, &cancel) {
+        Ok(o) => o,
+        Err(crate::calibration::mbsc::MbscError::Cancelled) => return Err(NotFresh::Cancelled),
+        Err(e) => return Err(NotFresh::Failed(e.to_string())),
+    };
     let o = if o.alternatives.is_empty() {
         o
     } else {
@@ -716,25 +815,31 @@ fn fresh(
             }),
         )
     };
-    let judged = calibrate::judge(s, o, rest, &cfg.gate);
+    let judged = calibrate::judge(s, o, rest, &cfg.tunables.snapshot().gate);
     let (fallback_name, fallback_mm) = fallback;
     let predicted = judged.predicted_mm();
     let warning = match &judged.verdict {
         calibrate::Verdict::Pass => None,
         calibrate::Verdict::Unfit(why) => {
-            return Err(format!("the quality gate rejects it: {why}"));
+            return Err(format!("the quality gate rejects it: {why}").into());
         }
         calibrate::Verdict::Doubtful(why) if !calibrate::use_fresh(&judged, fallback_mm) => {
             return Err(format!(
                 "the quality gate doubts it ({why}), and it predicts no smaller an error \
                  ({predicted:.4} mm) than {fallback_name} ({fallback_mm:.4} mm)"
-            ));
+            )
+            .into());
         }
         calibrate::Verdict::Doubtful(why) => Some(format!(
             "self-calibration used although {why}: that is still below the predicted error of \
-             {fallback_name} ({fallback_mm:.4} mm); not saved as the last good calibration"
+             {fallback_name} ({fallback_mm:.4} mm), so it is the best calibration available"
         )),
     };
+    // A shutdown that came during the last stage: the result is whole, but the daemon is
+    // leaving; it is not saved, so no file is written while the process is being stopped.
+    if cancel.is_cancelled() {
+        return Err(NotFresh::Cancelled);
+    }
     let o = &judged.outcome;
     let a = calibrate::active(
         s,
@@ -749,7 +854,10 @@ fn fresh(
     )?;
     if let Some(w) = &warning {
         tracing::warn!("{w}");
-    } else if cfg.persist {
+    }
+    // Saved whenever used: a doubtful one is used only where it predicts better than the file
+    // it replaces (which is kept as `.prev`).
+    if cfg.persist {
         let path = &cfg.calibration_file;
         // A good calibration is used even when it cannot be saved; the next start-up redoes it.
         match CalibrationFile::from_outcome(&s.id, o)

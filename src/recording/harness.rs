@@ -152,17 +152,8 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, HarnessEr
         path: path.to_path_buf(),
         reason,
     };
-    let meta = std::fs::metadata(path).map_err(|e| file_err(e.to_string()))?;
-    if !meta.is_file() {
-        return Err(file_err("not a regular file".into()));
-    }
-    if meta.len() > MAX_JSON_BYTES {
-        return Err(file_err(format!(
-            "{} bytes is more than the {MAX_JSON_BYTES} this reader accepts",
-            meta.len()
-        )));
-    }
-    let text = std::fs::read_to_string(path).map_err(|e| file_err(e.to_string()))?;
+    let text = crate::limits::read_to_string(path, MAX_JSON_BYTES)
+        .map_err(|e| file_err(format!("cannot read: {e}")))?;
     serde_json::from_str(&text).map_err(|e| file_err(format!("not a harness file: {e}")))
 }
 
@@ -451,6 +442,14 @@ pub fn convert(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Converted, HarnessError> {
     let scene_path = dir.join("scene.json");
+    if !dir.is_dir() || !scene_path.is_file() {
+        return Err(HarnessError::Scene {
+            path: dir.to_path_buf(),
+            reason: "not a run of the harness (a directory with scene.json, frames/ and truth/, \
+                     from `sim.py --out DIR`)"
+                .into(),
+        });
+    }
     let s: Scene = read_json(&scene_path)?;
     let config = config_toml(&s, &scene_path)?;
     // Our own reader must take what we wrote.
@@ -480,22 +479,33 @@ pub fn convert(
         layout: Layout::Pair,
         scene: Some(s.scene.clone()),
         true_values: Some(true_values),
-        simulation: Some(serde_json::json!({
-            "renderer": "independent harness (../shared/harness)",
-            "harness_dir": dir.display().to_string(),
-            "seed": s.seed,
-            "render": s.render,
-        })),
+        simulation: Some({
+            let mut sim = serde_json::json!({
+                "renderer": "independent harness (../shared/harness)",
+                "harness_dir": dir.display().to_string(),
+                "seed": s.seed,
+                "render": s.render,
+            });
+            // The harness's checkerboard scene presses its boards into the gel at a pose of
+            // its own (its README), never laid on the contact: the joint calibration must free
+            // their poses rather than hold them to a flat contact plane.
+            if s.scene == "checkerboard" {
+                sim["boards_on_contact"] = serde_json::Value::Bool(false);
+            }
+            sim
+        }),
     };
     let mut w = RecordingWriter::create(out, header, overwrite)?;
     for (i, f) in s.frames.iter().take(n).enumerate() {
         let frame_err = |reason: String| HarnessError::Frame { index: i, reason };
+        // Read as our own frames are: a regular PNG file of the cameras' size, capped.
         let load = |name: &str| -> Result<image::GrayImage, HarnessError> {
-            let p = dir.join(name);
-            let img = image::open(&p)
-                .map_err(|e| frame_err(format!("{}: {e}", p.display())))?
-                .into_luma8();
-            Ok(img)
+            super::read_frame_png(i, &dir.join(name), cam.width, cam.height).map_err(|e| match e {
+                super::RecordingError::Frame { file, reason, .. } => {
+                    frame_err(format!("{}: {reason}", file.display()))
+                }
+                e => frame_err(e.to_string()),
+            })
         };
         let (left, right) = (load(&f.left)?, load(&f.right)?);
         let truth: Truth = read_json(&dir.join(&f.truth))?;

@@ -78,6 +78,7 @@ pub mod harness;
 
 use crate::config::{ConfigError, SensorConfig};
 use crate::geometry::math::{Mat3, Real, Vec2, Vec3};
+use crate::limits;
 use crate::sensor::Values;
 use image::ImageEncoder;
 use serde::{Deserialize, Serialize};
@@ -302,12 +303,15 @@ impl Recording {
                 reason: "no such directory".into(),
             });
         }
-        let text = match std::fs::read_to_string(&file) {
+        let text = match limits::read_to_string(&file, limits::MAX_MANIFEST_BYTES) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return Err(RecordingError::NotARecording {
                     dir,
-                    reason: "manifest.json is missing".into(),
+                    reason: match limits::not_a_file(&file) {
+                        Some(why) if why != "file is missing" => format!("manifest.json {why}"),
+                        _ => "manifest.json is missing".into(),
+                    },
                 })
             }
             Err(source) => return Err(RecordingError::Io { path: file, source }),
@@ -333,10 +337,29 @@ impl Recording {
         if manifest.image.width == 0 || manifest.image.height == 0 {
             return Err(bad("image size must be positive".into()));
         }
+        // The embedded configuration caps its cameras, and the sizes must agree (below); this
+        // says so before that configuration is parsed.
+        if manifest.image.width > limits::MAX_IMAGE_SIDE
+            || manifest.image.height > limits::MAX_IMAGE_SIDE
+        {
+            return Err(bad(format!(
+                "image size {}x{} is larger than {} pixels a side",
+                manifest.image.width,
+                manifest.image.height,
+                limits::MAX_IMAGE_SIDE
+            )));
+        }
         if !(manifest.frame_rate > 0.0 && manifest.frame_rate.is_finite()) {
             return Err(bad(format!(
                 "frame_rate {} must be positive",
                 manifest.frame_rate
+            )));
+        }
+        if manifest.frames.len() > limits::MAX_RECORDING_FRAMES {
+            return Err(bad(format!(
+                "{} frames, more than the {} a recording may have",
+                manifest.frames.len(),
+                limits::MAX_RECORDING_FRAMES
             )));
         }
         for (k, f) in manifest.frames.iter().enumerate() {
@@ -375,11 +398,11 @@ impl Recording {
         };
         for i in 0..rec.len() {
             for p in rec.frame_files(i) {
-                if !p.is_file() {
+                if let Some(reason) = limits::not_a_file(&p) {
                     return Err(RecordingError::Frame {
                         index: i,
                         file: p,
-                        reason: "file is missing".into(),
+                        reason,
                     });
                 }
             }
@@ -468,13 +491,13 @@ impl Recording {
         let (left, right) = match self.manifest.layout {
             Layout::Pair => {
                 let files = self.frame_files(index);
-                let l = read_gray(index, &files[0], width, height)?;
-                let r = read_gray(index, &files[1], width, height)?;
+                let l = read_frame_png(index, &files[0], width, height)?;
+                let r = read_frame_png(index, &files[1], width, height)?;
                 (l, r)
             }
             Layout::SideBySide => {
                 let file = frame_path(&self.dir, index, None);
-                let img = read_gray(index, &file, 2 * width, height)?;
+                let img = read_frame_png(index, &file, 2 * width, height)?;
                 split_side_by_side(&img, width)
             }
         };
@@ -490,9 +513,15 @@ impl Recording {
     pub fn truth(&self, index: usize) -> Result<Option<FrameTruth>, RecordingError> {
         self.entry(index)?;
         let file = truth_path(&self.dir, index);
-        let text = match std::fs::read_to_string(&file) {
+        let text = match limits::read_to_string(&file, limits::MAX_TRUTH_BYTES) {
             Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            // No truth for this frame; a link to nothing is a broken truth file, said below.
+            Err(e)
+                if e.kind() == std::io::ErrorKind::NotFound
+                    && std::fs::symlink_metadata(&file).is_err() =>
+            {
+                return Ok(None)
+            }
             Err(e) => {
                 return Err(RecordingError::Truth {
                     index,
@@ -532,32 +561,40 @@ fn split_side_by_side(img: &GrayImage, width: u32) -> (GrayImage, GrayImage) {
     (l, r)
 }
 
-/// Reads a PNG as 8-bit grey and checks its size.
-fn read_gray(
+/// Reads frame `index`'s PNG `file` as 8-bit grey of `width` x `height`
+/// ([`read_frame_file`], then [`decode_gray`]).
+pub fn read_frame_png(
     index: usize,
     file: &Path,
     width: u32,
     height: u32,
 ) -> Result<GrayImage, RecordingError> {
-    decode_gray(index, file, &read_frame_file(index, file)?, width, height)
+    let bytes = read_frame_file(index, file, width, height)?;
+    decode_gray(index, file, &bytes, width, height)
 }
 
-/// The bytes of a frame's file, with the errors [`Recording::frame`] gives.
-pub fn read_frame_file(index: usize, file: &Path) -> Result<Vec<u8>, RecordingError> {
-    std::fs::read(file).map_err(|e| RecordingError::Frame {
+/// The bytes of frame `index`'s file, a PNG of `width` x `height`: a regular file of at most
+/// [`limits::png_file_cap`] bytes, with the errors [`Recording::frame`] gives (what the path is
+/// when it is not a regular file).
+pub fn read_frame_file(
+    index: usize,
+    file: &Path,
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>, RecordingError> {
+    let cap = limits::png_file_cap(u64::from(width) * u64::from(height));
+    limits::read(file, cap).map_err(|e| RecordingError::Frame {
         index,
         file: file.to_path_buf(),
-        reason: if e.kind() == std::io::ErrorKind::NotFound {
-            "file is missing".into()
-        } else {
-            format!("cannot read: {e}")
-        },
+        reason: limits::not_a_file(file).unwrap_or_else(|| format!("cannot read: {e}")),
     })
 }
 
-/// A frame file's PNG bytes as 8-bit grey of the expected size, with the errors
-/// [`Recording::frame`] gives. An 8-bit grey PNG (what recordings hold) decodes straight into
-/// the image; any other kind through the `image` crate, by its luma.
+/// A frame file's PNG bytes as 8-bit grey of `width` x `height`, with the errors
+/// [`Recording::frame`] gives. The header's size is checked before anything is allocated (so a
+/// small file claiming a huge image allocates nothing), and the decoders may allocate no more
+/// than that size needs. An 8-bit grey PNG (what recordings hold) decodes straight into the
+/// image; any other kind through the `image` crate, by its luma.
 pub fn decode_gray(
     index: usize,
     file: &Path,
@@ -571,26 +608,30 @@ pub fn decode_gray(
         reason,
     };
     let unreadable = |e: &dyn std::fmt::Display| err(format!("not a readable PNG: {e}"));
-    let wrong_size = |w: u32, h: u32| err(format!("image is {w}x{h}, expected {width}x{height}"));
-    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let cap = limits::png_file_cap(u64::from(width) * u64::from(height));
+    let png_limits = png::Limits {
+        bytes: usize::try_from(cap).unwrap_or(usize::MAX),
+    };
+    let mut decoder = png::Decoder::new_with_limits(std::io::Cursor::new(bytes), png_limits);
     decoder.set_transformations(png::Transformations::IDENTITY);
-    let mut reader = decoder.read_info().map_err(|e| unreadable(&e))?;
-    let info = reader.info();
+    let info = decoder.read_header_info().map_err(|e| unreadable(&e))?;
     if (info.width, info.height) != (width, height) {
-        return Err(wrong_size(info.width, info.height));
+        let (w, h) = (info.width, info.height);
+        return Err(err(format!("image is {w}x{h}, expected {width}x{height}")));
     }
+    let mut reader = decoder.read_info().map_err(|e| unreadable(&e))?;
     if reader.output_color_type() == (png::ColorType::Grayscale, png::BitDepth::Eight) {
         let mut img = GrayImage::new(width, height);
         reader.next_frame(&mut img).map_err(|e| unreadable(&e))?;
         return Ok(img);
     }
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
-        .map_err(|e| unreadable(&e))?
-        .into_luma8();
-    if (img.width(), img.height()) != (width, height) {
-        return Err(wrong_size(img.width(), img.height()));
-    }
-    Ok(img)
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    let decoder = image::codecs::png::PngDecoder::with_limits(std::io::Cursor::new(bytes), limits)
+        .map_err(|e| unreadable(&e))?;
+    let img = image::DynamicImage::from_decoder(decoder).map_err(|e| unreadable(&e))?;
+    Ok(img.into_luma8())
 }
 
 /// Encodes an 8-bit grey image as PNG bytes. The `Up` filter for every row: on the simulator's

@@ -2,7 +2,7 @@
 //! pairing of two cameras' buffers by capture time. Pure functions, so everything a camera source
 //! does to its bytes is tested without a camera.
 
-use super::Encoded;
+use super::{Encoded, EncodedFrame, Frame, Images};
 use crate::recording::GrayImage;
 use std::time::Duration;
 
@@ -37,6 +37,15 @@ impl PixelFormat {
     }
 
     /// Name as in configuration files.
+    pub fn name(self) -> &'static str {
+        match self {
+            PixelFormat::Grey => "grey",
+            PixelFormat::Yuyv => "yuyv",
+            PixelFormat::Mjpeg => "mjpeg",
+        }
+    }
+
+    /// From its name in configuration files.
     pub fn from_name(s: &str) -> Option<Self> {
         match s.to_ascii_lowercase().as_str() {
             "grey" | "gray" => Some(PixelFormat::Grey),
@@ -174,6 +183,39 @@ impl Encoded {
                 Ok(g)
             }
         }
+    }
+}
+
+impl EncodedFrame {
+    /// The frame with its images as grey, each `width` x `height`: a pair's two images by
+    /// `pair`, given each image and how one is decoded ([`Encoded::decode`]; the pipeline
+    /// decodes the right one on a thread of its own meanwhile), and not at all when both are
+    /// grey already; a side-by-side image decoded, then split. The error names the image.
+    pub fn decode(
+        self,
+        (width, height): (u32, u32),
+        pair: impl FnOnce(Encoded, Encoded) -> (Result<GrayImage, String>, Result<GrayImage, String>),
+    ) -> Result<Frame, String> {
+        let (left, right) = match self.images {
+            Images::Pair(Encoded::Gray(l), Encoded::Gray(r)) => (l, r),
+            Images::Pair(l, r) => {
+                let (l, r) = pair(l, r);
+                (l?, r?)
+            }
+            Images::SideBySide(both) => {
+                let both = both.decode(2 * width, height)?;
+                let (mut l, mut r) = (GrayImage::new(0, 0), GrayImage::new(0, 0));
+                split_side_by_side(&both, &mut l, &mut r);
+                (l, r)
+            }
+        };
+        Ok(Frame {
+            seq: self.seq,
+            capture: self.capture,
+            stamp: self.stamp,
+            left,
+            right,
+        })
     }
 }
 

@@ -33,8 +33,12 @@ pub struct Frame {
     /// index (plus the recording's length per completed loop), skipped frames included, so
     /// `seq % len` is the frame's index in the recording.
     pub seq: u64,
-    /// When the frame was captured (read, rendered); the stamp every downstream message keeps.
+    /// When the frame was captured (read, rendered): what latency is measured from, and the
+    /// stamp of every downstream message unless `stamp` gives another.
     pub capture: SystemTime,
+    /// The source's own time stamp for the messages, when it has one that is not the capture
+    /// time (a replay's recorded stamps).
+    pub stamp: Option<SystemTime>,
     pub left: GrayImage,
     pub right: GrayImage,
 }
@@ -69,6 +73,8 @@ pub struct EncodedFrame {
     pub seq: u64,
     /// As [`Frame::capture`].
     pub capture: SystemTime,
+    /// As [`Frame::stamp`].
+    pub stamp: Option<SystemTime>,
     pub images: Images,
 }
 
@@ -77,6 +83,7 @@ impl From<Frame> for EncodedFrame {
         Self {
             seq: f.seq,
             capture: f.capture,
+            stamp: f.stamp,
             images: Images::Pair(Encoded::Gray(f.left), Encoded::Gray(f.right)),
         }
     }
@@ -156,6 +163,11 @@ impl Backoff {
         let d = self.current;
         self.current = (self.current * 2).min(self.max);
         d
+    }
+
+    /// The wait [`Backoff::next_delay`] will give, without advancing.
+    pub fn upcoming(&self) -> Duration {
+        self.current
     }
 
     /// After a success.

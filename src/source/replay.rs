@@ -19,6 +19,34 @@ pub enum Pace {
     Fast,
 }
 
+/// What a replayed frame is stamped with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stamps {
+    /// The recording's own time stamps (seconds from its start, as times from the Unix epoch,
+    /// plus one pass per completed loop), so that published stamps can be compared with the
+    /// recording.
+    Recorded,
+    /// When the frame is read.
+    Now,
+}
+
+impl Stamps {
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "recorded" => Some(Stamps::Recorded),
+            "now" => Some(Stamps::Now),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stamps::Recorded => "recorded",
+            Stamps::Now => "now",
+        }
+    }
+}
+
 /// A recording played as a source.
 #[derive(Debug)]
 pub struct ReplaySource {
@@ -26,6 +54,7 @@ pub struct ReplaySource {
     rec: Recording,
     pace: Pace,
     looped: bool,
+    stamps: Stamps,
     /// Next frame index and completed loops.
     index: usize,
     loops: u64,
@@ -55,11 +84,18 @@ impl ReplaySource {
             rec,
             pace,
             looped,
+            stamps: Stamps::Now,
             index: 0,
             loops: 0,
             start: None,
             stop,
         })
+    }
+
+    /// Stamps frames with the recording's time stamps instead of when they are read.
+    pub fn with_stamps(mut self, stamps: Stamps) -> Self {
+        self.stamps = stamps;
+        self
     }
 
     pub fn recording(&self) -> &Recording {
@@ -123,9 +159,11 @@ impl Source for ReplaySource {
                 return Ok(Next::End);
             }
         }
-        // The files are read here and decoded by the pipeline's decode stage.
-        let read = |file: PathBuf| {
-            let bytes = read_frame_file(i, &file)?;
+        // The files are read here (capped at what a PNG of their size needs) and decoded by
+        // the pipeline's decode stage.
+        let size = self.rec.image_size();
+        let read = |file: PathBuf, width: u32| {
+            let bytes = read_frame_file(i, &file, width, size.height)?;
             Ok(Encoded::Png {
                 bytes,
                 index: i,
@@ -135,14 +173,22 @@ impl Source for ReplaySource {
         let images = match self.rec.layout() {
             Layout::Pair => {
                 let file = |side| frame_path(&self.dir, i, Some(side));
-                read(file("left")).and_then(|l| Ok(Images::Pair(l, read(file("right"))?)))
+                read(file("left"), size.width)
+                    .and_then(|l| Ok(Images::Pair(l, read(file("right"), size.width)?)))
             }
-            Layout::SideBySide => read(frame_path(&self.dir, i, None)).map(Images::SideBySide),
+            Layout::SideBySide => {
+                read(frame_path(&self.dir, i, None), 2 * size.width).map(Images::SideBySide)
+            }
         };
+        let stamp = (self.stamps == Stamps::Recorded).then(|| {
+            let t = self.rec.stamp(i).unwrap_or(0.0) + self.loops as f64 * self.pass_seconds();
+            SystemTime::UNIX_EPOCH + Duration::from_secs_f64(t.max(0.0))
+        });
         match images {
             Ok(images) => Ok(Next::Encoded(EncodedFrame {
                 seq,
                 capture: SystemTime::now(),
+                stamp,
                 images,
             })),
             // A frame's own problem skips it; anything else (the directory gone) fails the source.

@@ -1,16 +1,25 @@
-//! Video4Linux cameras (cargo feature `v4l2`): two devices paired by buffer timestamp within a
-//! tolerance, or one side-by-side device; MJPEG (its buffers decoded by the pipeline's decode
-//! stage, from their luma plane), YUYV or GREY (converted here); the size and rate asked for are
-//! read back from the device and a difference is warned about. Devices are named by path
-//! (`/dev/video0`) or stable link (`/dev/v4l/by-id/...`). A read error fails the source; the
-//! pipeline reopens it with backoff.
+//! Video4Linux cameras (cargo feature `v4l2`, on by default): two devices paired by buffer
+//! timestamp within a tolerance, or one side-by-side device; MJPEG (its buffers decoded by the
+//! pipeline's decode stage, from their luma plane), YUYV or GREY (converted here). The format,
+//! size and rate asked for are read back from the device: another pixel format it offers
+//! instead is converted if gelstereo reads it, another size is an error (the calibration is for
+//! the configured size), another rate a warning. Devices are named by path (`/dev/video0`) or
+//! stable link (`/dev/v4l/by-id/...`). A read error fails the source; the pipeline reopens it
+//! with backoff.
 //!
-//! Buffer timestamps are the driver's monotonic clock; they are mapped to the system clock with
-//! one offset taken at open, so every frame keeps the time it was exposed, not when we read it.
+//! Everything above the device goes through the [`Camera`] and [`Devices`] traits: [`V4lDevices`]
+//! is the kernel's (the `v4l` crate), and a test can put a fake device behind the same
+//! interface (`tests/v4l2.rs` runs the whole source and pipeline on one).
+//!
+//! Buffer timestamps are the driver's monotonic clock. Each is mapped to the system clock with
+//! the offset between the two clocks at the time it is read (so a clock step or slew is
+//! followed), plus `source.timestamp_offset` (ns, settable at run time), so every frame keeps
+//! the time it was exposed, not when we read it.
 
 use super::convert::{to_gray, Pairer, PixelFormat, Stamped};
 use super::{Encoded, EncodedFrame, Images, Next, Source, SourceError};
 use crate::config::daemon::{V4l2Config, V4l2Devices};
+use crate::pipeline::tunables::Tunables;
 use crate::recording::GrayImage;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -27,11 +36,23 @@ use v4l::{Format, FourCC};
 const BUFFERS: u32 = 4;
 /// A read waits this long for a frame before the camera counts as failed.
 const READ_TIMEOUT: Duration = Duration::from_secs(2);
+/// A read wakes this often to look at the stop flag, so a shutdown never waits on a camera.
+const STOP_POLL: Duration = Duration::from_millis(50);
 
 /// The system time of a buffer stamped `mono` on the monotonic clock, given
-/// `offset = system now - monotonic now` taken once; `None` for drivers that leave it zero.
-pub fn capture_time(offset: Duration, mono: Duration) -> Option<SystemTime> {
-    (!mono.is_zero()).then(|| SystemTime::UNIX_EPOCH + offset + mono)
+/// `offset = system now - monotonic now` and the configured extra offset (ns); `None` for
+/// drivers that leave the stamp zero.
+pub fn capture_time(offset: Duration, mono: Duration, extra_ns: i64) -> Option<SystemTime> {
+    if mono.is_zero() {
+        return None;
+    }
+    let t = SystemTime::UNIX_EPOCH + offset + mono;
+    let d = Duration::from_nanos(extra_ns.unsigned_abs());
+    Some(if extra_ns >= 0 {
+        t + d
+    } else {
+        t.checked_sub(d).unwrap_or(t)
+    })
 }
 
 /// The monotonic clock now (the clock V4L2 stamps buffers with).
@@ -48,7 +69,8 @@ fn monotonic_now() -> Duration {
     )
 }
 
-fn clock_offset() -> Duration {
+/// The system clock minus the monotonic clock, now.
+pub fn clock_offset() -> Duration {
     let now = SystemTime::now()
         .duration_since(SystemTime::UNIX_EPOCH)
         .unwrap_or_default();
@@ -61,149 +83,313 @@ pub fn resolve(name: &str) -> Result<PathBuf, String> {
     std::fs::canonicalize(p).map_err(|e| format!("{name}: {e}"))
 }
 
-/// One open camera.
-struct Camera {
+/// A capture format: size, four-character code and bytes per row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CaptureFormat {
+    pub width: u32,
+    pub height: u32,
+    pub fourcc: [u8; 4],
+    /// Bytes per row (0 for compressed formats).
+    pub stride: u32,
+}
+
+/// One capture device as the source uses it (VIDIOC_S_FMT, VIDIOC_S_PARM, streaming).
+pub trait Camera: Send {
+    /// Asks for `want`; returns what the device gives (which may differ, as with S_FMT).
+    fn set_format(&mut self, want: CaptureFormat) -> Result<CaptureFormat, String>;
+    /// Asks for `fps` frames per second; returns the rate the device gives.
+    fn set_rate(&mut self, fps: u32) -> Result<f64, String>;
+    /// Starts streaming.
+    fn start(&mut self) -> Result<(), String>;
+    /// Waits at most `timeout` for a filled buffer: whether one is ready. A device that cannot
+    /// wait without reading answers `true`, and its `next` does the waiting.
+    fn ready(&mut self, timeout: Duration) -> Result<bool, String> {
+        let _ = timeout;
+        Ok(true)
+    }
+    /// The next filled buffer (its used bytes) and its monotonic time stamp; waits for it.
+    fn next(&mut self) -> Result<(&[u8], Duration), String>;
+}
+
+/// Opens capture devices by name.
+pub trait Devices: Send + Sync {
+    fn open(&self, name: &str) -> Result<Box<dyn Camera>, String>;
+}
+
+/// The kernel's Video4Linux devices.
+pub struct V4lDevices;
+
+struct V4lCamera {
+    dev: Device,
+    stream: Option<MmapStream<'static>>,
+    /// The first `next` has queued the buffers and started the stream: before it, there is
+    /// nothing to poll.
+    streaming: bool,
+}
+
+impl Devices for V4lDevices {
+    fn open(&self, name: &str) -> Result<Box<dyn Camera>, String> {
+        let node = resolve(name)?;
+        let dev = Device::with_path(&node).map_err(|e| format!("cannot open: {e}"))?;
+        Ok(Box::new(V4lCamera {
+            dev,
+            stream: None,
+            streaming: false,
+        }))
+    }
+}
+
+impl Camera for V4lCamera {
+    fn set_format(&mut self, want: CaptureFormat) -> Result<CaptureFormat, String> {
+        let f = Format::new(want.width, want.height, FourCC::new(&want.fourcc));
+        let got = self
+            .dev
+            .set_format(&f)
+            .map_err(|e| format!("cannot set the format: {e}"))?;
+        Ok(CaptureFormat {
+            width: got.width,
+            height: got.height,
+            fourcc: got.fourcc.repr,
+            stride: got.stride,
+        })
+    }
+
+    fn set_rate(&mut self, fps: u32) -> Result<f64, String> {
+        let p = self
+            .dev
+            .set_params(&Parameters::with_fps(fps))
+            .map_err(|e| format!("cannot set {fps} fps: {e}"))?;
+        Ok(p.interval.denominator as f64 / p.interval.numerator.max(1) as f64)
+    }
+
+    fn start(&mut self) -> Result<(), String> {
+        let mut s = MmapStream::with_buffers(&self.dev, Type::VideoCapture, BUFFERS)
+            .map_err(|e| format!("cannot start streaming: {e}"))?;
+        s.set_timeout(READ_TIMEOUT);
+        self.stream = Some(s);
+        Ok(())
+    }
+
+    fn ready(&mut self, timeout: Duration) -> Result<bool, String> {
+        let Some(s) = self.stream.as_ref().filter(|_| self.streaming) else {
+            return Ok(true);
+        };
+        let ms = (timeout.as_millis() as i32).max(1);
+        match s.handle().poll(libc::POLLIN, ms) {
+            Ok(0) => Ok(false),
+            Ok(_) => Ok(true),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => Ok(false),
+            Err(e) => Err(e.to_string()),
+        }
+    }
+
+    fn next(&mut self) -> Result<(&[u8], Duration), String> {
+        let s = self.stream.as_mut().ok_or("not streaming")?;
+        self.streaming = true;
+        let (buf, meta) = s.next().map_err(|e| e.to_string())?;
+        let used = (meta.bytesused as usize).min(buf.len());
+        Ok((&buf[..used], Duration::from(meta.timestamp)))
+    }
+}
+
+fn fourcc_text(c: [u8; 4]) -> String {
+    String::from_utf8_lossy(&c).into_owned()
+}
+
+/// A camera's read: `Err` fails the camera; `Ok(None)` when stopped while waiting; `Ok(Some(Err))`
+/// for a buffer that does not convert, skipped without failing the camera; else the buffer's
+/// monotonic stamp and what it holds.
+type Buffer<T> = Result<Option<Result<(Duration, T), String>>, String>;
+
+/// One open, streaming camera.
+struct OpenCamera {
     name: String,
-    stream: MmapStream<'static>,
+    cam: Box<dyn Camera>,
     format: PixelFormat,
     width: u32,
     height: u32,
     stride: usize,
+    stop: Arc<AtomicBool>,
 }
 
-impl Camera {
+impl OpenCamera {
     fn open(
+        devices: &dyn Devices,
         name: &str,
         format: PixelFormat,
         width: u32,
         height: u32,
         rate: f64,
+        stop: Arc<AtomicBool>,
     ) -> Result<Self, String> {
-        let node = resolve(name)?;
-        let dev = Device::with_path(&node).map_err(|e| format!("{name}: cannot open: {e}"))?;
-        let want = Format::new(width, height, FourCC::new(&format.fourcc()));
-        let got = dev
-            .set_format(&want)
-            .map_err(|e| format!("{name}: cannot set the format: {e}"))?;
-        let got_format = PixelFormat::from_fourcc(&got.fourcc.repr).ok_or_else(|| {
+        let mut cam = devices.open(name).map_err(|e| format!("{name}: {e}"))?;
+        let want = CaptureFormat {
+            width,
+            height,
+            fourcc: format.fourcc(),
+            stride: 0,
+        };
+        let got = cam.set_format(want).map_err(|e| format!("{name}: {e}"))?;
+        let got_format = PixelFormat::from_fourcc(&got.fourcc).ok_or_else(|| {
             format!(
-                "{name}: the device offers {} instead of {}, which gelstereo does not read",
-                got.fourcc, want.fourcc
+                "{name}: the device offers {} instead of {}, which gelstereo does not read \
+                 (it reads MJPG, YUYV and GREY)",
+                fourcc_text(got.fourcc),
+                fourcc_text(want.fourcc)
             )
         })?;
-        if (got.width, got.height) != (width, height) || got_format != format {
+        if (got.width, got.height) != (width, height) {
+            return Err(format!(
+                "{name}: asked for {width}x{height}, the device gives {}x{}: the sensor's \
+                 calibration is for {width}x{height} (`gelstereo devices` lists its sizes)",
+                got.width, got.height
+            ));
+        }
+        if got_format != format {
             tracing::warn!(
-                "{name}: asked for {width}x{height} {}, the device gives {}x{} {}",
-                want.fourcc,
-                got.width,
-                got.height,
-                got.fourcc
+                "{name}: asked for {}, the device gives {}: converting that instead",
+                fourcc_text(want.fourcc),
+                fourcc_text(got.fourcc)
             );
         }
         let fps = rate.round().max(1.0) as u32;
-        match dev.set_params(&Parameters::with_fps(fps)) {
-            Ok(p) => {
-                let i = p.interval;
-                let got_fps = i.denominator as f64 / i.numerator.max(1) as f64;
-                if (got_fps - rate).abs() > 0.5 {
-                    tracing::warn!("{name}: asked for {rate} fps, the device gives {got_fps:.2}");
-                }
+        match cam.set_rate(fps) {
+            Ok(got_fps) if (got_fps - rate).abs() > 0.5 => {
+                tracing::warn!("{name}: asked for {rate} fps, the device gives {got_fps:.2}")
             }
-            Err(e) => tracing::warn!("{name}: cannot set {fps} fps: {e}"),
+            Ok(_) => {}
+            Err(e) => tracing::warn!("{name}: {e}"),
         }
-        let mut stream = MmapStream::with_buffers(&dev, Type::VideoCapture, BUFFERS)
-            .map_err(|e| format!("{name}: cannot start streaming: {e}"))?;
-        stream.set_timeout(READ_TIMEOUT);
+        cam.start().map_err(|e| format!("{name}: {e}"))?;
         tracing::info!(
-            "{name} ({}): {}x{} {}",
-            node.display(),
+            "{name}: {}x{} {}",
             got.width,
             got.height,
-            got.fourcc
+            fourcc_text(got.fourcc)
         );
         Ok(Self {
             name: name.to_string(),
-            stream,
+            cam,
             format: got_format,
             width: got.width,
             height: got.height,
             stride: got.stride as usize,
+            stop,
         })
+    }
+
+    /// Waits for a filled buffer: `false` when stopped while waiting. Waits in slices of
+    /// [`STOP_POLL`], so that the stop flag is seen, and fails after [`READ_TIMEOUT`] without a
+    /// frame.
+    fn wait(&mut self) -> Result<bool, String> {
+        let until = std::time::Instant::now() + READ_TIMEOUT;
+        loop {
+            if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
+                return Ok(false);
+            }
+            let now = std::time::Instant::now();
+            if now >= until {
+                return Err(format!(
+                    "{}: no frame within {} s",
+                    self.name,
+                    READ_TIMEOUT.as_secs_f64()
+                ));
+            }
+            let slice = STOP_POLL.min(until - now);
+            if self
+                .cam
+                .ready(slice)
+                .map_err(|e| format!("{}: {e}", self.name))?
+            {
+                return Ok(true);
+            }
+        }
     }
 
     /// The next buffer with its monotonic stamp: MJPEG as its bytes, for the pipeline's decode
     /// stage; GREY and YUYV converted to grey here, while the driver's buffer is held. `Ok(Err)`
-    /// for a buffer that does not convert, skipped without failing the camera.
-    fn read(&mut self) -> Result<Result<(Duration, Encoded), String>, String> {
-        let (buf, meta) = self
-            .stream
-            .next()
-            .map_err(|e| format!("{}: {e}", self.name))?;
-        let stamp = Duration::from(meta.timestamp);
-        let bytes = &buf[..(meta.bytesused as usize).min(buf.len())];
-        if self.format == PixelFormat::Mjpeg {
+    /// for a buffer that does not convert, skipped without failing the camera; `None` when
+    /// stopped while waiting ([`wait`](Self::wait)).
+    fn read(&mut self) -> Buffer<Encoded> {
+        if !self.wait()? {
+            return Ok(None);
+        }
+        let (format, w, h, stride) = (self.format, self.width, self.height, self.stride);
+        let (bytes, stamp) = self.cam.next().map_err(|e| format!("{}: {e}", self.name))?;
+        if format == PixelFormat::Mjpeg {
             let camera = self.name.clone();
             let bytes = bytes.to_vec();
-            return Ok(Ok((stamp, Encoded::Jpeg { bytes, camera })));
+            return Ok(Some(Ok((stamp, Encoded::Jpeg { bytes, camera }))));
         }
         let mut g = GrayImage::new(0, 0);
-        Ok(to_gray(
-            self.format,
-            bytes,
-            self.width,
-            self.height,
-            self.stride,
-            &mut g,
-        )
-        .map(|()| (stamp, Encoded::Gray(g)))
-        .map_err(|e| format!("{}: {e}", self.name)))
+        Ok(Some(
+            to_gray(format, bytes, w, h, stride, &mut g)
+                .map(|()| (stamp, Encoded::Gray(g)))
+                .map_err(|e| format!("{}: {e}", self.name)),
+        ))
     }
 
     /// [`read`](Self::read) for a side-by-side camera: a GREY or YUYV buffer straight into the
-    /// two camera images (each half from its place in the buffer, its rows a buffer row apart).
-    fn read_side_by_side(&mut self) -> Result<Result<(Duration, Images), String>, String> {
+    /// two camera images (each half from its place in the buffer, its rows a buffer row apart);
+    /// an MJPEG buffer whole, split by the decode stage.
+    fn read_side_by_side(&mut self) -> Buffer<Images> {
         if self.format == PixelFormat::Mjpeg {
-            return Ok(self.read()?.map(|(t, both)| (t, Images::SideBySide(both))));
+            return Ok(self
+                .read()?
+                .map(|r| r.map(|(t, both)| (t, Images::SideBySide(both)))));
         }
-        let (buf, meta) = self
-            .stream
-            .next()
-            .map_err(|e| format!("{}: {e}", self.name))?;
-        let stamp = Duration::from(meta.timestamp);
-        let bytes = &buf[..(meta.bytesused as usize).min(buf.len())];
-        let bpp = if self.format == PixelFormat::Yuyv {
-            2
+        if !self.wait()? {
+            return Ok(None);
+        }
+        let (format, width, h, stride) = (self.format, self.width, self.height, self.stride);
+        let (bytes, stamp) = self.cam.next().map_err(|e| format!("{}: {e}", self.name))?;
+        let bpp = if format == PixelFormat::Yuyv { 2 } else { 1 };
+        let w = width / 2;
+        let stride = if stride == 0 {
+            width as usize * bpp
         } else {
-            1
-        };
-        let (w, h) = (self.width / 2, self.height);
-        let stride = if self.stride == 0 {
-            self.width as usize * bpp
-        } else {
-            self.stride
+            stride
         };
         let right_bytes = bytes.get(w as usize * bpp..).unwrap_or(&[]);
         let (mut l, mut r) = (GrayImage::new(0, 0), GrayImage::new(0, 0));
-        Ok(to_gray(self.format, bytes, w, h, stride, &mut l)
-            .and_then(|()| to_gray(self.format, right_bytes, w, h, stride, &mut r))
-            .map(|()| (stamp, Images::Pair(Encoded::Gray(l), Encoded::Gray(r))))
-            .map_err(|e| format!("{}: {e}", self.name)))
+        Ok(Some(
+            to_gray(format, bytes, w, h, stride, &mut l)
+                .and_then(|()| to_gray(format, right_bytes, w, h, stride, &mut r))
+                .map(|()| (stamp, Images::Pair(Encoded::Gray(l), Encoded::Gray(r))))
+                .map_err(|e| format!("{}: {e}", self.name)),
+        ))
     }
 }
 
 /// See the module documentation.
 pub struct V4l2Source {
     cfg: V4l2Config,
-    cams: Vec<Camera>,
+    devices: Arc<dyn Devices>,
+    cams: Vec<OpenCamera>,
     pairer: Pairer<Encoded>,
-    offset: Duration,
+    tunables: Arc<Tunables>,
     seq: u64,
     name: String,
-    _stop: Arc<AtomicBool>,
+    stop: Arc<AtomicBool>,
 }
 
 impl V4l2Source {
-    pub fn open(cfg: V4l2Config, stop: Arc<AtomicBool>) -> Result<Self, SourceError> {
+    /// Opens the configured cameras of the kernel.
+    pub fn open(
+        cfg: V4l2Config,
+        tunables: Arc<Tunables>,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, SourceError> {
+        Self::open_with(cfg, Arc::new(V4lDevices), tunables, stop)
+    }
+
+    /// Opens the configured cameras of `devices` (the kernel's, or a test's).
+    pub fn open_with(
+        cfg: V4l2Config,
+        devices: Arc<dyn Devices>,
+        tunables: Arc<Tunables>,
+        stop: Arc<AtomicBool>,
+    ) -> Result<Self, SourceError> {
         let name = match &cfg.devices {
             V4l2Devices::Pair { left, right } => format!("v4l2 {left}+{right}"),
             V4l2Devices::SideBySide(d) => format!("v4l2 {d}"),
@@ -211,22 +397,38 @@ impl V4l2Source {
         let mut s = Self {
             pairer: Pairer::new(cfg.pair_tolerance),
             cfg,
+            devices,
             cams: Vec::new(),
-            offset: clock_offset(),
+            tunables,
             seq: 0,
             name,
-            _stop: stop,
+            stop,
         };
         s.open_cameras()?;
         Ok(s)
+    }
+
+    /// Buffers dropped because their partner from the other camera never came.
+    pub fn unpaired(&self) -> u64 {
+        self.pairer.unpaired
     }
 
     fn open_cameras(&mut self) -> Result<(), SourceError> {
         self.cams.clear();
         self.pairer.clear();
         let c = &self.cfg;
+        let devices = self.devices.as_ref();
         let open = |d: &str, w: u32| {
-            Camera::open(d, c.format, w, c.height, c.rate_hz).map_err(|reason| SourceError::Open {
+            OpenCamera::open(
+                devices,
+                d,
+                c.format,
+                w,
+                c.height,
+                c.rate_hz,
+                self.stop.clone(),
+            )
+            .map_err(|reason| SourceError::Open {
                 source_name: self.name.clone(),
                 reason,
             })
@@ -235,12 +437,12 @@ impl V4l2Source {
             V4l2Devices::Pair { left, right } => vec![open(left, c.width)?, open(right, c.width)?],
             V4l2Devices::SideBySide(d) => vec![open(d, 2 * c.width)?],
         };
-        self.offset = clock_offset();
         Ok(())
     }
 
     fn stamp(&self, mono: Duration) -> SystemTime {
-        capture_time(self.offset, mono).unwrap_or_else(SystemTime::now)
+        let extra = self.tunables.snapshot().timestamp_offset_ns;
+        capture_time(clock_offset(), mono, extra).unwrap_or_else(SystemTime::now)
     }
 
     fn fail(&self, reason: String) -> SourceError {
@@ -262,13 +464,19 @@ impl Source for V4l2Source {
 
     fn next(&mut self) -> Result<Next, SourceError> {
         let seq = self.seq;
+        if self.cams.is_empty() {
+            return Err(self.fail("not open".into()));
+        }
         if self.cams.len() == 1 {
-            let r = self.cams[0].read_side_by_side().map_err(|e| self.fail(e))?;
+            let Some(r) = self.cams[0].read_side_by_side().map_err(|e| self.fail(e))? else {
+                return Ok(Next::End);
+            };
             self.seq += 1;
             return Ok(match r {
                 Ok((stamp, images)) => Next::Encoded(EncodedFrame {
                     seq,
                     capture: self.stamp(stamp),
+                    stamp: None,
                     images,
                 }),
                 Err(reason) => Next::Skipped { seq, reason },
@@ -276,7 +484,10 @@ impl Source for V4l2Source {
         }
         // Alternate between the cameras until two buffers pair up.
         for k in (0..2).cycle() {
-            match self.cams[k].read().map_err(|e| self.fail(e))? {
+            let Some(r) = self.cams[k].read().map_err(|e| self.fail(e))? else {
+                return Ok(Next::End);
+            };
+            match r {
                 Ok((time, item)) => {
                     if let Some((l, r)) = self.pairer.push(k, Stamped { time, item }) {
                         self.seq += 1;
@@ -285,6 +496,7 @@ impl Source for V4l2Source {
                         return Ok(Next::Encoded(EncodedFrame {
                             seq,
                             capture,
+                            stamp: None,
                             images: Images::Pair(l.item, r.item),
                         }));
                     }
@@ -299,6 +511,7 @@ impl Source for V4l2Source {
     }
 
     fn reopen(&mut self) -> Result<(), SourceError> {
+        self.cams.clear();
         self.open_cameras()
     }
 }
@@ -394,11 +607,16 @@ mod tests {
     fn buffer_stamps_map_to_the_system_clock() {
         let offset = clock_offset();
         let mono = monotonic_now();
-        let t = capture_time(offset, mono).unwrap();
+        let t = capture_time(offset, mono, 0).unwrap();
         let now = SystemTime::now();
         let d = now.duration_since(t).unwrap_or_else(|e| e.duration());
         assert!(d < Duration::from_millis(50), "{d:?}");
-        assert_eq!(capture_time(offset, Duration::ZERO), None);
+        assert_eq!(capture_time(offset, Duration::ZERO, 0), None);
+        // The configured offset moves the stamp, either way.
+        let later = capture_time(offset, mono, 5_000_000).unwrap();
+        assert_eq!(later.duration_since(t).unwrap(), Duration::from_millis(5));
+        let earlier = capture_time(offset, mono, -5_000_000).unwrap();
+        assert_eq!(t.duration_since(earlier).unwrap(), Duration::from_millis(5));
     }
 
     #[test]
@@ -432,7 +650,8 @@ mod tests {
             rate_hz: 30.0,
             pair_tolerance: Duration::from_millis(8),
         };
-        let e = V4l2Source::open(cfg, Arc::new(AtomicBool::new(false)))
+        let tunables = crate::config::daemon::DaemonConfig::embedded().tunables;
+        let e = V4l2Source::open(cfg, tunables, Arc::new(AtomicBool::new(false)))
             .err()
             .unwrap()
             .to_string();
