@@ -850,3 +850,34 @@ fn convert_names_a_directory_that_is_not_a_harness_run() {
         "{e}"
     );
 }
+
+#[test]
+fn convert_refuses_to_replace_a_recording_without_force() {
+    let out_dir = tmp("convert-existing.rec");
+    std::fs::create_dir_all(&out_dir).unwrap();
+    std::fs::write(out_dir.join("manifest.json"), "{}").unwrap();
+    let input = tmp("convert-existing-input");
+    std::fs::create_dir_all(&input).unwrap();
+    let out = run(bin().arg("convert").arg(&input).arg("-o").arg(&out_dir));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("already holds a recording (use --force"),
+        "{}",
+        stderr(&out)
+    );
+    assert_eq!(
+        std::fs::read_to_string(out_dir.join("manifest.json")).unwrap(),
+        "{}"
+    );
+}
+
+#[test]
+fn run_names_its_sensor_argument_in_the_sensors_errors() {
+    let out = run(bin().args(["run", "--no-ros", "--sensor", "tipp"]));
+    let e = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{e}");
+    assert!(
+        e.contains("--sensor: `tipp` is neither a built-in sensor") && !e.contains("<embedded"),
+        "{e}"
+    );
+}

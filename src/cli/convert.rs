@@ -27,6 +27,7 @@ pub struct ConvertArgs {
 
 pub fn convert(a: ConvertArgs) -> CliResult {
     let max = a.frames.unwrap_or(harness::MAX_FRAMES);
+    super::check_out_dir(&a.out, a.force)?;
     let done =
         harness::convert(&a.input, &a.out, max, a.force, |_, _| {}).map_err(|e| match e {
             // Bad input (a file that is not a harness run, a frame that does not decode) is the

@@ -330,7 +330,18 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         checks.extend(bound_check(&cfg, t, rest, mbsc, &methods, &samples));
     }
     println!("{}", self_check_table(&checks));
+    let depths = eval::depth_levels(&samples);
+    let depth_labels: Vec<String> = depths.iter().map(|d| format!("{d:.2}")).collect();
+    let regions = eval::regions(&samples);
     if let Some(path) = &a.json {
+        // MEDE and point count of a group, null where no point of it was reconstructed.
+        let group = |m: &MethodErrors, member: &dyn Fn(usize) -> bool| {
+            let d = m.distances(member);
+            serde_json::json!({
+                "mede_mm": (!d.is_empty()).then(|| eval::mean(&d)).and_then(finite),
+                "points": d.len(),
+            })
+        };
         let oracle_mede = methods
             .iter()
             .find(|m| m.name == "oracle")
@@ -344,7 +355,19 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
                     "name": m.name,
                     "mede_mm": finite(r.mede),
                     "ratio_to_oracle": oracle_mede.and_then(|o| finite(r.mede / o)),
+                    "mae_mm": {"x": finite(r.x), "y": finite(r.y), "z": finite(r.z)},
+                    "reconstructed": r.reconstructed,
                     "failed": r.failed,
+                    "by_depth": depths.iter().map(|&level| {
+                        let mut g = group(m, &|i| eval::at_depth(&samples, i, level));
+                        g["depth_mm"] = serde_json::json!(level);
+                        g
+                    }).collect::<Vec<_>>(),
+                    "by_region": eval::REGIONS.iter().enumerate().map(|(k, name)| {
+                        let mut g = group(m, &|i| regions[i] == k);
+                        g["region"] = serde_json::json!(name);
+                        g
+                    }).collect::<Vec<_>>(),
                 })
             }).collect::<Vec<_>>(),
             "calibrations": checks,
@@ -356,15 +379,12 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     for n in &notes {
         println!("note: {n}");
     }
-    let depths = eval::depth_levels(&samples);
-    let depth_labels: Vec<String> = depths.iter().map(|d| format!("{d:.2}")).collect();
     println!(
         "\nMEDE (mm) by depth (mm):\n{}",
         eval::group_table(&methods, "depth", &depth_labels, |g, i| {
             eval::at_depth(&samples, i, depths[g])
         })
     );
-    let regions = eval::regions(&samples);
     let region_labels: Vec<String> = eval::REGIONS.iter().map(|s| s.to_string()).collect();
     println!(
         "MEDE (mm) by radial region:\n{}",

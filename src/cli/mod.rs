@@ -14,6 +14,7 @@ use crate::calibration::CalibrationFile;
 use crate::config::SensorConfig;
 use crate::geometry::StereoModel;
 use crate::sensor::Values;
+use anyhow::{anyhow, Context};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -188,6 +189,42 @@ pub(crate) fn rest_frame_count(s: &str) -> Result<usize, String> {
         n if n > max => Err(format!("{n} is more than {max}")),
         n => Ok(n),
     }
+}
+
+/// Refuses (exit code 2) an output that is a file, or a non-empty directory that is not a
+/// recording, unless `force`: a mistyped `--out .` or `--out ~/data` would otherwise get a
+/// manifest, frames/ and truth/ mixed into the user's files. A recording there is replaced only
+/// with `force`, and refused by name without it.
+pub(crate) fn check_out_dir(dir: &std::path::Path, force: bool) -> CliResult {
+    if !dir.exists() {
+        return Ok(());
+    }
+    if !dir.is_dir() {
+        return Err(Failure::usage(anyhow!(
+            "{}: exists and is not a directory",
+            dir.display()
+        )));
+    }
+    if force {
+        return Ok(());
+    }
+    if dir.join("manifest.json").exists() {
+        return Err(Failure::usage(anyhow!(
+            "{}: already holds a recording (use --force to replace it)",
+            dir.display()
+        )));
+    }
+    let mut entries = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot read", dir.display()))
+        .map_err(Failure::usage)?;
+    if entries.next().is_some() {
+        return Err(Failure::usage(anyhow!(
+            "{}: is not empty and holds no recording; choose a new or empty directory, or add \
+             --force to write the recording into it",
+            dir.display()
+        )));
+    }
+    Ok(())
 }
 
 /// The configuration's TOML text: the file's, or the built-in one's (the same rule as

@@ -83,7 +83,18 @@ fn ros_args_of(args: &RunArgs) -> Vec<String> {
 /// `--ros-args` (`--params-file`, `-p`; see `ros::params`), then this command's flags; exit code
 /// 2 on any problem, naming the file (or parameter) and key.
 pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
-    let ros = crate::ros::RosArgs::parse(&ros_args_of(args)).map_err(Failure::usage)?;
+    let ros = crate::ros::RosArgs::parse(&ros_args_of(args)).map_err(|e| {
+        // `--source replay --ros-args ... DIR`: the directory went to ROS, which names it as an
+        // unknown ROS argument; say where it belongs instead.
+        if args.source.as_deref() == Some("replay") && args.dir.is_none() {
+            Failure::usage(anyhow!(
+                "--source replay needs a recording directory (everything after --ros-args goes \
+                 to ROS: give the directory before --ros-args; {e})"
+            ))
+        } else {
+            Failure::usage(e)
+        }
+    })?;
     let (text, path) = match &args.config {
         Some(p) => (
             crate::config::error::ConfigError::read_text(p)
@@ -186,7 +197,16 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
         }
     }
     if let Some(s) = &args.sensor {
-        raw.sensor = Some(s.clone());
+        // Its problems are the argument's, not the configuration file's `sensor` key; a file
+        // given here is relative to the working directory, not to the configuration's folder.
+        if let Err(reason) = crate::config::daemon::sensor_value(s) {
+            return Err(Failure::usage(anyhow!("--sensor: {reason}")));
+        }
+        raw.sensor = Some(if Path::new(s).exists() {
+            absolute(Path::new(s)).to_string_lossy().into_owned()
+        } else {
+            s.clone()
+        });
     }
     if let Some(c) = &args.calibration {
         raw.calibration_file = Some(absolute(c));

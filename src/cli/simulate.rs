@@ -5,10 +5,10 @@ use crate::config::SensorConfig;
 use crate::limits::MAX_RECORDING_FRAMES;
 use crate::recording::{Layout, RecordingWriter};
 use crate::sim::{RenderOptions, Scene, SimConfig, Simulation};
-use anyhow::{anyhow, Context};
+use anyhow::anyhow;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SceneArg {
@@ -199,7 +199,7 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         LayoutArg::Pair => Layout::Pair,
         LayoutArg::SideBySide => Layout::SideBySide,
     };
-    check_out_dir(&a.out, a.force)?;
+    super::check_out_dir(&a.out, a.force)?;
     let mut writer = RecordingWriter::create(&a.out, sim.header(text, layout), a.force)
         .map_err(Failure::usage)?;
     let bar = if std::io::stderr().is_terminal() {
@@ -227,36 +227,6 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         a.scene_name(),
         dir.display()
     );
-    Ok(())
-}
-
-/// Refuses (exit code 2) an output that is a file, or a non-empty directory that is not a
-/// recording, unless `force`: a mistyped `--out .` or `--out ~/data` would otherwise get a
-/// manifest, frames/ and truth/ mixed into the user's files. (A recording there is the
-/// writer's to refuse or replace.)
-fn check_out_dir(dir: &Path, force: bool) -> CliResult {
-    if !dir.exists() {
-        return Ok(());
-    }
-    if !dir.is_dir() {
-        return Err(Failure::usage(anyhow!(
-            "{}: exists and is not a directory",
-            dir.display()
-        )));
-    }
-    if dir.join("manifest.json").exists() || force {
-        return Ok(());
-    }
-    let mut entries = std::fs::read_dir(dir)
-        .with_context(|| format!("{}: cannot read", dir.display()))
-        .map_err(Failure::usage)?;
-    if entries.next().is_some() {
-        return Err(Failure::usage(anyhow!(
-            "{}: is not empty and holds no recording; choose a new or empty directory, or add \
-             --force to write the recording into it",
-            dir.display()
-        )));
-    }
     Ok(())
 }
 

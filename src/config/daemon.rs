@@ -282,7 +282,7 @@ pub const EMBEDDED: &str = "<embedded default>";
 /// The sensor a `sensor` value names, or why it names none, as one reason for the `sensor`
 /// key: the sensor loader's own errors name a command-line option and their file again, which
 /// inside the daemon configuration's message would be nested and repeated.
-fn sensor_value(arg: &str) -> Result<SensorConfig, String> {
+pub(crate) fn sensor_value(arg: &str) -> Result<SensorConfig, String> {
     let path = Path::new(arg);
     if !path.exists() {
         if let Some(c) = SensorConfig::builtin(arg) {

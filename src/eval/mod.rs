@@ -171,13 +171,46 @@ pub fn group_table(
     for m in methods {
         s += &format!(" {:>12}", m.name);
     }
-    s += "\n";
+    s += &format!(" {:>8}\n", "points");
     for (g, label) in groups.iter().enumerate() {
         s += &format!("{label:<10}");
+        let mut n = 0;
         for m in methods {
-            s += &format!(" {:>12.4}", mean(&m.distances(|i| member(g, i))));
+            let d = m.distances(|i| member(g, i));
+            n = n.max(d.len());
+            // A group no probe point falls in (a region the probe grid misses) has no mean.
+            if d.is_empty() {
+                s += &format!(" {:>12}", "-");
+            } else {
+                s += &format!(" {:>12.4}", mean(&d));
+            }
         }
-        s += "\n";
+        s += &format!(" {n:>8}\n");
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_group_without_points_has_no_mean_and_every_row_its_count() {
+        let m = MethodErrors {
+            name: "m".into(),
+            errors: vec![
+                Some(Vec3::new(0.0, 0.0, 0.1)),
+                Some(Vec3::new(0.0, 0.3, 0.0)),
+            ],
+            points: vec![None, None],
+        };
+        let t = group_table(&[m], "region", &["inner".into(), "outer".into()], |g, i| {
+            g == 0 && i < 2
+        });
+        assert!(!t.contains("NaN"), "{t}");
+        let rows: Vec<&str> = t.lines().collect();
+        assert!(rows[0].ends_with("points"), "{t}");
+        assert!(rows[1].contains("0.2000") && rows[1].ends_with(" 2"), "{t}");
+        assert!(rows[2].contains(" -") && rows[2].ends_with(" 0"), "{t}");
+    }
 }

@@ -367,11 +367,44 @@ fn not_a_parameter(name: &str, kind: &str) -> String {
         n if SOURCE_SPECS.iter().any(|(s, _)| s.name == n) => {
             format!("does not apply to source.kind = \"{kind}\"")
         }
-        _ => {
-            "no such parameter (`gelstereo run --help` and README's \"ROS 2 parameters\" list them)"
-                .into()
+        "gate.max_std_fraction" => "no such parameter: the gate no longer judges each \
+             parameter's deviation but the predicted reconstruction error \
+             (gate.max_predicted_error_mm, mm)"
+            .into(),
+        n => {
+            let near = SPECS
+                .iter()
+                .map(|s| s.name)
+                .chain(SOURCE_SPECS.iter().map(|(s, _)| s.name))
+                .map(|c| (edit_distance(n, c), c))
+                .min();
+            let hint = match near {
+                Some((d, c)) if d <= 3 => format!("; did you mean {c}?"),
+                _ => String::new(),
+            };
+            format!(
+                "no such parameter{hint} (every key of the daemon configuration is one, as \
+                 table.key: `gelstereo run --print-config` lists them; README, \"ROS 2\", \
+                 Parameters)"
+            )
         }
     }
+}
+
+/// Levenshtein distance, for the nearest parameter name of a mistyped one.
+fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diag = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let up = row[j + 1];
+            row[j + 1] = (diag + usize::from(ca != cb)).min(row[j] + 1).min(up + 1);
+            diag = up;
+        }
+    }
+    row[b.len()]
 }
 
 /// The TOML path of a parameter.
@@ -853,9 +886,18 @@ mod tests {
         };
         let e = bad("--ros-args -p image_rate:=5");
         assert!(
-            e.to_string().contains("-p image_rate:=5") && e.reason.contains("no such"),
+            e.to_string().contains("-p image_rate:=5")
+                && e.reason.contains("no such")
+                && e.reason.contains("did you mean image_rate_hz?"),
             "{e}"
         );
+        let e = bad("--ros-args -p zzz:=5");
+        assert!(
+            !e.reason.contains("did you mean") && e.reason.contains("--print-config"),
+            "{e}"
+        );
+        let e = bad("--ros-args -p gate.max_std_fraction:=0.3");
+        assert!(e.reason.contains("gate.max_predicted_error_mm"), "{e}");
         let e = bad("--ros-args -p depth:=deep");
         assert!(
             e.reason.contains("expected a integer") || e.reason.contains("integer"),
