@@ -95,7 +95,9 @@ impl MbscOptions {
 /// the bias as if it were one marker's error repeated. Counting the excess as independent left
 /// BioTip's shell offset at 6 reported deviations from the truth on the independent renderer's
 /// images; correlated over six neighbours, every parameter of the four designs is within 3
-/// (BENCHMARKS.md, "Independent renderer").
+/// (BENCHMARKS.md, "Independent renderer"). The correlation that matters is the part of the bias
+/// the parameters absorb, which the residuals no longer show: their measured neighbour
+/// correlation there is 0.01, so it cannot stand in for this.
 pub const BIAS_NEIGHBOURS: f64 = 6.0;
 
 /// The factor on a least-squares covariance (whose noise variance is the residuals' `rms^2`) that
@@ -977,10 +979,43 @@ pub fn calibrate(
         }
         marker_rms = (cnt > 0).then(|| (sum / cnt as f64).sqrt());
     }
-    // Residuals above the noise floor are bias, correlated between neighbouring markers.
+    // Residuals above the noise floor are bias, correlated between neighbouring markers: that
+    // weakens what the markers tell, not what the prior (the design's tolerances) or an anchor
+    // does, so only the markers' information is divided by the factor.
     let bias = bias_factor(marker_rms.unwrap_or(f64::NAN), opts.noise_floor_px);
-    let covariance = covariance * bias;
-    let std: Vec<f64> = std.iter().map(|s| s * bias.sqrt()).collect();
+    let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
+    let prior_info: Vec<f64> = (0..covariance.nrows())
+        .map(|k| {
+            let Some(p) = params.params.get(k) else {
+                return 0.0;
+            };
+            if !(noise.is_finite() && sigma2 > 0.0) {
+                return 0.0;
+            }
+            let mut info = 0.0;
+            if opts.prior {
+                info += (noise / prior_sigma(p, opts.prior_width)).powi(2);
+            }
+            if let Some(s) = anchor.and_then(|a| a.std.get(k)).filter(|s| s.is_finite()) {
+                info += (noise / s).powi(2);
+            }
+            info / sigma2
+        })
+        .collect();
+    let covariance = super::solve::weaken_data(&covariance, &prior_info, bias);
+    // The design parameters' deviations from that covariance; the others' (layout placement,
+    // shell terms), which the markers determine, scaled.
+    let std: Vec<f64> = std
+        .iter()
+        .enumerate()
+        .map(|(k, s)| {
+            if k < covariance.nrows() && s.is_finite() {
+                covariance[(k, k)].max(0.0).sqrt()
+            } else {
+                s * bias.sqrt()
+            }
+        })
+        .collect();
     for a in &mut alternatives {
         a.std.iter_mut().for_each(|s| *s *= bias.sqrt());
     }

@@ -115,6 +115,43 @@ pub fn covariance(h: &DMatrix<f64>, sigma2: f64, keep: usize) -> Covariance {
     Covariance { matrix, std }
 }
 
+/// A covariance `c` whose data part is weakened by `factor` (> 1: the data told less than its
+/// residuals' spread implies, as when their excess over the noise floor is correlated bias) while
+/// the prior's part stays: `(H - P) / factor + P` inverted, with `H = c^-1` and `P` the prior's
+/// information (`prior_info`, a diagonal in `c`'s units: 1 / variance). A direction only the
+/// prior holds keeps the prior's width, never more, where scaling all of `c` would widen it
+/// beyond the design's tolerance. A `c` that cannot be inverted (an open direction) is scaled
+/// whole.
+pub fn weaken_data(c: &DMatrix<f64>, prior_info: &[f64], factor: f64) -> DMatrix<f64> {
+    let n = c.nrows();
+    if factor == 1.0
+        || prior_info.len() < n
+        || prior_info.iter().any(|p| !(p.is_finite() && *p >= 0.0))
+    {
+        return c * factor;
+    }
+    let scale = |m: &DMatrix<f64>| {
+        // Unit diagonal first: indices and millimetres sit orders of magnitude apart.
+        let d: Vec<f64> = (0..n)
+            .map(|k| m[(k, k)].abs().sqrt().max(f64::MIN_POSITIVE))
+            .collect();
+        (DMatrix::from_fn(n, n, |i, j| m[(i, j)] / (d[i] * d[j])), d)
+    };
+    let (cs, d) = scale(c);
+    let Some(hs) = cs.try_inverse() else {
+        return c * factor;
+    };
+    // Back in `c`'s units: H = D^-1 Hs D^-1.
+    let h = DMatrix::from_fn(n, n, |i, j| hs[(i, j)] / (d[i] * d[j]));
+    let p = DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&prior_info[..n]));
+    let weakened = (&h - &p) / factor + &p;
+    let (ws, wd) = scale(&weakened);
+    match ws.try_inverse() {
+        Some(inv) => DMatrix::from_fn(n, n, |i, j| inv[(i, j)] / (wd[i] * wd[j])),
+        None => c * factor,
+    }
+}
+
 /// A covariance `c` about `x` widened by other solutions the data cannot rule out: the mixture
 /// of the basins, each weighted by its likelihood relative to the best (`exp(-delta_chi2 / 2)`),
 /// with the spread of their centres added (the law of total variance, the basins' own widths
@@ -150,6 +187,29 @@ pub fn widened(c: &DMatrix<f64>, x: &[f64], others: &[(&[f64], f64)]) -> DMatrix
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weakening_the_data_leaves_what_only_the_prior_holds() {
+        // Parameter 0: seen by the data (information 100) and a prior (information 1);
+        // parameter 1: held by its prior alone (information 4, a deviation of 0.5).
+        let h = DMatrix::from_row_slice(2, 2, &[101.0, 0.0, 0.0, 4.0]);
+        let c = h.clone().try_inverse().unwrap();
+        let w = weaken_data(&c, &[1.0, 4.0], 4.0);
+        assert!((w[(0, 0)] - 1.0 / 26.0).abs() < 1e-12, "{w}");
+        assert!((w[(1, 1)] - 0.25).abs() < 1e-12, "{w}");
+        // Correlated through the data: the data's part only is divided.
+        let h = DMatrix::from_row_slice(2, 2, &[10.0, 3.0, 3.0, 2.0]);
+        let p = [1.0, 0.5];
+        let w = weaken_data(&h.clone().try_inverse().unwrap(), &p, 2.0);
+        let want = ((&h - DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&p))) / 2.0
+            + DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&p)))
+        .try_inverse()
+        .unwrap();
+        assert!((&w - &want).abs().max() < 1e-12, "{w} vs {want}");
+        // Without a prior it is the plain scaling.
+        let w = weaken_data(&c, &[0.0, 0.0], 3.0);
+        assert!((&w - &c * 3.0).abs().max() < 1e-12);
+    }
 
     #[test]
     fn inverts_marginalises_and_flags_an_unseen_direction() {

@@ -1,11 +1,11 @@
 //! `detect`: markers of a recording, detected, identified and tracked, as CSV and overlay images.
 
 use super::{CliResult, Failure, SensorArgs};
-use crate::detect::markers::{Blob, Detector, DetectorParams};
 use crate::geometry::{Side, Vec2};
 use crate::recording::{FrameTruth, Recording};
+use crate::track::frontend::FrontEnd;
 use crate::track::overlay::Overlay;
-use crate::track::{Identifier, IdentifyParams, RimBias, TrackedMarker, Tracker, TrackerParams};
+use crate::track::TrackedMarker;
 use anyhow::{anyhow, Context};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -90,16 +90,15 @@ pub fn detect(args: DetectArgs) -> CliResult {
             cam.height
         )));
     }
-    let identifier = Identifier::new(&cfg, &model, &values, IdentifyParams::default())
-        .map_err(Failure::usage)?;
-    let bias = if args.no_bias_correction {
-        RimBias::none()
-    } else {
-        RimBias::new(&cfg, &model, &values).map_err(Failure::usage)?
-    };
-    let mut tracker = Tracker::new(identifier, bias, TrackerParams::default());
-    let mut detector = Detector::new(size.width, size.height, DetectorParams::default())
-        .map_err(Failure::usage)?;
+    // The daemon's and the calibrations' front end: the same detections, ids and rim bias.
+    let mut fe = FrontEnd::new(
+        &cfg,
+        &model,
+        &values,
+        (size.width, size.height),
+        args.no_bias_correction,
+    )
+    .map_err(Failure::usage)?;
     if let Some(dir) = &args.overlay {
         check_overlay_dir(dir)?;
         std::fs::create_dir_all(dir)
@@ -112,7 +111,6 @@ pub fn detect(args: DetectArgs) -> CliResult {
         None => Box::new(BufWriter::new(std::io::stdout().lock())),
     };
     writeln!(out, "frame,id,ul,vl,ur,vr")?;
-    let (mut bl, mut br): (Vec<Blob>, Vec<Blob>) = (Vec::new(), Vec::new());
     let mut detect_s = 0.0;
     let (mut pairs, mut reidentified, mut failed) = (0usize, 0usize, 0usize);
     let mut tally = TruthTally::default();
@@ -122,11 +120,10 @@ pub fn detect(args: DetectArgs) -> CliResult {
         let frame = rec.frame(i).map_err(Failure::usage)?;
         let truth = rec.truth(i).map_err(Failure::usage)?;
         let t = Instant::now();
-        detector.detect(&frame.left, &mut bl)?;
-        detector.detect(&frame.right, &mut br)?;
+        fe.detect(&frame.left, &frame.right)?;
         detect_s += t.elapsed().as_secs_f64();
-        let markers = match tracker.update(&bl, &br) {
-            Ok(_) => tracker.markers(),
+        let markers = match fe.track() {
+            Ok(_) => fe.tracker().markers(),
             Err(e) => {
                 tracing::warn!("frame {i}: {e}");
                 failed += 1;
@@ -136,7 +133,7 @@ pub fn detect(args: DetectArgs) -> CliResult {
                 continue;
             }
         };
-        if tracker.report().reidentified {
+        if fe.report().reidentified {
             reidentified += 1;
         }
         for m in markers {
@@ -160,7 +157,8 @@ pub fn detect(args: DetectArgs) -> CliResult {
             None => no_truth.push(i),
         }
         if let Some(dir) = &args.overlay {
-            let snap = Overlay::capture(&tracker, markers, &bl, &br, &[]);
+            let (bl, br) = (fe.blobs(Side::Left), fe.blobs(Side::Right));
+            let snap = Overlay::capture(fe.tracker(), markers, bl, br, &[]);
             let img = snap.draw(&format!("FRAME {i}"), &frame.left, &frame.right);
             let path = dir.join(format!("{i:06}.png"));
             img.save(&path)
@@ -171,12 +169,12 @@ pub fn detect(args: DetectArgs) -> CliResult {
     let n = rec.len().max(1) as f64;
     eprintln!(
         "{} frames: {:.1} markers per frame in both images, {} identifications, {} frames \
-         failed; detection {:.3} ms per image",
+         failed; detection {:.3} ms per stereo pair (both images at once)",
         rec.len(),
         pairs as f64 / n,
         reidentified,
         failed,
-        detect_s * 1e3 / (2.0 * n)
+        detect_s * 1e3 / n
     );
     if tally.frames > 0 {
         // Truth for some frames only: a truth file was lost, and the comparison would silently
