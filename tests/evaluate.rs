@@ -149,6 +149,35 @@ fn calibrate_mbsc_writes_a_file_that_reconstruct_uses() {
     }
     assert!(file["parameters"][3]["std"].as_f64().unwrap() < 1e-3);
 
+    // `evaluate --calibration NAME=FILE` checks the file's own claims too: its predicted error
+    // and the MEDE its covariance predicts on the probe, beside the measured one.
+    let json = d.join("evaluate-file.json");
+    ok(&run(bin()
+        .args(["evaluate", "--config", "tip", "--calibration"])
+        .arg(format!("mine={}", cal.display()))
+        .arg("--json")
+        .arg(&json)
+        .arg(d.join("probe"))));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let mine = report["calibrations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == "mine")
+        .unwrap_or_else(|| panic!("{report}"));
+    assert_eq!(
+        mine["predicted_mm"].as_f64(),
+        file["predicted_error"]["calibration_mm"].as_f64(),
+        "{mine}"
+    );
+    let (pred, meas) = (
+        mine["predicted_mede_mm"].as_f64().unwrap(),
+        mine["mede_mm"].as_f64().unwrap(),
+    );
+    assert!(pred > 0.0 && meas > 0.0, "{mine}");
+    assert!(mine["worst_z"].as_f64().unwrap().abs() < 10.0, "{mine}");
+
     // Exact probe pixels through the calibrated and the nominal model.
     let pairs = truth_pairs(&d.join("probe"));
     let csv = d.join("probe-pixels.csv");

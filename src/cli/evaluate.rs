@@ -321,7 +321,8 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         .map(|(n, m)| MethodErrors::compute(n, m, &samples))
         .collect();
     println!("\n{}", eval::table(&methods, oracle));
-    let mut checks = self_checks(&cfg, &outcomes, &methods, &samples, rec.true_values());
+    let claims = claims(&cfg, &outcomes, &extra, &mut notes);
+    let mut checks = self_checks(&cfg, &claims, &methods, &samples, rec.true_values());
     if let (Some(t), Some(rest), Some((_, mbsc, _))) = (
         rec.true_values(),
         &rest_obs,
@@ -419,9 +420,76 @@ fn finite(x: f64) -> Option<f64> {
     x.is_finite().then_some(x)
 }
 
-fn self_checks(
+/// What a calibration says of itself, in the configuration's parameterisation: its design
+/// parameters, their covariance and deviations, and its predicted calibration error (mm).
+struct Claim {
+    name: String,
+    x: Vec<f64>,
+    covariance: nalgebra::DMatrix<f64>,
+    std: Vec<f64>,
+    predicted_mm: Option<f64>,
+}
+
+/// The claims of the calibrations run here and of the files given (a file's only where its
+/// design parameters are the configuration's, in its order, with their covariance).
+fn claims(
     cfg: &crate::config::SensorConfig,
     outcomes: &[(String, crate::calibration::mbsc::Outcome, f64)],
+    files: &[(String, String, CalibrationFile)],
+    notes: &mut Vec<String>,
+) -> Vec<Claim> {
+    use crate::calibration::predict;
+    let nd = cfg.parameterisation.len();
+    let mut out: Vec<Claim> = outcomes
+        .iter()
+        .filter_map(|(name, o, noise)| {
+            Some(Claim {
+                name: name.clone(),
+                x: o.x.get(..nd)?.to_vec(),
+                covariance: o.covariance.clone(),
+                std: o.std.clone(),
+                predicted_mm: predict::of_outcome(cfg, o, *noise).map(|p| p.calibration_mm),
+            })
+        })
+        .collect();
+    for (name, file, f) in files {
+        let names: Vec<&str> = f
+            .parameters
+            .iter()
+            .take(nd)
+            .map(|p| p.name.as_str())
+            .collect();
+        let same = names.iter().copied().eq(cfg.parameterisation.names());
+        if !same || f.covariance.len() != nd || f.covariance.iter().any(|r| r.len() != nd) {
+            notes.push(format!(
+                "{name}: no predicted MEDE ({file} holds no covariance of this configuration's \
+                 parameters)"
+            ));
+            continue;
+        }
+        let mut v = cfg.values.clone();
+        for (k, x) in f.values.iter() {
+            v.set(k, *x);
+        }
+        out.push(Claim {
+            name: name.clone(),
+            x: cfg.parameterisation.to_vector(&v),
+            covariance: nalgebra::DMatrix::from_fn(nd, nd, |i, j| f.covariance[i][j]),
+            std: f
+                .parameters
+                .iter()
+                .take(nd)
+                .map(|p| p.std.unwrap_or(f64::INFINITY))
+                .collect(),
+            predicted_mm: f.predicted_error.map(|p| p.calibration_mm),
+        });
+    }
+    out
+}
+
+fn self_checks(
+    cfg: &crate::config::SensorConfig,
+    claims: &[Claim],
     methods: &[MethodErrors],
     samples: &[crate::eval::ProbeSample],
     truth: Option<&crate::sensor::Values>,
@@ -432,18 +500,15 @@ fn self_checks(
         .iter()
         .find(|m| m.name == "oracle")
         .map(|or| oracle_samples(samples, or));
-    let nd = cfg.parameterisation.len();
-    outcomes
+    claims
         .iter()
-        .map(|(name, o, noise)| {
-            let p = predict::of_outcome(cfg, o, *noise);
+        .map(|c| {
             let mede = methods
                 .iter()
-                .find(|m| &m.name == name)
+                .find(|m| m.name == c.name)
                 .map(|m| m.summary().mede);
             let predicted_mede = oracle.as_ref().and_then(|(px, err)| {
-                let x = o.x.get(..nd)?;
-                predict::predicted_mede(cfg, &cfg.parameterisation, x, &o.covariance, px, err)
+                predict::predicted_mede(cfg, &cfg.parameterisation, &c.x, &c.covariance, px, err)
             });
             let worst = truth.and_then(|t| {
                 cfg.parameterisation
@@ -451,14 +516,14 @@ fn self_checks(
                     .iter()
                     .enumerate()
                     .filter_map(|(k, q)| {
-                        let sd = o.covariance.get((k, k))?.sqrt().max(*o.std.get(k)?);
-                        Some((q.name.clone(), (o.x[k] - t.get(&q.name).ok()?) / sd))
+                        let sd = c.covariance.get((k, k))?.sqrt().max(*c.std.get(k)?);
+                        Some((q.name.clone(), (c.x[k] - t.get(&q.name).ok()?) / sd))
                     })
                     .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
             });
             SelfCheck {
-                name: name.clone(),
-                predicted_mm: p.and_then(|p| finite(p.calibration_mm)),
+                name: c.name.clone(),
+                predicted_mm: c.predicted_mm.and_then(finite),
                 predicted_mede_mm: predicted_mede.and_then(finite),
                 mede_mm: mede.and_then(finite),
                 worst_z: worst.as_ref().map(|w| w.1),
