@@ -232,14 +232,7 @@ pub(crate) fn check_out_dir(dir: &std::path::Path, force: bool) -> CliResult {
 pub(crate) fn config_text(arg: &str) -> CliResult<String> {
     let p = std::path::Path::new(arg);
     if !p.exists() {
-        let text = match arg {
-            "tip" => Some(include_str!("../../config/tip.toml")),
-            "palm2" => Some(include_str!("../../config/palm2.toml")),
-            "palm1" => Some(include_str!("../../config/palm1.toml")),
-            "biotip" => Some(include_str!("../../config/biotip.toml")),
-            _ => None,
-        };
-        if let Some(t) = text {
+        if let Some(t) = SensorConfig::builtin_text(arg) {
             return Ok(t.to_string());
         }
     }

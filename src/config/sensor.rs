@@ -237,16 +237,21 @@ impl SensorConfig {
         validate(raw, path)
     }
 
-    /// One of the embedded default configurations by design name (`tip`, `palm2`, `palm1`,
-    /// `biotip`), so the binary runs without any file.
-    pub fn builtin(name: &str) -> Option<Self> {
-        let text = match name {
+    /// The TOML text of a built-in configuration (`tip`, `palm2`, `palm1`, `biotip`).
+    pub fn builtin_text(name: &str) -> Option<&'static str> {
+        Some(match name {
             "tip" => include_str!("../../config/tip.toml"),
             "palm2" => include_str!("../../config/palm2.toml"),
             "palm1" => include_str!("../../config/palm1.toml"),
             "biotip" => include_str!("../../config/biotip.toml"),
             _ => return None,
-        };
+        })
+    }
+
+    /// One of the embedded default configurations by design name (`tip`, `palm2`, `palm1`,
+    /// `biotip`), so the binary runs without any file.
+    pub fn builtin(name: &str) -> Option<Self> {
+        let text = Self::builtin_text(name)?;
         let path = PathBuf::from(format!("<builtin config/{name}.toml>"));
         Some(Self::from_toml(text, &path).expect("embedded configurations are valid (tested)"))
     }
