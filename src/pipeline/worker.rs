@@ -14,12 +14,13 @@ use super::Shared;
 
 use crate::calibration::CalibrationFile;
 use crate::config::daemon::{DaemonConfig, StartupPolicy};
-use crate::detect::markers::{Blob, DetectError, Detector, DetectorParams};
+use crate::detect::markers::{Blob, DetectError, Detector};
 use crate::geometry::{PixelPair, StereoPoint, Vec3};
 use crate::recording::GrayImage;
 use crate::source::Frame;
+use crate::track::frontend::FrontEnd;
 use crate::track::overlay::Overlay;
-use crate::track::{average_rest, Identifier, IdentifyParams, RimBias, Tracker, TrackerParams};
+use crate::track::{average_rest, Tracker};
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -101,9 +102,10 @@ impl Worker {
     ) -> Result<Self, String> {
         let s = &cfg.sensor;
         let nominal = calibrate::nominal(s);
-        let det = || Detector::new(size.0, size.1, DetectorParams::default());
-        let detector = det().map_err(|e| e.to_string())?;
-        let mut right_detector = det().map_err(|e| e.to_string())?;
+        // The front end's detectors and tracker (track::frontend), with the right image's
+        // detection on a persistent thread of ours.
+        let detector = FrontEnd::new_detector(size).map_err(|e| e.to_string())?;
+        let mut right_detector = FrontEnd::new_detector(size).map_err(|e| e.to_string())?;
         let right = Helper::spawn("detect-right", move |(img, mut blobs): (GrayImage, _)| {
             let r = right_detector.detect(&img, &mut blobs);
             (img, blobs, r)
@@ -111,10 +113,8 @@ impl Worker {
         .map_err(|e| format!("cannot start the detect-right thread: {e}"))?;
         // Identification and the rim bias only need the nominal model: they locate markers to a
         // fraction of their spacing, far coarser than any calibration changes.
-        let identifier = Identifier::new(s, &nominal.model, &s.values, IdentifyParams::default())
+        let tracker = FrontEnd::new_tracker(s, &nominal.model, &s.values, false)
             .map_err(|e| e.to_string())?;
-        let bias = RimBias::new(s, &nominal.model, &s.values).map_err(|e| e.to_string())?;
-        let tracker = Tracker::new(identifier, bias, TrackerParams::default());
         let n = tracker.markers().len();
         Ok(Self {
             detector,

@@ -58,18 +58,34 @@ impl FrontEnd {
         size: (u32, u32),
         raw: bool,
     ) -> Result<Self, FrontEndError> {
-        let det = || Detector::new(size.0, size.1, DetectorParams::default());
+        Ok(Self {
+            detectors: [Self::new_detector(size)?, Self::new_detector(size)?],
+            blobs: [Vec::new(), Vec::new()],
+            tracker: Self::new_tracker(cfg, model, values, raw)?,
+        })
+    }
+
+    /// One image's detector, as the front end sets it up (for a caller that runs it on a thread
+    /// of its own, as the daemon's worker does for the right image).
+    pub fn new_detector(size: (u32, u32)) -> Result<Detector, FrontEndError> {
+        Ok(Detector::new(size.0, size.1, DetectorParams::default())?)
+    }
+
+    /// The tracker as the front end sets it up: identification of the configuration's layout as
+    /// the model at `values` projects it, and the rim-bias correction of that model unless `raw`.
+    pub fn new_tracker(
+        cfg: &SensorConfig,
+        model: &StereoModel,
+        values: &Values,
+        raw: bool,
+    ) -> Result<Tracker, FrontEndError> {
         let identifier = Identifier::new(cfg, model, values, IdentifyParams::default())?;
         let bias = if raw {
             RimBias::none()
         } else {
             RimBias::new(cfg, model, values)?
         };
-        Ok(Self {
-            detectors: [det()?, det()?],
-            blobs: [Vec::new(), Vec::new()],
-            tracker: Tracker::new(identifier, bias, TrackerParams::default()),
-        })
+        Ok(Tracker::new(identifier, bias, TrackerParams::default()))
     }
 
     /// Each image's detector and its blobs, for a caller that runs the two detections on threads
