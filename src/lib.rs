@@ -5,6 +5,11 @@
 //!   [`geometry::StereoModel`] that back-projects pixel pairs to 3D points and projects 3D points to
 //!   pixels through the refracting layers.
 //! - [`sensor::Parameterisation`] maps a calibration parameter vector to a sensor geometry and back.
+//! - [`pipeline::run`] is the daemon (`gelstereo run`): source, marker front end, start-up
+//!   self-calibration and its gate, reconstruction and the outputs.
+//! - [`calibration::mbsc::calibrate`] (from rest markers), [`calibration::ummr`] (from pressed
+//!   boards) and [`calibration::zhang`] (in air) are the calibrations; [`track::frontend`] turns
+//!   images into their marker observations.
 //!
 //! # Conventions
 //! - Millimetres and f64 everywhere inside the library; metres only in ROS messages.

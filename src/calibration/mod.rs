@@ -1,5 +1,9 @@
-//! Calibration: the calibration file format, in-air stereo calibration from checkerboards
-//! (Zhang's method), the CPAM baseline, UMMR and MBSC.
+//! Calibration: the calibration file format (`file`), in-air stereo calibration from
+//! checkerboards (`zhang`, with its solver `lm`), the CPAM baseline (`cpam`), UMMR (`ummr`, and
+//! `bundle`, the joint bundle adjustment of boards and rest markers) and MBSC (`mbsc`); the global
+//! search (`evolution`) and bounded polish (`polish`) they share; recordings turned into their
+//! inputs (`observe`); the covariance (`solve`), its carrying to points of the gel (`predict`) and
+//! the Cramer-Rao bound of the rest markers (`crb`).
 
 pub mod bundle;
 pub mod cpam;

@@ -203,22 +203,6 @@ impl LayerStack {
         Some(ray)
     }
 
-    /// Traces two rays in lockstep, interface by interface: the two dependency chains (square
-    /// roots, divisions) interleave and the processor overlaps them, which makes a stereo pair
-    /// much cheaper than two separate traces. `None` if either ray fails.
-    #[inline]
-    pub fn trace_pair(&self, mut a: Ray, mut b: Ray) -> Option<(Ray, Ray)> {
-        let mut mu = 1.0;
-        for iface in &self.interfaces {
-            let ratio = mu / iface.mu;
-            let ra = refract_at(&iface.surface, &a, ratio);
-            let rb = refract_at(&iface.surface, &b, ratio);
-            (a, b) = (ra?, rb?);
-            mu = iface.mu;
-        }
-        Some((a, b))
-    }
-
     /// Traces both rays of a pair in lockstep, in lanes (see [`RayPair`]). `None` if either
     /// ray fails.
     #[inline]
