@@ -291,3 +291,44 @@ fn an_unknown_design_name_lists_the_built_in_ones() {
         "{e}"
     );
 }
+
+/// `[calibration] tolerance` states a value's manufacturing tolerance: the weak prior's width for
+/// it (MBSC's MAP estimate, the nominal values' predicted error), else half its bound interval.
+#[test]
+fn stated_tolerances_narrow_the_prior_and_unknown_ones_are_refused_by_name() {
+    let with = |t: &str| {
+        tip_text().replace(
+            "ummr_weights = [0.6, 0.4]",
+            &format!("ummr_weights = [0.6, 0.4]\ntolerance = {{ {t} }}"),
+        )
+    };
+    let tip = SensorConfig::from_toml(&tip_text(), Path::new("tip.toml")).unwrap();
+    let tight = SensorConfig::from_toml(
+        &with("mu1 = 0.005, mu2 = 0.005, d_xy = 0.05"),
+        Path::new("tip.toml"),
+    )
+    .unwrap();
+    let mu1 = |c: &SensorConfig| {
+        c.parameterisation
+            .params
+            .iter()
+            .find(|p| p.name == "mu1")
+            .unwrap()
+            .tolerance
+    };
+    assert_eq!((mu1(&tip), mu1(&tight)), (None, Some(0.005)));
+    let nominal = gelstereo::pipeline::calibrate::nominal_predicted_mm;
+    assert!(
+        nominal(&tight) < 0.5 * nominal(&tip),
+        "{} vs {}",
+        nominal(&tight),
+        nominal(&tip)
+    );
+    let e = error_of(&with("mu3 = 0.01"));
+    assert!(
+        e.contains("calibration.tolerance.mu3") && e.contains("mu1, mu2"),
+        "{e}"
+    );
+    let e = error_of(&with("mu1 = -0.01"));
+    assert!(e.contains("calibration.tolerance.mu1"), "{e}");
+}

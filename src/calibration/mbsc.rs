@@ -290,6 +290,7 @@ pub(crate) fn nuisance_parameters(cfg: &SensorConfig) -> Vec<Parameter> {
         name: n.to_string(),
         lower: lo,
         upper: hi,
+        tolerance: None,
     };
     let turn = PLACEMENT_TURN_DEG.to_radians();
     let shift = PLACEMENT_SHIFT_MM;
@@ -477,9 +478,10 @@ fn prepare(
 /// Default standard deviation of the weak prior, as a fraction of the bound interval.
 pub const PRIOR_WIDTH: f64 = 0.5;
 
-/// The weak prior's standard deviation for a parameter.
-pub(crate) fn prior_sigma(p: &Parameter, width: f64) -> f64 {
-    width * (p.upper - p.lower)
+/// The weak prior's standard deviation for a parameter: its stated tolerance, else `width` of
+/// its bound interval.
+pub fn prior_sigma(p: &Parameter, width: f64) -> f64 {
+    p.tolerance.unwrap_or(width * (p.upper - p.lower))
 }
 
 /// Floor of the pixel noise estimate that weighs the weak prior against reprojection residuals.

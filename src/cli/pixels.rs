@@ -217,9 +217,18 @@ pub fn info(a: InfoArgs) -> CliResult {
         println!("  {k:<8} = {v:.6}");
     }
     if !cfg.parameterisation.is_empty() {
-        println!("calibration parameters (bounds):");
+        println!("calibration parameters (bounds; tolerance: the weak prior's deviation):");
         for p in &cfg.parameterisation.params {
-            println!("  {:<8} [{}, {}]", p.name, p.lower, p.upper);
+            let t = crate::calibration::mbsc::prior_sigma(p, crate::calibration::mbsc::PRIOR_WIDTH);
+            let stated = if p.tolerance.is_some() {
+                ""
+            } else {
+                " (half the bounds)"
+            };
+            println!(
+                "  {:<8} [{}, {}]  tolerance {t}{stated}",
+                p.name, p.lower, p.upper
+            );
         }
     }
     let markers: Vec<Vec3> = cfg

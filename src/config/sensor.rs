@@ -122,6 +122,9 @@ struct RawCalibration {
     /// a flat gel, its turn on a sphere, estimated with the calibration) or `fixed` (where the
     /// design draws it). Default: free on flat designs, fixed on curved ones.
     layout_placement: Option<String>,
+    /// Manufacturing tolerances of free values (a standard deviation about the nominal value,
+    /// in the value's unit): the weak prior's width for those (default: half the bound interval).
+    tolerance: Option<BTreeMap<String, Real>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -156,6 +159,7 @@ impl ShellDeviationSpec {
             name,
             lower: -self.bound,
             upper: self.bound,
+            tolerance: None,
         };
         let mut out: Vec<Parameter> = self
             .surfaces
@@ -493,6 +497,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
                     name: k.clone(),
                     lower: lo,
                     upper: hi,
+                    tolerance: None,
                 })
                 .collect(),
         },
@@ -500,10 +505,27 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         (None, None) => Parameterisation::default(),
     };
     // Keep a paper design's canonical order when the file lists the same names.
-    let parameterisation = match design_kind {
+    let mut parameterisation = match design_kind {
         Some(k) => reorder_like(parameterisation, &k.parameterisation()),
         None => parameterisation,
     };
+    for (name, &t) in raw.calibration.tolerance.iter().flatten() {
+        let key = format!("calibration.tolerance.{name}");
+        match parameterisation.params.iter_mut().find(|p| &p.name == name) {
+            None => problems.push(Problem::new(
+                &key,
+                format!(
+                    "`{name}` is not a calibrated value (the free values are those of \
+                     calibration.bounds: {})",
+                    parameterisation.names().collect::<Vec<_>>().join(", ")
+                ),
+            )),
+            Some(p) => match Problem::positive(&key, t, MAX_LENGTH_MM, "") {
+                Some(bad) => problems.push(bad),
+                None => p.tolerance = Some(t),
+            },
+        }
+    }
     problems.extend(Problem::count(
         "calibration.bounds",
         parameterisation.params.len(),

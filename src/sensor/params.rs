@@ -13,6 +13,11 @@ pub struct Parameter {
     pub name: String,
     pub lower: Real,
     pub upper: Real,
+    /// The manufacturing tolerance of the value (a standard deviation about its nominal value,
+    /// in its unit): the weak prior's width where the configuration states one
+    /// (`[calibration] tolerance`), else a fraction of the bound interval.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance: Option<Real>,
 }
 
 /// The free values of a calibration, in a fixed order.
@@ -112,6 +117,7 @@ impl PaperDesign {
                     name: n.to_string(),
                     lower: lo,
                     upper: hi,
+                    tolerance: None,
                 })
                 .collect(),
         }
