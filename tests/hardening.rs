@@ -504,8 +504,10 @@ fn sigterm_during_a_long_start_up_calibration_exits_0_within_2_s_and_saves_nothi
         "exit {took:?} after SIGTERM\n{rest}"
     );
     assert!(
-        rest.contains("cancelled by shutdown: nothing saved"),
+        rest.contains("cancelled by shutdown: nothing saved, nothing published"),
         "{rest}"
     );
+    // The frames queued behind the cancelled calibration are not published on nominal values.
+    assert!(rest.contains(" captured, 0 published"), "{rest}");
     assert!(!dir.join("state/gelstereo/palm1-sim-0001.json").exists());
 }

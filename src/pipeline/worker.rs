@@ -61,6 +61,9 @@ pub(super) struct Worker {
     active: Active,
     /// Start-up rest frames (a sliding window while the gel is in contact); `None` once running.
     startup: Option<Vec<Vec<Option<PixelPair>>>>,
+    /// The shutdown cancelled the start-up calibration: the frames still queued are dropped, not
+    /// published on the nominal values (which would be the worst calibration at hand).
+    cancelled: bool,
     /// When the start-up saw its first frame (its wait for a still gel is bounded from there).
     startup_began: Option<Instant>,
     /// Why the start-up is still waiting for still frames (the gel is in contact), if it is.
@@ -123,6 +126,7 @@ impl Worker {
             tracker,
             active: nominal,
             startup: Some(Vec::with_capacity(cfg.startup_rest_frames)),
+            cancelled: false,
             startup_began: None,
             startup_contact: None,
             startup_frames: 0,
@@ -161,7 +165,7 @@ impl Worker {
                 Pop::Closed => break,
             }
         }
-        if let Some(f) = &self.startup {
+        if let (Some(f), false) = (&self.startup, self.cancelled) {
             let skipped = self.shared.skipped.load(Ordering::Relaxed);
             let why = if self.startup_frames == 0 {
                 format!("the source gave no readable frames ({skipped} skipped)")
@@ -205,6 +209,9 @@ impl Worker {
     }
 
     fn process(&mut self, mut f: Frame) {
+        if self.cancelled {
+            return;
+        }
         // The right image on the helper thread, not rayon's pool: the sim source keeps that busy
         // rendering, and a frame's detection must not queue behind it.
         let right = std::mem::replace(&mut f.right, GrayImage::new(0, 0));
@@ -558,9 +565,11 @@ impl Worker {
                     }
                     Err(NotFresh::Cancelled) => {
                         tracing::info!(
-                            "start-up self-calibration cancelled by shutdown: nothing saved"
+                            "start-up self-calibration cancelled by shutdown: nothing saved, \
+                             nothing published"
                         );
-                        (calibrate::nominal(s), None)
+                        self.cancelled = true;
+                        return;
                     }
                     Err(e) => fallback(format!("self-calibration failed: {e}")),
                 }
