@@ -59,11 +59,13 @@ pub fn version() -> &'static str {
 )]
 pub struct Cli {
     /// Log filter (also read from RUST_LOG), e.g. `info` or `gelstereo=debug`. The DDS stack is
-    /// quiet by default: RustDDS logs routine discovery at info and every large datagram at warn.
+    /// quiet by default: RustDDS logs routine discovery at info and every large datagram at warn;
+    /// its discovery database's errors are off, since ros2-client's own `/clock` reader
+    /// (builtin_interfaces/Time) always conflicts with the node's (rosgraph_msgs/Clock).
     #[arg(
         long,
         global = true,
-        default_value = "info,rustdds=error,ros2_client=error"
+        default_value = "info,rustdds=error,rustdds::discovery::discovery_db=off,ros2_client=error"
     )]
     pub log: String,
     #[command(subcommand)]

@@ -24,6 +24,12 @@ pub struct Time {
     pub nanosec: u32,
 }
 
+/// `rosgraph_msgs/Clock`: the simulated time of `/clock` (`use_sim_time`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Clock {
+    pub clock: Time,
+}
+
 impl Time {
     /// A system time as ROS time (seconds since the Unix epoch); times before the epoch are 0.
     pub fn from_system(t: SystemTime) -> Time {

@@ -33,7 +33,7 @@
 //! single-threaded tokio runtime, so the node works whether or not the caller runs one, and
 //! the pipeline's publishing stage only ever does a non-blocking write.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -44,14 +44,14 @@ use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::rcl_interfaces as rcl;
 use ros2_client::{
     Context, MessageTypeName, Name, Node, NodeName, NodeOptions, ParameterValue, Publisher,
-    QosProfile, Server, ServiceMapping, ServiceTypeName, WriteError,
+    QosProfile, Server, ServiceMapping, ServiceTypeName, Subscription, WriteError,
 };
 use tokio::sync::{mpsc, oneshot};
 
 use super::args::{NodeNames, RosArgs};
 use super::discovery::DiscoveryRange;
 use super::msg::{
-    CameraInfo, DiagnosticArray, Image, ImageMessages, KeyValue, PointCloud2, TfMessage,
+    CameraInfo, Clock, DiagnosticArray, Image, ImageMessages, KeyValue, PointCloud2, TfMessage,
     TriggerRequest, TriggerResponse,
 };
 use super::params::{self, Param, Value};
@@ -124,6 +124,8 @@ struct Shared {
     params: Mutex<Vec<Param>>,
     tunables: Arc<Tunables>,
     use_sim_time: AtomicBool,
+    /// The latest `/clock` time (ns since the epoch; 0 before the first message).
+    sim_clock_ns: AtomicU64,
     /// A frame id changed: `/tf_static` is to be sent again.
     tf_dirty: AtomicBool,
 }
@@ -364,6 +366,7 @@ impl RosNode {
             params: Mutex::new(params::declared(daemon, &frames, use_sim_time)),
             tunables: daemon.tunables.clone(),
             use_sim_time: AtomicBool::new(use_sim_time),
+            sim_clock_ns: AtomicU64::new(0),
             tf_dirty: AtomicBool::new(false),
         });
 
@@ -508,6 +511,17 @@ impl RosNode {
             )
             .map_err(|e| dds(&topics.reset_reference, e))?;
         let param_servers = ParamServers::new(&mut node, &names, &srv_qos)?;
+        // `/clock` is read here: ros2-client's own reader asks for builtin_interfaces/Time, which
+        // no clock publisher offers (rosgraph_msgs/Clock), so its clock would stay at 0. Best
+        // effort, as rclcpp's clock subscription: it matches reliable and best-effort clocks.
+        let clock_qos = QosProfile::publisher_default()
+            .reliability_best_effort()
+            .durability(Durability::Volatile)
+            .history(History::KeepLast { depth: 1 });
+        let t = topic(&mut node, "/clock", ("rosgraph_msgs", "Clock"), &clock_qos)?;
+        let clock: Subscription<Clock> = node
+            .create_subscription(&t, None)
+            .map_err(|e| dds("/clock subscription", e))?;
 
         let (stop, stopped) = oneshot::channel();
         let (services_down, services_down_rx) = std::sync::mpsc::channel();
@@ -538,6 +552,7 @@ impl RosNode {
                         })),
                     ]
                     .into_iter()
+                    .chain(std::iter::once(tokio::spawn(read_clock(clock, sh.clone()))))
                     .chain(param_servers.spawn(sh, param_events, fqn))
                     .collect::<Vec<_>>();
                     // The servers go first, while the spinner and the participant still run;
@@ -643,7 +658,7 @@ impl RosNode {
         let age = SystemTime::now()
             .duration_since(capture)
             .unwrap_or(Duration::ZERO);
-        let now = ros_clock(&live.node);
+        let now = self.shared.sim_now();
         now.checked_sub(age).unwrap_or(SystemTime::UNIX_EPOCH)
     }
 
@@ -692,6 +707,30 @@ fn only_node_params(args: &RosArgs, names: &NodeNames) -> Result<Vec<params::Ove
         .into_iter()
         .filter(|o| o.name == "use_sim_time")
         .collect())
+}
+
+/// Keeps the latest `/clock` time in `sh` until the node stops.
+async fn read_clock(clock: Subscription<Clock>, sh: Arc<Shared>) {
+    loop {
+        match clock.async_take().await {
+            Ok((c, _)) => {
+                let ns = u64::try_from(c.clock.sec).unwrap_or(0) * 1_000_000_000
+                    + u64::from(c.clock.nanosec);
+                sh.sim_clock_ns.store(ns, Ordering::Relaxed);
+            }
+            Err(e) => {
+                tracing::debug!("ros: /clock: {e:?}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+}
+
+impl Shared {
+    /// The `/clock` topic's time now (the epoch before its first message, as rclcpp's).
+    fn sim_now(&self) -> SystemTime {
+        SystemTime::UNIX_EPOCH + Duration::from_nanos(self.sim_clock_ns.load(Ordering::Relaxed))
+    }
 }
 
 /// The node's clock now: the system clock, or with `use_sim_time` the `/clock` topic's.
@@ -1173,6 +1212,7 @@ mod tests {
             params: Mutex::new(params::declared(&daemon, &frames, false)),
             tunables: daemon.tunables.clone(),
             use_sim_time: AtomicBool::new(false),
+            sim_clock_ns: AtomicU64::new(0),
             tf_dirty: AtomicBool::new(false),
         };
         sh.set("image_rate_hz", Value::Int(5)).unwrap();

@@ -23,7 +23,8 @@ Checked, each reported as PASS or FAIL:
   7, at 5 Hz; markers_image_rate_hz 2 and gate.min_markers 40 from the file; the markers writer
   transient local); ~/markers remapped to /hand/thumb/points, and nothing left on the old name;
   parameters listed, described, read and set (a frame id set at run time reaches the clouds and
-  /parameter_events; read-only, undeclared and mistyped ones refused); READY=1 only after the
+  /parameter_events; read-only, undeclared and mistyped ones refused; use_sim_time set at run
+  time stamps the clouds on a /clock publisher's time); READY=1 only after the
   first published cloud (the clouds are kept for late subscribers, so the first one is seen);
   a second ~/recalibrate refused while the first runs, both answered within service_timeout_s;
   the truncated frame's warning on /rosout under the node's logger name, and info records from
@@ -52,6 +53,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 from rcl_interfaces.msg import Log, ParameterEvent
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from diagnostic_msgs.msg import DiagnosticArray
 from std_srvs.srv import Trigger
@@ -537,6 +539,36 @@ def run_b(a, r, node, t, launcher, notify):
         _assert("read-only" in bad[0].reason and "not declared" in bad[1].reason, f"{bad}")
         return f"frame_id set, on the clouds and /parameter_events; refused: {bad[0].reason!r}"
     r.check("B: a settable parameter set at run time; read-only, unknown, mistyped refused", set_at_run_time)
+
+    def sim_time():
+        # use_sim_time set at run time: the clouds are then stamped on /clock's time.
+        clock = node.create_publisher(Clock, "/clock", 10)
+        tick = [0]
+
+        def publish():
+            m = Clock()
+            m.clock.sec, m.clock.nanosec = 1000 + tick[0] // 10, (tick[0] % 10) * 100_000_000
+            clock.publish(m)
+            tick[0] += 1
+        timer = node.create_timer(0.1, publish)
+        try:
+            res = wait_future(node, params.set_parameters(
+                [Parameter("use_sim_time", Parameter.Type.BOOL, True)]), a.timeout)
+            _assert(res.results[0].successful, f"refused: {res.results[0].reason}")
+            n = len(t["b"])
+            on_clock = lambda: any(999 <= m.header.stamp.sec <= 1000 + tick[0] // 10 + 1
+                                   for m in t["b"][n:])
+            _assert(spin_until(node, on_clock, a.timeout),
+                    f"stamps {[m.header.stamp.sec for m in t['b'][n:]][-3:]} with /clock at "
+                    f"{1000 + tick[0] // 10} s")
+            got = [m.header.stamp.sec for m in t["b"][n:] if m.header.stamp.sec < 10**6][-1]
+        finally:
+            wait_future(node, params.set_parameters(
+                [Parameter("use_sim_time", Parameter.Type.BOOL, False)]), a.timeout)
+            node.destroy_timer(timer)
+            node.destroy_publisher(clock)
+        return f"a cloud stamped {got} s with /clock at {1000 + tick[0] // 10} s"
+    r.check("B: use_sim_time set at run time stamps the clouds on /clock", sim_time)
 
     def recalibrate_twice():
         c = node.create_client(Trigger, f"{B}/recalibrate")
