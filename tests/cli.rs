@@ -881,3 +881,14 @@ fn run_names_its_sensor_argument_in_the_sensors_errors() {
         "{e}"
     );
 }
+
+#[test]
+fn run_refuses_a_calibration_path_that_is_a_directory_or_a_device() {
+    for p in ["/dev/zero", "/tmp"] {
+        let out = run(bin().args(["run", "--no-ros", "--calibration", p]));
+        let e = stderr(&out);
+        assert_eq!(out.status.code(), Some(2), "{p}: {e}");
+        assert!(e.contains(p) && e.contains("not a regular file"), "{e}");
+    }
+    assert!(!std::path::Path::new("/dev/zero.unreadable").exists());
+}

@@ -288,6 +288,16 @@ fn warn_if_other_sensor(cfg: &DaemonConfig) {
 /// refused before it starts.
 fn refuse_another_sensors_calibration(cfg: &DaemonConfig) -> CliResult {
     let p = &cfg.calibration_file;
+    // A directory or a device there can be neither read as the last good calibration nor
+    // replaced by a fresh one (`/dev/zero` would have been "kept as /dev/zero.unreadable").
+    if p.exists() {
+        if let Some(why) = crate::limits::not_a_file(p) {
+            return Err(Failure::usage(anyhow!(
+                "{}: the calibration file (--calibration, calibration_file) {why}",
+                p.display()
+            )));
+        }
+    }
     if !cfg.persist || !p.exists() {
         return Ok(());
     }
@@ -552,6 +562,9 @@ impl Notifier {
             .and_then(|u| u.parse::<u64>().ok())
             .filter(|_| for_us)
             .map(|u| Duration::from_micros(u / 2));
+        // At once, so that `systemctl status` says what the unit does before the first health
+        // snapshot (a second away) or READY=1 (after the start-up calibration).
+        let _ = send_notify(&addr, "STATUS=starting: collecting rest frames");
         Some(Self {
             addr,
             ready: false,
