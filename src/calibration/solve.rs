@@ -130,25 +130,18 @@ pub fn weaken_data(c: &DMatrix<f64>, prior_info: &[f64], factor: f64) -> DMatrix
     {
         return c * factor;
     }
-    let scale = |m: &DMatrix<f64>| {
-        // Unit diagonal first: indices and millimetres sit orders of magnitude apart.
-        let d: Vec<f64> = (0..n)
-            .map(|k| m[(k, k)].abs().sqrt().max(f64::MIN_POSITIVE))
-            .collect();
-        (DMatrix::from_fn(n, n, |i, j| m[(i, j)] / (d[i] * d[j])), d)
-    };
-    let (cs, d) = scale(c);
-    let Some(hs) = cs.try_inverse() else {
+    // A covariance and an information matrix are each other's inverse: the one routine inverts
+    // both ways.
+    let h = covariance(c, 1.0, n);
+    if !h.determined() {
         return c * factor;
-    };
-    // Back in `c`'s units: H = D^-1 Hs D^-1.
-    let h = DMatrix::from_fn(n, n, |i, j| hs[(i, j)] / (d[i] * d[j]));
+    }
     let p = DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&prior_info[..n]));
-    let weakened = (&h - &p) / factor + &p;
-    let (ws, wd) = scale(&weakened);
-    match ws.try_inverse() {
-        Some(inv) => DMatrix::from_fn(n, n, |i, j| inv[(i, j)] / (wd[i] * wd[j])),
-        None => c * factor,
+    let weakened = covariance(&((&h.matrix - &p) / factor + &p), 1.0, n);
+    if weakened.determined() {
+        weakened.matrix
+    } else {
+        c * factor
     }
 }
 
