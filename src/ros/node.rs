@@ -131,6 +131,11 @@ struct Shared {
 }
 
 impl Shared {
+    /// The `/clock` topic's time now (the epoch before its first message, as rclcpp's).
+    fn sim_now(&self) -> SystemTime {
+        SystemTime::UNIX_EPOCH + Duration::from_nanos(self.sim_clock_ns.load(Ordering::Relaxed))
+    }
+
     /// Sets a settable parameter (checked like the configuration file), or says why not.
     fn set(&self, name: &str, value: Value) -> Result<(), String> {
         let mut params = self.params.lock().unwrap_or_else(|e| e.into_inner());
@@ -723,13 +728,6 @@ async fn read_clock(clock: Subscription<Clock>, sh: Arc<Shared>) {
                 tokio::time::sleep(Duration::from_millis(100)).await;
             }
         }
-    }
-}
-
-impl Shared {
-    /// The `/clock` topic's time now (the epoch before its first message, as rclcpp's).
-    fn sim_now(&self) -> SystemTime {
-        SystemTime::UNIX_EPOCH + Duration::from_nanos(self.sim_clock_ns.load(Ordering::Relaxed))
     }
 }
 
