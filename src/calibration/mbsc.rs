@@ -834,8 +834,12 @@ pub fn calibrate(
                 for i in 0..n {
                     let predicted = pose.transform_point(&layout_at(&v, i).into()).coords;
                     let (l, r) = prep.raw[i];
-                    for (side, px) in [(Side::Left, l), (Side::Right, r)] {
-                        match m.project_normalised(side, &predicted) {
+                    let seen = [
+                        (Side::Left, l, prep.left[i]),
+                        (Side::Right, r, prep.right[i]),
+                    ];
+                    for (side, px, near) in seen {
+                        match m.project_normalised_near(side, &predicted, Some(near)) {
                             Some(nrm) => {
                                 let p = m.camera(side).distort(nrm);
                                 out.push(p.x - px.x);

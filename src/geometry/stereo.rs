@@ -220,6 +220,19 @@ impl StereoModel {
     /// dome's rim the refracted ray stays inside where the straight line does not), the first
     /// direction towards the optical axis whose ray traces.
     pub fn project_normalised(&self, side: Side, x: &Vec3) -> Option<Vec2> {
+        self.project_normalised_near(side, x, None)
+    }
+
+    /// [`Self::project_normalised`] started from `guess` (normalised coordinates near the answer,
+    /// such as where the point was observed) when its ray traces, else from the usual start. A
+    /// calibration's residuals project every marker near where it was seen, and Gauss-Newton from
+    /// there converges in two or three steps instead of the five to eight from the pinhole.
+    pub fn project_normalised_near(
+        &self,
+        side: Side,
+        x: &Vec3,
+        guess: Option<Vec2>,
+    ) -> Option<Vec2> {
         let (origin, rot) = match side {
             Side::Left => (Vec3::zeros(), Mat3::identity()),
             Side::Right => (self.rig.translation, self.rig.rotation),
@@ -249,8 +262,12 @@ impl StereoModel {
             let e = w - jet.ray.dir * jet.ray.dir.dot(&w);
             Some((jet, e))
         };
-        let (mut n, (mut jet, mut e)) = (0..=PROJECT_START_STEPS)
-            .map(|k| pinhole * (1.0 - k as Real / PROJECT_START_STEPS as Real))
+        let (mut n, (mut jet, mut e)) = guess
+            .into_iter()
+            .chain(
+                (0..=PROJECT_START_STEPS)
+                    .map(|k| pinhole * (1.0 - k as Real / PROJECT_START_STEPS as Real)),
+            )
             .find_map(|n| state(n).map(|s| (n, s)))?;
         for _ in 0..PROJECT_MAX_ITERS {
             let r = jet.ray.dir;
