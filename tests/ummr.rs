@@ -52,6 +52,19 @@ fn check(design: PaperDesign, seeds: &[u64], tilt_deg: f64, max_depth: f64, max_
             ours <= max_ratio * oracle,
             "{design:?} seed {seed}: UMMR {ours} vs oracle {oracle}"
         );
+        // The deviations are the boards' own bundle adjustment's, which counts the corners'
+        // noise once (the UMMR terms count every corner pair as independent): they cover the
+        // errors.
+        for (k, p) in full.parameterisation.params.iter().enumerate() {
+            let t = truth.get(&p.name).unwrap();
+            assert!(
+                (full.x[k] - t).abs() <= 3.0 * full.std[k],
+                "{design:?} seed {seed}: {} {} vs truth {t}, reported std {}",
+                p.name,
+                full.x[k],
+                full.std[k]
+            );
+        }
         let ttm = mede(&cfg.model_at(&truth).unwrap().without_refraction(), &pts);
         assert!(
             ttm >= 5.0 * ours,

@@ -45,6 +45,10 @@ pub struct BundleOptions {
     /// Rounds of noise estimation: each re-weighs the two groups by their residuals and solves
     /// again (the first starts from equal weights).
     pub rounds: usize,
+    /// The rest markers' noise floor (px, per axis: the averaged frames' detection noise), where
+    /// known: their residuals' excess over it counts in the deviations as bias correlated over
+    /// neighbouring markers, as in MBSC ([`super::mbsc::bias_factor`]).
+    pub marker_noise_floor_px: Option<f64>,
 }
 
 impl Default for BundleOptions {
@@ -53,6 +57,7 @@ impl Default for BundleOptions {
             max_iterations: 30,
             ftol: 1e-10,
             rounds: 2,
+            marker_noise_floor_px: None,
         }
     }
 }
@@ -447,8 +452,13 @@ impl<'a> Problem<'a> {
             evaluations += end.evaluations;
             (sb, sm) = self.noise(&r);
         }
+        let nb = self.board_rows();
+        let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
+        // Only the markers' rows are weakened by their bias: the boards' information and the
+        // poses stay as the residuals weigh them.
+        let bias = super::mbsc::bias_factor(rms(&r[nb..]), opts.marker_noise_floor_px);
         let j = self
-            .jacobian(&x, &poses, 1.0 / sb, 1.0 / sm)
+            .jacobian(&x, &poses, 1.0 / sb, 1.0 / (sm * bias.sqrt()))
             .ok_or(BundleError::BadStart)?;
         let covariance = super::solve::covariance(&(j.transpose() * &j), 1.0, x.len());
         let boards_std = match self.jacobian(&x, &poses, 1.0 / sb, 0.0) {
@@ -465,8 +475,6 @@ impl<'a> Problem<'a> {
             .iter()
             .map(|n| n.dot(&mean).abs().clamp(0.0, 1.0).acos().to_degrees())
             .fold(0.0, f64::max);
-        let nb = self.board_rows();
-        let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
         Ok(Solution {
             std: covariance.std.clone(),
             covariance,

@@ -108,6 +108,9 @@ pub struct UmmrOptions {
     /// ([`super::bundle`]); off (or with `board_on_contact`), the polished squared UMMR terms
     /// are the answer.
     pub bundle: bool,
+    /// The rest markers' noise floor (px), for the joint bundle adjustment's deviations
+    /// ([`BundleOptions::marker_noise_floor_px`]).
+    pub marker_noise_floor_px: Option<f64>,
 }
 
 impl Default for UmmrOptions {
@@ -123,6 +126,7 @@ impl Default for UmmrOptions {
             normalisation_samples: 64,
             board_on_contact: false,
             bundle: true,
+            marker_noise_floor_px: None,
         }
     }
 }
@@ -581,8 +585,12 @@ pub fn calibrate_joint(
     let mut boards_alone: Vec<(String, f64)> = Vec::new();
     let mut covariance = lm.covariance.block(nd);
     if !rest.is_empty() && opts.bundle && !opts.board_on_contact {
+        let bopts = BundleOptions {
+            marker_noise_floor_px: opts.marker_noise_floor_px,
+            ..BundleOptions::default()
+        };
         match bundle::Problem::new(cfg, input_views, square, markers)
-            .and_then(|p| p.solve(&x, &BundleOptions::default()))
+            .and_then(|p| p.solve(&x, &bopts))
         {
             Ok(s) => {
                 bundle_terms = Some((s.board_rms_px, s.marker_rms_px));
@@ -598,7 +606,10 @@ pub fn calibrate_joint(
     } else if rest.is_empty() && !opts.board_on_contact {
         // Boards alone: the UMMR terms count every corner pair as independent, so their
         // deviations are no measure of what the boards determine; the boards' own bundle
-        // adjustment (poses free, from this answer) is. Its answer is not taken.
+        // adjustment (poses free, from this answer) is. Its answer is not taken (UMMR's is the
+        // paper's method), so the deviations reported are UMMR's distance from that efficient
+        // answer added to the answer's own: on the independent renderer's boards the terms'
+        // deviations were 3-4 times too small (errors of up to 15 of them).
         if let Ok(s) = bundle::Problem::new(cfg, input_views, square, &[])
             .and_then(|p| p.solve(&x, &BundleOptions::default()))
         {
@@ -606,6 +617,10 @@ pub fn calibrate_joint(
                 boards_alone.push((p.name.clone(), *sd));
             }
             boards_alone.push(("max_tilt_deg".into(), s.max_tilt_deg));
+            let n = nd.min(x.len()).min(s.x.len());
+            let d = nalgebra::DVector::from_fn(n, |k, _| x[k] - s.x[k]);
+            covariance = s.covariance.block(n) + &d * d.transpose();
+            std = (0..n).map(|k| covariance[(k, k)].sqrt()).collect();
         }
     }
     let values = params.apply(&cfg.values, &x);

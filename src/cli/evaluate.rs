@@ -251,7 +251,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
                 ("ummr-f1", Weights::F1_ONLY),
                 ("ummr-f2", Weights::F2_ONLY),
             ] {
-                let o = run_ummr(&cfg, &views, w, false, &[], a.seed)?;
+                let o = run_ummr(&cfg, &views, w, false, &[], None, a.seed)?;
                 eprintln!("{name}: {:.2} s", o.seconds);
                 models.push((name.into(), model_at(&cfg, &o.values, name)?));
                 outcomes.push((name.to_string(), o, 0.0));
@@ -286,6 +286,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
                 Weights::full(&cfg),
                 flat_contact,
                 &rest.observations,
+                rest.noise_floor_px(),
                 a.seed,
             )?;
             eprintln!("ummr+mbsc: {:.2} s", o.seconds);

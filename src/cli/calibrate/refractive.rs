@@ -288,11 +288,13 @@ pub(crate) fn run_ummr(
     weights: Weights,
     on_contact: bool,
     markers: &[mbsc::Observation],
+    noise_floor_px: Option<f64>,
     seed: u64,
 ) -> CliResult<Outcome> {
     let square = cfg.board.map(|b| b.square).unwrap_or(1.0);
     let mut opts = UmmrOptions {
         board_on_contact: on_contact,
+        marker_noise_floor_px: noise_floor_px,
         ..UmmrOptions::default()
     };
     opts.de.seed = seed;
@@ -546,6 +548,7 @@ pub fn ummr(a: UmmrArgs) -> CliResult {
         weights,
         a.on_contact,
         &markers.observations,
+        markers.noise_floor_px(),
         a.seed,
     )?;
     report_and_write(&cfg, &o, markers.noise_px, &a.out)?;
