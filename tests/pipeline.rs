@@ -594,12 +594,13 @@ async fn recalibration_swaps_in_and_refuses_while_running_or_in_contact() {
         .unwrap();
     assert!(!r.success && r.message.contains("contact"), "{r:?}");
 
-    // Reset the reference while pressed: the pressed shape is the new rest, so no contact.
+    // Reset the reference while pressed: the pressed shape is the new rest, so no contact; the
+    // reply says the gel read as touched.
     let r = command(&tx, |reply| Command::ResetReference { reply })
         .await
         .await
         .unwrap();
-    assert!(r.success, "{r:?}");
+    assert!(r.success && r.message.contains("in contact"), "{r:?}");
     wait_for("no contact after the reset", || {
         out.last_contact() == Some(false)
     })

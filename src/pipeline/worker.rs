@@ -608,11 +608,22 @@ impl Worker {
                             .zip(&self.rest_px)
                             .map(|(now, old)| now.or(*old))
                             .collect();
+                        // Accepted in contact too: after a start-up on a touched gel the
+                        // released gel reads as touched against the old reference, and this is
+                        // the way out. The reply says so, in case the gel is touched now.
+                        let touched = if self.contact {
+                            "; the gel read as in contact against the old reference: if it is \
+                             touched now, reset again once it is released"
+                        } else {
+                            ""
+                        };
                         self.set_rest(rest);
-                        tracing::info!("reference reset: {n} markers");
+                        tracing::info!("reference reset: {n} markers{touched}");
                         CommandReply {
                             success: true,
-                            message: format!("the current shape is the rest shape ({n} markers)"),
+                            message: format!(
+                                "the current shape is the rest shape ({n} markers){touched}"
+                            ),
                         }
                     };
                     let _ = reply.send(r);
