@@ -5,7 +5,8 @@ For each design: the daemon's start-up must calibrate (never fall back to nomina
 beats); `evaluate`'s MBSC must beat the nominal values, be within RATIO of the oracle (the true
 parameters on the same detections; None where the design is information-limited, see
 BENCHMARKS.md), predict its own MEDE within a factor PREDICTED, and report deviations that cover
-its parameter errors (|error| <= Z sigma). Prints every figure it judges, then what failed.
+its parameter errors (|error| <= Z sigma). With `--boards DESIGN...`, UMMR from the boards alone
+must report deviations that cover its errors too. Prints every figure it judges, then what failed.
 """
 import json
 import sys
@@ -20,10 +21,37 @@ PREDICTED = 2.0  # predicted MEDE within this factor of the measured one
 Z = 3.0  # largest |parameter error| / reported deviation
 
 
+def boards(out: Path, s: str, failures: list) -> None:
+    """UMMR from the boards alone: every parameter within Z of its reported deviation."""
+    cal = json.loads((out / f"{s}-ummr.json").read_text())
+    truth = json.loads((out / f"{s}-board-scene.json").read_text())["true_params"]
+    worst = (0.0, None)
+    for p in cal["parameters"]:
+        t, sd = truth.get(p["name"]), p.get("std")
+        if t is None:
+            continue
+        if sd is None or not sd > 0:
+            failures.append(f"{s} boards: {p['name']} has no deviation")
+            continue
+        z = (p["value"] - t) / sd
+        if abs(z) > abs(worst[0]):
+            worst = (z, p["name"])
+    print(f"{s}: boards alone (calibrate ummr): largest |error|/std {worst[0]:+.2f} ({worst[1]})")
+    if abs(worst[0]) > Z:
+        failures.append(f"{s} boards: {worst[1]} is off by {worst[0]:+.2f} reported sigma (bound {Z})")
+
+
 def main() -> int:
     out = Path(sys.argv[1])
+    args = sys.argv[2:]
+    board_designs = []
+    if "--boards" in args:
+        k = args.index("--boards")
+        args, board_designs = args[:k], args[k + 1 :]
     failures = []
-    for s in sys.argv[2:]:
+    for s in board_designs:
+        boards(out, s, failures)
+    for s in args:
         log = (out / f"{s}-run.log").read_text(errors="replace")
         started = [l for l in log.splitlines() if "self-calibration" in l]
         print(f"{s}: start-up: " + (started[-1].strip() if started else "(no self-calibration line)"))

@@ -46,4 +46,20 @@ for s in tip biotip; do
     --json "$out/$s-evaluate.json" > "$out/$s-evaluate.txt" 2>&1 \
     || { cat "$out/$s-evaluate.txt"; echo "harness check: evaluate failed on $s"; exit 1; }
 done
-python3 tests/harness/check.py "$out" tip biotip
+# Boards alone (`calibrate ummr`, the paper's UMMR) on its checkerboard scene, pressed in at its
+# shallow tilts: the deviations must cover the errors (they were 7-15 sigma off, see
+# BENCHMARKS.md "Boards at the harness's shallow tilts"). ~1 s a frame.
+board_frames="${HARNESS_BOARD_FRAMES:-16}"
+for s in palm2 biotip; do
+  run="$out/$s-checkerboard-$board_frames"
+  if [ ! -f "$run/scene.json" ]; then
+    rm -rf "$run"
+    "$py" "$harness/sim.py" --sensor $s --scene checkerboard --seed 1 --frames "$board_frames" --out "$run" >/dev/null
+  fi
+  "$bin" convert "$run" -o "$out/$s-board.rec" --config-out "$out/$s-board.toml" --force >/dev/null
+  "$bin" calibrate ummr --config "$out/$s-board.toml" --out "$out/$s-ummr.json" --force "$out/$s-board.rec" \
+    > "$out/$s-ummr.txt" 2>&1 || { cat "$out/$s-ummr.txt"; echo "harness check: calibrate ummr failed on $s"; exit 1; }
+  # Its true values, only to judge the errors.
+  cp "$run/scene.json" "$out/$s-board-scene.json"
+done
+python3 tests/harness/check.py "$out" tip biotip --boards palm2 biotip
