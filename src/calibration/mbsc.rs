@@ -26,7 +26,7 @@ use crate::sensor::design::{contact_value_name, FrameKind, DEVIATION_PREFIX};
 use crate::sensor::params::{Parameter, Parameterisation};
 use crate::sensor::shape::ShapeSpec;
 use crate::sensor::Values;
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DVector};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -124,6 +124,16 @@ pub fn bias_factor(rms_px: f64, floor_px: Option<f64>) -> f64 {
 pub struct Anchor {
     pub x: Vec<f64>,
     pub std: Vec<f64>,
+    /// Whitens the anchored parameters' deviation (those of finite `std`, in order): `whiten`
+    /// times `x` minus the anchor, over them, has unit covariance. Its correlations are the file's where it has a
+    /// covariance: a reference knows two indices that trade along a valley only in their
+    /// difference (correlation -0.98 on BioTip), and a prior of its marginal deviations alone
+    /// would claim it knew each one, pinning the valley it never measured.
+    pub whiten: DMatrix<f64>,
+    /// The reference was calibrated from rest markers too (MBSC, or boards with markers): the
+    /// same sensor's markers, whose detection bias is the same in every recording of it, then
+    /// count twice, and the deviations fuse the two by covariance intersection.
+    pub shares_markers: bool,
 }
 
 impl Anchor {
@@ -142,7 +152,30 @@ impl Anchor {
 
     /// How many parameters the anchor holds (those with a finite deviation).
     pub fn anchored(&self) -> usize {
-        self.std.iter().filter(|s| s.is_finite()).count()
+        self.indices().len()
+    }
+
+    /// The anchored parameters' indices, in order (the rows of `whiten`).
+    pub fn indices(&self) -> Vec<usize> {
+        (0..self.std.len())
+            .filter(|&k| self.std[k].is_finite())
+            .collect()
+    }
+
+    /// The anchor's information matrix over all of `n` parameters (zero outside the anchored
+    /// ones), in units of 1 / value^2.
+    pub fn information(&self, n: usize) -> DMatrix<f64> {
+        let idx = self.indices();
+        let h = self.whiten.transpose() * &self.whiten;
+        let mut out = DMatrix::zeros(n, n);
+        for (i, &a) in idx.iter().enumerate() {
+            for (j, &b) in idx.iter().enumerate() {
+                if a < n && b < n {
+                    out[(a, b)] = h[(i, j)];
+                }
+            }
+        }
+        out
     }
 
     /// The anchor of a calibration file for `cfg`: each parameter by name, deviations inflated to
@@ -171,11 +204,65 @@ impl Anchor {
                     .map_or(f64::INFINITY, |s| s.max(floor)),
             );
         }
-        let a = Self { x, std };
+        let whiten = whitening(cfg, f, &std);
+        let shares_markers = f.method.contains("mbsc");
+        let a = Self {
+            x,
+            std,
+            whiten,
+            shares_markers,
+        };
         if a.anchored() == 0 {
             return Err("it reports no standard deviation for any parameter".into());
         }
         Ok(a)
+    }
+}
+
+/// The whitening of an anchor's deviations `std` (the anchored ones, finite): where the file has
+/// a covariance of every anchored parameter, that covariance plus each parameter's floor
+/// ([`ANCHOR_MIN_FRACTION`] of its bound interval) squared, independently: the sensor may have
+/// changed since in any direction (a temperature moves both indices the same way, across the
+/// valley along which they trade), so the floor is not correlated as the reference's noise is.
+/// Else, or where that is not positive definite, the diagonal of `std`.
+fn whitening(cfg: &SensorConfig, f: &super::CalibrationFile, std: &[f64]) -> DMatrix<f64> {
+    let idx: Vec<usize> = (0..std.len()).filter(|&k| std[k].is_finite()).collect();
+    let q = idx.len();
+    let diagonal = DMatrix::from_fn(q, q, |i, j| if i == j { 1.0 / std[idx[i]] } else { 0.0 });
+    let nc = f.covariance.len();
+    let pos: Option<Vec<usize>> = idx
+        .iter()
+        .map(|&k| {
+            let name = &cfg.parameterisation.params[k].name;
+            f.parameters
+                .iter()
+                .position(|e| &e.name == name)
+                .filter(|&p| p < nc && f.covariance[p].len() == nc)
+        })
+        .collect();
+    let Some(pos) = pos else {
+        return diagonal;
+    };
+    let c = DMatrix::from_fn(q, q, |i, j| {
+        let v = f.covariance[pos[i]][pos[j]];
+        if i == j {
+            let p = &cfg.parameterisation.params[idx[i]];
+            v + (ANCHOR_MIN_FRACTION * (p.upper - p.lower)).powi(2)
+        } else {
+            v
+        }
+    });
+    if c.iter().any(|v| !v.is_finite()) {
+        return diagonal;
+    }
+    match c.cholesky() {
+        // c = L L^T, so L^-1 (x - anchor) has unit covariance.
+        Some(l) => l
+            .l()
+            .try_inverse()
+            .filter(|w| w.iter().all(|v| v.is_finite()))
+            .unwrap_or(diagonal),
+        None => diagonal,
     }
 }
 
@@ -823,11 +910,17 @@ pub fn calibrate(
                     });
                 }
                 if let Some(a) = &opts.anchor {
-                    for (k, (m, s)) in a.x.iter().zip(&a.std).enumerate().take(x.len()) {
-                        out.push(if noise.is_finite() && s.is_finite() {
-                            (x[k] - m) / s * noise
-                        } else {
-                            0.0
+                    let idx = a.indices();
+                    let d = DVector::from_iterator(
+                        idx.len(),
+                        idx.iter().map(|&k| x.get(k).map_or(0.0, |v| v - a.x[k])),
+                    );
+                    let w = &a.whiten * d;
+                    let rows = a.x.len().min(x.len());
+                    for i in 0..rows {
+                        out.push(match w.get(i) {
+                            Some(v) if noise.is_finite() => v * noise,
+                            _ => 0.0,
                         });
                     }
                 }
@@ -990,25 +1083,27 @@ pub fn calibrate(
     // does, so only the markers' information is divided by the factor.
     let bias = bias_factor(marker_rms.unwrap_or(f64::NAN), opts.noise_floor_px);
     let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
-    let prior_info: Vec<f64> = (0..covariance.nrows())
-        .map(|k| {
-            let Some(p) = params.params.get(k) else {
-                return 0.0;
-            };
-            if !(noise.is_finite() && sigma2 > 0.0) {
-                return 0.0;
+    let nc = covariance.nrows();
+    let mut prior_info = DMatrix::zeros(nc, nc);
+    let mut anchor_info = DMatrix::zeros(nc, nc);
+    if noise.is_finite() && sigma2 > 0.0 {
+        if opts.prior {
+            for (k, p) in params.params.iter().enumerate().take(nc) {
+                prior_info[(k, k)] = (noise / prior_sigma(p, opts.prior_width)).powi(2) / sigma2;
             }
-            let mut info = 0.0;
-            if opts.prior {
-                info += (noise / prior_sigma(p, opts.prior_width)).powi(2);
-            }
-            if let Some(s) = anchor.and_then(|a| a.std.get(k)).filter(|s| s.is_finite()) {
-                info += (noise / s).powi(2);
-            }
-            info / sigma2
-        })
-        .collect();
-    let covariance = super::solve::weaken_data(&covariance, &prior_info, bias);
+        }
+        if let Some(a) = anchor {
+            anchor_info = a.information(nc) * (noise * noise / sigma2);
+        }
+    }
+    let covariance = match anchor {
+        // The reference holds these markers already: fuse it with them as two estimates of
+        // unknown correlation rather than as independent ones.
+        Some(a) if a.shares_markers => {
+            super::solve::intersect_shared(&covariance, &prior_info, &anchor_info, bias)
+        }
+        _ => super::solve::weaken_data(&covariance, &(&prior_info + &anchor_info), bias),
+    };
     // The design parameters' deviations from that covariance; the others' (layout placement,
     // shell terms), which the markers determine, scaled.
     let std: Vec<f64> = std

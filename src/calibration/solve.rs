@@ -118,15 +118,18 @@ pub fn covariance(h: &DMatrix<f64>, sigma2: f64, keep: usize) -> Covariance {
 /// A covariance `c` whose data part is weakened by `factor` (> 1: the data told less than its
 /// residuals' spread implies, as when their excess over the noise floor is correlated bias) while
 /// the prior's part stays: `(H - P) / factor + P` inverted, with `H = c^-1` and `P` the prior's
-/// information (`prior_info`, a diagonal in `c`'s units: 1 / variance). A direction only the
+/// information (`prior_info`, in `c`'s units: 1 / variance; a design's tolerances are its
+/// diagonal, an anchor's covariance its off-diagonal terms). A direction only the
 /// prior holds keeps the prior's width, never more, where scaling all of `c` would widen it
 /// beyond the design's tolerance. A `c` that cannot be inverted (an open direction) is scaled
 /// whole.
-pub fn weaken_data(c: &DMatrix<f64>, prior_info: &[f64], factor: f64) -> DMatrix<f64> {
+pub fn weaken_data(c: &DMatrix<f64>, prior_info: &DMatrix<f64>, factor: f64) -> DMatrix<f64> {
     let n = c.nrows();
     if factor == 1.0
-        || prior_info.len() < n
-        || prior_info.iter().any(|p| !(p.is_finite() && *p >= 0.0))
+        || prior_info.nrows() < n
+        || prior_info.ncols() < n
+        || prior_info.iter().any(|p| !p.is_finite())
+        || (0..n).any(|k| prior_info[(k, k)] < 0.0)
     {
         return c * factor;
     }
@@ -136,7 +139,7 @@ pub fn weaken_data(c: &DMatrix<f64>, prior_info: &[f64], factor: f64) -> DMatrix
     if !h.determined() {
         return c * factor;
     }
-    let p = DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&prior_info[..n]));
+    let p = prior_info.view((0, 0), (n, n)).into_owned();
     let weakened = covariance(&((&h.matrix - &p) / factor + &p), 1.0, n);
     if weakened.determined() {
         weakened.matrix
@@ -144,6 +147,59 @@ pub fn weaken_data(c: &DMatrix<f64>, prior_info: &[f64], factor: f64) -> DMatrix
         c * factor
     }
 }
+
+/// Like [`weaken_data`], for a prior `shared` (information, in `c`'s units) that came partly from
+/// the same data: covariance intersection of the data and that prior, `(1 - w) (H - P - S) /
+/// factor + w S + P` inverted, at the weight `w` in [0, 1] that gives the smallest volume
+/// (determinant). It is consistent whatever the two estimates' correlation (Julier and
+/// Uhlmann), where adding both informations would count their common part twice. `prior` (the
+/// design's tolerances, independent of both) is added whole. A `c` that cannot be inverted is
+/// scaled whole by `factor`.
+pub fn intersect_shared(
+    c: &DMatrix<f64>,
+    prior: &DMatrix<f64>,
+    shared: &DMatrix<f64>,
+    factor: f64,
+) -> DMatrix<f64> {
+    let n = c.nrows();
+    let fits =
+        |m: &DMatrix<f64>| m.nrows() >= n && m.ncols() >= n && m.iter().all(|v| v.is_finite());
+    if !(fits(prior) && fits(shared) && factor.is_finite() && factor >= 1.0) {
+        return c * factor.max(1.0);
+    }
+    let h = covariance(c, 1.0, n);
+    if !h.determined() {
+        return c * factor;
+    }
+    let p = prior.view((0, 0), (n, n)).into_owned();
+    let s = shared.view((0, 0), (n, n)).into_owned();
+    let data = (&h.matrix - &p - &s) / factor;
+    // The volume compared in unit-diagonal scaling of the whole information, so that no
+    // parameter's unit weighs in the choice.
+    let d: Vec<f64> = (0..n)
+        .map(|k| h.matrix[(k, k)].max(1e-300).sqrt())
+        .collect();
+    let scaled = |m: &DMatrix<f64>| DMatrix::from_fn(n, n, |i, j| m[(i, j)] / (d[i] * d[j]));
+    let mut best: Option<(f64, DMatrix<f64>)> = None;
+    for k in 0..=INTERSECT_STEPS {
+        let w = k as f64 / INTERSECT_STEPS as f64;
+        let fused = &data * (1.0 - w) + &s * w + &p;
+        let Some(l) = scaled(&fused).cholesky() else {
+            continue;
+        };
+        let log_det: f64 = (0..n).map(|i| 2.0 * l.l()[(i, i)].ln()).sum();
+        if best.as_ref().is_none_or(|(b, _)| log_det > *b) {
+            best = Some((log_det, fused));
+        }
+    }
+    match best.map(|(_, fused)| covariance(&fused, 1.0, n)) {
+        Some(f) if f.determined() => f.matrix,
+        _ => c * factor,
+    }
+}
+
+/// Weights tried by [`intersect_shared`] between 0 and 1.
+const INTERSECT_STEPS: usize = 20;
 
 /// A covariance `c` about `x` widened by other solutions the data cannot rule out: the mixture
 /// of the basins, each weighted by its likelihood relative to the best (`exp(-delta_chi2 / 2)`),
@@ -181,27 +237,49 @@ pub fn widened(c: &DMatrix<f64>, x: &[f64], others: &[(&[f64], f64)]) -> DMatrix
 mod tests {
     use super::*;
 
+    fn diag(d: &[f64]) -> DMatrix<f64> {
+        DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(d))
+    }
+
     #[test]
     fn weakening_the_data_leaves_what_only_the_prior_holds() {
         // Parameter 0: seen by the data (information 100) and a prior (information 1);
         // parameter 1: held by its prior alone (information 4, a deviation of 0.5).
         let h = DMatrix::from_row_slice(2, 2, &[101.0, 0.0, 0.0, 4.0]);
         let c = h.clone().try_inverse().unwrap();
-        let w = weaken_data(&c, &[1.0, 4.0], 4.0);
+        let w = weaken_data(&c, &diag(&[1.0, 4.0]), 4.0);
         assert!((w[(0, 0)] - 1.0 / 26.0).abs() < 1e-12, "{w}");
         assert!((w[(1, 1)] - 0.25).abs() < 1e-12, "{w}");
         // Correlated through the data: the data's part only is divided.
         let h = DMatrix::from_row_slice(2, 2, &[10.0, 3.0, 3.0, 2.0]);
         let p = [1.0, 0.5];
-        let w = weaken_data(&h.clone().try_inverse().unwrap(), &p, 2.0);
+        let w = weaken_data(&h.clone().try_inverse().unwrap(), &diag(&p), 2.0);
         let want = ((&h - DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&p))) / 2.0
             + DMatrix::from_diagonal(&nalgebra::DVector::from_column_slice(&p)))
         .try_inverse()
         .unwrap();
         assert!((&w - &want).abs().max() < 1e-12, "{w} vs {want}");
         // Without a prior it is the plain scaling.
-        let w = weaken_data(&c, &[0.0, 0.0], 3.0);
+        let w = weaken_data(&c, &diag(&[0.0, 0.0]), 3.0);
         assert!((&w - &c * 3.0).abs().max() < 1e-12);
+    }
+
+    #[test]
+    fn a_prior_made_of_the_same_data_counts_once() {
+        // The data (information diag(100, 1)) and a prior that is that same data again: adding
+        // both would halve the variances; the intersection keeps the data's alone (plus the
+        // independent prior).
+        let data = diag(&[100.0, 1.0]);
+        let p = diag(&[1.0, 1.0]);
+        let c = (&data * 2.0 + &p).try_inverse().unwrap();
+        let w = intersect_shared(&c, &p, &data, 1.0);
+        let want = (&data + &p).try_inverse().unwrap();
+        assert!((&w - &want).abs().max() < 1e-9, "{w} vs {want}");
+        // An independent prior far weaker than the data: the data's information is kept whole.
+        let weak = diag(&[0.01, 0.01]);
+        let c = (&data + &weak + &p).try_inverse().unwrap();
+        let w = intersect_shared(&c, &p, &weak, 1.0);
+        assert!(w[(0, 0)] <= 1.0 / 100.0 && w[(1, 1)] <= 1.0 / 1.5, "{w}");
     }
 
     #[test]
