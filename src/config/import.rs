@@ -28,9 +28,8 @@
 //!   declared shape of `distortion_coefficients` is not checked against its data.
 
 use super::error::Problem;
-use super::sensor::check_rotation;
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
-use crate::geometry::math::{Mat3, Real, Rot3, Vec3};
+use crate::geometry::math::{check_rotation, Mat3, Real, Rot3, Vec3};
 use std::fmt::{self, Write as _};
 use std::path::{Path, PathBuf};
 

@@ -5,7 +5,7 @@
 use super::error::{ConfigError, Problem};
 use super::import;
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
-use crate::geometry::math::{Iso3, Mat3, Real, Rot3, Vec3};
+use crate::geometry::math::{check_rotation, Iso3, Mat3, Real, Rot3, Vec3};
 use crate::geometry::stereo::StereoModel;
 use crate::geometry::surface::Surface;
 use crate::limits::{
@@ -222,9 +222,6 @@ const MAX_SHELL_DEVIATION_MM: Real = 10.0;
 const MAX_UMMR_WEIGHT: Real = 1e3;
 /// Longest sensor id.
 const MAX_ID_LEN: usize = 128;
-
-/// Tolerance on the orthonormality of a rotation matrix given in a file.
-const ROTATION_TOL: Real = 1e-6;
 
 impl SensorConfig {
     /// Reads and validates a configuration file.
@@ -1077,20 +1074,6 @@ fn extrinsics_bounds(rig: &StereoRig, problems: &mut Vec<Problem>) {
             ),
         ));
     }
-}
-
-/// Checks a rotation matrix is orthonormal with determinant +1.
-pub fn check_rotation(m: &Mat3) -> Result<(), String> {
-    let err = (m.transpose() * m - Mat3::identity()).amax();
-    if err.is_nan() || err >= ROTATION_TOL {
-        return Err(format!(
-            "rotation is not orthonormal (|R^T R - I| = {err:.2e})"
-        ));
-    }
-    if m.determinant() < 0.0 {
-        return Err("rotation has determinant -1 (a reflection)".into());
-    }
-    Ok(())
 }
 
 fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<StereoRig> {

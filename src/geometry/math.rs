@@ -588,6 +588,24 @@ pub fn rodrigues(v: Vec3) -> Rot3 {
     Rot3::from_scaled_axis(v)
 }
 
+/// Tolerance on the orthonormality of a rotation matrix given in a file (`|R^T R - I|`, largest
+/// entry).
+pub const ROTATION_TOL: Real = 1e-6;
+
+/// Checks a rotation matrix is orthonormal (to [`ROTATION_TOL`]) with determinant +1.
+pub fn check_rotation(m: &Mat3) -> Result<(), String> {
+    let err = (m.transpose() * m - Mat3::identity()).amax();
+    if err.is_nan() || err >= ROTATION_TOL {
+        return Err(format!(
+            "rotation is not orthonormal (|R^T R - I| = {err:.2e})"
+        ));
+    }
+    if m.determinant() < 0.0 {
+        return Err("rotation has determinant -1 (a reflection)".into());
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -606,5 +624,17 @@ mod tests {
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
         assert!(mean.abs() < 0.03, "mean {mean}");
         assert!((var - 1.0).abs() < 0.05, "var {var}");
+    }
+
+    #[test]
+    fn check_rotation_accepts_rotations_only() {
+        assert!(check_rotation(&rodrigues(Vec3::new(0.1, -0.2, 0.3)).into_inner()).is_ok());
+        let reflection = Mat3::from_diagonal(&Vec3::new(1.0, 1.0, -1.0));
+        assert!(check_rotation(&reflection)
+            .unwrap_err()
+            .contains("reflection"));
+        for m in [Mat3::identity() * 1.001, Mat3::identity() * Real::NAN] {
+            assert!(check_rotation(&m).unwrap_err().contains("not orthonormal"));
+        }
     }
 }
