@@ -28,8 +28,8 @@
 //! <= 1.5 s; 1280x960 and MJPEG >= 200 fps; three daemons >= 150 fps each; <= 80 MB; issue 15
 //! (run 4): p99 <= 5 ms with images on.
 
-use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig, SourceConfig};
 use gelstereo::config::SensorConfig;
+use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig, SourceConfig};
 use gelstereo::pipeline::output::{Health, MarkerCloud, Output, OutputError};
 use gelstereo::ros::msg::{encode_cdr, ImageMessages};
 use gelstereo::ros::Frames;

@@ -109,7 +109,7 @@ fn once(p: &Phase, dir: &Path) -> (Duration, Option<i32>) {
 /// A recalibration running in process (the ROS service's command), then the shutdown the signal
 /// handler starts: the time from the shutdown to `pipeline::run` returning.
 fn recalibrating(dir: &Path) -> (Duration, Option<i32>) {
-    use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig};
+    use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig};
     use gelstereo::pipeline::output::Command as Cmd;
     let mut text =
         std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/palm1.toml"))

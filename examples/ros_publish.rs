@@ -19,8 +19,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant, SystemTime};
 
-use gelstereo::config::daemon::DaemonConfig;
 use gelstereo::geometry::Vec3;
+use gelstereo::pipeline::config::DaemonConfig;
 use gelstereo::pipeline::output::{
     CalibrationSource, CalibrationStatus, Command, CommandReply, Health, Level, MarkerCloud,
     MarkerPoint, Output,

@@ -23,8 +23,8 @@ mod exec;
 mod mutate;
 
 use gelstereo::calibration::CalibrationFile;
-use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig};
 use gelstereo::config::SensorConfig;
+use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig};
 use gelstereo::recording::Recording;
 use mutate::{mutate_bytes, mutate_text, ops, Op, Syntax};
 use proptest::prelude::*;

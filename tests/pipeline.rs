@@ -12,8 +12,8 @@
 //! - bad configurations: a message naming file and key, exit code 2.
 
 use gelstereo::calibration::CalibrationFile;
-use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig};
 use gelstereo::config::SensorConfig;
+use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig};
 use gelstereo::pipeline::output::{
     CalibrationSource, Command, CommandReply, Health, Level, MarkerCloud, Output, OutputError,
 };

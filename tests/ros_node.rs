@@ -12,8 +12,8 @@
 use std::process::Command as Process;
 use std::time::{Duration, Instant, SystemTime};
 
-use gelstereo::config::daemon::DaemonConfig;
 use gelstereo::config::SensorConfig;
+use gelstereo::pipeline::config::DaemonConfig;
 use gelstereo::pipeline::output::{Command, CommandReply, MarkerCloud, MarkerPoint, Output};
 use gelstereo::ros::msg::{PointCloud2, TfMessage, TriggerRequest, TriggerResponse};
 use gelstereo::ros::{RosArgs, RosConfig, RosNode};

@@ -15,8 +15,8 @@
 //!   then back: the source is reopened with backoff and the clouds go on.
 #![cfg(feature = "v4l2")]
 
-use gelstereo::config::daemon::{DaemonConfig, RawDaemonConfig, SourceConfig, V4l2Config};
 use gelstereo::config::SensorConfig;
+use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig, SourceConfig, V4l2Config};
 use gelstereo::pipeline::output::{Health, Level, MarkerCloud, Output, OutputError};
 use gelstereo::pipeline::run_with_source;
 use gelstereo::recording::GrayImage;

@@ -5,7 +5,7 @@
 //! `devices`: lists Video4Linux cameras.
 
 use super::{CliResult, Failure};
-use crate::config::daemon::{DaemonConfig, RawDaemonConfig, EMBEDDED};
+use crate::pipeline::config::{DaemonConfig, RawDaemonConfig, EMBEDDED};
 use crate::pipeline::log::{health_line, source_text, LogOutput};
 use crate::pipeline::output::{Command, Health, MarkerCloud, Output, OutputError};
 use crate::pipeline::PipelineError;
@@ -137,7 +137,7 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
                 return Err(Failure::usage(anyhow!("--source replay: {e}")));
             }
             // Keys of the old kind would be "does not apply"; a new source starts clean.
-            raw.source = crate::config::daemon::RawSource {
+            raw.source = crate::pipeline::config::RawSource {
                 kind: Some("replay".into()),
                 path: Some(absolute(dir)),
                 ..Default::default()
@@ -199,7 +199,7 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     if let Some(s) = &args.sensor {
         // Its problems are the argument's, not the configuration file's `sensor` key; a file
         // given here is relative to the working directory, not to the configuration's folder.
-        if let Err(reason) = crate::config::daemon::sensor_value(s) {
+        if let Err(reason) = crate::pipeline::config::sensor_value(s) {
             return Err(Failure::usage(anyhow!("--sensor: {reason}")));
         }
         raw.sensor = Some(if Path::new(s).exists() {
@@ -269,7 +269,7 @@ pub const EXAMPLE_CONFIG: &str = include_str!("../../config/daemon.toml");
 /// A replayed recording made with another sensor than the configured one: its markers may still
 /// be "identified", wrongly, and the clouds would mislead without a word.
 fn warn_if_other_sensor(cfg: &DaemonConfig) {
-    let crate::config::daemon::SourceConfig::Replay { dir, .. } = &cfg.source else {
+    let crate::pipeline::config::SourceConfig::Replay { dir, .. } = &cfg.source else {
         return;
     };
     // An unreadable recording is the source's error to report, with its own context.

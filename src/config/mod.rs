@@ -2,7 +2,6 @@
 //! validated once into [`SensorConfig`], and importers for in-air stereo calibrations that people
 //! already have (ROS `camera_info`, OpenCV `stereoCalibrate`, Kalibr camchain).
 
-pub mod daemon;
 pub mod error;
 pub mod import;
 pub mod sensor;

@@ -4,10 +4,10 @@
 //! persisting a good result atomically. The rest frames it calibrates on come from the marker
 //! front end's one averaging rule ([`crate::track::frontend::average_rest`]).
 
+use super::config::QualityGate;
 use crate::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
 use crate::calibration::predict::{self, PredictedError};
 use crate::calibration::{CalibrationFile, Cancel};
-use crate::config::daemon::QualityGate;
 use crate::config::SensorConfig;
 use crate::geometry::StereoModel;
 use crate::pipeline::output::{CalibrationSource, CalibrationStatus};
@@ -183,7 +183,7 @@ pub fn use_fresh(j: &Judged, fallback_mm: f64) -> bool {
 
 /// The calibration the start-up would fall back to, named, and its predicted error (mm): the
 /// last good file (NaN if it does not say), else the reference, else the nominal values.
-pub fn fallback_prediction(cfg: &crate::config::daemon::DaemonConfig) -> (String, f64) {
+pub fn fallback_prediction(cfg: &crate::pipeline::config::DaemonConfig) -> (String, f64) {
     let s = &cfg.sensor;
     if let Ok((a, _)) = last_good_file(s, &cfg.calibration_file) {
         return (

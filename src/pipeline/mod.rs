@@ -34,6 +34,7 @@
 //! then on.
 
 pub mod calibrate;
+pub mod config;
 mod helper;
 pub mod log;
 pub mod output;
@@ -41,9 +42,9 @@ pub mod queue;
 pub mod tunables;
 mod worker;
 
-use crate::config::daemon::{DaemonConfig, SourceConfig};
 use crate::recording::GrayImage;
 use crate::source::{Backoff, Encoded, EncodedFrame, Frame, Next, Source};
+use config::{DaemonConfig, SourceConfig};
 use output::{CalibrationStatus, Command, Health, Level, MarkerCloud, Output};
 use queue::{DropQueue, Pop};
 use std::future::Future;

@@ -2,7 +2,7 @@
 //! image switches and rates, the quality gate, contact detection and the V4L2 timestamp offset.
 //! Built from the validated configuration; the worker and the sources read a snapshot per frame.
 
-use crate::config::daemon::{ContactParams, QualityGate};
+use super::config::{ContactParams, QualityGate};
 use std::sync::Mutex;
 
 /// Which images go to the outputs, and how often.

@@ -12,8 +12,8 @@ use super::output::{
 use super::queue::{DropQueue, Pop};
 use super::Shared;
 
+use super::config::{DaemonConfig, StartupPolicy};
 use crate::calibration::CalibrationFile;
-use crate::config::daemon::{DaemonConfig, StartupPolicy};
 use crate::detect::markers::{Blob, DetectError, Detector};
 use crate::geometry::{PixelPair, StereoPoint, Vec3};
 use crate::recording::GrayImage;

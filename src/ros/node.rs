@@ -56,8 +56,8 @@ use super::msg::{
 };
 use super::params::{self, Param, Value};
 use super::{Frames, RosError};
-use crate::config::daemon::DaemonConfig;
 use crate::geometry::camera::StereoRig;
+use crate::pipeline::config::DaemonConfig;
 use crate::pipeline::output::{Command, CommandReply, Health, MarkerCloud, Output, OutputError};
 use crate::pipeline::tunables::Tunables;
 

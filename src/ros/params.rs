@@ -24,7 +24,7 @@
 use std::path::{Path, PathBuf};
 
 use super::args::{NodeNames, RosArgs};
-use crate::config::daemon::{DaemonConfig, SourceConfig, StartupPolicy, V4l2Devices};
+use crate::pipeline::config::{DaemonConfig, SourceConfig, StartupPolicy, V4l2Devices};
 
 /// A parameter's type (rcl_interfaces/ParameterType).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -137,10 +137,10 @@ const fn ranged(
 }
 
 use Kind::{Bool, Double, Int, Str};
-// The ranges are the daemon configuration's (config::daemon), so that a value `ros2 param set`
+// The ranges are the daemon configuration's (pipeline::config), so that a value `ros2 param set`
 // accepts at run time is one the configuration file would have accepted.
-use crate::config::daemon::MAX_RESIDUAL_EXCESS;
 use crate::limits::MAX_MARKERS;
+use crate::pipeline::config::MAX_RESIDUAL_EXCESS;
 
 /// Every parameter but the `source.*` ones; see the module documentation.
 pub const SPECS: &[Spec] = &[
@@ -306,8 +306,8 @@ pub const SOURCE_SPECS: &[(Spec, &[&str])] = &[
         ranged(
             "source.timestamp_offset",
             Int,
-            -crate::config::daemon::MAX_TIMESTAMP_OFFSET_NS,
-            crate::config::daemon::MAX_TIMESTAMP_OFFSET_NS,
+            -crate::pipeline::config::MAX_TIMESTAMP_OFFSET_NS,
+            crate::pipeline::config::MAX_TIMESTAMP_OFFSET_NS,
             "added to the V4L2 buffer time stamps (ns), as v4l2_camera's timestamp_offset",
         ),
         &["v4l2"],

@@ -18,7 +18,7 @@
 
 use super::convert::{to_gray, Pairer, PixelFormat, Stamped};
 use super::{Encoded, EncodedFrame, Images, Next, Source, SourceError};
-use crate::config::daemon::{V4l2Config, V4l2Devices};
+use crate::pipeline::config::{V4l2Config, V4l2Devices};
 use crate::pipeline::tunables::Tunables;
 use crate::recording::GrayImage;
 use std::path::{Path, PathBuf};
@@ -650,7 +650,7 @@ mod tests {
             rate_hz: 30.0,
             pair_tolerance: Duration::from_millis(8),
         };
-        let tunables = crate::config::daemon::DaemonConfig::embedded().tunables;
+        let tunables = crate::pipeline::config::DaemonConfig::embedded().tunables;
         let e = V4l2Source::open(cfg, tunables, Arc::new(AtomicBool::new(false)))
             .err()
             .unwrap()

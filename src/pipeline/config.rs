@@ -4,10 +4,9 @@
 //! and the `[ros]` table. Parsed into [`RawDaemonConfig`] (so the command line can override
 //! fields), then validated once into [`DaemonConfig`]; every problem names the file and key.
 
-use super::error::{ConfigError, Problem};
-use super::SensorConfig;
+use super::tunables::{ImageSettings, TunableValues, Tunables};
+use crate::config::{ConfigError, Problem, SensorConfig};
 use crate::limits::{MAX_IMAGE_SIDE, MAX_MARKERS, MAX_REST_FRAMES, MAX_SCRIPT_FRAMES};
-use crate::pipeline::tunables::{ImageSettings, TunableValues, Tunables};
 use crate::recording::Recording;
 use crate::ros::RosConfig;
 use crate::source::convert::PixelFormat;
