@@ -379,12 +379,13 @@ fn fast(
     );
     let cfg = DaemonConfig {
         source: match cfg.source {
-            SourceConfig::Replay { dir, stamps, .. } => SourceConfig::Replay {
-                dir,
-                pace: gelstereo::source::replay::Pace::Fast,
-                looped: true,
-                stamps,
-            },
+            SourceConfig::Replay(r) => {
+                SourceConfig::Replay(gelstereo::source::replay::ReplayConfig {
+                    pace: gelstereo::source::replay::Pace::Fast,
+                    looped: true,
+                    ..r
+                })
+            }
             other => other,
         },
         ..cfg

@@ -16,12 +16,13 @@
 #![cfg(feature = "v4l2")]
 
 use gelstereo::config::SensorConfig;
-use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig, SourceConfig, V4l2Config};
+use gelstereo::pipeline::config::{DaemonConfig, RawDaemonConfig, SourceConfig};
 use gelstereo::pipeline::output::{Health, Level, MarkerCloud, Output, OutputError};
 use gelstereo::pipeline::run_with_source;
 use gelstereo::recording::GrayImage;
 use gelstereo::source::sim::{SimScript, SimSourceConfig};
 use gelstereo::source::v4l2::{Camera, CaptureFormat, Devices, V4l2Source};
+use gelstereo::source::V4l2Config;
 use gelstereo::source::{Encoded, EncodedFrame, Frame, Images, Next, Source};
 use std::collections::HashMap;
 use std::path::Path;

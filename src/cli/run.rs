@@ -269,11 +269,11 @@ pub const EXAMPLE_CONFIG: &str = include_str!("../../config/daemon.toml");
 /// A replayed recording made with another sensor than the configured one: its markers may still
 /// be "identified", wrongly, and the clouds would mislead without a word.
 fn warn_if_other_sensor(cfg: &DaemonConfig) {
-    let crate::pipeline::config::SourceConfig::Replay { dir, .. } = &cfg.source else {
+    let crate::pipeline::config::SourceConfig::Replay(r) = &cfg.source else {
         return;
     };
     // An unreadable recording is the source's error to report, with its own context.
-    let Ok(rec) = crate::recording::Recording::open(dir) else {
+    let Ok(rec) = crate::recording::Recording::open(&r.dir) else {
         return;
     };
     if let Some(w) =

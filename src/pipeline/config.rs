@@ -10,8 +10,9 @@ use crate::limits::{MAX_IMAGE_SIDE, MAX_MARKERS, MAX_REST_FRAMES, MAX_SCRIPT_FRA
 use crate::recording::Recording;
 use crate::ros::RosConfig;
 use crate::source::convert::PixelFormat;
-use crate::source::replay::{Pace, Stamps};
+use crate::source::replay::{Pace, ReplayConfig, Stamps};
 use crate::source::sim::SimSourceConfig;
+use crate::source::{V4l2Config, V4l2Devices};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -121,35 +122,12 @@ pub struct RawContact {
     pub min_markers: Option<usize>,
 }
 
-/// Which frames the daemon reads.
+/// Which frames the daemon reads: each source's own configuration, from the `[source]` table.
 #[derive(Clone, Debug, PartialEq)]
 pub enum SourceConfig {
     Sim(SimSourceConfig),
-    Replay {
-        dir: PathBuf,
-        pace: Pace,
-        looped: bool,
-        stamps: Stamps,
-    },
+    Replay(ReplayConfig),
     V4l2(V4l2Config),
-}
-
-/// Cameras of a `v4l2` source.
-#[derive(Clone, Debug, PartialEq)]
-pub struct V4l2Config {
-    pub devices: V4l2Devices,
-    pub format: PixelFormat,
-    /// Size of one camera image (the device's is twice as wide when side by side).
-    pub width: u32,
-    pub height: u32,
-    pub rate_hz: f64,
-    pub pair_tolerance: Duration,
-}
-
-#[derive(Clone, Debug, PartialEq)]
-pub enum V4l2Devices {
-    Pair { left: String, right: String },
-    SideBySide(String),
 }
 
 /// How the start-up calibration is chosen.
@@ -513,11 +491,13 @@ impl DaemonConfig {
                             Ok(r) => recording_config = Some(r.config()),
                             Err(e) => p.push(Problem::new("source.path", e.to_string())),
                         }
-                        pace.zip(stamps).map(|(pace, stamps)| SourceConfig::Replay {
-                            dir,
-                            pace,
-                            looped: s.looped.unwrap_or(false),
-                            stamps,
+                        pace.zip(stamps).map(|(pace, stamps)| {
+                            SourceConfig::Replay(ReplayConfig {
+                                dir,
+                                pace,
+                                looped: s.looped.unwrap_or(false),
+                                stamps,
+                            })
                         })
                     }
                 }

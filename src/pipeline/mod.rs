@@ -1,5 +1,8 @@
 //! The daemon's pipeline: frame source, detection and tracking, reconstruction, publishing.
 //!
+//! [`config`] is the daemon configuration (`config/daemon.toml`), validated once into
+//! [`config::DaemonConfig`]; it composes the sources' own configurations and the `[ros]` table.
+//!
 //! [`output`] is the contract between the pipeline and whatever publishes its results (ROS 2,
 //! MCAP recording): the pipeline produces [`output::MarkerCloud`]s and [`output::Health`]
 //! snapshots and takes [`output::Command`]s back.
@@ -125,15 +128,9 @@ pub fn open_source(
             crate::source::sim::SimSource::new(&cfg.sensor, s.clone(), stop)
                 .map_err(|e| setup(format!("simulated source: {e}")))?,
         ),
-        SourceConfig::Replay {
-            dir,
-            pace,
-            looped,
-            stamps,
-        } => Box::new(
-            crate::source::replay::ReplaySource::open(dir, *pace, *looped, stop)
-                .map_err(|e| setup(e.to_string()))?
-                .with_stamps(*stamps),
+        SourceConfig::Replay(r) => Box::new(
+            crate::source::replay::ReplaySource::from_config(r, stop)
+                .map_err(|e| setup(e.to_string()))?,
         ),
         #[cfg(feature = "v4l2")]
         SourceConfig::V4l2(v) => Box::new(

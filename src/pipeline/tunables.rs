@@ -52,3 +52,10 @@ impl Tunables {
         f(&mut self.0.lock().unwrap_or_else(|e| e.into_inner()))
     }
 }
+
+/// What a V4L2 source reads of the tunables, per frame.
+impl crate::source::TimestampOffset for Tunables {
+    fn timestamp_offset_ns(&self) -> i64 {
+        self.snapshot().timestamp_offset_ns
+    }
+}

@@ -24,7 +24,8 @@
 use std::path::{Path, PathBuf};
 
 use super::args::{NodeNames, RosArgs};
-use crate::pipeline::config::{DaemonConfig, SourceConfig, StartupPolicy, V4l2Devices};
+use crate::pipeline::config::{DaemonConfig, SourceConfig, StartupPolicy};
+use crate::source::V4l2Devices;
 
 /// A parameter's type (rcl_interfaces/ParameterType).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -707,7 +708,7 @@ pub fn declared(cfg: &DaemonConfig, frames: &super::Frames, use_sim_time: bool) 
     let t = cfg.tunables.snapshot();
     let kind = match &cfg.source {
         SourceConfig::Sim(_) => "sim",
-        SourceConfig::Replay { .. } => "replay",
+        SourceConfig::Replay(_) => "replay",
         SourceConfig::V4l2(_) => "v4l2",
     };
     let mut out = Vec::new();
@@ -770,25 +771,17 @@ pub fn declared(cfg: &DaemonConfig, frames: &super::Frames, use_sim_time: bool) 
                 "source.rate_hz" => Value::Double(c.rate_hz.unwrap_or(0.0)),
                 _ => continue,
             },
-            (
-                SourceConfig::Replay {
-                    dir,
-                    pace,
-                    looped,
-                    stamps,
-                },
-                n,
-            ) => match n {
-                "source.path" => path_text(dir),
+            (SourceConfig::Replay(c), n) => match n {
+                "source.path" => path_text(&c.dir),
                 "source.pace" => Value::Str(
-                    match pace {
+                    match c.pace {
                         crate::source::replay::Pace::RealTime => "realtime",
                         crate::source::replay::Pace::Fast => "fast",
                     }
                     .into(),
                 ),
-                "source.loop" => Value::Bool(*looped),
-                "source.stamps" => Value::Str(stamps.name().into()),
+                "source.loop" => Value::Bool(c.looped),
+                "source.stamps" => Value::Str(c.stamps.name().into()),
                 _ => continue,
             },
             (SourceConfig::V4l2(v), n) => match n {

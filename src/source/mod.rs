@@ -15,6 +15,12 @@
 //! - `v4l2` (cargo feature `v4l2`): Video4Linux cameras.
 //!
 //! A source that fails ([`SourceError`]) is reopened with [`Backoff`] by the pipeline.
+//!
+//! Each source's configuration lives with it: [`sim::SimSourceConfig`],
+//! [`replay::ReplayConfig`], and [`V4l2Config`] here (so that every build reads a `v4l2`
+//! configuration, with or without the feature); the daemon configuration
+//! (`crate::pipeline::config`) composes them. What a source reads while running comes through
+//! a trait of its own ([`TimestampOffset`]), so that sources import nothing of the pipeline.
 
 pub mod convert;
 pub mod replay;
@@ -23,8 +29,43 @@ pub mod sim;
 pub mod v4l2;
 
 use crate::recording::GrayImage;
+use convert::PixelFormat;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicI64, Ordering};
 use std::time::{Duration, SystemTime};
+
+/// Cameras of a `v4l2` source (the daemon configuration's `[source] kind = "v4l2"`). Here and
+/// not in `v4l2`, which is behind its cargo feature: a configuration naming V4L2 cameras is
+/// read and checked by every build.
+#[derive(Clone, Debug, PartialEq)]
+pub struct V4l2Config {
+    pub devices: V4l2Devices,
+    pub format: PixelFormat,
+    /// Size of one camera image (the device's is twice as wide when side by side).
+    pub width: u32,
+    pub height: u32,
+    pub rate_hz: f64,
+    pub pair_tolerance: Duration,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum V4l2Devices {
+    Pair { left: String, right: String },
+    SideBySide(String),
+}
+
+/// The offset (ns) a V4L2 source adds to every buffer time stamp (`source.timestamp_offset`),
+/// read per frame because it may change at run time: the pipeline's `Tunables` (set from a ROS
+/// parameter) is one, a plain [`AtomicI64`] another.
+pub trait TimestampOffset: Send + Sync {
+    fn timestamp_offset_ns(&self) -> i64;
+}
+
+impl TimestampOffset for AtomicI64 {
+    fn timestamp_offset_ns(&self) -> i64 {
+        self.load(Ordering::Relaxed)
+    }
+}
 
 /// One stereo frame.
 #[derive(Clone, Debug)]

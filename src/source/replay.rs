@@ -47,6 +47,17 @@ impl Stamps {
     }
 }
 
+/// A replay source (the daemon configuration's `[source] kind = "replay"`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReplayConfig {
+    /// The recording directory.
+    pub dir: PathBuf,
+    pub pace: Pace,
+    /// Start again from the first frame after the last.
+    pub looped: bool,
+    pub stamps: Stamps,
+}
+
 /// A recording played as a source.
 #[derive(Debug)]
 pub struct ReplaySource {
@@ -90,6 +101,11 @@ impl ReplaySource {
             start: None,
             stop,
         })
+    }
+
+    /// Opens the configured recording; `stop` interrupts the real-time waits.
+    pub fn from_config(cfg: &ReplayConfig, stop: Arc<AtomicBool>) -> Result<Self, RecordingError> {
+        Ok(Self::open(&cfg.dir, cfg.pace, cfg.looped, stop)?.with_stamps(cfg.stamps))
     }
 
     /// Stamps frames with the recording's time stamps instead of when they are read.

@@ -18,8 +18,7 @@
 
 use super::convert::{to_gray, Pairer, PixelFormat, Stamped};
 use super::{Encoded, EncodedFrame, Images, Next, Source, SourceError};
-use crate::pipeline::config::{V4l2Config, V4l2Devices};
-use crate::pipeline::tunables::Tunables;
+use super::{TimestampOffset, V4l2Config, V4l2Devices};
 use crate::recording::GrayImage;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
@@ -367,7 +366,7 @@ pub struct V4l2Source {
     devices: Arc<dyn Devices>,
     cams: Vec<OpenCamera>,
     pairer: Pairer<Encoded>,
-    tunables: Arc<Tunables>,
+    offset: Arc<dyn TimestampOffset>,
     seq: u64,
     name: String,
     stop: Arc<AtomicBool>,
@@ -377,17 +376,17 @@ impl V4l2Source {
     /// Opens the configured cameras of the kernel.
     pub fn open(
         cfg: V4l2Config,
-        tunables: Arc<Tunables>,
+        offset: Arc<dyn TimestampOffset>,
         stop: Arc<AtomicBool>,
     ) -> Result<Self, SourceError> {
-        Self::open_with(cfg, Arc::new(V4lDevices), tunables, stop)
+        Self::open_with(cfg, Arc::new(V4lDevices), offset, stop)
     }
 
     /// Opens the configured cameras of `devices` (the kernel's, or a test's).
     pub fn open_with(
         cfg: V4l2Config,
         devices: Arc<dyn Devices>,
-        tunables: Arc<Tunables>,
+        offset: Arc<dyn TimestampOffset>,
         stop: Arc<AtomicBool>,
     ) -> Result<Self, SourceError> {
         let name = match &cfg.devices {
@@ -399,7 +398,7 @@ impl V4l2Source {
             cfg,
             devices,
             cams: Vec::new(),
-            tunables,
+            offset,
             seq: 0,
             name,
             stop,
@@ -441,7 +440,7 @@ impl V4l2Source {
     }
 
     fn stamp(&self, mono: Duration) -> SystemTime {
-        let extra = self.tunables.snapshot().timestamp_offset_ns;
+        let extra = self.offset.timestamp_offset_ns();
         capture_time(clock_offset(), mono, extra).unwrap_or_else(SystemTime::now)
     }
 
@@ -650,8 +649,8 @@ mod tests {
             rate_hz: 30.0,
             pair_tolerance: Duration::from_millis(8),
         };
-        let tunables = crate::pipeline::config::DaemonConfig::embedded().tunables;
-        let e = V4l2Source::open(cfg, tunables, Arc::new(AtomicBool::new(false)))
+        let offset = Arc::new(std::sync::atomic::AtomicI64::new(0));
+        let e = V4l2Source::open(cfg, offset, Arc::new(AtomicBool::new(false)))
             .err()
             .unwrap()
             .to_string();
