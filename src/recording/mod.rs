@@ -498,7 +498,9 @@ impl Recording {
             Layout::SideBySide => {
                 let file = frame_path(&self.dir, index, None);
                 let img = read_frame_png(index, &file, 2 * width, height)?;
-                split_side_by_side(&img, width)
+                let (mut l, mut r) = (GrayImage::new(width, height), GrayImage::new(width, height));
+                split_side_by_side(&img, &mut l, &mut r);
+                (l, r)
             }
         };
         Ok(StereoFrame {
@@ -546,19 +548,22 @@ impl Recording {
     }
 }
 
-fn split_side_by_side(img: &GrayImage, width: u32) -> (GrayImage, GrayImage) {
-    let h = img.height();
-    let mut l = GrayImage::new(width, h);
-    let mut r = GrayImage::new(width, h);
-    let w2 = img.width() as usize;
-    let src = img.as_raw();
-    for y in 0..h as usize {
-        let row = &src[y * w2..(y + 1) * w2];
-        let wu = width as usize;
-        l.as_mut()[y * wu..(y + 1) * wu].copy_from_slice(&row[..wu]);
-        r.as_mut()[y * wu..(y + 1) * wu].copy_from_slice(&row[wu..2 * wu]);
+/// Splits a side-by-side image (left camera in the left half) into two camera images, into
+/// the caller's (reallocated only if their size differs): the one split of recordings and of
+/// live side-by-side cameras (`source::convert` re-exports it).
+pub fn split_side_by_side(both: &GrayImage, left: &mut GrayImage, right: &mut GrayImage) {
+    let w = (both.width() / 2) as usize;
+    let h = both.height();
+    for img in [&mut *left, &mut *right] {
+        if img.width() != w as u32 || img.height() != h {
+            *img = GrayImage::new(w as u32, h);
+        }
     }
-    (l, r)
+    let full = both.width() as usize;
+    for (y, row) in both.as_raw().chunks_exact(full).enumerate() {
+        left.as_mut()[y * w..(y + 1) * w].copy_from_slice(&row[..w]);
+        right.as_mut()[y * w..(y + 1) * w].copy_from_slice(&row[w..2 * w]);
+    }
 }
 
 /// Reads frame `index`'s PNG `file` as 8-bit grey of `width` x `height`

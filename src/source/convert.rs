@@ -3,6 +3,7 @@
 //! does to its bytes is tested without a camera.
 
 use super::{Encoded, EncodedFrame, Frame, Images};
+pub use crate::recording::split_side_by_side;
 use crate::recording::GrayImage;
 use std::time::Duration;
 
@@ -216,19 +217,6 @@ impl EncodedFrame {
             left,
             right,
         })
-    }
-}
-
-/// Splits a side-by-side image (left camera in the left half) into two camera images.
-pub fn split_side_by_side(both: &GrayImage, left: &mut GrayImage, right: &mut GrayImage) {
-    let w = (both.width() / 2) as usize;
-    let h = both.height();
-    reshape(left, w as u32, h);
-    reshape(right, w as u32, h);
-    let full = both.width() as usize;
-    for (y, row) in both.as_raw().chunks_exact(full).enumerate() {
-        left.as_mut()[y * w..(y + 1) * w].copy_from_slice(&row[..w]);
-        right.as_mut()[y * w..(y + 1) * w].copy_from_slice(&row[w..2 * w]);
     }
 }
 
