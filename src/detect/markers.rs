@@ -129,14 +129,6 @@ pub enum DetectError {
         name: &'static str,
         reason: &'static str,
     },
-    #[error("a {format} frame of {w}x{h} needs {expected} bytes, got {got}")]
-    FrameBytes {
-        format: &'static str,
-        w: u32,
-        h: u32,
-        expected: usize,
-        got: usize,
-    },
 }
 
 /// One detected marker blob.
@@ -839,61 +831,6 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
     }
 }
 
-/// Grey from packed 8-bit RGB (ITU-R BT.601 luma, in integers). `out` is reshaped when its size
-/// differs (which allocates); otherwise it is overwritten in place.
-pub fn gray_from_rgb(
-    rgb: &[u8],
-    width: u32,
-    height: u32,
-    out: &mut GrayImage,
-) -> Result<(), DetectError> {
-    let n = width as usize * height as usize;
-    if rgb.len() != 3 * n {
-        return Err(DetectError::FrameBytes {
-            format: "RGB",
-            w: width,
-            h: height,
-            expected: 3 * n,
-            got: rgb.len(),
-        });
-    }
-    reshape(out, width, height);
-    for (g, p) in out.iter_mut().zip(rgb.chunks_exact(3)) {
-        *g = ((77 * p[0] as u32 + 150 * p[1] as u32 + 29 * p[2] as u32 + 128) >> 8) as u8;
-    }
-    Ok(())
-}
-
-/// Grey from packed YUYV 4:2:2 (V4L2 `YUYV`): the luma bytes.
-pub fn gray_from_yuyv(
-    yuyv: &[u8],
-    width: u32,
-    height: u32,
-    out: &mut GrayImage,
-) -> Result<(), DetectError> {
-    let n = width as usize * height as usize;
-    if yuyv.len() != 2 * n || width % 2 != 0 {
-        return Err(DetectError::FrameBytes {
-            format: "YUYV (even width)",
-            w: width,
-            h: height,
-            expected: 2 * n,
-            got: yuyv.len(),
-        });
-    }
-    reshape(out, width, height);
-    for (g, p) in out.iter_mut().zip(yuyv.chunks_exact(2)) {
-        *g = p[0];
-    }
-    Ok(())
-}
-
-fn reshape(img: &mut GrayImage, width: u32, height: u32) {
-    if img.width() != width || img.height() != height {
-        *img = GrayImage::new(width, height);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -943,16 +880,5 @@ mod tests {
         let (k, f) = locate(&c, 31.5);
         assert_eq!(k, 1);
         assert!((f - 0.5).abs() < 1e-6);
-    }
-
-    #[test]
-    fn converters_check_sizes_and_take_luma() {
-        let mut g = GrayImage::new(1, 1);
-        gray_from_rgb(&[255, 255, 255, 0, 0, 0], 2, 1, &mut g).unwrap();
-        assert_eq!(g.as_raw(), &vec![255, 0]);
-        gray_from_yuyv(&[10, 128, 20, 128], 2, 1, &mut g).unwrap();
-        assert_eq!(g.as_raw(), &vec![10, 20]);
-        assert!(gray_from_rgb(&[0; 5], 2, 1, &mut g).is_err());
-        assert!(gray_from_yuyv(&[0; 6], 3, 1, &mut g).is_err());
     }
 }

@@ -3,7 +3,7 @@
 //! - [`markers`]: the marker detector. Built once for an image size with [`markers::Detector::new`],
 //!   it owns every scratch buffer, so [`markers::Detector::detect`] allocates nothing per frame
 //!   once warm; it writes sub-pixel marker centres ([`markers::Blob`]) into a caller-owned vector.
-//!   Converters from RGB and YUYV frames to grey live there too.
+//!   Camera buffers become grey in one place, [`crate::source::convert::to_gray`].
 //! - [`probe`]: the evaluation probe's single dark dot, in both images.
 //! - [`checkerboard`]: checkerboard inner corners, for in-air and through-gel calibration.
 //!
