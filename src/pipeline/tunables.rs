@@ -2,7 +2,7 @@
 //! image switches and rates, the quality gate, contact detection and the V4L2 timestamp offset.
 //! Built from the validated configuration; the worker and the sources read a snapshot per frame.
 
-use crate::config::daemon::{ContactParams, QualityGate};
+use super::config::{ContactParams, QualityGate};
 use std::sync::Mutex;
 
 /// Which images go to the outputs, and how often.
@@ -50,5 +50,12 @@ impl Tunables {
     /// Changes the values under the lock.
     pub fn update(&self, f: impl FnOnce(&mut TunableValues)) {
         f(&mut self.0.lock().unwrap_or_else(|e| e.into_inner()))
+    }
+}
+
+/// What a V4L2 source reads of the tunables, per frame.
+impl crate::source::TimestampOffset for Tunables {
+    fn timestamp_offset_ns(&self) -> i64 {
+        self.snapshot().timestamp_offset_ns
     }
 }
