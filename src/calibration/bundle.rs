@@ -17,31 +17,28 @@
 
 use super::crb::Predictor;
 use super::mbsc::Observation;
+use super::solve::{self, Damping, LmOptions};
 use super::ummr::BoardView;
 use crate::config::SensorConfig;
 use crate::geometry::math::UnitQuat;
 use crate::geometry::{Side, StereoModel, Vec2, Vec3};
 use crate::sensor::params::Parameterisation;
-use nalgebra::{DMatrix, DVector};
-use rayon::prelude::*;
+use nalgebra::Quaternion;
 
 /// Floor of an estimated pixel noise (px): exact synthetic data would otherwise weigh a group
 /// without bound.
 const MIN_NOISE_PX: f64 = 0.002;
-/// Finite-difference steps: design parameters as a fraction of their bound interval (the
-/// projection converges to about 1e-12 px, far below these steps' effect), board rotations (rad)
-/// and translations (mm).
-const DESIGN_STEP: f64 = 1e-5;
-const POSE_STEP: f64 = 1e-5;
 /// Each board pose's six unknowns: a small rotation (left-multiplied) and a translation.
 const POSE_DIM: usize = 6;
+/// A pose's numbers in the solver's point: its quaternion (i, j, k, w), then its translation.
+const POSE_NUMBERS: usize = 7;
 
 #[derive(Clone, Debug)]
 pub struct BundleOptions {
-    /// Levenberg-Marquardt iterations per round.
-    pub max_iterations: usize,
-    /// Stop when the relative decrease of the cost is below this.
-    pub ftol: f64,
+    /// Each round's Levenberg-Marquardt: its iterations, stopping rule and damping, and the
+    /// difference step (a fraction of a design parameter's bound interval; of 1 rad or 1 mm for
+    /// a pose).
+    pub lm: LmOptions,
     /// Rounds of noise estimation: each re-weighs the two groups by their residuals and solves
     /// again (the first starts from equal weights).
     pub rounds: usize,
@@ -50,8 +47,19 @@ pub struct BundleOptions {
 impl Default for BundleOptions {
     fn default() -> Self {
         Self {
-            max_iterations: 30,
-            ftol: 1e-10,
+            lm: LmOptions {
+                max_iterations: 30,
+                ftol: 1e-10,
+                damping: Damping {
+                    initial: 1e-3,
+                    up: 8.0,
+                    down: 0.25,
+                    floor: 1e-9,
+                    ceiling: 1e10,
+                    tries: usize::MAX,
+                },
+                ..LmOptions::default()
+            },
             rounds: 2,
         }
     }
@@ -89,16 +97,6 @@ impl Pose {
             t: self.t + Vec3::new(d[3], d[4], d[5]),
         }
     }
-}
-
-/// Where one Levenberg-Marquardt run ended: the point, its unweighted residuals, and what it
-/// took.
-struct End {
-    x: Vec<f64>,
-    poses: Vec<Pose>,
-    r: Vec<f64>,
-    iterations: usize,
-    evaluations: usize,
 }
 
 /// The result of [`Problem::solve`].
@@ -269,156 +267,6 @@ impl<'a> Problem<'a> {
             .collect()
     }
 
-    /// The weighted Jacobian (rows as [`Self::residuals`], columns: design parameters, then six
-    /// per board) at (`x`, `poses`), one row weight per group.
-    fn jacobian(&self, x: &[f64], poses: &[Pose], wb: f64, wm: f64) -> Option<DMatrix<f64>> {
-        let nd = x.len();
-        let n = nd + POSE_DIM * self.boards.len();
-        let rows = self.board_rows() + self.marker_obs.len();
-        let (lo, hi) = (self.params.lower(), self.params.upper());
-        // Design columns touch every row: central differences over the whole residual vector.
-        let design: Vec<Option<Vec<f64>>> = (0..nd)
-            .into_par_iter()
-            .map(|k| {
-                let h = DESIGN_STEP * (hi[k] - lo[k]);
-                let (mut xp, mut xm) = (x.to_vec(), x.to_vec());
-                xp[k] += h;
-                xm[k] -= h;
-                let (a, b) = (self.residuals(&xp, poses)?, self.residuals(&xm, poses)?);
-                Some(a.iter().zip(&b).map(|(a, b)| (a - b) / (2.0 * h)).collect())
-            })
-            .collect();
-        // A board's pose touches only that board's rows.
-        let m = self.model(x)?;
-        let pose_cols: Vec<Option<Vec<Vec<f64>>>> = self
-            .boards
-            .par_iter()
-            .zip(poses.par_iter())
-            .map(|(b, pose)| {
-                (0..POSE_DIM)
-                    .map(|k| {
-                        let mut d = [0.0; POSE_DIM];
-                        d[k] = POSE_STEP;
-                        let (mut a, mut c) = (vec![0.0; b.obs.len()], vec![0.0; b.obs.len()]);
-                        let ok = self.board_residuals(&m, b, &pose.moved(&d), &mut a);
-                        d[k] = -POSE_STEP;
-                        let ok = ok && self.board_residuals(&m, b, &pose.moved(&d), &mut c);
-                        ok.then(|| {
-                            a.iter()
-                                .zip(&c)
-                                .map(|(a, c)| (a - c) / (2.0 * POSE_STEP))
-                                .collect()
-                        })
-                    })
-                    .collect()
-            })
-            .collect();
-        let mut j = DMatrix::zeros(rows, n);
-        let nb = self.board_rows();
-        for (k, col) in design.into_iter().enumerate() {
-            for (r, v) in col?.into_iter().enumerate() {
-                j[(r, k)] = v * if r < nb { wb } else { wm };
-            }
-        }
-        let mut row0 = 0;
-        for (i, cols) in pose_cols.into_iter().enumerate() {
-            let cols = cols?;
-            for (k, col) in cols.iter().enumerate() {
-                for (r, v) in col.iter().enumerate() {
-                    j[(row0 + r, nd + POSE_DIM * i + k)] = v * wb;
-                }
-            }
-            row0 += self.boards[i].obs.len();
-        }
-        Some(j)
-    }
-
-    fn weighted_cost(&self, r: &[f64], wb: f64, wm: f64) -> f64 {
-        let nb = self.board_rows();
-        r[..nb].iter().map(|v| (v * wb).powi(2)).sum::<f64>()
-            + r[nb..].iter().map(|v| (v * wm).powi(2)).sum::<f64>()
-    }
-
-    /// Levenberg-Marquardt from (`x`, `poses`) with fixed weights; design parameters held inside
-    /// their bounds. Returns the end point, its unweighted residuals, and the iterations and
-    /// residual evaluations used.
-    fn minimise(
-        &self,
-        mut x: Vec<f64>,
-        mut poses: Vec<Pose>,
-        wb: f64,
-        wm: f64,
-        opts: &BundleOptions,
-    ) -> Option<End> {
-        let nd = x.len();
-        let (lo, hi) = (self.params.lower(), self.params.upper());
-        let mut r = self.residuals(&x, &poses)?;
-        let mut cost = self.weighted_cost(&r, wb, wm);
-        let nb = self.board_rows();
-        let (mut lambda, mut iterations, mut evaluations) = (1e-3, 0, 1);
-        for _ in 0..opts.max_iterations {
-            iterations += 1;
-            let j = self.jacobian(&x, &poses, wb, wm)?;
-            evaluations += 2 * nd + 1;
-            let rw = DVector::from_iterator(
-                r.len(),
-                r.iter()
-                    .enumerate()
-                    .map(|(i, v)| v * if i < nb { wb } else { wm }),
-            );
-            let h = j.transpose() * &j;
-            let g = j.transpose() * rw;
-            let mut improved = None;
-            while lambda < 1e10 {
-                let mut a = h.clone();
-                for k in 0..a.nrows() {
-                    a[(k, k)] += lambda * h[(k, k)].max(1e-12);
-                }
-                let Some(ch) = a.cholesky() else {
-                    lambda *= 10.0;
-                    continue;
-                };
-                let step = ch.solve(&(-&g));
-                let xn: Vec<f64> = (0..nd)
-                    .map(|k| (x[k] + step[k]).clamp(lo[k], hi[k]))
-                    .collect();
-                let pn: Vec<Pose> = poses
-                    .iter()
-                    .enumerate()
-                    .map(|(i, p)| {
-                        let o = nd + POSE_DIM * i;
-                        p.moved(&step.as_slice()[o..o + POSE_DIM])
-                    })
-                    .collect();
-                evaluations += 1;
-                if let Some(rn) = self.residuals(&xn, &pn) {
-                    let cn = self.weighted_cost(&rn, wb, wm);
-                    if cn < cost {
-                        improved = Some((xn, pn, rn, cn));
-                        lambda = (lambda / 4.0).max(1e-9);
-                        break;
-                    }
-                }
-                lambda *= 8.0;
-            }
-            let Some((xn, pn, rn, cn)) = improved else {
-                break;
-            };
-            let drop = (cost - cn) / cost.max(1e-300);
-            (x, poses, r, cost) = (xn, pn, rn, cn);
-            if drop < opts.ftol {
-                break;
-            }
-        }
-        Some(End {
-            x,
-            poses,
-            r,
-            iterations,
-            evaluations,
-        })
-    }
-
     /// Per group, the pixel noise estimated from the unweighted residuals `r`: each board takes
     /// six degrees of freedom, the design's few are shared and ignored.
     fn noise(&self, r: &[f64]) -> (f64, f64) {
@@ -435,26 +283,40 @@ impl<'a> Problem<'a> {
     /// started by [`Self::initial_poses`].
     pub fn solve(&self, x0: &[f64], opts: &BundleOptions) -> Result<Solution, BundleError> {
         let poses = self.initial_poses(x0).ok_or(BundleError::BadStart)?;
-        let (mut x, mut poses, mut r) = (x0.to_vec(), poses, Vec::new());
+        let nd = x0.len();
+        let mut point = pack(x0, &poses);
         let (mut sb, mut sm) = (1.0, 1.0);
-        let (mut iterations, mut evaluations) = (0, 0);
+        let (mut iterations, mut evaluations, mut r) = (0, 0, Vec::new());
         for _ in 0..opts.rounds.max(1) {
-            let end = self
-                .minimise(x, poses, 1.0 / sb, 1.0 / sm, opts)
-                .ok_or(BundleError::BadStart)?;
-            (x, poses, r) = (end.x, end.poses, end.r);
+            let w = Weighted::new(self, 1.0 / sb, 1.0 / sm);
+            let end = solve::minimise(&w, &point, &opts.lm);
+            if !end.cost.is_finite() {
+                return Err(BundleError::BadStart);
+            }
             iterations += end.iterations;
             evaluations += end.evaluations;
+            r = w.unweighted(&end.residuals);
+            point = end.x;
             (sb, sm) = self.noise(&r);
         }
-        let j = self
-            .jacobian(&x, &poses, 1.0 / sb, 1.0 / sm)
+        let w = Weighted::new(self, 1.0 / sb, 1.0 / sm);
+        let mut rw = Vec::new();
+        if !solve::Problem::residuals(&w, &point, &mut rw) {
+            return Err(BundleError::BadStart);
+        }
+        let j = solve::forward_differences(&w, &point, &rw, opts.lm.fd_step, &opts.lm.cancel)
             .ok_or(BundleError::BadStart)?;
-        let covariance = super::solve::covariance(&(j.transpose() * &j), 1.0, x.len());
-        let boards_std = match self.jacobian(&x, &poses, 1.0 / sb, 0.0) {
-            Some(jb) => super::solve::covariance(&(jb.transpose() * &jb), 1.0, x.len()).std,
-            None => vec![f64::INFINITY; x.len()],
-        };
+        let covariance = solve::covariance(&(j.transpose() * &j), 1.0, nd);
+        // The boards alone: the markers' rows left out of the same Jacobian.
+        let nb = self.board_rows();
+        let mut jb = j;
+        let rows = jb.nrows();
+        jb.rows_mut(nb, rows - nb).fill(0.0);
+        let boards_std = solve::covariance(&(jb.transpose() * &jb), 1.0, nd).std;
+        let x = point[..nd].to_vec();
+        let poses: Vec<Pose> = (0..self.boards.len())
+            .map(|i| pose_at(&point, nd, i))
+            .collect();
         // Against the boards' mean normal (the contact's, for boards pressed into a flat gel).
         let normals: Vec<Vec3> = poses.iter().map(|p| p.q * Vec3::z()).collect();
         let mean = normals
@@ -465,7 +327,6 @@ impl<'a> Problem<'a> {
             .iter()
             .map(|n| n.dot(&mean).abs().clamp(0.0, 1.0).acos().to_degrees())
             .fold(0.0, f64::max);
-        let nb = self.board_rows();
         let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
         Ok(Solution {
             std: covariance.std.clone(),
@@ -481,6 +342,154 @@ impl<'a> Problem<'a> {
             iterations,
             evaluations,
         })
+    }
+}
+
+/// The solver's point: the design parameters, then each pose's [`POSE_NUMBERS`].
+fn pack(x: &[f64], poses: &[Pose]) -> Vec<f64> {
+    let mut p = x.to_vec();
+    for pose in poses {
+        p.extend(pose.q.quaternion().coords.iter());
+        p.extend(pose.t.iter());
+    }
+    p
+}
+
+/// Board `i`'s pose in the point `p` of `nd` design parameters.
+fn pose_at(p: &[f64], nd: usize, i: usize) -> Pose {
+    let v = &p[nd + POSE_NUMBERS * i..nd + POSE_NUMBERS * (i + 1)];
+    Pose {
+        q: UnitQuat::new_unchecked(Quaternion::new(v[3], v[0], v[1], v[2])),
+        t: Vec3::new(v[4], v[5], v[6]),
+    }
+}
+
+/// The joint problem at fixed group weights, as the solver's: the design parameters inside their
+/// bounds, the poses moved on their manifold ([`Pose::moved`]); sparse, since a board's rows
+/// depend on the design and its own pose only, the markers' on the design only.
+struct Weighted<'p, 'a> {
+    problem: &'p Problem<'a>,
+    wb: f64,
+    wm: f64,
+    nd: usize,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+    blocks: Vec<solve::Block>,
+}
+
+impl<'p, 'a> Weighted<'p, 'a> {
+    fn new(problem: &'p Problem<'a>, wb: f64, wm: f64) -> Self {
+        let nd = problem.params.len();
+        let np = POSE_DIM * problem.boards.len();
+        let (mut lower, mut upper) = (problem.params.lower(), problem.params.upper());
+        lower.resize(nd + np, f64::NEG_INFINITY);
+        upper.resize(nd + np, f64::INFINITY);
+        let mut blocks = Vec::new();
+        let mut row = 0;
+        for (i, b) in problem.boards.iter().enumerate() {
+            blocks.push(solve::Block {
+                rows: row..row + b.obs.len(),
+                params: (0..nd)
+                    .chain(nd + POSE_DIM * i..nd + POSE_DIM * (i + 1))
+                    .collect(),
+            });
+            row += b.obs.len();
+        }
+        if !problem.marker_obs.is_empty() {
+            blocks.push(solve::Block {
+                rows: row..row + problem.marker_obs.len(),
+                params: (0..nd).collect(),
+            });
+        }
+        Self {
+            problem,
+            wb,
+            wm,
+            nd,
+            lower,
+            upper,
+            blocks,
+        }
+    }
+
+    /// The residuals without the groups' weights.
+    fn unweighted(&self, r: &[f64]) -> Vec<f64> {
+        let nb = self.problem.board_rows();
+        r.iter()
+            .enumerate()
+            .map(|(i, v)| v / if i < nb { self.wb } else { self.wm })
+            .collect()
+    }
+}
+
+impl solve::Problem for Weighted<'_, '_> {
+    fn lower(&self) -> &[f64] {
+        &self.lower
+    }
+
+    fn upper(&self) -> &[f64] {
+        &self.upper
+    }
+
+    fn residuals(&self, x: &[f64], r: &mut Vec<f64>) -> bool {
+        let poses: Vec<Pose> = (0..self.problem.boards.len())
+            .map(|i| pose_at(x, self.nd, i))
+            .collect();
+        let Some(u) = self.problem.residuals(&x[..self.nd], &poses) else {
+            return false;
+        };
+        let nb = self.problem.board_rows();
+        r.extend(
+            u.iter()
+                .enumerate()
+                .map(|(i, v)| v * if i < nb { self.wb } else { self.wm }),
+        );
+        true
+    }
+
+    fn moved(&self, x: &[f64], dx: &[f64]) -> Vec<f64> {
+        let nd = self.nd;
+        let design: Vec<f64> = (0..nd)
+            .map(|k| (x[k] + dx[k]).clamp(self.lower[k], self.upper[k]))
+            .collect();
+        let poses: Vec<Pose> = (0..self.problem.boards.len())
+            .map(|i| {
+                let o = nd + POSE_DIM * i;
+                pose_at(x, nd, i).moved(&dx[o..o + POSE_DIM])
+            })
+            .collect();
+        pack(&design, &poses)
+    }
+
+    /// A design parameter's bound interval; 1 rad or 1 mm for a pose.
+    fn scale(&self, _x: &[f64], k: usize) -> f64 {
+        if k < self.nd {
+            (self.upper[k] - self.lower[k]).abs().max(1e-12)
+        } else {
+            1.0
+        }
+    }
+
+    fn blocks(&self) -> &[solve::Block] {
+        &self.blocks
+    }
+
+    fn block_residuals(&self, x: &[f64], b: usize, out: &mut [f64]) -> bool {
+        let design = &x[..self.nd];
+        let ok = match self.problem.boards.get(b) {
+            Some(board) => self.problem.model(design).is_some_and(|m| {
+                self.problem
+                    .board_residuals(&m, board, &pose_at(x, self.nd, b), out)
+            }),
+            None => self.problem.marker_residuals(design, out),
+        };
+        let w = if b < self.problem.boards.len() {
+            self.wb
+        } else {
+            self.wm
+        };
+        out.iter_mut().for_each(|v| *v *= w);
+        ok
     }
 }
 

@@ -9,6 +9,8 @@
 //! says how well the data can possibly fix it, which is what our estimator is judged against.
 
 use super::mbsc;
+use super::solve::{self, LmOptions};
+use super::Cancel;
 use crate::config::SensorConfig;
 use crate::geometry::{Rng, Side, StereoModel, Vec2, Vec3};
 use crate::sensor::params::Parameterisation;
@@ -131,22 +133,24 @@ pub fn mbsc_bound(
     let params = pred.parameterisation.clone();
     let mut x0 = x.to_vec();
     x0.resize(params.len(), 0.0);
-    pred.pixels(&x0)?;
-    // Central differences: the projection converges to ~1e-12 px, far below these steps' effect.
-    let (lo, hi) = (params.lower(), params.upper());
-    let mut cols = Vec::with_capacity(params.len());
-    for k in 0..params.len() {
-        let h = 1e-5 * (hi[k] - lo[k]);
-        let (mut xp, mut xm) = (x0.clone(), x0.clone());
-        xp[k] += h;
-        xm[k] -= h;
-        let (a, b) = (pred.pixels(&xp)?, pred.pixels(&xm)?);
-        cols.push(DVector::from_iterator(
-            a.len(),
-            a.iter().zip(&b).map(|(a, b)| (a - b) / (2.0 * h)),
-        ));
-    }
-    let j = DMatrix::from_columns(&cols);
+    let r0 = pred.pixels(&x0)?;
+    // The solver's differences, as the polish that estimates these parameters takes them: the
+    // projection converges to ~1e-12 px, far below their steps' effect.
+    let problem = Pixels {
+        pred: &pred,
+        lower: params.lower(),
+        upper: params.upper(),
+    };
+    let j = solve::forward_differences(
+        &problem,
+        &x0,
+        &r0,
+        LmOptions::default().fd_step,
+        &Cancel::default(),
+    )
+    .ok_or_else(|| {
+        CrbError::Geometry("a difference step leaves the markers' projection undefined".into())
+    })?;
     let prior = DVector::from_iterator(
         params.len(),
         params.params.iter().map(|p| {
@@ -165,25 +169,58 @@ pub fn mbsc_bound(
     })
 }
 
+/// The predicted pixels as the solver's problem, for their Jacobian.
+struct Pixels<'p, 'a> {
+    pred: &'p Predictor<'a>,
+    lower: Vec<f64>,
+    upper: Vec<f64>,
+}
+
+impl solve::Problem for Pixels<'_, '_> {
+    fn lower(&self) -> &[f64] {
+        &self.lower
+    }
+
+    fn upper(&self) -> &[f64] {
+        &self.upper
+    }
+
+    fn residuals(&self, x: &[f64], r: &mut Vec<f64>) -> bool {
+        match self.pred.pixels(x) {
+            Ok(p) => {
+                r.extend(p);
+                true
+            }
+            Err(_) => false,
+        }
+    }
+}
+
 impl Bound {
-    /// The bound's covariance for pixel noise `sigma_px` per axis (of the averaged detections);
-    /// [`CrbError::Singular`] where the data and the prior leave a direction open.
-    pub fn covariance(&self, sigma_px: f64) -> Result<DMatrix<f64>, CrbError> {
+    /// The bound's covariance ([`solve::covariance`]) for pixel noise `sigma_px` per axis (of
+    /// the averaged detections); [`CrbError::Singular`] where the data and the prior leave a
+    /// direction open.
+    fn bound(&self, sigma_px: f64) -> Result<solve::Covariance, CrbError> {
         let mut info = &self.jtj / (sigma_px * sigma_px);
         for k in 0..info.nrows() {
             info[(k, k)] += self.prior[k];
         }
-        let c = super::solve::covariance(&info, 1.0, info.nrows());
+        let c = solve::covariance(&info, 1.0, info.nrows());
         if !c.determined() {
             return Err(CrbError::Singular);
         }
-        Ok(c.matrix)
+        Ok(c)
+    }
+
+    /// The bound's covariance matrix for pixel noise `sigma_px` per axis (of the averaged
+    /// detections); [`CrbError::Singular`] where the data and the prior leave a direction open.
+    pub fn covariance(&self, sigma_px: f64) -> Result<DMatrix<f64>, CrbError> {
+        Ok(self.bound(sigma_px)?.matrix)
     }
 
     /// The bound's standard deviation of each parameter at pixel noise `sigma_px`.
     pub fn std(&self, sigma_px: f64) -> Result<Vec<f64>, CrbError> {
-        let c = self.covariance(sigma_px)?;
-        Ok((0..c.nrows()).map(|k| c[(k, k)].max(0.0).sqrt()).collect())
+        Ok(self.bound(sigma_px)?.std)
     }
 
     /// `count` parameter vectors drawn from the normal distribution of the bound's covariance

@@ -16,7 +16,8 @@
 //!   search, with the rest in the polish.
 
 use super::evolution::{self, DeOptions};
-use super::polish::{self, LmOptions};
+use super::polish;
+use super::solve::{self, Bounded, LmOptions, LmResult};
 use super::Cancel;
 use crate::config::SensorConfig;
 use crate::geometry::deviation::{basis, TERMS};
@@ -519,7 +520,7 @@ struct ShellStage {
 /// deviation, and the adjustment is repeated without them, so that they cannot add noise.
 fn shell_stage(
     params: &Parameterisation,
-    design: &polish::LmResult,
+    design: &LmResult,
     nd_design: usize,
     dev: &[Parameter],
     residuals: impl Fn(&Parameterisation, &[f64], &mut Vec<f64>) -> bool + Sync,
@@ -541,11 +542,10 @@ fn shell_stage(
                 )
                 .collect(),
         };
-        let r = polish::minimise(
-            |x, o| residuals(&p, x, o),
+        let (lo, hi) = (p.lower(), p.upper());
+        let r = solve::minimise(
+            &Bounded::new(|x, o| residuals(&p, x, o), &lo, &hi),
             start,
-            &p.lower(),
-            &p.upper(),
             lm,
         );
         (p, r)
@@ -580,7 +580,7 @@ fn shell_stage(
     // the sum of squares exceeds two noise variances per term). Without deviations the terms fit
     // only noise, and this returns the design solution unchanged: they cannot make it worse.
     let k = free.iter().filter(|&&f| f).count();
-    let sigma2 = fin.cost / (fin.residuals.saturating_sub(nd + k).max(1)) as f64;
+    let sigma2 = fin.cost / (fin.residuals.len().saturating_sub(nd + k).max(1)) as f64;
     if !(fin.cost.is_finite() && cost0 - fin.cost > 2.0 * k as f64 * sigma2) {
         return ShellStage {
             params: Parameterisation {
@@ -859,19 +859,31 @@ pub fn calibrate(
     let anchor = opts.anchor.as_ref().filter(|_| method == Method::Absolute);
     if method == Method::Absolute && (opts.prior || anchor.is_some()) {
         // The pixel noise, from the reprojection residuals of a first polish without the prior.
-        let first = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
-        let m = first.residuals.saturating_sub(params.len()).max(1);
+        let first = solve::minimise(
+            &Bounded::new(|x, o| residuals_of(x, o, noise), &lo, &hi),
+            &start,
+            &opts.lm,
+        );
+        let m = first.residuals.len().saturating_sub(params.len()).max(1);
         noise = (first.cost / m as f64).sqrt().max(MIN_NOISE_PX);
         check()?;
     }
-    let mut lm = polish::minimise(|x, o| residuals_of(x, o, noise), &start, &lo, &hi, &opts.lm);
+    let mut lm = solve::minimise(
+        &Bounded::new(|x, o| residuals_of(x, o, noise), &lo, &hi),
+        &start,
+        &opts.lm,
+    );
     check()?;
     if let Some(a) = anchor {
         // The anchor's basin, which the global search (blind to the anchor) may not have found.
         let from: Vec<f64> = (0..lo.len())
             .map(|k| a.x.get(k).map_or(start[k], |v| v.clamp(lo[k], hi[k])))
             .collect();
-        let near = polish::minimise(|x, o| residuals_of(x, o, noise), &from, &lo, &hi, &opts.lm);
+        let near = solve::minimise(
+            &Bounded::new(|x, o| residuals_of(x, o, noise), &lo, &hi),
+            &from,
+            &opts.lm,
+        );
         if near.cost < lm.cost {
             lm = near;
         }
@@ -900,7 +912,7 @@ pub fn calibrate(
             others.push(std::mem::replace(&mut lm, better));
             others.sort_by(|a, b| a.cost.total_cmp(&b.cost));
         }
-        let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
+        let sigma2 = lm.cost / lm.residuals.len().saturating_sub(lm.x.len()).max(1) as f64;
         alternatives = others
             .into_iter()
             .map(|o| Alternative {
@@ -924,7 +936,7 @@ pub fn calibrate(
     // free, then again with the undetermined ones held at zero.
     let (params, x) = match (&cfg.shell_deviation, method) {
         (Some(spec), Method::Absolute) if lm.cost.is_finite() => {
-            let m = lm.residuals.saturating_sub(params.len()).max(1);
+            let m = lm.residuals.len().saturating_sub(params.len()).max(1);
             let dev_noise = (lm.cost / m as f64).sqrt().max(MIN_NOISE_PX);
             let stage = shell_stage(
                 &params,
@@ -985,7 +997,7 @@ pub fn calibrate(
     // weakens what the markers tell, not what the prior (the design's tolerances) or an anchor
     // does, so only the markers' information is divided by the factor.
     let bias = bias_factor(marker_rms.unwrap_or(f64::NAN), opts.noise_floor_px);
-    let sigma2 = lm.cost / lm.residuals.saturating_sub(lm.x.len()).max(1) as f64;
+    let sigma2 = lm.cost / lm.residuals.len().saturating_sub(lm.x.len()).max(1) as f64;
     let prior_info: Vec<f64> = (0..covariance.nrows())
         .map(|k| {
             let Some(p) = params.params.get(k) else {

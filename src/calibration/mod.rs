@@ -1,16 +1,16 @@
 //! Calibration: the calibration file format (`file`), in-air stereo calibration from
-//! checkerboards (`zhang`, with its solver `lm`), the CPAM baseline (`cpam`), UMMR (`ummr`, and
-//! `bundle`, the joint bundle adjustment of boards and rest markers) and MBSC (`mbsc`); the global
-//! search (`evolution`) and bounded polish (`polish`) they share; recordings turned into their
-//! inputs (`observe`); the covariance (`solve`), its carrying to points of the gel (`predict`) and
-//! the Cramer-Rao bound of the rest markers (`crb`).
+//! checkerboards (`zhang`), the CPAM baseline (`cpam`), UMMR (`ummr`, and `bundle`, the joint
+//! bundle adjustment of boards and rest markers) and MBSC (`mbsc`); the global search
+//! (`evolution`); the one bounded Levenberg-Marquardt they all polish with, its finite
+//! differences and the covariance (`solve`), and the scan of a polished cost for other floors
+//! (`polish`); recordings turned into their inputs (`observe`); the covariance carried to points
+//! of the gel (`predict`) and the Cramer-Rao bound of the rest markers (`crb`).
 
 pub mod bundle;
 pub mod cpam;
 pub mod crb;
 pub mod evolution;
 pub mod file;
-pub mod lm;
 pub mod mbsc;
 pub mod observe;
 pub mod polish;

@@ -9,7 +9,7 @@
 use super::bundle::{self, BundleOptions};
 use super::evolution::{self, DeOptions};
 use super::mbsc::Outcome;
-use super::polish::{self, LmOptions};
+use super::solve::{self, Bounded, LmOptions};
 use crate::config::SensorConfig;
 use crate::geometry::{Iso3, Side, StereoModel, Vec2, Vec3};
 use crate::sensor::params::Parameterisation;
@@ -551,11 +551,9 @@ pub fn calibrate_joint(
     let mut lm = None;
     for _ in 0..rounds {
         let sigma = sigmas_at(&start_x);
-        let r = polish::minimise(
-            |x, o| residuals_of(x, o, &sigma),
+        let r = solve::minimise(
+            &Bounded::new(|x, o| residuals_of(x, o, &sigma), &lo, &hi),
             &start_x,
-            &lo,
-            &hi,
             &opts.lm,
         );
         if r.cost.is_finite() {

@@ -20,7 +20,7 @@
 //! Conventions as everywhere in the crate: mm, pixel (0,0) = centre of the top-left pixel, and the
 //! rig's `X_left = R X_right + T`.
 
-use super::lm::{self, LmOptions};
+use super::solve::{self, Damping, LmOptions};
 use crate::detect::checkerboard::{refine_with_camera, Board, Corners, DetectOptions};
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
 use crate::geometry::math::{Real, Vec2, Vec3};
@@ -447,64 +447,20 @@ impl<'a> Problem<'a> {
         r
     }
 
-    /// Central-difference Jacobian over the free parameters (`col[k]` = column of parameter k).
-    fn jacobian(&self, p: &[Real], col: &[Option<usize>], nfree: usize) -> DMatrix<Real> {
-        let n = 2 * self.pts.len();
-        let mut j = DMatrix::zeros(self.rows, nfree);
-        let mut pp = p.to_vec();
-        let mut plus = vec![0.0; n];
-        let mut minus = vec![0.0; n];
-        for &(v, c, row) in &self.blocks {
-            let deps = (c * CAM..c * CAM + CAM)
-                .chain(if c == 1 { STEREO..VIEW0 } else { 0..0 })
-                .chain(VIEW0 + 6 * v..VIEW0 + 6 * v + 6);
-            for k in deps {
-                let Some(jc) = col[k] else { continue };
-                let h = 1e-6 * p[k].abs().max(1.0);
-                pp[k] = p[k] + h;
-                self.block(&pp, v, c, &mut plus);
-                pp[k] = p[k] - h;
-                self.block(&pp, v, c, &mut minus);
-                pp[k] = p[k];
-                for i in 0..n {
-                    j[(row + i, jc)] = (plus[i] - minus[i]) / (2.0 * h);
-                }
-            }
-        }
-        j
-    }
-
     /// Refines the parameters not fixed by `fixed`; returns (params, std per parameter, rms,
     /// iterations, residuals).
     fn solve(&self, p0: &[Real], fixed: &[bool]) -> Solved {
-        let free: Vec<usize> = (0..p0.len()).filter(|&k| !fixed[k]).collect();
-        let mut col = vec![None; p0.len()];
-        for (c, &k) in free.iter().enumerate() {
-            col[k] = Some(c);
-        }
-        let full = |x: &DVector<Real>| {
-            let mut p = p0.to_vec();
-            for (c, &k) in free.iter().enumerate() {
-                p[k] = x[c];
-            }
-            p
-        };
-        let x0 = DVector::from_iterator(free.len(), free.iter().map(|&k| p0[k]));
-        let out = lm::minimize(
-            x0,
-            |x| self.residuals(&full(x)),
-            |x| self.jacobian(&full(x), &col, free.len()),
-            &LmOptions::default(),
-        );
-        let sd = lm::standard_deviations(&out.jacobian, &out.residuals);
+        let free = Free::new(self, p0, fixed);
+        let x0: Vec<Real> = free.free.iter().map(|&k| p0[k]).collect();
+        let out = solve::minimise(&free, &x0, &refinement());
         let mut std = vec![0.0; p0.len()];
-        for (c, &k) in free.iter().enumerate() {
-            std[k] = sd[c];
+        for (c, &k) in free.free.iter().enumerate() {
+            std[k] = out.std[c];
         }
         Solved {
-            params: full(&out.params),
+            params: free.full(&out.x),
             std,
-            residuals: out.residuals,
+            residuals: DVector::from_vec(out.residuals),
             iterations: out.iterations,
         }
     }
@@ -532,6 +488,102 @@ impl<'a> Problem<'a> {
             .iter()
             .find(|b| b.0 == v && b.1 == c)
             .map(|&(_, _, row)| (r.rows(row, n).norm_squared() / (n / 2) as Real).sqrt())
+    }
+}
+
+/// The refinement's stopping rules and damping: many iterations from the closed form's start,
+/// tight tolerances, and a gentler damping schedule than the refractive polishes'.
+fn refinement() -> LmOptions {
+    LmOptions {
+        max_iterations: 200,
+        ftol: 1e-14,
+        xtol: 1e-13,
+        damping: Damping {
+            initial: 1e-3,
+            up: 4.0,
+            down: 1.0 / 3.0,
+            floor: 1e-12,
+            ceiling: 1e16,
+            tries: 30,
+        },
+        ..LmOptions::default()
+    }
+}
+
+/// The free parameters of a [`Problem`] as the solver's problem, the fixed ones held at `p0`;
+/// unbounded, and sparse: a view in one camera moves with that camera's intrinsics, the stereo
+/// pose (the right camera only) and the view's pose.
+struct Free<'p, 'a> {
+    problem: &'p Problem<'a>,
+    p0: &'p [Real],
+    /// The free parameters' indices in the full vector.
+    free: Vec<usize>,
+    lower: Vec<Real>,
+    upper: Vec<Real>,
+    blocks: Vec<solve::Block>,
+}
+
+impl<'p, 'a> Free<'p, 'a> {
+    fn new(problem: &'p Problem<'a>, p0: &'p [Real], fixed: &[bool]) -> Self {
+        let free: Vec<usize> = (0..p0.len()).filter(|&k| !fixed[k]).collect();
+        let mut col = vec![None; p0.len()];
+        for (c, &k) in free.iter().enumerate() {
+            col[k] = Some(c);
+        }
+        let n = 2 * problem.pts.len();
+        let blocks = problem
+            .blocks
+            .iter()
+            .map(|&(v, c, row)| solve::Block {
+                rows: row..row + n,
+                params: (c * CAM..c * CAM + CAM)
+                    .chain(if c == 1 { STEREO..VIEW0 } else { 0..0 })
+                    .chain(VIEW0 + 6 * v..VIEW0 + 6 * v + 6)
+                    .filter_map(|k| col[k])
+                    .collect(),
+            })
+            .collect();
+        Self {
+            problem,
+            p0,
+            lower: vec![Real::NEG_INFINITY; free.len()],
+            upper: vec![Real::INFINITY; free.len()],
+            free,
+            blocks,
+        }
+    }
+
+    fn full(&self, x: &[Real]) -> Vec<Real> {
+        let mut p = self.p0.to_vec();
+        for (c, &k) in self.free.iter().enumerate() {
+            p[k] = x[c];
+        }
+        p
+    }
+}
+
+impl solve::Problem for Free<'_, '_> {
+    fn lower(&self) -> &[Real] {
+        &self.lower
+    }
+
+    fn upper(&self) -> &[Real] {
+        &self.upper
+    }
+
+    fn residuals(&self, x: &[Real], r: &mut Vec<Real>) -> bool {
+        r.extend(self.problem.residuals(&self.full(x)).iter());
+        true
+    }
+
+    fn blocks(&self) -> &[solve::Block] {
+        &self.blocks
+    }
+
+    fn block_residuals(&self, x: &[Real], b: usize, out: &mut [Real]) -> bool {
+        let (v, c, _) = self.problem.blocks[b];
+        self.problem.block(&self.full(x), v, c, out);
+        true
     }
 }
 

@@ -1,6 +1,7 @@
-//! What every least-squares calibration shares once it has converged: the parameters' covariance
-//! from the information matrix, with the directions the data leaves open flagged rather than
-//! reported as a silently small number.
+//! The parameters' covariance once a least-squares fit has converged, from the information
+//! matrix: the one inversion (unit-diagonal scaling, SVD pseudo-inverse, open directions
+//! infinite), the data's part weakened where its residuals hold bias, and the widening by other
+//! floors of the cost.
 
 use nalgebra::DMatrix;
 
