@@ -386,6 +386,13 @@ pub(crate) fn outcome_table(o: &Outcome, predicted: Option<&PredictedError>) -> 
               or the daemon's last good calibration, then takes the nearest\n";
     }
     s += &match predicted {
+        // Without rest frames (boards alone) no marker noise was measured: say so, not zero.
+        Some(p) if p.total_mm.is_finite() && p.noise_px <= 0.0 => format!(
+            "\npredicted reconstruction error (mean 3D error of a point of the gel, at rest or \
+             pressed): {:.4} mm from the calibration (the same in every frame); the markers' \
+             detection noise is not known without rest frames and is not included\n",
+            p.calibration_mm
+        ),
         Some(p) if p.total_mm.is_finite() => format!(
             "\npredicted reconstruction error (mean 3D error of a point of the gel, at rest or \
              pressed): {:.4} mm from the calibration (the same in every frame), {:.4} mm from one \
