@@ -126,10 +126,10 @@ pub struct Anchor {
     pub x: Vec<f64>,
     pub std: Vec<f64>,
     /// Whitens the anchored parameters' deviation (those of finite `std`, in order): `whiten`
-    /// times `x` minus the anchor, over them, has unit covariance. Its correlations are the file's where it has a
-    /// covariance: a reference knows two indices that trade along a valley only in their
-    /// difference (correlation -0.98 on BioTip), and a prior of its marginal deviations alone
-    /// would claim it knew each one, pinning the valley it never measured.
+    /// times `x` minus the anchor, over them, has unit covariance. It is built from the file's
+    /// covariance where it has one (`whitening`): a reference knows two indices that
+    /// trade along a valley only in their difference (correlation -0.98 on BioTip), and a prior
+    /// of its marginal deviations alone would claim it knew each one.
     pub whiten: DMatrix<f64>,
     /// The reference was calibrated from rest markers too (MBSC, or boards with markers): the
     /// same sensor's markers, whose detection bias is the same in every recording of it, then

@@ -1,6 +1,7 @@
 //! The parameters' covariance once a least-squares fit has converged, from the information
 //! matrix: the one inversion (unit-diagonal scaling, SVD pseudo-inverse, open directions
-//! infinite), the data's part weakened where its residuals hold bias, and the widening by other
+//! infinite), the data's part weakened where its residuals hold bias (`weaken_data`), the fusion
+//! with a prior made partly from the same data (`intersect_shared`), and the widening by other
 //! floors of the cost.
 
 use nalgebra::DMatrix;
