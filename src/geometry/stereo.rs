@@ -29,6 +29,9 @@ pub type PixelPair = [Real; 4];
 
 /// Forward projection stops when the normalised step is below this (~1e-10 px).
 const PROJECT_STEP_TOL: Real = 1e-13;
+/// A full Gauss-Newton step below this is the last one: the error it leaves is of the order of
+/// its square, 1e-14 (normalised) times the ray's curvature, below [`PROJECT_STEP_TOL`].
+const PROJECT_QUADRATIC_TOL: Real = 1e-7;
 /// A converged forward projection's ray passes this close to the point (mm) or is rejected.
 const PROJECT_RESIDUAL_TOL: Real = 1e-8;
 const PROJECT_MAX_ITERS: usize = 40;
@@ -280,6 +283,17 @@ impl StereoModel {
             let step = (j.transpose() * j).try_inverse()? * (j.transpose() * e);
             if step.amax() < PROJECT_STEP_TOL {
                 return (e.norm() < PROJECT_RESIDUAL_TOL && rw > 0.0).then_some(n);
+            }
+            // Gauss-Newton on this zero-residual problem converges quadratically: after a step
+            // this small the remaining error is of the order of its square, below the step
+            // tolerance, so the step is taken without tracing the ray once more to confirm it
+            // (a third of a forward projection's traces from a near guess). The linearised
+            // residual after the step stands in for the traced one in the acceptance test.
+            if step.amax() < PROJECT_QUADRATIC_TOL && rw > 0.0 {
+                let after = e - j * step;
+                if after.norm() < PROJECT_RESIDUAL_TOL {
+                    return Some(n - step);
+                }
             }
             let mut scale = 1.0;
             loop {
