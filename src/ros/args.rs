@@ -19,12 +19,18 @@ use std::path::PathBuf;
 
 /// A malformed or unsupported `--ros-args` section: which argument and why.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("--ros-args: argument {index} ({arg:?}): {reason}")]
+#[error("--ros-args: {}{arg:?}: {reason}", position(*.index))]
 pub struct RosArgsError {
-    /// Position in the argument list given to [`RosArgs::parse`].
-    pub index: usize,
+    /// Where a malformed argument stands, counted from the first `--ros-args` (its first
+    /// argument is 1, as a user counts them); `None` for a well-formed rule refused later (a
+    /// remap or name rule this node cannot honour), which the message names by its text.
+    pub index: Option<usize>,
     pub arg: String,
     pub reason: String,
+}
+
+fn position(index: Option<usize>) -> String {
+    index.map_or_else(String::new, |i| format!("argument {i} after --ros-args, "))
 }
 
 /// One `-r FROM:=TO` rule for a topic or service, as given (not yet resolved).
@@ -112,6 +118,8 @@ impl RosArgs {
         let mut out = RosArgs::default();
         let mut inside = false;
         let mut i = 0;
+        // Positions in errors count from here (nothing is malformed before it).
+        let first = args.iter().position(|a| a == "--ros-args").unwrap_or(0);
         while i < args.len() {
             let arg = args[i].as_str();
             if arg == "--ros-args" {
@@ -129,7 +137,7 @@ impl RosArgs {
                 continue;
             }
             let err = |index: usize, reason: String| RosArgsError {
-                index,
+                index: Some(index - first),
                 arg: args[index].clone(),
                 reason,
             };
@@ -312,7 +320,7 @@ impl NodeNames {
         for n in &args.name_rule_nodes {
             if *n != cfg.node {
                 return Err(super::RosError::Args(RosArgsError {
-                    index: 0,
+                    index: None,
                     arg: format!("{n}:__node / {n}:__ns"),
                     reason: format!(
                         "the rule is for node {n:?}, and this process's node is {:?}",
@@ -401,7 +409,7 @@ impl NodeNames {
         let mut renamed = vec![false; names.len()];
         for r in &args.remaps {
             let refuse = |reason: String| RosArgsError {
-                index: 0,
+                index: None,
                 arg: format!("-r {}", r.rule),
                 reason,
             };
@@ -638,9 +646,14 @@ mod tests {
     #[test]
     fn malformed_arguments_name_the_argument_and_reason() {
         let e = RosArgs::parse(&args("x --ros-args -r")).unwrap_err();
-        assert_eq!((e.index, e.reason.as_str()), (2, "missing value"));
+        assert_eq!((e.index, e.reason.as_str()), (Some(1), "missing value"));
+        assert!(
+            e.to_string()
+                .starts_with("--ros-args: argument 1 after --ros-args, \"-r\""),
+            "{e}"
+        );
         let e = RosArgs::parse(&args("--ros-args -r __ns")).unwrap_err();
-        assert_eq!(e.index, 2);
+        assert_eq!(e.index, Some(2));
         assert!(e.reason.contains("FROM:=TO"), "{e}");
         let e = RosArgs::parse(&args("--ros-args -r __node:=9lives")).unwrap_err();
         assert!(e.to_string().contains("node name"), "{e}");
