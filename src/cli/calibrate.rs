@@ -19,8 +19,7 @@ use std::path::PathBuf;
 
 mod refractive;
 pub(crate) use refractive::{
-    bar, boards_on_contact, checkerboard_views, config_for, other_sensor, rest_observations,
-    run_mbsc, run_ummr, warn_if_other_sensor,
+    boards_on_contact, checkerboard_views, rest_observations, run_mbsc, run_ummr,
 };
 pub use refractive::{MbscArgs, UmmrArgs};
 

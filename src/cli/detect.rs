@@ -60,7 +60,7 @@ pub fn detect(args: DetectArgs) -> CliResult {
                 calibration: args.calibration.clone(),
             };
             let cfg = sa.load_config()?;
-            super::calibrate::warn_if_other_sensor(&cfg, &rec);
+            super::common::warn_if_other_sensor(&cfg, &rec);
             let v = sa.values(&cfg)?;
             (cfg, v)
         }

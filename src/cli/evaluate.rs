@@ -8,8 +8,9 @@
 //! from `--rest`, any `--calibration name=file`, and the oracle (the recording's true parameters).
 
 use super::calibrate::{
-    boards_on_contact, checkerboard_views, config_for, rest_observations, run_mbsc, run_ummr,
+    boards_on_contact, checkerboard_views, rest_observations, run_mbsc, run_ummr,
 };
+use super::common::config_for;
 use super::{CliResult, Failure};
 use crate::calibration::cpam::calibrate_cpam;
 use crate::calibration::mbsc::Method;
@@ -64,7 +65,7 @@ fn probe_samples(rec: &Recording) -> CliResult<(Vec<ProbeSample>, usize)> {
     let size = rec.image_size();
     let mut det = ProbeDetector::with_defaults(size.width, size.height).map_err(Failure::usage)?;
     let (mut out, mut missed) = (Vec::new(), 0);
-    let b = super::calibrate::bar(rec.len() as u64, "probe dot", "frames");
+    let b = super::common::bar(rec.len() as u64, "probe dot", "frames");
     for i in 0..rec.len() {
         b.inc(1);
         let truth = rec.truth(i).map_err(Failure::usage)?;
@@ -154,7 +155,7 @@ fn open(p: &Path) -> CliResult<Recording> {
 /// A further recording (rest, boards, air), with a warning when another sensor made it.
 fn open_for(p: &Path, cfg: &crate::config::SensorConfig) -> CliResult<Recording> {
     let rec = open(p)?;
-    super::calibrate::warn_if_other_sensor(cfg, &rec);
+    super::common::warn_if_other_sensor(cfg, &rec);
     Ok(rec)
 }
 

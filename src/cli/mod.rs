@@ -3,6 +3,7 @@
 //! must fix (configuration, arguments), 1 for a failure while working.
 
 mod calibrate;
+mod common;
 mod convert;
 mod csv;
 mod detect;

@@ -277,7 +277,7 @@ fn warn_if_other_sensor(cfg: &DaemonConfig) {
         return;
     };
     if let Some(w) =
-        super::calibrate::other_sensor(&cfg.sensor, &rec, "--sensor or the file's `sensor`")
+        super::common::other_sensor(&cfg.sensor, &rec, "--sensor or the file's `sensor`")
     {
         tracing::warn!("{w}");
     }

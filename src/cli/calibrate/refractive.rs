@@ -7,12 +7,11 @@ use crate::calibration::observe;
 use crate::calibration::predict::PredictedError;
 use crate::calibration::ummr::{self, UmmrOptions, Weights};
 use crate::calibration::CalibrationFile;
-use crate::cli::{CliResult, Failure, SensorArgs};
+use crate::cli::common::{bar, config_for, warn_if_other_sensor};
+use crate::cli::{CliResult, Failure};
 use crate::config::SensorConfig;
 use crate::recording::Recording;
 use anyhow::anyhow;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
@@ -94,74 +93,6 @@ pub struct MbscArgs {
     /// no rest shape, and bias the calibration).
     #[arg(long)]
     pub force: bool,
-}
-
-/// The configuration named on the command line, or the one the recording carries.
-pub(crate) fn config_for(
-    arg: &Option<String>,
-    calibration: &Option<PathBuf>,
-    rec: &Recording,
-) -> CliResult<(SensorConfig, crate::sensor::Values)> {
-    let sa = SensorArgs {
-        config: arg.clone().unwrap_or_default(),
-        calibration: calibration.clone(),
-    };
-    let cfg = match arg {
-        Some(_) => {
-            let cfg = sa.load_config()?;
-            warn_if_other_sensor(&cfg, rec);
-            cfg
-        }
-        None => rec.config(),
-    };
-    let v = sa.values(&cfg)?;
-    Ok((cfg, v))
-}
-
-/// A configuration given on the command line for a recording made with another sensor: the
-/// markers may still be "identified", wrongly, so say it before the results mislead.
-pub(crate) fn warn_if_other_sensor(cfg: &SensorConfig, rec: &Recording) {
-    if let Some(w) = other_sensor(cfg, rec, "from --config, or from the main recording") {
-        eprintln!("warning: {w}");
-    }
-}
-
-/// The warning for a recording of another sensor than `cfg` (which `configured_by` chose), if it
-/// is one: the offline tools print it, the daemon logs it.
-pub(crate) fn other_sensor(
-    cfg: &SensorConfig,
-    rec: &Recording,
-    configured_by: &str,
-) -> Option<String> {
-    let own = rec.config_ref();
-    (own.id != cfg.id).then(|| {
-        format!(
-            "{}: the recording was made with sensor `{}` ({}), not `{}` ({}), whose \
-             configuration is in use ({configured_by}); results with another sensor's \
-             configuration are meaningless unless it is the same hardware",
-            rec.dir().display(),
-            own.id,
-            own.name,
-            cfg.id,
-            cfg.name
-        )
-    })
-}
-
-/// A progress bar on a terminal, hidden otherwise (so logs and pipes stay clean).
-pub(crate) fn bar(len: u64, msg: &str, unit: &str) -> ProgressBar {
-    let b = if std::io::stderr().is_terminal() {
-        ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr())
-    } else {
-        ProgressBar::hidden()
-    };
-    if let Ok(style) =
-        ProgressStyle::with_template(&format!("{{msg}} [{{bar:40}}] {{pos}}/{{len}} {unit}"))
-    {
-        b.set_style(style.progress_chars("=> "));
-    }
-    b.set_message(msg.to_string());
-    b
 }
 
 pub(crate) fn parse_method(s: &str) -> CliResult<Method> {
