@@ -12,9 +12,7 @@ use crate::detect::checkerboard::{detect_stereo, Board, Corners, DetectError, De
 use crate::geometry::{Real, StereoRig};
 use crate::recording::{CornerTruth, FrameTruth, Recording};
 use anyhow::anyhow;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rayon::prelude::*;
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 mod refractive;
@@ -165,15 +163,8 @@ fn stereo(a: StereoArgs) -> CliResult {
         ..DetectOptions::default()
     };
 
-    let bar = if std::io::stderr().is_terminal() {
-        ProgressBar::with_draw_target(Some(indices.len() as u64), ProgressDrawTarget::stderr())
-    } else {
-        ProgressBar::hidden()
-    };
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({eta})") {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar.set_message(format!("corners {board}"));
+    let bar =
+        super::common::bar_with_eta(indices.len() as u64, &format!("corners {board}"), "frames");
     let results: Vec<Result<FrameResult, crate::recording::RecordingError>> = indices
         .par_iter()
         .map(|&i| {

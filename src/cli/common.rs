@@ -1,6 +1,6 @@
 //! The CLI's shared toolbox: the sensor configuration a recording's tool uses (`config_for`), the
 //! warning for a recording of another sensor (`other_sensor`, printed by `warn_if_other_sensor`
-//! and logged by the daemon), and the progress bar (`bar`).
+//! and logged by the daemon), and the one progress bar (`bar`, `bar_with_eta`).
 
 use crate::cli::{CliResult, SensorArgs};
 use crate::config::SensorConfig;
@@ -61,16 +61,32 @@ pub(crate) fn other_sensor(
     })
 }
 
-/// A progress bar on a terminal, hidden otherwise (so logs and pipes stay clean).
+/// A progress bar on a terminal, hidden otherwise (so logs and pipes stay clean): `msg [====> ]
+/// pos/len unit`.
 pub(crate) fn bar(len: u64, msg: &str, unit: &str) -> ProgressBar {
+    styled(
+        len,
+        msg,
+        &format!("{{msg}} [{{bar:40}}] {{pos}}/{{len}} {unit}"),
+    )
+}
+
+/// [`bar`] with the estimated time left after the unit, for the long per-frame loops.
+pub(crate) fn bar_with_eta(len: u64, msg: &str, unit: &str) -> ProgressBar {
+    styled(
+        len,
+        msg,
+        &format!("{{msg}} [{{bar:40}}] {{pos}}/{{len}} {unit} ({{eta}})"),
+    )
+}
+
+fn styled(len: u64, msg: &str, template: &str) -> ProgressBar {
     let b = if std::io::stderr().is_terminal() {
         ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr())
     } else {
         ProgressBar::hidden()
     };
-    if let Ok(style) =
-        ProgressStyle::with_template(&format!("{{msg}} [{{bar:40}}] {{pos}}/{{len}} {unit}"))
-    {
+    if let Ok(style) = ProgressStyle::with_template(template) {
         b.set_style(style.progress_chars("=> "));
     }
     b.set_message(msg.to_string());

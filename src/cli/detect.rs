@@ -1,6 +1,6 @@
 //! `detect`: markers of a recording, detected, identified and tracked, as CSV and overlay images.
 
-use super::{CliResult, Failure, SensorArgs};
+use super::{CliResult, Failure};
 use crate::geometry::{Side, Vec2};
 use crate::recording::{FrameTruth, Recording};
 use crate::track::frontend::FrontEnd;
@@ -53,27 +53,7 @@ const BORDER_PX: f64 = 8.0;
 
 pub fn detect(args: DetectArgs) -> CliResult {
     let rec = Recording::open(&args.recording).map_err(Failure::usage)?;
-    let (cfg, values) = match &args.config {
-        Some(c) => {
-            let sa = SensorArgs {
-                config: c.clone(),
-                calibration: args.calibration.clone(),
-            };
-            let cfg = sa.load_config()?;
-            super::common::warn_if_other_sensor(&cfg, &rec);
-            let v = sa.values(&cfg)?;
-            (cfg, v)
-        }
-        None => {
-            let cfg = rec.config();
-            let sa = SensorArgs {
-                config: String::new(),
-                calibration: args.calibration.clone(),
-            };
-            let v = sa.values(&cfg)?;
-            (cfg, v)
-        }
-    };
+    let (cfg, values) = super::common::config_for(&args.config, &args.calibration, &rec)?;
     let model = cfg.model_at(&values).map_err(|e| {
         Failure::usage(anyhow!(
             "the calibrated values do not give a valid sensor: {e}"

@@ -267,8 +267,9 @@ fn config_hint(e: crate::config::ConfigError, p: &Path) -> anyhow::Error {
 pub const EXAMPLE_CONFIG: &str = include_str!("../../config/daemon.toml");
 
 /// A replayed recording made with another sensor than the configured one: its markers may still
-/// be "identified", wrongly, and the clouds would mislead without a word.
-fn warn_if_other_sensor(cfg: &DaemonConfig) {
+/// be "identified", wrongly, and the clouds would mislead without a word. The offline tools'
+/// warning ([`super::common::other_sensor`]), logged.
+fn log_if_replaying_other_sensor(cfg: &DaemonConfig) {
     let crate::pipeline::config::SourceConfig::Replay(r) = &cfg.source else {
         return;
     };
@@ -448,7 +449,7 @@ pub fn run(args: RunArgs) -> CliResult {
         handlers
     };
     let cfg = load_config(&args)?;
-    warn_if_other_sensor(&cfg);
+    log_if_replaying_other_sensor(&cfg);
     refuse_another_sensors_calibration(&cfg)?;
     let ros_args = ros_args_of(&args);
     let (cmd_tx, cmd_rx) = mpsc::channel(16);

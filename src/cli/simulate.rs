@@ -6,8 +6,6 @@ use crate::limits::MAX_RECORDING_FRAMES;
 use crate::recording::{Layout, RecordingWriter};
 use crate::sim::{RenderOptions, Scene, SimConfig, Simulation};
 use anyhow::anyhow;
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -202,15 +200,11 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
     super::check_out_dir(&a.out, a.force)?;
     let mut writer = RecordingWriter::create(&a.out, sim.header(text, layout), a.force)
         .map_err(Failure::usage)?;
-    let bar = if std::io::stderr().is_terminal() {
-        ProgressBar::with_draw_target(Some(sim.len() as u64), ProgressDrawTarget::stderr())
-    } else {
-        ProgressBar::hidden()
-    };
-    if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} frames ({eta})") {
-        bar.set_style(style.progress_chars("=> "));
-    }
-    bar.set_message(format!("{} {}", cfg.name, a.scene_name()));
+    let bar = super::common::bar_with_eta(
+        sim.len() as u64,
+        &format!("{} {}", cfg.name, a.scene_name()),
+        "frames",
+    );
     for i in 0..sim.len() {
         let f = sim
             .render(i)
