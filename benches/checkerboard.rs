@@ -2,7 +2,7 @@
 //!
 //! `cargo bench --bench checkerboard -- [--out DIR] [--views N] [--seed S] [--noise SIGMA]`
 //! renders N stereo views of a 9x6 board (20 mm squares) through a distorted 640x480 stereo pair
-//! with the independent test renderer (`tests/support/render.rs`), writes them as PNGs into DIR
+//! with the independent test renderer (`tests/common/render.rs`), writes them as PNGs into DIR
 //! (default `target/checkerboard-bench`) with `truth.json` (rig, board, exact corner projections),
 //! runs our detector and calibration on them, prints a table and writes `ours.json`. The
 //! calibration is `gelstereo calibrate stereo`'s: with `REFINE_ROUNDS` rounds of corner refinement
@@ -11,7 +11,7 @@
 //! `benches/opencv_checkerboard.py DIR` runs OpenCV on the same PNGs and compares.
 //! Times are medians of several repetitions, since the machine is shared.
 
-#[path = "../tests/support/render.rs"]
+#[path = "../tests/common/render.rs"]
 mod render;
 
 use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions, REFINE_ROUNDS};

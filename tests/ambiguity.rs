@@ -7,7 +7,7 @@ use gelstereo::config::SensorConfig;
 use gelstereo::sensor::{PaperDesign, Values};
 
 mod common;
-use common::*;
+use common::calibration::*;
 
 /// The perturbed Palm1.0 of `gelstereo simulate --config palm1 --perturb --seed 1`, whose
 /// rendered rest recording first showed the two floors.

@@ -8,7 +8,7 @@ use gelstereo::sensor::PaperDesign;
 
 /// Detection noise of one frame (px): the detector's target RMS.
 mod common;
-use common::*;
+use common::calibration::*;
 
 struct Run {
     oracle: f64,

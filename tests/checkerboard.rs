@@ -1,8 +1,8 @@
-//! Checkerboard detection on synthetic views rendered by `support/render.rs` (independent of the
+//! Checkerboard detection on synthetic views rendered by `common/render.rs` (independent of the
 //! simulator): sub-pixel accuracy against exact projections, ordering, and rejections.
 
-#[path = "support/render.rs"]
-mod render;
+mod common;
+use common::render;
 
 use gelstereo::detect::checkerboard::{
     detect, detect_stereo, Board, DetectError, DetectOptions, OrderingRule,
@@ -226,8 +226,7 @@ fn timing() {
 // ------------------------------------------------------------------------------------------------
 // On the simulator's images (its own renderer: vignetting, illumination gradient, refraction).
 
-#[path = "support/simulated.rs"]
-mod simulated;
+use common::simulated;
 
 fn simulated_rms(
     design: &str,

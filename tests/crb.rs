@@ -3,7 +3,7 @@
 //! points, against what our MBSC achieves on the same sensors.
 
 mod common;
-use common::*;
+use common::calibration::*;
 use gelstereo::calibration::crb;
 use gelstereo::config::SensorConfig;
 use gelstereo::geometry::Rng;

@@ -3,14 +3,18 @@
 //! without the rim-bias correction), robustness to uneven light, no allocation per frame, input
 //! checks, and the `gelstereo detect` command.
 
-mod synth;
+mod common;
+use common::alloc::{allocations, Counting};
+use common::synth;
 
 use gelstereo::detect::markers::{Blob, DetectError, Detector, DetectorParams};
 use gelstereo::geometry::{Side, Vec2};
 use gelstereo::track::RimBias;
 use image::GrayImage;
-use synth::alloc::allocations;
 use synth::{marker_field, render, Ellipse, Light};
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
 
 /// Target: RMS centre error against the exact projections (px).
 const RMS_TARGET_PX: f64 = 0.05;

@@ -1,6 +1,6 @@
 //! Fuzzing every reader (issue 16): sensor and daemon TOML, calibration JSON, manifests and truth
 //! JSON, PNG frames, OpenCV, ROS and Kalibr imports in process (proptest drives the mutations of
-//! `support/mutate.rs` over real files, and shrinks a failure to its fewest mutations); CSV,
+//! `common/mutate.rs` over real files, and shrinks a failure to its fewest mutations); CSV,
 //! configurations, calibrations, recordings and the daemon through the binary, for its exit codes.
 //!
 //! The target of each case: no panic, no abort, at most 1 GB (this binary's heap, counted by its
@@ -15,12 +15,10 @@
 //! readers of 1700, 4 binary targets of 24; about 30 s of one core); BENCHMARKS.md ("Bounded
 //! inputs") has a longer run.
 
-#[path = "support/configs.rs"]
-mod configs;
-#[path = "support/exec.rs"]
-mod exec;
-#[path = "support/mutate.rs"]
-mod mutate;
+mod common;
+use common::configs;
+use common::exec;
+use common::mutate;
 
 use gelstereo::calibration::CalibrationFile;
 use gelstereo::config::SensorConfig;

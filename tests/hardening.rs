@@ -3,8 +3,8 @@
 //! regular files, a daemon whose log reader goes away, and SIGTERM during a long start-up
 //! calibration (exit 0 within 2 s, nothing saved).
 
-#[path = "support/exec.rs"]
-mod exec;
+mod common;
+use common::exec;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

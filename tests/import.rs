@@ -9,8 +9,8 @@ use gelstereo::geometry::math::Rot3;
 use gelstereo::geometry::{Camera, Distortion, Mat3, StereoRig, Vec3};
 use std::path::{Path, PathBuf};
 
-#[path = "support/configs.rs"]
-mod configs;
+mod common;
+use common::configs;
 use configs::tip_toml_with;
 
 /// The rig every sample file describes: the tip sensor's cameras (config/tip.toml) with k3 = 0,

@@ -13,7 +13,7 @@ use gelstereo::sensor::{PaperDesign, Values};
 use gelstereo::sim::{Deviation, SimSensor};
 
 mod common;
-use common::*;
+use common::calibration::*;
 
 /// Bound (mm) on each deviation coefficient when the terms are on.
 const BOUND: f64 = 0.1;

@@ -3,7 +3,12 @@
 //! and through a deepest-press worst case with fast moves, vanished markers flagged and
 //! re-acquired, and re-identification when tracking is lost.
 
-mod synth;
+mod common;
+use common::alloc::Counting;
+use common::synth;
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
 
 use gelstereo::config::SensorConfig;
 use gelstereo::detect::markers::{Blob, Detector, DetectorParams};
@@ -452,11 +457,11 @@ fn tracking_allocates_nothing_once_warm() {
     for (l, r) in &frames[..3] {
         tracker.update(l, r).unwrap();
     }
-    let before = synth::alloc::allocations();
+    let before = common::alloc::allocations();
     for (l, r) in &frames[3..] {
         tracker.update(l, r).unwrap();
     }
-    assert_eq!(synth::alloc::allocations() - before, 0);
+    assert_eq!(common::alloc::allocations() - before, 0);
     assert!(
         tracker
             .markers()

@@ -2,7 +2,7 @@
 //! compared with the oracle on the same noisy probe pixels; and the paper's ablations.
 
 mod common;
-use common::*;
+use common::calibration::*;
 use gelstereo::calibration::mbsc;
 use gelstereo::calibration::ummr::{self, UmmrOptions, Weights};
 use gelstereo::calibration::CalibrationFile;

@@ -1,8 +1,8 @@
-//! Zhang stereo calibration on independently rendered views (`support/render.rs`): detected
+//! Zhang stereo calibration on independently rendered views (`common/render.rs`): detected
 //! corners in, intrinsics, distortion and extrinsics against the truth out; and the CPAM baseline.
 
-#[path = "support/render.rs"]
-mod render;
+mod common;
+use common::render;
 
 use gelstereo::calibration::cpam::calibrate_cpam;
 use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions};
@@ -273,8 +273,7 @@ fn cpam_on_fronto_parallel_views_needs_and_holds_initial_cameras() {
 // ------------------------------------------------------------------------------------------------
 // On the simulator's recordings.
 
-#[path = "support/simulated.rs"]
-mod simulated;
+use common::simulated;
 
 use gelstereo::calibration::zhang::{StereoCalibration, REFINE_ROUNDS};
 use gelstereo::sim::Scene;

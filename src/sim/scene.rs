@@ -123,7 +123,7 @@ pub fn max_depth(cfg: &SensorConfig) -> Real {
 
 /// Largest tilt (degrees) of a board pressed into a flat gel when not told otherwise: a hand
 /// pressing a rigid board holds it within a few degrees of the plate (the unit tests'
-/// `tests/common::board_views` use the same: Tip 10, Palm2.0 8).
+/// `tests/common/calibration.rs`'s `board_views` use the same: Tip 10, Palm2.0 8).
 pub fn default_board_tilt(cfg: &SensorConfig) -> Real {
     match cfg.design_kind {
         Some(PaperDesign::Tip) => 10.0,

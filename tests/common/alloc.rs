@@ -1,10 +1,11 @@
 //! A counting allocator, per thread, for the tests that show a hot path allocates nothing once
-//! warm (`Detector::detect`, `Tracker::update`). It is the global allocator of every test binary
-//! that includes `synth`.
+//! warm (`Detector::detect`, `Tracker::update`). A test binary that counts installs it:
+//! `#[global_allocator] static GLOBAL: Counting = Counting;`.
 
 use std::cell::Cell;
 
-struct Counting;
+/// Counts this thread's allocations and reallocations, then hands them to the system allocator.
+pub struct Counting;
 thread_local! {
     static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
 }
@@ -21,9 +22,6 @@ unsafe impl std::alloc::GlobalAlloc for Counting {
         unsafe { std::alloc::System.realloc(ptr, layout, size) }
     }
 }
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
 /// Allocations (and reallocations) made by this thread so far.
 pub fn allocations() -> usize {
     ALLOCATIONS.with(|c| c.get())

@@ -4,8 +4,6 @@
 
 #![allow(dead_code)]
 
-pub mod alloc;
-
 use gelstereo::geometry::Rng;
 use image::GrayImage;
 
