@@ -6,7 +6,7 @@ use common::render;
 
 use gelstereo::calibration::cpam::calibrate_cpam;
 use gelstereo::calibration::zhang::{calibrate_stereo, StereoView, ZhangOptions};
-use gelstereo::detect::checkerboard::{detect_stereo, DetectOptions};
+use gelstereo::detect::checkerboard::{detect_stereo, Board, DetectOptions};
 use gelstereo::geometry::{Rng, StereoRig, Vec2};
 use nalgebra::Rotation3;
 use render::*;
@@ -35,6 +35,29 @@ fn views(rig: &StereoRig, n: usize, seed: u64) -> Vec<StereoView> {
             StereoView::from_detections(a.ok().as_ref(), b.ok().as_ref())
         })
         .collect()
+}
+
+/// The exact corners of `board` at `pose` in both cameras of `rig`.
+fn exact_view(rig: &StereoRig, board: &Board, pose: &Pose) -> StereoView {
+    StereoView {
+        left: Some(render::truth(&rig.left, board, pose)),
+        right: Some(render::truth(&rig.right, board, &pose.in_right(rig))),
+    }
+}
+
+/// `n` exact views of `board` at random poses.
+fn exact_views(rig: &StereoRig, board: &Board, n: usize, rng: &mut Rng) -> Vec<StereoView> {
+    (0..n)
+        .map(|_| exact_view(rig, board, &random_pose(rig, board, rng, 15.0)))
+        .collect()
+}
+
+/// Every corner of the view at least 10 px inside both 640 x 480 images.
+fn well_inside(v: &StereoView) -> bool {
+    [&v.left, &v.right].into_iter().flatten().all(|pts| {
+        pts.iter()
+            .all(|q| q.x > 10.0 && q.y > 10.0 && q.x < 630.0 && q.y < 470.0)
+    })
 }
 
 fn rotation_error_deg(a: &nalgebra::Matrix3<f64>, b: &nalgebra::Matrix3<f64>) -> f64 {
@@ -86,15 +109,7 @@ fn exact_corners_give_an_exact_calibration() {
     let truth = rig();
     let board = board();
     let mut rng = Rng::new(2);
-    let v: Vec<StereoView> = (0..8)
-        .map(|_| {
-            let p = random_pose(&truth, &board, &mut rng, 15.0);
-            StereoView {
-                left: Some(render::truth(&truth.left, &board, &p)),
-                right: Some(render::truth(&truth.right, &board, &p.in_right(&truth))),
-            }
-        })
-        .collect();
+    let v = exact_views(&truth, &board, 8, &mut rng);
     let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
     assert!(c.rms_px < 1e-6, "rms {}", c.rms_px);
     assert!((c.rig.left.fx - truth.left.fx).abs() < 1e-5);
@@ -110,18 +125,12 @@ fn views_seen_by_one_camera_only_still_count() {
     let mut v: Vec<StereoView> = (0..7)
         .map(|_| {
             let p = random_pose(&truth, &board, &mut rng, 15.0);
-            let noisy = |pts: Vec<Vec2>, rng: &mut Rng| {
-                pts.into_iter()
-                    .map(|q| q + Vec2::new(0.02 * rng.normal(), 0.02 * rng.normal()))
-                    .collect::<Vec<_>>()
-            };
-            StereoView {
-                left: Some(noisy(render::truth(&truth.left, &board, &p), &mut rng)),
-                right: Some(noisy(
-                    render::truth(&truth.right, &board, &p.in_right(&truth)),
-                    &mut rng,
-                )),
+            let mut v = exact_view(&truth, &board, &p);
+            // Left then right, as the views' noise was always drawn.
+            for q in [&mut v.left, &mut v.right].into_iter().flatten().flatten() {
+                *q += Vec2::new(0.02 * rng.normal(), 0.02 * rng.normal());
             }
+            v
         })
         .collect();
     v[1].right = None;
@@ -150,17 +159,9 @@ fn cpam_on_single_plane_views_holds_the_principal_point_and_triangulates_the_pla
             + nalgebra::Vector3::new(0.0, 0.0, 400.0);
         let t = c - rot * nalgebra::Vector3::new(80.0, 50.0, 0.0);
         let p = Pose { rot, t };
-        let l = render::truth(&truth.left, &board, &p);
-        let r = render::truth(&truth.right, &board, &p.in_right(&truth));
-        let ok = |pts: &[Vec2]| {
-            pts.iter()
-                .all(|q| q.x > 10.0 && q.y > 10.0 && q.x < 630.0 && q.y < 470.0)
-        };
-        if ok(&l) && ok(&r) {
-            v.push(StereoView {
-                left: Some(l),
-                right: Some(r),
-            });
+        let view = exact_view(&truth, &board, &p);
+        if well_inside(&view) {
+            v.push(view);
         }
     }
     let (c, model) = calibrate_cpam(
@@ -194,15 +195,7 @@ fn outputs_load_back_through_the_importers() {
     let truth = rig();
     let board = board();
     let mut rng = Rng::new(7);
-    let v: Vec<StereoView> = (0..6)
-        .map(|_| {
-            let p = random_pose(&truth, &board, &mut rng, 15.0);
-            StereoView {
-                left: Some(render::truth(&truth.left, &board, &p)),
-                right: Some(render::truth(&truth.right, &board, &p.in_right(&truth))),
-            }
-        })
-        .collect();
+    let v = exact_views(&truth, &board, 6, &mut rng);
     let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
     let dir = std::env::temp_dir().join(format!("gelstereo-zhang-{}", std::process::id()));
     let files = gelstereo::calibration::zhang::write_outputs(&c, &dir).unwrap();
@@ -237,17 +230,9 @@ fn cpam_on_fronto_parallel_views_needs_and_holds_initial_cameras() {
             rot,
             t: c - rot * nalgebra::Vector3::new(80.0, 50.0, 0.0),
         };
-        let l = render::truth(&truth.left, &board, &p);
-        let r = render::truth(&truth.right, &board, &p.in_right(&truth));
-        let ok = |pts: &[Vec2]| {
-            pts.iter()
-                .all(|q| q.x > 10.0 && q.y > 10.0 && q.x < 630.0 && q.y < 470.0)
-        };
-        if ok(&l) && ok(&r) {
-            v.push(StereoView {
-                left: Some(l),
-                right: Some(r),
-            });
+        let view = exact_view(&truth, &board, &p);
+        if well_inside(&view) {
+            v.push(view);
         }
     }
     let opts = ZhangOptions::default();
