@@ -1,10 +1,19 @@
-//! Calibration: the calibration file format (`file`), in-air stereo calibration from
-//! checkerboards (`zhang`), the CPAM baseline (`cpam`), UMMR (`ummr`, and `bundle`, the joint
-//! bundle adjustment of boards and rest markers) and MBSC (`mbsc`); the global search
-//! (`evolution`); the one bounded Levenberg-Marquardt they all polish with, its finite
-//! differences and the covariance (`solve`), and the scan of a polished cost for other floors
-//! (`polish`); recordings turned into their inputs (`observe`); the covariance carried to points
-//! of the gel (`predict`) and the Cramer-Rao bound of the rest markers (`crb`).
+//! Calibration: the methods that estimate a sensor's geometry values, and the file they go in.
+//!
+//! - `file`: the calibration file (versioned JSON, written atomically, the last good one kept,
+//!   checked against the configuration it is applied to).
+//! - `zhang`: in-air camera and stereo calibration from checkerboard views (Zhang's method).
+//! - `cpam`: the CPAM baseline, cameras calibrated through the gel and no refraction modelled.
+//! - `ummr`: refractive calibration from checkerboards pressed onto the gel.
+//! - `bundle`: the joint UMMR + MBSC bundle adjustment of board poses, corners and rest markers.
+//! - `mbsc`: marker-based self-calibration from one rest frame of the markers (paper's and ours).
+//! - `evolution`: the global search, seeded differential evolution inside box bounds.
+//! - `solve`: the one bounded Levenberg-Marquardt every calibration polishes with, its finite
+//!   differences and the parameters' covariance.
+//! - `polish`: the scan of a polished cost along its least-determined direction for other floors.
+//! - `observe`: recordings turned into calibration inputs (rest markers, board corners).
+//! - `predict`: a calibration's covariance carried to points of the gel, its predicted error.
+//! - `crb`: the Cramer-Rao bound of our MBSC's bundle adjustment, the information limit.
 
 pub mod bundle;
 pub mod cpam;
