@@ -56,7 +56,7 @@ fn twenty_in_air_views_recover_the_rig() {
         &ZhangOptions::default(),
     )
     .expect("calibration");
-    eprintln!("{}", gelstereo::calibration::zhang::summary_table(&c));
+    eprintln!("{}", gelstereo::calibration::report::summary_table(&c));
     for (est, tru) in [(&c.rig.left, &truth.left), (&c.rig.right, &truth.right)] {
         let df = ((est.fx - tru.fx) / tru.fx)
             .abs()
@@ -205,7 +205,7 @@ fn outputs_load_back_through_the_importers() {
         .collect();
     let c = calibrate_stereo(&board, &v, (640, 480), (640, 480), &ZhangOptions::default()).unwrap();
     let dir = std::env::temp_dir().join(format!("gelstereo-zhang-{}", std::process::id()));
-    let files = gelstereo::calibration::zhang::write_outputs(&c, &dir).unwrap();
+    let files = gelstereo::calibration::report::write_outputs(&c, &dir).unwrap();
     let a = gelstereo::config::import::load_opencv(&files.stereo, None, 1.0).unwrap();
     let b =
         gelstereo::config::import::load_ros_pair(&files.left, &files.right, Some(&files.stereo))

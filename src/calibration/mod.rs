@@ -15,6 +15,7 @@ pub mod mbsc;
 pub mod observe;
 pub mod polish;
 pub mod predict;
+pub mod report;
 pub mod solve;
 pub mod ummr;
 pub mod zhang;

@@ -4,9 +4,9 @@
 
 use super::{CliResult, Failure};
 use crate::calibration::cpam::{calibrate_cpam, cpam_model};
+use crate::calibration::report::{summary_table, write_outputs};
 use crate::calibration::zhang::{
-    calibrate_stereo, summary_table, write_outputs, StereoCalibration, StereoView, ZhangOptions,
-    REFINE_ROUNDS,
+    calibrate_stereo, StereoCalibration, StereoView, ZhangOptions, REFINE_ROUNDS,
 };
 use crate::detect::checkerboard::{detect_stereo, Board, Corners, DetectError, DetectOptions};
 use crate::geometry::{Real, StereoRig};
