@@ -104,7 +104,7 @@ impl Pose {
     }
 }
 
-/// The result of [`Problem::solve`].
+/// The result of [`BundleAdjustment::solve`].
 #[derive(Clone, Debug)]
 pub struct Solution {
     /// The design parameters.
@@ -132,7 +132,7 @@ pub struct Solution {
 }
 
 /// The joint problem: board views (poses unknown) and rest markers (layout known by design).
-pub struct Problem<'a> {
+pub struct BundleAdjustment<'a> {
     cfg: &'a SensorConfig,
     base: StereoModel,
     params: Parameterisation,
@@ -141,7 +141,7 @@ pub struct Problem<'a> {
     marker_obs: Vec<f64>,
 }
 
-impl<'a> Problem<'a> {
+impl<'a> BundleAdjustment<'a> {
     /// Boards with `square` (mm) and the rest markers whose ids the layout knows; views with fewer
     /// than 4 corners are dropped (their pose would take as many unknowns as they give).
     pub fn new(
@@ -376,7 +376,7 @@ fn pose_at(p: &[f64], nd: usize, i: usize) -> Pose {
 /// bounds, the poses moved on their manifold ([`Pose::moved`]); sparse, since a board's rows
 /// depend on the design and its own pose only, the markers' on the design only.
 struct Weighted<'p, 'a> {
-    problem: &'p Problem<'a>,
+    problem: &'p BundleAdjustment<'a>,
     wb: f64,
     wm: f64,
     nd: usize,
@@ -386,7 +386,7 @@ struct Weighted<'p, 'a> {
 }
 
 impl<'p, 'a> Weighted<'p, 'a> {
-    fn new(problem: &'p Problem<'a>, wb: f64, wm: f64) -> Self {
+    fn new(problem: &'p BundleAdjustment<'a>, wb: f64, wm: f64) -> Self {
         let nd = problem.params.len();
         let np = POSE_DIM * problem.boards.len();
         let (mut lower, mut upper) = (problem.params.lower(), problem.params.upper());

@@ -587,7 +587,7 @@ pub fn calibrate_joint(
             marker_noise_floor_px: opts.marker_noise_floor_px,
             ..BundleOptions::default()
         };
-        match bundle::Problem::new(cfg, input_views, square, markers)
+        match bundle::BundleAdjustment::new(cfg, input_views, square, markers)
             .and_then(|p| p.solve(&x, &bopts))
         {
             Ok(s) => {
@@ -608,7 +608,7 @@ pub fn calibrate_joint(
         // paper's method), so the deviations reported are UMMR's distance from that efficient
         // answer added to the answer's own: on the independent renderer's boards the terms'
         // deviations were 3-4 times too small (errors of up to 15 of them).
-        if let Ok(s) = bundle::Problem::new(cfg, input_views, square, &[])
+        if let Ok(s) = bundle::BundleAdjustment::new(cfg, input_views, square, &[])
             .and_then(|p| p.solve(&x, &BundleOptions::default()))
         {
             for (p, sd) in cfg.parameterisation.params.iter().zip(&s.std) {

@@ -353,7 +353,7 @@ const CAM: usize = 9;
 const STEREO: usize = 2 * CAM;
 const VIEW0: usize = STEREO + 6;
 
-struct Problem<'a> {
+struct Reprojection<'a> {
     pts: Vec<Vec3>,
     /// Per view, the corners seen by camera 0 and camera 1.
     obs: Vec<[Option<&'a [Vec2]>; 2]>,
@@ -384,7 +384,7 @@ fn rot(v: &[Real]) -> Rotation3<Real> {
     Rotation3::from_scaled_axis(Vec3::new(v[0], v[1], v[2]))
 }
 
-impl<'a> Problem<'a> {
+impl<'a> Reprojection<'a> {
     fn new(board: &Board, obs: Vec<[Option<&'a [Vec2]>; 2]>, sizes: [(u32, u32); 2]) -> Self {
         let pts = board.points();
         let mut blocks = Vec::new();
@@ -509,11 +509,11 @@ fn refinement() -> LmOptions {
     }
 }
 
-/// The free parameters of a [`Problem`] as the solver's problem, the fixed ones held at `p0`;
+/// The free parameters of a [`Reprojection`] as the solver's problem, the fixed ones held at `p0`;
 /// unbounded, and sparse: a view in one camera moves with that camera's intrinsics, the stereo
 /// pose (the right camera only) and the view's pose.
 struct Free<'p, 'a> {
-    problem: &'p Problem<'a>,
+    problem: &'p Reprojection<'a>,
     p0: &'p [Real],
     /// The free parameters' indices in the full vector.
     free: Vec<usize>,
@@ -523,7 +523,7 @@ struct Free<'p, 'a> {
 }
 
 impl<'p, 'a> Free<'p, 'a> {
-    fn new(problem: &'p Problem<'a>, p0: &'p [Real], fixed: &[bool]) -> Self {
+    fn new(problem: &'p Reprojection<'a>, p0: &'p [Real], fixed: &[bool]) -> Self {
         let free: Vec<usize> = (0..p0.len()).filter(|&k| !fixed[k]).collect();
         let mut col = vec![None; p0.len()];
         for (c, &k) in free.iter().enumerate() {
@@ -738,7 +738,7 @@ fn calibrate_camera_named(
         distortion: initial.map(|c| c.distortion).unwrap_or_default(),
     };
     let obs: Vec<[Option<&[Vec2]>; 2]> = views.iter().map(|v| [v.as_deref(), None]).collect();
-    let prob = Problem::new(board, obs, [size, size]);
+    let prob = Reprojection::new(board, obs, [size, size]);
     let mut p = vec![0.0; prob.n_params()];
     p[..CAM].copy_from_slice(&camera_params(&cam0));
     for (n, &i) in used.iter().enumerate() {
@@ -886,7 +886,7 @@ fn stereo_impl(
         .iter()
         .map(|v| [v.left.as_deref(), v.right.as_deref()])
         .collect();
-    let prob = Problem::new(board, obs, [left_size, right_size]);
+    let prob = Reprojection::new(board, obs, [left_size, right_size]);
     let mut p = vec![0.0; prob.n_params()];
     p[..CAM].copy_from_slice(&camera_params(&ml.camera));
     p[CAM..STEREO].copy_from_slice(&camera_params(&mr.camera));

@@ -5,12 +5,12 @@ use std::path::PathBuf;
 
 /// One bad value: the dotted key path and the reason.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Problem {
+pub struct InvalidValue {
     pub key: String,
     pub reason: String,
 }
 
-impl Problem {
+impl InvalidValue {
     pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Self {
         Self {
             key: key.into(),
@@ -62,11 +62,11 @@ pub enum ConfigError {
     #[error("{}", Invalid(file, problems))]
     Invalid {
         file: PathBuf,
-        problems: Vec<Problem>,
+        problems: Vec<InvalidValue>,
     },
 }
 
-struct Invalid<'a>(&'a PathBuf, &'a [Problem]);
+struct Invalid<'a>(&'a PathBuf, &'a [InvalidValue]);
 
 impl fmt::Display for Invalid<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -133,7 +133,7 @@ impl ConfigError {
     pub fn invalid(file: impl Into<PathBuf>, key: &str, reason: impl Into<String>) -> Self {
         ConfigError::Invalid {
             file: file.into(),
-            problems: vec![Problem::new(key, reason)],
+            problems: vec![InvalidValue::new(key, reason)],
         }
     }
 }

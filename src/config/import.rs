@@ -27,7 +27,8 @@
 //!   nearest rotation. It also writes `cols: 5` for eight rational-model coefficients, so the
 //!   declared shape of `distortion_coefficients` is not checked against its data.
 
-use super::error::Problem;
+// `Problem`: this file's old name for `InvalidValue`, until it is renamed here too.
+use super::error::InvalidValue as Problem;
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
 use crate::geometry::math::{check_rotation, Mat3, Real, Rot3, Vec3};
 use std::fmt::{self, Write as _};

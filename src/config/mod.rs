@@ -10,5 +10,5 @@ pub mod error;
 pub mod import;
 pub mod sensor;
 
-pub use error::{ConfigError, Problem};
+pub use error::{ConfigError, InvalidValue};
 pub use sensor::SensorConfig;

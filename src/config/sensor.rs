@@ -2,7 +2,7 @@
 //! them. Validation collects every bad value with its key before giving up, so a user fixes a file
 //! in one pass.
 
-use super::error::{ConfigError, Problem};
+use super::error::{ConfigError, InvalidValue};
 use super::import;
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
 use crate::geometry::math::{check_rotation, Iso3, Mat3, Real, Rot3, Vec3};
@@ -284,7 +284,8 @@ impl SensorConfig {
     /// flag of `calibrate mbsc`): for the surfaces the configuration's `shell_deviation` lists,
     /// or else every curved refracting surface and a dome-shaped contact.
     pub fn enable_shell_deviation(&mut self, bound: Real) -> Result<(), ConfigError> {
-        if let Some(p) = Problem::positive("--shell-deviation", bound, MAX_SHELL_DEVIATION_MM, "mm")
+        if let Some(p) =
+            InvalidValue::positive("--shell-deviation", bound, MAX_SHELL_DEVIATION_MM, "mm")
         {
             return Err(ConfigError::Invalid {
                 file: self.path.clone(),
@@ -389,7 +390,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         Some(d) => match PaperDesign::from_name(d) {
             Some(k) => Some(k),
             None => {
-                problems.push(Problem::new(
+                problems.push(InvalidValue::new(
                     "sensor.design",
                     format!("unknown design `{d}` (expected tip, palm2, palm1, biotip or custom)"),
                 ));
@@ -400,7 +401,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
 
     let rig = match raw.cameras {
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "cameras",
                 "missing: the stereo cameras are required",
             ));
@@ -411,14 +412,14 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
 
     check_id(&raw.sensor, &mut problems);
     let values = Values(raw.refraction.values);
-    problems.extend(Problem::count(
+    problems.extend(InvalidValue::count(
         "refraction.values",
         values.0.len(),
         0,
         MAX_VALUES,
     ));
     for (k, v) in values.iter() {
-        problems.extend(Problem::range(
+        problems.extend(InvalidValue::range(
             format!("refraction.values.{k}"),
             *v,
             -MAX_LENGTH_MM,
@@ -427,12 +428,12 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         ));
     }
     if raw.refraction.surfaces.is_empty() {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             "refraction.surfaces",
             "at least one refracting surface is required",
         ));
     }
-    problems.extend(Problem::count(
+    problems.extend(InvalidValue::count(
         "refraction.surfaces",
         raw.refraction.surfaces.len(),
         1,
@@ -449,7 +450,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     };
     for name in required {
         if !values.contains(name) {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 format!("refraction.values.{name}"),
                 format!("missing: a `{:?}` frame needs it", design.frame).to_lowercase(),
             ));
@@ -459,7 +460,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         let key = format!("refraction.surfaces[{i}].medium");
         match &s.medium {
             crate::sensor::shape::Num::Name(n) => match values.get_or(n, Real::NAN) {
-                x if x.is_nan() => problems.push(Problem::new(
+                x if x.is_nan() => problems.push(InvalidValue::new(
                     key,
                     format!("names `{n}`, which is not in [refraction.values]"),
                 )),
@@ -476,10 +477,10 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     check_shape(&design.contact, "contact.shape", &mut problems);
     if problems.is_empty() {
         if let Err(e) = design.stack(&values) {
-            problems.push(Problem::new("refraction", e.to_string()));
+            problems.push(InvalidValue::new("refraction", e.to_string()));
         }
         if let Err(e) = design.contact_surface(&values) {
-            problems.push(Problem::new("contact.shape", e.to_string()));
+            problems.push(InvalidValue::new("contact.shape", e.to_string()));
         }
     }
 
@@ -509,7 +510,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     for (name, &t) in raw.calibration.tolerance.iter().flatten() {
         let key = format!("calibration.tolerance.{name}");
         match parameterisation.params.iter_mut().find(|p| &p.name == name) {
-            None => problems.push(Problem::new(
+            None => problems.push(InvalidValue::new(
                 &key,
                 format!(
                     "`{name}` is not a calibrated value (the free values are those of \
@@ -517,13 +518,13 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
                     parameterisation.names().collect::<Vec<_>>().join(", ")
                 ),
             )),
-            Some(p) => match Problem::positive(&key, t, MAX_LENGTH_MM, "") {
+            Some(p) => match InvalidValue::positive(&key, t, MAX_LENGTH_MM, "") {
                 Some(bad) => problems.push(bad),
                 None => p.tolerance = Some(t),
             },
         }
     }
-    problems.extend(Problem::count(
+    problems.extend(InvalidValue::count(
         "calibration.bounds",
         parameterisation.params.len(),
         0,
@@ -532,10 +533,16 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     for p in &parameterisation.params {
         let key = format!("calibration.bounds.{}", p.name);
         for x in [p.lower, p.upper] {
-            problems.extend(Problem::range(&key, x, -MAX_LENGTH_MM, MAX_LENGTH_MM, ""));
+            problems.extend(InvalidValue::range(
+                &key,
+                x,
+                -MAX_LENGTH_MM,
+                MAX_LENGTH_MM,
+                "",
+            ));
         }
         if p.lower.is_nan() || p.upper.is_nan() || p.lower >= p.upper {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 &key,
                 format!(
                     "lower bound {} is not below upper bound {}",
@@ -545,14 +552,14 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         }
         let needs_default = matches!(p.name.as_str(), "x_y" | "x_z");
         match values.get_or(&p.name, if needs_default { 0.0 } else { Real::NAN }) {
-            v if v.is_nan() => problems.push(Problem::new(
+            v if v.is_nan() => problems.push(InvalidValue::new(
                 &key,
                 format!(
                     "`{}` is not a geometry value in [refraction.values]",
                     p.name
                 ),
             )),
-            v if v < p.lower || v > p.upper => problems.push(Problem::new(
+            v if v < p.lower || v > p.upper => problems.push(InvalidValue::new(
                 &key,
                 format!(
                     "bounds [{}, {}] exclude the nominal value {} = {v}",
@@ -572,10 +579,10 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         .into_iter()
         .zip([ummr_weights.0, ummr_weights.1])
     {
-        problems.extend(Problem::range(k, w, 0.0, MAX_UMMR_WEIGHT, ""));
+        problems.extend(InvalidValue::range(k, w, 0.0, MAX_UMMR_WEIGHT, ""));
     }
     if ummr_weights.0 + ummr_weights.1 <= 0.0 {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             "calibration.ummr_weights",
             "at least one of the two weights must be above 0",
         ));
@@ -586,14 +593,14 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     ] {
         if let Some(b) = b {
             for (k, n) in [("cols", b.cols), ("rows", b.rows)] {
-                problems.extend(Problem::count(
+                problems.extend(InvalidValue::count(
                     format!("{key}.{k}"),
                     n as usize,
                     3,
                     MAX_BOARD_SQUARES as usize,
                 ));
             }
-            problems.extend(Problem::positive(
+            problems.extend(InvalidValue::positive(
                 format!("{key}.square"),
                 b.square,
                 MAX_SQUARE_MM,
@@ -604,7 +611,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
 
     let shell_deviation = raw.calibration.shell_deviation.map(|d| {
         let curved = curved_surfaces(&design);
-        problems.extend(Problem::positive(
+        problems.extend(InvalidValue::positive(
             "calibration.shell_deviation.bound",
             d.bound,
             MAX_SHELL_DEVIATION_MM,
@@ -612,14 +619,14 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         ));
         let surfaces = d.surfaces.unwrap_or_else(|| curved.clone());
         if (1..surfaces.len()).any(|i| surfaces[..i].contains(&surfaces[i])) {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "calibration.shell_deviation.surfaces",
                 format!("{surfaces:?} lists a surface twice"),
             ));
         }
         for &i in &surfaces {
             if !curved.contains(&i) {
-                problems.push(Problem::new(
+                problems.push(InvalidValue::new(
                     "calibration.shell_deviation.surfaces",
                     format!(
                         "surface {i} is not a sphere or ellipsoid refracting surface (curved ones: {curved:?})"
@@ -628,14 +635,14 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
             }
         }
         if surfaces.is_empty() {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "calibration.shell_deviation.surfaces",
                 "no curved (sphere or ellipsoid) refracting surface to deviate",
             ));
         }
         let dome = contact_is_dome(&design);
         if d.contact == Some(true) && !dome {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "calibration.shell_deviation.contact",
                 "the contact surface is not a sphere or ellipsoid",
             ));
@@ -650,14 +657,14 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
     let reference_markers = if problems.is_empty() {
         match raw.markers.generate(&design, &values) {
             Ok(m) if m.is_empty() => {
-                problems.push(Problem::new(
+                problems.push(InvalidValue::new(
                     "markers",
                     "the layout produces no marker on the contact surface",
                 ));
                 Vec::new()
             }
             Ok(m) if !any_marker_visible(rig.as_ref(), &design, &values, &m) => {
-                problems.push(Problem::new(
+                problems.push(InvalidValue::new(
                     "contact.shape",
                     format!(
                         "none of the {} markers is visible in both cameras at the nominal values: \
@@ -669,7 +676,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
             }
             Ok(m) => m,
             Err(e) => {
-                problems.push(Problem::new("markers", e.to_string()));
+                problems.push(InvalidValue::new("markers", e.to_string()));
                 Vec::new()
             }
         }
@@ -682,7 +689,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         Some("free") => true,
         Some("fixed") => false,
         Some(other) => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "calibration.layout_placement",
                 format!("`{other}` is neither \"free\" nor \"fixed\""),
             ));
@@ -769,19 +776,19 @@ fn reorder_like(p: Parameterisation, canonical: &Parameterisation) -> Parameteri
 }
 
 /// A refractive index (of a medium) must be in [1, MAX_INDEX].
-fn index_problem(key: String, x: Real) -> Option<Problem> {
+fn index_problem(key: String, x: Real) -> Option<InvalidValue> {
     if x < 1.0 {
-        return Some(Problem::new(
+        return Some(InvalidValue::new(
             key,
             format!("refractive index {x} is below 1"),
         ));
     }
-    Problem::range(key, x, 1.0, MAX_INDEX, "(a refractive index)")
+    InvalidValue::range(key, x, 1.0, MAX_INDEX, "(a refractive index)")
 }
 
 /// The sensor id names its calibration file (`<id>.json` in the state directory): a path
 /// separator or a leading dot there would put the file elsewhere, or hide it.
-fn check_id(s: &RawSensor, problems: &mut Vec<Problem>) {
+fn check_id(s: &RawSensor, problems: &mut Vec<InvalidValue>) {
     let (key, id) = match &s.id {
         Some(id) => ("sensor.id", id),
         None => ("sensor.name", &s.name),
@@ -793,7 +800,7 @@ fn check_id(s: &RawSensor, problems: &mut Vec<Problem>) {
             .chars()
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.' | ' '));
     if !ok {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             key,
             format!(
                 "{id:?}: the sensor id names its calibration file, so it must be 1 to \
@@ -811,26 +818,28 @@ fn check_id(s: &RawSensor, problems: &mut Vec<Problem>) {
 /// Every number of a shape is finite and within [`MAX_LENGTH_MM`] (a quadric's coefficients,
 /// which carry up to mm^2, within its square); lists of patches and clips are bounded; clip
 /// normals are unit vectors.
-fn check_shape(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>) {
+fn check_shape(shape: &ShapeSpec, key: &str, problems: &mut Vec<InvalidValue>) {
     match toml::Value::try_from(shape) {
         Ok(v) => check_numbers(&v, key, problems),
-        Err(e) => problems.push(Problem::new(key, e.to_string())),
+        Err(e) => problems.push(InvalidValue::new(key, e.to_string())),
     }
     check_clip_normals(shape, key, problems);
 }
 
-fn check_numbers(v: &toml::Value, key: &str, problems: &mut Vec<Problem>) {
+fn check_numbers(v: &toml::Value, key: &str, problems: &mut Vec<InvalidValue>) {
     let max = if key.contains("coefficients") {
         MAX_LENGTH_MM * MAX_LENGTH_MM
     } else {
         MAX_LENGTH_MM
     };
     match v {
-        toml::Value::Float(x) => problems.extend(Problem::range(key, *x, -max, max, "")),
-        toml::Value::Integer(x) => problems.extend(Problem::range(key, *x as f64, -max, max, "")),
+        toml::Value::Float(x) => problems.extend(InvalidValue::range(key, *x, -max, max, "")),
+        toml::Value::Integer(x) => {
+            problems.extend(InvalidValue::range(key, *x as f64, -max, max, ""))
+        }
         toml::Value::Array(a) => {
             if !key.ends_with("coefficients") {
-                problems.extend(Problem::count(key, a.len(), 0, MAX_SURFACES));
+                problems.extend(InvalidValue::count(key, a.len(), 0, MAX_SURFACES));
             }
             for (i, x) in a.iter().enumerate() {
                 check_numbers(x, &format!("{key}[{i}]"), problems);
@@ -846,20 +855,26 @@ fn check_numbers(v: &toml::Value, key: &str, problems: &mut Vec<Problem>) {
 }
 
 /// The layout's numbers, and its marker count before any is generated.
-fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
-    let length = |problems: &mut Vec<Problem>, key: &str, xs: &[Real]| {
+fn check_markers(m: &MarkerSpec, problems: &mut Vec<InvalidValue>) {
+    let length = |problems: &mut Vec<InvalidValue>, key: &str, xs: &[Real]| {
         for (i, x) in xs.iter().enumerate() {
             let k = if xs.len() > 1 {
                 format!("markers.{key}[{i}]")
             } else {
                 format!("markers.{key}")
             };
-            problems.extend(Problem::range(k, *x, -MAX_LENGTH_MM, MAX_LENGTH_MM, "mm"));
+            problems.extend(InvalidValue::range(
+                k,
+                *x,
+                -MAX_LENGTH_MM,
+                MAX_LENGTH_MM,
+                "mm",
+            ));
         }
     };
     let before = problems.len();
     let dot = m.dot_radius();
-    problems.extend(Problem::positive(
+    problems.extend(InvalidValue::positive(
         "markers.dot_radius",
         dot,
         MAX_DOT_RADIUS_MM,
@@ -872,7 +887,7 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
             ..
         } => {
             for (i, h) in half_extent.iter().enumerate() {
-                problems.extend(Problem::range(
+                problems.extend(InvalidValue::range(
                     format!("markers.half_extent[{i}]"),
                     *h,
                     0.0,
@@ -888,13 +903,13 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
             reference_radius,
             ..
         } => {
-            problems.extend(Problem::positive(
+            problems.extend(InvalidValue::positive(
                 "markers.max_angle_deg",
                 *max_angle_deg,
                 180.0,
                 "degrees",
             ));
-            problems.extend(Problem::positive(
+            problems.extend(InvalidValue::positive(
                 "markers.reference_radius",
                 *reference_radius,
                 MAX_LENGTH_MM,
@@ -903,7 +918,7 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
             length(problems, "center", center);
         }
         MarkerSpec::List { positions, .. } => {
-            problems.extend(Problem::count(
+            problems.extend(InvalidValue::count(
                 "markers.positions",
                 positions.len(),
                 1,
@@ -915,12 +930,13 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
         }
     }
     if let MarkerSpec::Grid { pitch, .. } | MarkerSpec::Dome { pitch, .. } = m {
-        let bad_pitch = Problem::range("markers.pitch", *pitch, MIN_PITCH_MM, MAX_LENGTH_MM, "mm");
+        let bad_pitch =
+            InvalidValue::range("markers.pitch", *pitch, MIN_PITCH_MM, MAX_LENGTH_MM, "mm");
         // Against a pitch out of its range the dot's size says nothing more.
         if let Some(p) = bad_pitch {
             problems.push(p);
         } else if dot > pitch / 2.0 {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "markers.dot_radius",
                 format!("{dot} mm is more than half the pitch {pitch} mm: the dots would touch"),
             ));
@@ -928,7 +944,7 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
     }
     let n = m.candidates();
     if problems.len() == before && (n.is_nan() || n > MAX_MARKERS as f64) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             "markers",
             format!(
                 "the layout gives {n} markers, more than the {MAX_MARKERS} allowed (a larger \
@@ -938,7 +954,7 @@ fn check_markers(m: &MarkerSpec, problems: &mut Vec<Problem>) {
     }
 }
 
-fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>) {
+fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<InvalidValue>) {
     let clips = match shape {
         ShapeSpec::Sphere { clips, .. }
         | ShapeSpec::Ellipsoid { clips, .. }
@@ -955,7 +971,7 @@ fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>)
     for (i, c) in clips.iter().enumerate() {
         let n = Vec3::from(c.normal).norm();
         if (n - 1.0).abs() > 1e-6 {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 format!("{key}.clips[{i}].normal"),
                 format!("normal {:?} is not a unit vector (length {n})", c.normal),
             ));
@@ -964,24 +980,28 @@ fn check_clip_normals(shape: &ShapeSpec, key: &str, problems: &mut Vec<Problem>)
 }
 
 /// Validates one inline camera.
-pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) -> Option<Camera> {
+pub fn camera_from_raw(
+    c: &RawCamera,
+    key: &str,
+    problems: &mut Vec<InvalidValue>,
+) -> Option<Camera> {
     let before = problems.len();
     if c.width == 0 || c.height == 0 {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             format!("{key}.width"),
             "image size must be positive",
         ));
     }
     for (name, v) in [("fx", c.fx), ("fy", c.fy)] {
         if !(v > 0.0 && v.is_finite()) {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 format!("{key}.{name}"),
                 format!("focal length {v} must be positive"),
             ));
         }
     }
     if !(c.cx >= 0.0 && c.cx <= c.width as Real) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             format!("{key}.cx"),
             format!(
                 "principal point {} is outside the image width {}",
@@ -990,7 +1010,7 @@ pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) ->
         ));
     }
     if !(c.cy >= 0.0 && c.cy <= c.height as Real) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             format!("{key}.cy"),
             format!(
                 "principal point {} is outside the image height {}",
@@ -999,7 +1019,7 @@ pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) ->
         ));
     }
     if c.distortion.len() > 5 || c.distortion.iter().any(|d| !d.is_finite()) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             format!("{key}.distortion"),
             "expected up to five finite plumb_bob coefficients k1, k2, p1, p2, k3",
         ));
@@ -1023,9 +1043,9 @@ pub fn camera_from_raw(c: &RawCamera, key: &str, problems: &mut Vec<Problem>) ->
 /// The caps every camera must meet however it was given (inline, imported): image size (which
 /// scales the undistortion tables, the detector's buffers and every frame), focal length and
 /// distortion coefficients. Checked before any table is built.
-pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
+pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<InvalidValue>) {
     for (k, n) in [("width", cam.width), ("height", cam.height)] {
-        problems.extend(Problem::count(
+        problems.extend(InvalidValue::count(
             format!("{key}.{k}"),
             n as usize,
             1,
@@ -1034,7 +1054,7 @@ pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
     }
     let pixels = cam.width as u64 * cam.height as u64;
     if pixels > MAX_IMAGE_PIXELS {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             key,
             format!(
                 "{} x {} is {pixels} pixels, more than the {MAX_IMAGE_PIXELS} allowed",
@@ -1043,7 +1063,7 @@ pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
         ));
     }
     for (k, f) in [("fx", cam.fx), ("fy", cam.fy)] {
-        problems.extend(Problem::positive(
+        problems.extend(InvalidValue::positive(
             format!("{key}.{k}"),
             f,
             MAX_FOCAL_PX,
@@ -1051,7 +1071,7 @@ pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
         ));
     }
     for (i, d) in cam.distortion.to_array().iter().enumerate() {
-        problems.extend(Problem::range(
+        problems.extend(InvalidValue::range(
             format!("{key}.distortion[{i}]"),
             *d,
             -MAX_DISTORTION,
@@ -1062,10 +1082,10 @@ pub fn camera_bounds(cam: &Camera, key: &str, problems: &mut Vec<Problem>) {
 }
 
 /// An imported rig's baseline: non-zero, finite, within [`MAX_LENGTH_MM`].
-fn extrinsics_bounds(rig: &StereoRig, problems: &mut Vec<Problem>) {
+fn extrinsics_bounds(rig: &StereoRig, problems: &mut Vec<InvalidValue>) {
     let t = rig.translation;
     if !(t.norm() > 0.0 && t.iter().all(|x| x.abs() <= MAX_LENGTH_MM)) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             "cameras (imported extrinsics)",
             format!(
                 "translation [{}, {}, {}] mm: the stereo baseline must be non-zero, each \
@@ -1076,7 +1096,7 @@ fn extrinsics_bounds(rig: &StereoRig, problems: &mut Vec<Problem>) {
     }
 }
 
-fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<StereoRig> {
+fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<InvalidValue>) -> Option<StereoRig> {
     if let Some(kind) = c.import.as_deref() {
         let rel = |p: &Path| base.join(p);
         let result = match kind {
@@ -1086,7 +1106,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
                         None | Some("mm") => 1.0,
                         Some("m") => 1000.0,
                         Some(u) => {
-                            problems.push(Problem::new(
+                            problems.push(InvalidValue::new(
                                 "cameras.unit",
                                 format!("unknown unit `{u}` (mm or m)"),
                             ));
@@ -1097,7 +1117,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
                     import::load_opencv(&rel(f), size, scale)
                 }
                 None => {
-                    problems.push(Problem::new(
+                    problems.push(InvalidValue::new(
                         "cameras.file",
                         "an OpenCV import needs `file`",
                     ));
@@ -1107,7 +1127,10 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
             "kalibr" => match &c.file {
                 Some(f) => import::load_kalibr(&rel(f)),
                 None => {
-                    problems.push(Problem::new("cameras.file", "a Kalibr import needs `file`"));
+                    problems.push(InvalidValue::new(
+                        "cameras.file",
+                        "a Kalibr import needs `file`",
+                    ));
                     return None;
                 }
             },
@@ -1118,7 +1141,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
                     c.extrinsics_file.as_deref().map(rel).as_deref(),
                 ),
                 _ => {
-                    problems.push(Problem::new(
+                    problems.push(InvalidValue::new(
                         "cameras.left_info",
                         "a ROS import needs `left_info` and `right_info` camera_info files",
                     ));
@@ -1126,7 +1149,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
                 }
             },
             other => {
-                problems.push(Problem::new(
+                problems.push(InvalidValue::new(
                     "cameras.import",
                     format!("unknown import format `{other}` (opencv, ros or kalibr)"),
                 ));
@@ -1142,7 +1165,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
                 (problems.len() == before).then_some(rig)
             }
             Err(e) => {
-                problems.push(Problem::new("cameras", e.to_string()));
+                problems.push(InvalidValue::new("cameras", e.to_string()));
                 None
             }
         };
@@ -1150,14 +1173,14 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
     let left = match &c.left {
         Some(l) => camera_from_raw(l, "cameras.left", problems),
         None => {
-            problems.push(Problem::new("cameras.left", "missing camera"));
+            problems.push(InvalidValue::new("cameras.left", "missing camera"));
             None
         }
     };
     let right = match &c.right {
         Some(r) => camera_from_raw(r, "cameras.right", problems),
         None => {
-            problems.push(Problem::new("cameras.right", "missing camera"));
+            problems.push(InvalidValue::new("cameras.right", "missing camera"));
             None
         }
     };
@@ -1171,7 +1194,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
     .filter(|&&b| b)
     .count();
     if given > 1 {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             "cameras.extrinsics",
             "give one of rotation_rpy_deg, rodrigues or rotation, not several",
         ));
@@ -1183,7 +1206,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
     } else if let Some(m) = ex.rotation {
         let m = Mat3::from_fn(|i, j| m[i][j]);
         if let Err(e) = check_rotation(&m) {
-            problems.push(Problem::new("cameras.extrinsics.rotation", e));
+            problems.push(InvalidValue::new("cameras.extrinsics.rotation", e));
         }
         m
     } else {
@@ -1194,7 +1217,7 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
         ("rodrigues", ex.rodrigues),
     ] {
         if v.is_some_and(|v| v.iter().any(|x| x.is_nan() || x.abs() > 1e4)) {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 format!("cameras.extrinsics.{k}"),
                 format!("{v:?}: the angles must be finite (at most 1e4 in magnitude)"),
             ));
@@ -1205,14 +1228,14 @@ fn cameras(c: RawCameras, base: &Path, problems: &mut Vec<Problem>) -> Option<St
             Vec3::from(t)
         }
         Some(_) => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "cameras.extrinsics.translation",
                 format!("the stereo baseline must be non-zero, each component at most {MAX_LENGTH_MM} mm"),
             ));
             Vec3::x()
         }
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "cameras.extrinsics.translation",
                 "missing: the right camera centre in the left frame (mm)",
             ));

@@ -5,7 +5,8 @@
 //! fields), then validated once into [`DaemonConfig`]; every problem names the file and key.
 
 use super::tunables::{ImageSettings, TunableValues, Tunables};
-use crate::config::{ConfigError, Problem, SensorConfig};
+// `Problem`: this file's old name for `InvalidValue`, until it is renamed here too.
+use crate::config::{ConfigError, InvalidValue as Problem, SensorConfig};
 use crate::limits::{MAX_IMAGE_SIDE, MAX_MARKERS, MAX_REST_FRAMES, MAX_SCRIPT_FRAMES};
 use crate::recording::Recording;
 use crate::ros::RosConfig;
