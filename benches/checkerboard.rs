@@ -130,8 +130,12 @@ fn from_recording(dir: &std::path::Path) -> Views {
         cfg.air_board
     }
     .expect("the recording's configuration has a board");
-    let board =
-        Board::new(spec.cols as usize - 1, spec.rows as usize - 1, spec.square).expect("board");
+    let board = Board::new(
+        spec.squares_x as usize - 1,
+        spec.squares_y as usize - 1,
+        spec.square,
+    )
+    .expect("board");
     let mut images = Vec::new();
     let mut views_truth = Vec::new();
     let mut files = Vec::new();
@@ -144,7 +148,8 @@ fn from_recording(dir: &std::path::Path) -> Views {
                     t.corners
                         .iter()
                         .find(|q| {
-                            q.row as usize == k / board.cols && q.col as usize == k % board.cols
+                            q.row as usize == k / board.corners_x
+                                && q.col as usize == k % board.corners_x
                         })
                         .and_then(|q| if left { q.left } else { q.right })
                         .map_or([f64::NAN, f64::NAN], |p| [p.x, p.y])
@@ -192,7 +197,7 @@ fn main() {
     let n = images.len();
     let size = (truth.left.width, truth.left.height);
     let truth_doc = json!({
-        "board": { "cols": board.cols, "rows": board.rows, "square_mm": board.square },
+        "board": { "cols": board.corners_x, "rows": board.corners_y, "square_mm": board.square },
         "rig": rig_json(&truth),
         "noise_sigma": noise,
         "source": recording.as_ref().map_or("benches/checkerboard.rs renderer".to_string(), |d| d.display().to_string()),

@@ -58,7 +58,7 @@ fn the_in_air_board_defaults_to_the_pressed_board_and_is_validated_with_its_key(
     let tip = SensorConfig::from_toml(&tip_text(), Path::new("tip.toml")).unwrap();
     let (board, air) = (tip.board.unwrap(), tip.air_board.unwrap());
     assert!(
-        air.cols * air.rows > board.cols * board.rows,
+        air.squares_x * air.squares_y > board.squares_x * board.squares_y,
         "{air:?} vs {board:?}"
     );
     // Without the key, the in-air board is the pressed one.

@@ -100,7 +100,7 @@ pub struct BoardViews {
     pub rejected: Vec<(usize, String)>,
 }
 
-/// The detection board of a configuration (`cols x rows` squares, so one fewer inner corners).
+/// The detection board of a configuration (its `board`, which counts squares).
 pub fn board_of(cfg: &SensorConfig) -> Result<Board, ObserveError> {
     detection_board(cfg.board, "board")
 }
@@ -117,12 +117,7 @@ fn detection_board(spec: Option<BoardSpec>, key: &str) -> Result<Board, ObserveE
                 .into(),
         )
     })?;
-    Board::new(
-        (spec.cols as usize).saturating_sub(1),
-        (spec.rows as usize).saturating_sub(1),
-        spec.square,
-    )
-    .map_err(|e| ObserveError::Setup(format!("[calibration] {key}: {e}")))
+    Board::of_spec(&spec).map_err(|e| ObserveError::Setup(format!("[calibration] {key}: {e}")))
 }
 
 /// Finds the board in both images of every frame (in parallel); `progress` is called once per
@@ -143,11 +138,13 @@ pub fn board_views(
             let (l, r) = detect_stereo(&f.left, &f.right, board, &opts);
             progress();
             Ok(match (l, r) {
-                (Ok(l), Ok(r)) if l.points.len() == r.points.len() && l.cols == r.cols => {
+                (Ok(l), Ok(r))
+                    if l.points.len() == r.points.len() && l.corners_x == r.corners_x =>
+                {
                     let corners = (0..l.points.len())
                         .map(|k| BoardCorner {
-                            row: (k / l.cols) as u32,
-                            col: (k % l.cols) as u32,
+                            row: (k / l.corners_x) as u32,
+                            col: (k % l.corners_x) as u32,
                             left: l.points[k],
                             right: r.points[k],
                         })

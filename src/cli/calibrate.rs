@@ -101,14 +101,7 @@ fn board_of(a: &StereoArgs, rec: &Recording) -> CliResult<Board> {
         cfg.air_board
     };
     let configured = match spec {
-        Some(spec) => Some(
-            Board::new(
-                (spec.cols as usize).saturating_sub(1),
-                (spec.rows as usize).saturating_sub(1),
-                spec.square,
-            )
-            .map_err(Failure::usage)?,
-        ),
+        Some(spec) => Some(Board::of_spec(&spec).map_err(Failure::usage)?),
         None => None,
     };
     match (a.board, configured) {
@@ -116,7 +109,9 @@ fn board_of(a: &StereoArgs, rec: &Recording) -> CliResult<Board> {
             // A transposed board is the same physical board (its corners are found turned a
             // quarter), so the calibration is still right; any other difference may be a board
             // the configuration does not know about. Either way the user should hear of it.
-            if (b.cols, b.rows) == (c.rows, c.cols) && (b.square - c.square).abs() < 1e-9 {
+            if (b.corners_x, b.corners_y) == (c.corners_y, c.corners_x)
+                && (b.square - c.square).abs() < 1e-9
+            {
                 tracing::warn!(
                     "--board {b} is the board of the recording's configuration ({c}) with columns \
                      and rows swapped (COLS counts the inner corners along a row); the corners \
@@ -140,7 +135,7 @@ fn board_of(a: &StereoArgs, rec: &Recording) -> CliResult<Board> {
 }
 
 fn same_board(a: &Board, b: &Board) -> bool {
-    (a.cols, a.rows) == (b.cols, b.rows) && (a.square - b.square).abs() < 1e-9
+    (a.corners_x, a.corners_y) == (b.corners_x, b.corners_y) && (a.square - b.square).abs() < 1e-9
 }
 
 fn stereo(a: StereoArgs) -> CliResult {
@@ -377,7 +372,8 @@ fn truth_report(
             let err = |quarter: usize| {
                 let (mut e, mut m) = (0.0, 0);
                 for (k, p) in c.points.iter().enumerate() {
-                    let (row, col) = truth_cell(k, (c.cols, c.rows), truth_grid, quarter)?;
+                    let (row, col) =
+                        truth_cell(k, (c.corners_x, c.corners_y), truth_grid, quarter)?;
                     let q =
                         truth_corner(t, row, col).and_then(|q| if left { q.left } else { q.right });
                     if let Some(q) = q {
@@ -394,12 +390,12 @@ fn truth_report(
                     sq += e;
                     n += m;
                 }
-                None => grid_mismatch = Some(((c.cols, c.rows), truth_grid)),
+                None => grid_mismatch = Some(((c.corners_x, c.corners_y), truth_grid)),
             }
         }
         if let (Ok(l), Ok(r), Some(quarter)) = (&f.left, &f.right, turn[0]) {
             for (k, (pl, pr)) in l.points.iter().zip(&r.points).enumerate() {
-                let truth_pos = truth_cell(k, (l.cols, l.rows), truth_grid, quarter)
+                let truth_pos = truth_cell(k, (l.corners_x, l.corners_y), truth_grid, quarter)
                     .and_then(|(row, col)| truth_corner(t, row, col))
                     .map(|q| q.position);
                 let got = model.reconstruct(&[pl.x, pl.y, pr.x, pr.y]);

@@ -246,7 +246,10 @@ pub fn info(a: InfoArgs) -> CliResult {
     println!("TTM (ignoring refraction) mean error on the markers: {ttm:.3} mm");
     let board = |b: Option<crate::config::sensor::BoardSpec>| {
         b.map_or("none".to_string(), |b| {
-            format!("{} x {} squares of {} mm", b.cols, b.rows, b.square)
+            format!(
+                "{} x {} squares of {} mm",
+                b.squares_x, b.squares_y, b.square
+            )
         })
     };
     println!(

@@ -174,13 +174,28 @@ impl ShellDeviationSpec {
     }
 }
 
-/// A checkerboard: `cols x rows` squares of `square` mm (so (cols-1) x (rows-1) inner corners).
+/// A checkerboard: `squares_x x squares_y` squares of `square` mm (the keys `cols`, `rows`), so one
+/// fewer inner corners each way ([`BoardSpec::inner_corners`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoardSpec {
-    pub cols: u32,
-    pub rows: u32,
+    /// Squares along a row (the board's x axis); the key users write is `cols`.
+    #[serde(rename = "cols")]
+    pub squares_x: u32,
+    /// Squares along a column (y); the key is `rows`.
+    #[serde(rename = "rows")]
+    pub squares_y: u32,
     pub square: Real,
+}
+
+impl BoardSpec {
+    /// Inner corners along a row and a column: one fewer than the squares.
+    pub fn inner_corners(&self) -> (u32, u32) {
+        (
+            self.squares_x.saturating_sub(1),
+            self.squares_y.saturating_sub(1),
+        )
+    }
 }
 
 /// A validated sensor configuration.
@@ -592,7 +607,7 @@ fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
         ("calibration.air_board", raw.calibration.air_board),
     ] {
         if let Some(b) = b {
-            for (k, n) in [("cols", b.cols), ("rows", b.rows)] {
+            for (k, n) in [("cols", b.squares_x), ("rows", b.squares_y)] {
                 problems.extend(InvalidValue::count(
                     format!("{key}.{k}"),
                     n as usize,

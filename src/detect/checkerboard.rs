@@ -24,13 +24,14 @@
 //!    with the window's samples at their undistorted positions (straight edges).
 //!
 //! # Ordering rule
-//! Corners are returned row-major: index `r * cols + c`, with columns along the board's x axis and
-//! rows along its y axis ([`Board::point`]). Of the index assignments that fit the `cols x rows`
+//! Corners are returned row-major: index `r * corners_x + c`, with columns along the board's x axis
+//! and rows along its y axis ([`Board::point`]). Of the index assignments that fit the
+//! `corners_x x corners_y`
 //! grid, only those that show the board from the front are allowed: going from the column
 //! direction to the row direction turns clockwise in the image (x right, y down), as when the
 //! board's x axis points right and its y axis down. This leaves a 180-degree ambiguity (and 90
 //! degrees for square grids), resolved by:
-//! - **Colour** (boards whose `cols + rows` is odd, i.e. an even by odd count of squares): the
+//! - **Colour** (boards whose `corners_x + corners_y` is odd, i.e. an even by odd count of squares): the
 //!   square between corners (0,0), (0,1), (1,0), (1,1) is dark. This names the same physical corner
 //!   in every view and in both cameras.
 //! - **Image** (symmetric boards): corner (0,0) is the candidate nearest the image's top-left
@@ -39,6 +40,7 @@
 //!   grid axes point the same way in the image as the left's (the cameras of a stereo pair are
 //!   nearly parallel), so both images name the same physical corner alike.
 
+use crate::config::sensor::BoardSpec;
 use crate::geometry::math::{Real, Vec2, Vec3};
 use crate::geometry::Camera;
 use image::GrayImage;
@@ -47,11 +49,14 @@ use std::collections::HashMap;
 use std::fmt;
 use std::str::FromStr;
 
-/// A checkerboard: `cols x rows` inner corners `square` mm apart.
+/// A checkerboard: `corners_x x corners_y` inner corners `square` mm apart (the detector's unit;
+/// a configuration counts squares, [`Board::of_spec`] converts).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Board {
-    pub cols: usize,
-    pub rows: usize,
+    /// Inner corners along a row (the board's x axis): one fewer than its squares.
+    pub corners_x: usize,
+    /// Inner corners along a column (y).
+    pub corners_y: usize,
     /// Square size (mm).
     pub square: Real,
 }
@@ -63,25 +68,40 @@ pub enum BoardError {
         "board `{0}`: expected COLSxROWSxSQUARE (inner corners, square size in mm), e.g. 9x6x5.0"
     )]
     Syntax(String),
-    #[error("board {cols}x{rows}x{square}: needs at least 3 x 3 inner corners and a positive square size")]
+    #[error("board {corners_x}x{corners_y}x{square}: needs at least 3 x 3 inner corners and a positive square size")]
     Invalid {
-        cols: usize,
-        rows: usize,
+        corners_x: usize,
+        corners_y: usize,
         square: Real,
     },
 }
 
 impl Board {
-    pub fn new(cols: usize, rows: usize, square: Real) -> Result<Self, BoardError> {
-        if cols < 3 || rows < 3 || !(square > 0.0 && square.is_finite()) {
-            return Err(BoardError::Invalid { cols, rows, square });
+    pub fn new(corners_x: usize, corners_y: usize, square: Real) -> Result<Self, BoardError> {
+        if corners_x < 3 || corners_y < 3 || !(square > 0.0 && square.is_finite()) {
+            return Err(BoardError::Invalid {
+                corners_x,
+                corners_y,
+                square,
+            });
         }
-        Ok(Self { cols, rows, square })
+        Ok(Self {
+            corners_x,
+            corners_y,
+            square,
+        })
+    }
+
+    /// The board of a configuration's board, which counts squares: the one conversion from
+    /// squares to inner corners.
+    pub fn of_spec(spec: &BoardSpec) -> Result<Self, BoardError> {
+        let (x, y) = spec.inner_corners();
+        Self::new(x as usize, y as usize, spec.square)
     }
 
     /// Number of inner corners.
     pub fn len(&self) -> usize {
-        self.cols * self.rows
+        self.corners_x * self.corners_y
     }
 
     pub fn is_empty(&self) -> bool {
@@ -95,14 +115,14 @@ impl Board {
 
     /// All corners, row-major (the order of [`Corners::points`]).
     pub fn points(&self) -> Vec<Vec3> {
-        (0..self.rows)
-            .flat_map(|r| (0..self.cols).map(move |c| self.point(r, c)))
+        (0..self.corners_y)
+            .flat_map(|r| (0..self.corners_x).map(move |c| self.point(r, c)))
             .collect()
     }
 
     /// Whether the colour rule fixes the ordering (an even by odd count of squares).
     pub fn is_asymmetric(&self) -> bool {
-        (self.cols + self.rows) % 2 == 1
+        (self.corners_x + self.corners_y) % 2 == 1
     }
 }
 
@@ -115,16 +135,16 @@ impl FromStr for Board {
         if parts.len() != 3 {
             return Err(bad());
         }
-        let cols = parts[0].trim().parse::<usize>().map_err(|_| bad())?;
-        let rows = parts[1].trim().parse::<usize>().map_err(|_| bad())?;
+        let corners_x = parts[0].trim().parse::<usize>().map_err(|_| bad())?;
+        let corners_y = parts[1].trim().parse::<usize>().map_err(|_| bad())?;
         let square = parts[2].trim().parse::<Real>().map_err(|_| bad())?;
-        Board::new(cols, rows, square)
+        Board::new(corners_x, corners_y, square)
     }
 }
 
 impl fmt::Display for Board {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}x{}x{}", self.cols, self.rows, self.square)
+        write!(f, "{}x{}x{}", self.corners_x, self.corners_y, self.square)
     }
 }
 
@@ -152,9 +172,10 @@ pub enum OrderingRule {
 /// The corners of one view.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Corners {
-    pub cols: usize,
-    pub rows: usize,
-    /// Raw pixel coordinates, row-major (`r * cols + c`).
+    /// Inner corners along a row and along a column, as [`Board`]'s.
+    pub corners_x: usize,
+    pub corners_y: usize,
+    /// Raw pixel coordinates, row-major (`r * corners_x + c`).
     pub points: Vec<Vec2>,
     /// Estimated Gaussian blur of the board's edges in the image (px, sigma), from edge gradients.
     pub blur_px: Real,
@@ -165,7 +186,7 @@ pub struct Corners {
 
 impl Corners {
     pub fn at(&self, row: usize, col: usize) -> Vec2 {
-        self.points[row * self.cols + col]
+        self.points[row * self.corners_x + col]
     }
 }
 
@@ -230,13 +251,13 @@ pub fn detect_stereo(
             match (l.choose_alone(), r.choose_alone()) {
                 (Ok((ol, rule)), _) => {
                     let cl = l.corners(ol, rule);
-                    let or = r.follow(&cl.points, cl.cols, cl.rows);
+                    let or = r.follow(&cl.points, cl.corners_x, cl.corners_y);
                     let cr = r.corners(or, OrderingRule::Stereo);
                     (Ok(cl), Ok(cr))
                 }
                 (Err(_), Ok((or, rule))) => {
                     let cr = r.corners(or, rule);
-                    let ol = l.follow(&cr.points, cr.cols, cr.rows);
+                    let ol = l.follow(&cr.points, cr.corners_x, cr.corners_y);
                     let cl = l.corners(ol, OrderingRule::Stereo);
                     (Ok(cl), Ok(cr))
                 }
@@ -757,8 +778,8 @@ impl Grid {
     }
 
     fn fits_within(&self, board: &Board) -> bool {
-        (self.na <= board.rows && self.nb <= board.cols)
-            || (self.na <= board.cols && self.nb <= board.rows)
+        (self.na <= board.corners_y && self.nb <= board.corners_x)
+            || (self.na <= board.corners_x && self.nb <= board.corners_y)
     }
 
     /// Drops sparse boundary rows and columns while the grid is larger than the board: a stray
@@ -820,9 +841,9 @@ struct Found {
     smooth: Plane,
     /// Refined corners in grid order (na x nb, row-major).
     pts: Vec<Vec2>,
-    cols: usize,
-    rows: usize,
-    /// Front-facing orderings: for each, the grid index of board corner `r * cols + c`.
+    corners_x: usize,
+    corners_y: usize,
+    /// Front-facing orderings: for each, the grid index of board corner `r * corners_x + c`.
     orders: Vec<Vec<usize>>,
     blur_px: Real,
     spacing_px: Real,
@@ -859,8 +880,8 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
         }
         let g = Grid::from_map(&m).trimmed(board);
         let full = g.count() == g.na * g.nb;
-        let fits = (g.na == board.rows && g.nb == board.cols)
-            || (g.na == board.cols && g.nb == board.rows);
+        let fits = (g.na == board.corners_y && g.nb == board.corners_x)
+            || (g.na == board.corners_x && g.nb == board.corners_y);
         if best.as_ref().is_none_or(|b| g.count() > b.count()) {
             best = Some(g);
         }
@@ -876,14 +897,14 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
         return Err(DetectError::NotFound);
     }
     let full = count == g.na * g.nb;
-    let fits =
-        (g.na == board.rows && g.nb == board.cols) || (g.na == board.cols && g.nb == board.rows);
-    let too_big =
-        g.na.max(g.nb) > board.rows.max(board.cols) || g.na.min(g.nb) > board.rows.min(board.cols);
+    let fits = (g.na == board.corners_y && g.nb == board.corners_x)
+        || (g.na == board.corners_x && g.nb == board.corners_y);
+    let too_big = g.na.max(g.nb) > board.corners_y.max(board.corners_x)
+        || g.na.min(g.nb) > board.corners_y.min(board.corners_x);
     if too_big {
         return Err(DetectError::Ambiguous(format!(
             "a grid of {} x {} corners, larger than the {} x {} board",
-            g.nb, g.na, board.cols, board.rows
+            g.nb, g.na, board.corners_x, board.corners_y
         )));
     }
     // Final refinement with a window sized to the local spacing.
@@ -934,7 +955,7 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
             "the squares between the corners do not alternate dark and bright".into(),
         ));
     }
-    let orders = front_orders(&pts, g.na, g.nb, board.cols, board.rows);
+    let orders = front_orders(&pts, g.na, g.nb, board.corners_x, board.corners_y);
     if orders.is_empty() {
         return Err(DetectError::Ambiguous(
             "the grid cannot be ordered as a front-facing board".into(),
@@ -943,8 +964,8 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
     Ok(Found {
         smooth,
         pts,
-        cols: board.cols,
-        rows: board.rows,
+        corners_x: board.corners_x,
+        corners_y: board.corners_y,
         orders,
         blur_px,
         spacing_px,
@@ -974,7 +995,7 @@ pub fn refine_with_camera(
     camera: &Camera,
     opts: &DetectOptions,
 ) -> Vec<Vec2> {
-    let (rows, cols) = (board.rows, board.cols);
+    let (rows, cols) = (board.corners_y, board.corners_x);
     let mut out = points.to_vec();
     if points.len() != rows * cols {
         return out;
@@ -1277,8 +1298,8 @@ impl Found {
     /// square at corner (0,0) is dark.
     fn first_cell_darkness(&self, order: &[usize]) -> Real {
         let p = self.ordered(order);
-        let v00 = cell_value(&self.smooth, &p, self.cols, 0, 0);
-        let v01 = cell_value(&self.smooth, &p, self.cols, 0, 1);
+        let v00 = cell_value(&self.smooth, &p, self.corners_x, 0, 0);
+        let v01 = cell_value(&self.smooth, &p, self.corners_x, 0, 1);
         v01 - v00
     }
 
@@ -1338,8 +1359,8 @@ impl Found {
 
     fn corners(&self, order: usize, rule: OrderingRule) -> Corners {
         Corners {
-            cols: self.cols,
-            rows: self.rows,
+            corners_x: self.corners_x,
+            corners_y: self.corners_y,
             points: self.ordered(&self.orders[order]),
             blur_px: self.blur_px,
             spacing_px: self.spacing_px,
@@ -1355,7 +1376,7 @@ mod tests {
     #[test]
     fn board_parses_and_rejects_nonsense() {
         let b: Board = "9x6x5.5".parse().unwrap();
-        assert_eq!((b.cols, b.rows, b.square), (9, 6, 5.5));
+        assert_eq!((b.corners_x, b.corners_y, b.square), (9, 6, 5.5));
         assert!(b.is_asymmetric());
         assert!("9x6".parse::<Board>().is_err());
         assert!("2x6x1".parse::<Board>().is_err());

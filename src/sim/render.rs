@@ -119,13 +119,14 @@ impl Lighting {
     }
 }
 
-/// A checkerboard: `cols x rows` squares of `square` mm with a white border `border` mm wide.
+/// A checkerboard: `squares_x x squares_y` squares of `square` mm with a white border `border` mm
+/// wide.
 /// Board frame: origin at the top-left corner of the squares, x along columns, y along rows, z the
 /// board normal. Inner corner (row, col) is at ((col + 1) square, (row + 1) square, 0).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Board {
-    pub cols: u32,
-    pub rows: u32,
+    pub squares_x: u32,
+    pub squares_y: u32,
     pub square: Real,
     pub border: Real,
 }
@@ -135,16 +136,25 @@ impl Board {
         (self.width(), self.height())
     }
     pub fn width(&self) -> Real {
-        self.cols as Real * self.square
+        self.squares_x as Real * self.square
     }
     pub fn height(&self) -> Real {
-        self.rows as Real * self.square
+        self.squares_y as Real * self.square
     }
+    /// Inner corners along a row and a column: one fewer than the squares.
+    pub fn inner_corners(&self) -> (u32, u32) {
+        (
+            self.squares_x.saturating_sub(1),
+            self.squares_y.saturating_sub(1),
+        )
+    }
+
     /// Inner corners as (row, col, board-frame point).
     pub fn corners(&self) -> Vec<(u32, u32, Vec3)> {
         let mut out = Vec::new();
-        for r in 0..self.rows.saturating_sub(1) {
-            for c in 0..self.cols.saturating_sub(1) {
+        let (nx, ny) = self.inner_corners();
+        for r in 0..ny {
+            for c in 0..nx {
                 out.push((
                     r,
                     c,
@@ -251,8 +261,8 @@ fn board_of(view: &View) -> Board {
     match view {
         View::Board { board, .. } => *board,
         View::Contact { .. } => Board {
-            cols: 0,
-            rows: 0,
+            squares_x: 0,
+            squares_y: 0,
             square: 1.0,
             border: 0.0,
         },

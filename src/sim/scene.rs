@@ -618,8 +618,8 @@ impl Simulation {
             )
         })?;
         Ok(Board {
-            cols: b.cols,
-            rows: b.rows,
+            squares_x: b.squares_x,
+            squares_y: b.squares_y,
             square: b.square,
             border: b.square,
         })
@@ -661,8 +661,8 @@ impl Simulation {
         }) {
             return false;
         }
-        // Inner corners: cols - 1 by rows - 1; symmetric under a half turn when their sum is even.
-        let (nc, nr) = (board.cols.saturating_sub(1), board.rows.saturating_sub(1));
+        // Symmetric under a half turn when the inner corners' sum is even.
+        let (nc, nr) = board.inner_corners();
         if (nc + nr) % 2 == 1 {
             return true;
         }

@@ -39,15 +39,19 @@ impl Pose {
 /// Grey level of board-plane point (x, y) (mm): squares, a one-square white margin, background.
 fn shade(board: &Board, x: f64, y: f64) -> f64 {
     let s = board.square;
-    let a = (x / s).floor() as i64 + 1; // square column, 0..=cols
+    let a = (x / s).floor() as i64 + 1; // square column, 0..=corners_x
     let b = (y / s).floor() as i64 + 1;
-    if a >= 0 && b >= 0 && a <= board.cols as i64 && b <= board.rows as i64 {
+    if a >= 0 && b >= 0 && a <= board.corners_x as i64 && b <= board.corners_y as i64 {
         if (a + b) % 2 == 0 {
             DARK
         } else {
             BRIGHT
         }
-    } else if a >= -1 && b >= -1 && a <= board.cols as i64 + 1 && b <= board.rows as i64 + 1 {
+    } else if a >= -1
+        && b >= -1
+        && a <= board.corners_x as i64 + 1
+        && b <= board.corners_y as i64 + 1
+    {
         BRIGHT
     } else {
         BACKGROUND
@@ -223,8 +227,8 @@ pub fn board() -> Board {
 
 /// A random pose in which every corner is at least `margin` px inside both images of the rig.
 pub fn random_pose(rig: &StereoRig, board: &Board, rng: &mut Rng, margin: f64) -> Pose {
-    let bw = (board.cols - 1) as f64 * board.square;
-    let bh = (board.rows - 1) as f64 * board.square;
+    let bw = (board.corners_x - 1) as f64 * board.square;
+    let bh = (board.corners_y - 1) as f64 * board.square;
     for _ in 0..10_000 {
         let dist = rng.range(320.0, 520.0);
         let rot = Rotation3::from_euler_angles(

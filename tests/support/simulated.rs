@@ -50,7 +50,7 @@ pub fn board(cfg: &SensorConfig, scene: Scene) -> Board {
         cfg.board
     }
     .expect("configuration with a board");
-    Board::new(b.cols as usize - 1, b.rows as usize - 1, b.square).expect("board")
+    Board::new(b.squares_x as usize - 1, b.squares_y as usize - 1, b.square).expect("board")
 }
 
 /// The exact projections of the board's corners in one camera, row-major.
@@ -59,7 +59,9 @@ pub fn exact(t: &FrameTruth, board: &Board, left: bool) -> Vec<Option<Vec2>> {
         .map(|k| {
             t.corners
                 .iter()
-                .find(|q| q.row as usize == k / board.cols && q.col as usize == k % board.cols)
+                .find(|q| {
+                    q.row as usize == k / board.corners_x && q.col as usize == k % board.corners_x
+                })
                 .and_then(|q| if left { q.left } else { q.right })
         })
         .collect()
