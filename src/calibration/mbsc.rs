@@ -143,11 +143,12 @@ impl Anchor {
     pub fn read(
         cfg: &SensorConfig,
         path: &std::path::Path,
-    ) -> Result<(super::CalibrationFile, Self), String> {
-        let f = super::CalibrationFile::read_checked(path, cfg)
-            .map_err(|e| e.to_string())?
-            .0;
-        let a = Self::from_file(cfg, &f).map_err(|e| format!("{}: {e}", path.display()))?;
+    ) -> Result<(super::CalibrationFile, Self), AnchorError> {
+        let f = super::CalibrationFile::read_checked(path, cfg)?.0;
+        let a = Self::from_file(cfg, &f).map_err(|source| AnchorError::Unusable {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Ok((f, a))
     }
 
@@ -182,7 +183,10 @@ impl Anchor {
     /// The anchor of a calibration file for `cfg`: each parameter by name, deviations inflated to
     /// at least `ANCHOR_MIN_FRACTION` of its bound interval (the file's deviations are for the
     /// noise of its data, not for the sensor changing since).
-    pub fn from_file(cfg: &SensorConfig, f: &super::CalibrationFile) -> Result<Self, String> {
+    pub fn from_file(
+        cfg: &SensorConfig,
+        f: &super::CalibrationFile,
+    ) -> Result<Self, UnusableAnchor> {
         let mut x = Vec::new();
         let mut std = Vec::new();
         for p in &cfg.parameterisation.params {
@@ -190,13 +194,15 @@ impl Anchor {
             let value = e
                 .map(|e| e.value)
                 .or_else(|| f.values.get(&p.name).ok())
-                .ok_or_else(|| format!("it has no value for the parameter `{}`", p.name))?;
+                .ok_or_else(|| UnusableAnchor::NoValue(p.name.clone()))?;
             let floor = ANCHOR_MIN_FRACTION * (p.upper - p.lower);
             if !(p.lower..=p.upper).contains(&value) {
-                return Err(format!(
-                    "its `{}` = {value} is outside the configuration's bounds [{}, {}]",
-                    p.name, p.lower, p.upper
-                ));
+                return Err(UnusableAnchor::OutOfBounds {
+                    name: p.name.clone(),
+                    value,
+                    lower: p.lower,
+                    upper: p.upper,
+                });
             }
             x.push(value);
             std.push(
@@ -214,10 +220,39 @@ impl Anchor {
             shares_markers,
         };
         if a.anchored() == 0 {
-            return Err("it reports no standard deviation for any parameter".into());
+            return Err(UnusableAnchor::NoDeviation);
         }
         Ok(a)
     }
+}
+
+/// Why a calibration file cannot be read as an anchor.
+#[derive(Debug, thiserror::Error)]
+pub enum AnchorError {
+    #[error(transparent)]
+    Read(#[from] super::CalibrationFileError),
+    #[error("{}: {source}", path.display())]
+    Unusable {
+        path: std::path::PathBuf,
+        #[source]
+        source: UnusableAnchor,
+    },
+}
+
+/// Why a calibration file of the sensor gives no anchor.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum UnusableAnchor {
+    #[error("it has no value for the parameter `{0}`")]
+    NoValue(String),
+    #[error("its `{name}` = {value} is outside the configuration's bounds [{lower}, {upper}]")]
+    OutOfBounds {
+        name: String,
+        value: f64,
+        lower: f64,
+        upper: f64,
+    },
+    #[error("it reports no standard deviation for any parameter")]
+    NoDeviation,
 }
 
 /// The whitening of an anchor's deviations `std` (the anchored ones, finite): where the file has

@@ -5,11 +5,12 @@
 use super::ummr::{BoardCorner, BoardView};
 use crate::config::sensor::BoardSpec;
 use crate::config::SensorConfig;
-use crate::detect::checkerboard::{detect_stereo, Board, DetectOptions};
+use crate::detect::checkerboard::{detect_stereo, Board, BoardError, DetectError, DetectOptions};
 use crate::geometry::{Side, StereoModel};
 use crate::recording::{Recording, RecordingError};
 use crate::sensor::Values;
 use crate::track::frontend::pixel_pairs;
+use crate::track::frontend::FrontEndError;
 use crate::track::{average_rest, FrontEnd};
 use rayon::prelude::*;
 
@@ -17,12 +18,45 @@ use rayon::prelude::*;
 pub enum ObserveError {
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    #[error(
+        "the recording's images are {}x{} but the configuration's cameras are {}x{}",
+        images.0, images.1, cameras.0, cameras.1
+    )]
+    ImageSize {
+        images: (u32, u32),
+        cameras: (u32, u32),
+    },
+    /// The marker front end cannot be built for the configuration.
     #[error("{0}")]
-    Setup(String),
-    #[error("frame {frame}: {message}")]
-    Frame { frame: usize, message: String },
+    FrontEnd(#[source] FrontEndError),
+    #[error("frame {frame}: {source}")]
+    Frame {
+        frame: usize,
+        #[source]
+        source: FrontEndError,
+    },
+    #[error("the configuration names no board ([calibration] board = {{ cols, rows, square }})")]
+    NoBoard,
+    /// The configuration's board (`key`: `board` or `air_board`) cannot be detected.
+    #[error("[calibration] {key}: {source}")]
+    Board {
+        key: &'static str,
+        #[source]
+        source: BoardError,
+    },
     #[error("the recording has no frames")]
     Empty,
+}
+
+/// Why a frame of a checkerboard recording gives no board view.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum Rejection {
+    #[error("the two images' boards differ in shape")]
+    Shapes,
+    #[error("left: {0}")]
+    Left(DetectError),
+    #[error("right: {0}")]
+    Right(DetectError),
 }
 
 /// Rest markers averaged over the frames of a rest recording.
@@ -54,24 +88,19 @@ pub fn rest_markers(
     let size = rec.image_size();
     let cam = model.camera(Side::Left);
     if (cam.width, cam.height) != (size.width, size.height) {
-        return Err(ObserveError::Setup(format!(
-            "the recording's images are {}x{} but the configuration's cameras are {}x{}",
-            size.width, size.height, cam.width, cam.height
-        )));
+        return Err(ObserveError::ImageSize {
+            images: (size.width, size.height),
+            cameras: (cam.width, cam.height),
+        });
     }
     let mut front = FrontEnd::new(cfg, model, values, (size.width, size.height), false)
-        .map_err(|e| ObserveError::Setup(e.to_string()))?;
+        .map_err(ObserveError::FrontEnd)?;
     let mut frames = Vec::with_capacity(n);
     let mut last_error = None;
     for i in 0..n {
         let frame = rec.frame(i)?;
-        let err = |e: &dyn std::fmt::Display| ObserveError::Frame {
-            frame: i,
-            message: e.to_string(),
-        };
-        front
-            .detect(&frame.left, &frame.right)
-            .map_err(|e| err(&e))?;
+        let err = |source| ObserveError::Frame { frame: i, source };
+        front.detect(&frame.left, &frame.right).map_err(err)?;
         progress(i);
         match front.track() {
             Ok(markers) => {
@@ -79,7 +108,7 @@ pub fn rest_markers(
                 pixel_pairs(markers, &mut pairs);
                 frames.push(pairs);
             }
-            Err(e) => last_error = Some(err(&e)),
+            Err(e) => last_error = Some(err(e)),
         }
     }
     if frames.is_empty() {
@@ -97,7 +126,7 @@ pub fn rest_markers(
 pub struct BoardViews {
     pub views: Vec<BoardView>,
     /// (frame, reason) of each frame without the board in both images.
-    pub rejected: Vec<(usize, String)>,
+    pub rejected: Vec<(usize, Rejection)>,
 }
 
 /// The detection board of a configuration (its `board`, which counts squares).
@@ -110,14 +139,9 @@ pub fn air_board_of(cfg: &SensorConfig) -> Result<Board, ObserveError> {
     detection_board(cfg.air_board, "air_board")
 }
 
-fn detection_board(spec: Option<BoardSpec>, key: &str) -> Result<Board, ObserveError> {
-    let spec = spec.ok_or_else(|| {
-        ObserveError::Setup(
-            "the configuration names no board ([calibration] board = { cols, rows, square })"
-                .into(),
-        )
-    })?;
-    Board::of_spec(&spec).map_err(|e| ObserveError::Setup(format!("[calibration] {key}: {e}")))
+fn detection_board(spec: Option<BoardSpec>, key: &'static str) -> Result<Board, ObserveError> {
+    let spec = spec.ok_or(ObserveError::NoBoard)?;
+    Board::of_spec(&spec).map_err(|source| ObserveError::Board { key, source })
 }
 
 /// Finds the board in both images of every frame (in parallel); `progress` is called once per
@@ -131,7 +155,7 @@ pub fn board_views(
         return Err(ObserveError::Empty);
     }
     let opts = DetectOptions::default();
-    let per_frame: Vec<Result<Result<BoardView, String>, RecordingError>> = (0..rec.len())
+    let per_frame: Vec<Result<Result<BoardView, Rejection>, RecordingError>> = (0..rec.len())
         .into_par_iter()
         .map(|i| {
             let f = rec.frame(i)?;
@@ -151,9 +175,9 @@ pub fn board_views(
                         .collect();
                     Ok(BoardView { corners })
                 }
-                (Ok(_), Ok(_)) => Err("the two images' boards differ in shape".to_string()),
-                (Err(e), _) => Err(format!("left: {e}")),
-                (_, Err(e)) => Err(format!("right: {e}")),
+                (Ok(_), Ok(_)) => Err(Rejection::Shapes),
+                (Err(e), _) => Err(Rejection::Left(e)),
+                (_, Err(e)) => Err(Rejection::Right(e)),
             })
         })
         .collect();

@@ -736,7 +736,7 @@ impl DaemonConfig {
                         anchor,
                     }),
                     Err(e) => {
-                        p.push(Problem::new("startup.reference", e));
+                        p.push(Problem::new("startup.reference", e.to_string()));
                         None
                     }
                 }
