@@ -159,9 +159,7 @@ impl Anchor {
 
     /// The anchored parameters' indices, in order (the rows of `whiten`).
     pub fn indices(&self) -> Vec<usize> {
-        (0..self.std.len())
-            .filter(|&k| self.std[k].is_finite())
-            .collect()
+        anchored_indices(&self.std)
     }
 
     /// The anchor's information matrix over all of `n` parameters (zero outside the anchored
@@ -211,7 +209,7 @@ impl Anchor {
                     .map_or(f64::INFINITY, |s| s.max(floor)),
             );
         }
-        let whiten = whitening(cfg, f, &std);
+        let whiten = whitening(cfg, f, &std, &anchored_indices(&std));
         let shares_markers = f.method.contains("mbsc");
         let a = Self {
             x,
@@ -255,14 +253,24 @@ pub enum UnusableAnchor {
     NoDeviation,
 }
 
+/// The anchored parameters of deviations `std`: those with a finite one, in order.
+fn anchored_indices(std: &[f64]) -> Vec<usize> {
+    (0..std.len()).filter(|&k| std[k].is_finite()).collect()
+}
+
 /// The whitening of an anchor's deviations `std` (the anchored ones, finite): where the file has
 /// a covariance of every anchored parameter, that covariance plus each parameter's floor
 /// ([`ANCHOR_MIN_FRACTION`] of its bound interval) squared, independently: the sensor may have
 /// changed since in any direction (a temperature moves both indices the same way, across the
 /// valley along which they trade), so the floor is not correlated as the reference's noise is.
-/// Else, or where that is not positive definite, the diagonal of `std`.
-fn whitening(cfg: &SensorConfig, f: &super::CalibrationFile, std: &[f64]) -> DMatrix<f64> {
-    let idx: Vec<usize> = (0..std.len()).filter(|&k| std[k].is_finite()).collect();
+/// Else, or where that is not positive definite, the diagonal of `std`. `idx`: the anchored
+/// parameters ([`anchored_indices`] of `std`).
+fn whitening(
+    cfg: &SensorConfig,
+    f: &super::CalibrationFile,
+    std: &[f64],
+    idx: &[usize],
+) -> DMatrix<f64> {
     let q = idx.len();
     let diagonal = DMatrix::from_fn(q, q, |i, j| if i == j { 1.0 / std[idx[i]] } else { 0.0 });
     let nc = f.covariance.len();
@@ -607,6 +615,37 @@ pub fn prior_sigma(p: &Parameter, width: f64) -> f64 {
     p.tolerance.unwrap_or(width * (p.upper - p.lower))
 }
 
+/// One parameter's weak prior towards the nominal design, the one construction the polish's
+/// residuals and the reported covariance share.
+struct Prior {
+    /// The configuration's nominal value, else the middle of the bounds.
+    nominal: f64,
+    /// [`prior_sigma`].
+    sigma: f64,
+    /// A shape-deviation term, whose prior is weighed by the noise of its own stage.
+    deviation: bool,
+}
+
+impl Prior {
+    fn of(cfg: &SensorConfig, p: &Parameter, width: f64) -> Self {
+        Self {
+            nominal: cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper)),
+            sigma: prior_sigma(p, width),
+            deviation: p.name.starts_with(DEVIATION_PREFIX),
+        }
+    }
+
+    /// The prior's residual at `x`, weighed by the pixel noise `noise` (px).
+    fn residual(&self, x: f64, noise: f64) -> f64 {
+        (x - self.nominal) / self.sigma * noise
+    }
+
+    /// Its information in units of that residual's: the square of its weight per unit of value.
+    fn information(&self, noise: f64) -> f64 {
+        (noise / self.sigma).powi(2)
+    }
+}
+
 /// Floor of the pixel noise estimate that weighs the weak prior against reprojection residuals.
 const MIN_NOISE_PX: f64 = 0.002;
 
@@ -906,6 +945,7 @@ pub fn calibrate(
     // Local polish on a smooth least-squares form of the objective.
     // `noise` weighs the prior; infinite means no prior (before the noise is estimated).
     // `dev_noise` weighs the prior of shape-deviation terms (always on: see `shell_stage`).
+    let anchor_indices = opts.anchor.as_ref().map(Anchor::indices);
     let residuals_with = |params: &Parameterisation,
                           x: &[f64],
                           out: &mut Vec<f64>,
@@ -931,21 +971,21 @@ pub fn calibrate(
                 // (behind a thin flat plate, its index trades against its distance) away from
                 // the bounds, where a pinned parameter would bias the ones that matter.
                 for (k, p) in params.params.iter().enumerate() {
-                    let nominal = cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper));
-                    let sigma = prior_sigma(p, opts.prior_width);
-                    let w = if p.name.starts_with(DEVIATION_PREFIX) {
-                        dev_noise
-                    } else {
-                        noise
+                    let prior = Prior::of(cfg, p, opts.prior_width);
+                    // The shape-deviation terms' prior is always on; the design's, as `opts.prior`
+                    // says (as in the covariance below).
+                    let w = match (prior.deviation, opts.prior) {
+                        (true, _) => dev_noise,
+                        (false, true) => noise,
+                        (false, false) => f64::NAN,
                     };
                     out.push(if w.is_finite() {
-                        (x[k] - nominal) / sigma * w
+                        prior.residual(x[k], w)
                     } else {
                         0.0
                     });
                 }
-                if let Some(a) = &opts.anchor {
-                    let idx = a.indices();
+                if let (Some(a), Some(idx)) = (&opts.anchor, &anchor_indices) {
                     let d = DVector::from_iterator(
                         idx.len(),
                         idx.iter().map(|&k| x.get(k).map_or(0.0, |v| v - a.x[k])),
@@ -1136,7 +1176,8 @@ pub fn calibrate(
     if noise.is_finite() && sigma2 > 0.0 {
         if opts.prior {
             for (k, p) in params.params.iter().enumerate().take(nc) {
-                prior_info[(k, k)] = (noise / prior_sigma(p, opts.prior_width)).powi(2) / sigma2;
+                prior_info[(k, k)] =
+                    Prior::of(cfg, p, opts.prior_width).information(noise) / sigma2;
             }
         }
         if let Some(a) = anchor {
