@@ -10,12 +10,13 @@
 //! so its error has the covariance `G C G^T`. Its mean length over the sample points is the mean
 //! Euclidean distance error (MEDE) the calibration's own uncertainty predicts.
 
+use super::solve::central_differences;
 use crate::config::SensorConfig;
 use crate::geometry::math::{Ray, Rng, Vec3};
 use crate::geometry::{PixelPair, Side, StereoModel};
 use crate::sensor::params::Parameterisation;
 use crate::sensor::Values;
-use nalgebra::{DMatrix, Matrix3, SMatrix};
+use nalgebra::{DMatrix, DVector, Matrix3, SMatrix};
 
 /// Depths (fractions of the gel's thickness under each marker) the sample points are taken at:
 /// the marker at rest, and two points on the way to the refracting surface behind the gel.
@@ -109,34 +110,34 @@ fn jacobians(
     let model_at = |x: &[f64]| -> Option<StereoModel> {
         Some(cameras.with_stack(cfg.design.stack(&params.apply(base, x)).ok()?))
     };
-    let n = params.len();
-    let mut plus_minus = Vec::with_capacity(n);
-    for (k, p) in params.params.iter().enumerate() {
-        let h = PARAM_STEP * (p.upper - p.lower);
-        let (mut xp, mut xm) = (x.to_vec(), x.to_vec());
-        xp[k] += h;
-        xm[k] -= h;
-        plus_minus.push((model_at(&xp)?, model_at(&xm)?, h));
-    }
+    // All points' reconstructions as one function of the parameters: one model per step.
     let model = model_at(x)?;
     let point = |m: &StereoModel, px: &PixelPair| m.reconstruct(px).map(|s| s.point);
+    let all_points = |x: &[f64]| -> Option<DVector<f64>> {
+        let m = model_at(x)?;
+        let mut out = DVector::zeros(3 * points.len());
+        for (i, px) in points.iter().enumerate() {
+            out.fixed_rows_mut::<3>(3 * i).copy_from(&point(&m, px)?);
+        }
+        Some(out)
+    };
+    let steps: Vec<f64> = params
+        .params
+        .iter()
+        .map(|p| PARAM_STEP * (p.upper - p.lower))
+        .collect();
+    let g_all = central_differences(all_points, x, &steps)?;
     points
         .iter()
-        .map(|px| {
-            let mut g = DMatrix::zeros(3, n);
-            for (k, (mp, mm, h)) in plus_minus.iter().enumerate() {
-                let d = (point(mp, px)? - point(mm, px)?) / (2.0 * h);
-                g.set_column(k, &d);
-            }
-            let mut hx = SMatrix::<f64, 3, 4>::zeros();
-            for c in 0..4 {
-                let (mut a, mut b) = (*px, *px);
-                a[c] += PIXEL_STEP;
-                b[c] -= PIXEL_STEP;
-                let d = (point(&model, &a)? - point(&model, &b)?) / (2.0 * PIXEL_STEP);
-                hx.set_column(c, &d);
-            }
-            Some((g, hx))
+        .enumerate()
+        .map(|(i, px)| {
+            let g = g_all.rows(3 * i, 3).into_owned();
+            let of_pixels = |q: &[f64]| {
+                point(&model, &[q[0], q[1], q[2], q[3]])
+                    .map(|p| DVector::from_column_slice(p.as_slice()))
+            };
+            let h = central_differences(of_pixels, px, &[PIXEL_STEP; 4])?;
+            Some((g, SMatrix::<f64, 3, 4>::from_fn(|r, c| h[(r, c)])))
         })
         .collect()
 }

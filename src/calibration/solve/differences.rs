@@ -1,4 +1,6 @@
-//! The one finite-difference Jacobian: forward differences, a column per unknown, in parallel.
+//! The finite-difference Jacobians: forward differences of a [`Problem`]'s residuals, a column per
+//! unknown, in parallel (the solver's), and central differences of a plain function (for
+//! derivatives that are reported rather than iterated on).
 
 use super::minimise::Problem;
 use crate::calibration::Cancel;
@@ -70,4 +72,33 @@ pub fn forward_differences<P: Problem + ?Sized>(
         j.set_column(k, &DVector::from_vec(c?));
     }
     Some(j)
+}
+
+/// The Jacobian of `f` at `x` by central differences, `steps[k]` the step of unknown `k`: for a
+/// function that is not a problem's residuals (the predicted error's reconstructed points), where
+/// the second-order accuracy is worth the second evaluation. `f`'s value has one length
+/// everywhere; `None` where it cannot be evaluated.
+pub fn central_differences(
+    f: impl Fn(&[f64]) -> Option<DVector<f64>>,
+    x: &[f64],
+    steps: &[f64],
+) -> Option<DMatrix<f64>> {
+    let mut columns = Vec::with_capacity(x.len());
+    for (k, &h) in steps.iter().enumerate() {
+        let (mut xp, mut xm) = (x.to_vec(), x.to_vec());
+        xp[k] += h;
+        xm[k] -= h;
+        let (fp, fm) = (f(&xp)?, f(&xm)?);
+        if fp.len() != fm.len() {
+            return None;
+        }
+        columns.push((fp - fm) / (2.0 * h));
+    }
+    match columns.first() {
+        Some(c) if columns.iter().all(|d| d.len() == c.len()) => {
+            Some(DMatrix::from_columns(&columns))
+        }
+        Some(_) => None,
+        None => f(x).map(|v| DMatrix::zeros(v.len(), 0)),
+    }
 }

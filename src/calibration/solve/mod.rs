@@ -1,7 +1,8 @@
 //! The least-squares machinery every calibration shares: the one bounded Levenberg-Marquardt
 //! ([`minimise`], behind the [`Problem`] trait, in the shape of OpenCV calib3d's `LMSolver`),
 //! the one finite-difference Jacobian ([`forward_differences`], column-sparse where the problem
-//! says which residual rows a parameter moves), and the parameters' covariance from the
+//! says which residual rows a parameter moves; [`central_differences`] for a plain function,
+//! which the predicted error differentiates), and the parameters' covariance from the
 //! information matrix ([`covariance`]), with the directions the data leaves open flagged rather
 //! than reported as a silently small number, and its widening by other floors of the cost.
 //!
@@ -14,5 +15,5 @@ mod differences;
 mod minimise;
 
 pub use covariance::{covariance, intersect_shared, weaken_data, widened, Covariance};
-pub use differences::forward_differences;
+pub use differences::{central_differences, forward_differences};
 pub use minimise::{minimise, Block, Bounded, Damping, LmOptions, LmResult, Problem};
