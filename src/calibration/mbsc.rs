@@ -579,11 +579,7 @@ fn prepare(
     base: &StereoModel,
     obs: &[Observation],
 ) -> Result<Prepared, MbscError> {
-    let by_id: BTreeMap<u32, Vec3> = cfg
-        .reference_markers
-        .iter()
-        .map(|m| (m.id, m.position))
-        .collect();
+    let by_id = cfg.reference_positions();
     let mut p = Prepared {
         left: Vec::new(),
         right: Vec::new(),

@@ -347,11 +347,7 @@ pub fn calibrate_joint(
     mut progress: impl FnMut(usize, f64),
 ) -> Result<Outcome, UmmrError> {
     let start = Instant::now();
-    let layout: BTreeMap<u32, Vec3> = cfg
-        .reference_markers
-        .iter()
-        .map(|m| (m.id, m.position))
-        .collect();
+    let layout = cfg.reference_positions();
     let rest: Vec<RestMarker> = markers
         .iter()
         .filter_map(|o| {

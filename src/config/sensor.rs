@@ -394,6 +394,14 @@ impl SensorConfig {
             })
             .collect())
     }
+
+    /// The reference markers' layout positions (in {S}, at the nominal values) by id.
+    pub fn reference_positions(&self) -> BTreeMap<u32, Vec3> {
+        self.reference_markers
+            .iter()
+            .map(|m| (m.id, m.position))
+            .collect()
+    }
 }
 
 fn validate(raw: RawFile, path: &Path) -> Result<SensorConfig, ConfigError> {
