@@ -143,11 +143,12 @@ impl Anchor {
     pub fn read(
         cfg: &SensorConfig,
         path: &std::path::Path,
-    ) -> Result<(super::CalibrationFile, Self), String> {
-        let f = super::CalibrationFile::read_checked(path, cfg)
-            .map_err(|e| e.to_string())?
-            .0;
-        let a = Self::from_file(cfg, &f).map_err(|e| format!("{}: {e}", path.display()))?;
+    ) -> Result<(super::CalibrationFile, Self), AnchorError> {
+        let f = super::CalibrationFile::read_checked(path, cfg)?.0;
+        let a = Self::from_file(cfg, &f).map_err(|source| AnchorError::Unusable {
+            path: path.to_path_buf(),
+            source,
+        })?;
         Ok((f, a))
     }
 
@@ -158,9 +159,7 @@ impl Anchor {
 
     /// The anchored parameters' indices, in order (the rows of `whiten`).
     pub fn indices(&self) -> Vec<usize> {
-        (0..self.std.len())
-            .filter(|&k| self.std[k].is_finite())
-            .collect()
+        anchored_indices(&self.std)
     }
 
     /// The anchor's information matrix over all of `n` parameters (zero outside the anchored
@@ -182,7 +181,10 @@ impl Anchor {
     /// The anchor of a calibration file for `cfg`: each parameter by name, deviations inflated to
     /// at least `ANCHOR_MIN_FRACTION` of its bound interval (the file's deviations are for the
     /// noise of its data, not for the sensor changing since).
-    pub fn from_file(cfg: &SensorConfig, f: &super::CalibrationFile) -> Result<Self, String> {
+    pub fn from_file(
+        cfg: &SensorConfig,
+        f: &super::CalibrationFile,
+    ) -> Result<Self, UnusableAnchor> {
         let mut x = Vec::new();
         let mut std = Vec::new();
         for p in &cfg.parameterisation.params {
@@ -190,13 +192,15 @@ impl Anchor {
             let value = e
                 .map(|e| e.value)
                 .or_else(|| f.values.get(&p.name).ok())
-                .ok_or_else(|| format!("it has no value for the parameter `{}`", p.name))?;
+                .ok_or_else(|| UnusableAnchor::NoValue(p.name.clone()))?;
             let floor = ANCHOR_MIN_FRACTION * (p.upper - p.lower);
             if !(p.lower..=p.upper).contains(&value) {
-                return Err(format!(
-                    "its `{}` = {value} is outside the configuration's bounds [{}, {}]",
-                    p.name, p.lower, p.upper
-                ));
+                return Err(UnusableAnchor::OutOfBounds {
+                    name: p.name.clone(),
+                    value,
+                    lower: p.lower,
+                    upper: p.upper,
+                });
             }
             x.push(value);
             std.push(
@@ -205,7 +209,7 @@ impl Anchor {
                     .map_or(f64::INFINITY, |s| s.max(floor)),
             );
         }
-        let whiten = whitening(cfg, f, &std);
+        let whiten = whitening(cfg, f, &std, &anchored_indices(&std));
         let shares_markers = f.method.contains("mbsc");
         let a = Self {
             x,
@@ -214,10 +218,44 @@ impl Anchor {
             shares_markers,
         };
         if a.anchored() == 0 {
-            return Err("it reports no standard deviation for any parameter".into());
+            return Err(UnusableAnchor::NoDeviation);
         }
         Ok(a)
     }
+}
+
+/// Why a calibration file cannot be read as an anchor.
+#[derive(Debug, thiserror::Error)]
+pub enum AnchorError {
+    #[error(transparent)]
+    Read(#[from] super::CalibrationFileError),
+    #[error("{}: {source}", path.display())]
+    Unusable {
+        path: std::path::PathBuf,
+        #[source]
+        source: UnusableAnchor,
+    },
+}
+
+/// Why a calibration file of the sensor gives no anchor.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum UnusableAnchor {
+    #[error("it has no value for the parameter `{0}`")]
+    NoValue(String),
+    #[error("its `{name}` = {value} is outside the configuration's bounds [{lower}, {upper}]")]
+    OutOfBounds {
+        name: String,
+        value: f64,
+        lower: f64,
+        upper: f64,
+    },
+    #[error("it reports no standard deviation for any parameter")]
+    NoDeviation,
+}
+
+/// The anchored parameters of deviations `std`: those with a finite one, in order.
+fn anchored_indices(std: &[f64]) -> Vec<usize> {
+    (0..std.len()).filter(|&k| std[k].is_finite()).collect()
 }
 
 /// The whitening of an anchor's deviations `std` (the anchored ones, finite): where the file has
@@ -225,9 +263,14 @@ impl Anchor {
 /// ([`ANCHOR_MIN_FRACTION`] of its bound interval) squared, independently: the sensor may have
 /// changed since in any direction (a temperature moves both indices the same way, across the
 /// valley along which they trade), so the floor is not correlated as the reference's noise is.
-/// Else, or where that is not positive definite, the diagonal of `std`.
-fn whitening(cfg: &SensorConfig, f: &super::CalibrationFile, std: &[f64]) -> DMatrix<f64> {
-    let idx: Vec<usize> = (0..std.len()).filter(|&k| std[k].is_finite()).collect();
+/// Else, or where that is not positive definite, the diagonal of `std`. `idx`: the anchored
+/// parameters ([`anchored_indices`] of `std`).
+fn whitening(
+    cfg: &SensorConfig,
+    f: &super::CalibrationFile,
+    std: &[f64],
+    idx: &[usize],
+) -> DMatrix<f64> {
     let q = idx.len();
     let diagonal = DMatrix::from_fn(q, q, |i, j| if i == j { 1.0 / std[idx[i]] } else { 0.0 });
     let nc = f.covariance.len();
@@ -536,11 +579,7 @@ fn prepare(
     base: &StereoModel,
     obs: &[Observation],
 ) -> Result<Prepared, MbscError> {
-    let by_id: BTreeMap<u32, Vec3> = cfg
-        .reference_markers
-        .iter()
-        .map(|m| (m.id, m.position))
-        .collect();
+    let by_id = cfg.reference_positions();
     let mut p = Prepared {
         left: Vec::new(),
         right: Vec::new(),
@@ -570,6 +609,37 @@ pub const PRIOR_WIDTH: f64 = 0.5;
 /// its bound interval.
 pub fn prior_sigma(p: &Parameter, width: f64) -> f64 {
     p.tolerance.unwrap_or(width * (p.upper - p.lower))
+}
+
+/// One parameter's weak prior towards the nominal design, the one construction the polish's
+/// residuals and the reported covariance share.
+struct Prior {
+    /// The configuration's nominal value, else the middle of the bounds.
+    nominal: f64,
+    /// [`prior_sigma`].
+    sigma: f64,
+    /// A shape-deviation term, whose prior is weighed by the noise of its own stage.
+    deviation: bool,
+}
+
+impl Prior {
+    fn of(cfg: &SensorConfig, p: &Parameter, width: f64) -> Self {
+        Self {
+            nominal: cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper)),
+            sigma: prior_sigma(p, width),
+            deviation: p.name.starts_with(DEVIATION_PREFIX),
+        }
+    }
+
+    /// The prior's residual at `x`, weighed by the pixel noise `noise` (px).
+    fn residual(&self, x: f64, noise: f64) -> f64 {
+        (x - self.nominal) / self.sigma * noise
+    }
+
+    /// Its information in units of that residual's: the square of its weight per unit of value.
+    fn information(&self, noise: f64) -> f64 {
+        (noise / self.sigma).powi(2)
+    }
 }
 
 /// Floor of the pixel noise estimate that weighs the weak prior against reprojection residuals.
@@ -871,6 +941,7 @@ pub fn calibrate(
     // Local polish on a smooth least-squares form of the objective.
     // `noise` weighs the prior; infinite means no prior (before the noise is estimated).
     // `dev_noise` weighs the prior of shape-deviation terms (always on: see `shell_stage`).
+    let anchor_indices = opts.anchor.as_ref().map(Anchor::indices);
     let residuals_with = |params: &Parameterisation,
                           x: &[f64],
                           out: &mut Vec<f64>,
@@ -896,21 +967,21 @@ pub fn calibrate(
                 // (behind a thin flat plate, its index trades against its distance) away from
                 // the bounds, where a pinned parameter would bias the ones that matter.
                 for (k, p) in params.params.iter().enumerate() {
-                    let nominal = cfg.values.get_or(&p.name, 0.5 * (p.lower + p.upper));
-                    let sigma = prior_sigma(p, opts.prior_width);
-                    let w = if p.name.starts_with(DEVIATION_PREFIX) {
-                        dev_noise
-                    } else {
-                        noise
+                    let prior = Prior::of(cfg, p, opts.prior_width);
+                    // The shape-deviation terms' prior is always on; the design's, as `opts.prior`
+                    // says (as in the covariance below).
+                    let w = match (prior.deviation, opts.prior) {
+                        (true, _) => dev_noise,
+                        (false, true) => noise,
+                        (false, false) => f64::NAN,
                     };
                     out.push(if w.is_finite() {
-                        (x[k] - nominal) / sigma * w
+                        prior.residual(x[k], w)
                     } else {
                         0.0
                     });
                 }
-                if let Some(a) = &opts.anchor {
-                    let idx = a.indices();
+                if let (Some(a), Some(idx)) = (&opts.anchor, &anchor_indices) {
                     let d = DVector::from_iterator(
                         idx.len(),
                         idx.iter().map(|&k| x.get(k).map_or(0.0, |v| v - a.x[k])),
@@ -1101,7 +1172,8 @@ pub fn calibrate(
     if noise.is_finite() && sigma2 > 0.0 {
         if opts.prior {
             for (k, p) in params.params.iter().enumerate().take(nc) {
-                prior_info[(k, k)] = (noise / prior_sigma(p, opts.prior_width)).powi(2) / sigma2;
+                prior_info[(k, k)] =
+                    Prior::of(cfg, p, opts.prior_width).information(noise) / sigma2;
             }
         }
         if let Some(a) = anchor {

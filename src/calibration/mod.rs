@@ -3,6 +3,8 @@
 //! - `file`: the calibration file (versioned JSON, written atomically, the last good one kept,
 //!   checked against the configuration it is applied to).
 //! - `zhang`: in-air camera and stereo calibration from checkerboard views (Zhang's method).
+//! - `report`: the in-air calibration's output files (ROS `camera_info`, OpenCV stereo, quality
+//!   figures) and the summary table `calibrate stereo` prints.
 //! - `cpam`: the CPAM baseline, cameras calibrated through the gel and no refraction modelled.
 //! - `ummr`: refractive calibration from checkerboards pressed onto the gel.
 //! - `bundle`: the joint UMMR + MBSC bundle adjustment of board poses, corners and rest markers.
@@ -24,6 +26,7 @@ pub mod mbsc;
 pub mod observe;
 pub mod polish;
 pub mod predict;
+pub mod report;
 pub mod solve;
 pub mod ummr;
 pub mod zhang;

@@ -347,11 +347,7 @@ pub fn calibrate_joint(
     mut progress: impl FnMut(usize, f64),
 ) -> Result<Outcome, UmmrError> {
     let start = Instant::now();
-    let layout: BTreeMap<u32, Vec3> = cfg
-        .reference_markers
-        .iter()
-        .map(|m| (m.id, m.position))
-        .collect();
+    let layout = cfg.reference_positions();
     let rest: Vec<RestMarker> = markers
         .iter()
         .filter_map(|o| {
@@ -587,7 +583,7 @@ pub fn calibrate_joint(
             marker_noise_floor_px: opts.marker_noise_floor_px,
             ..BundleOptions::default()
         };
-        match bundle::Problem::new(cfg, input_views, square, markers)
+        match bundle::BundleAdjustment::new(cfg, input_views, square, markers)
             .and_then(|p| p.solve(&x, &bopts))
         {
             Ok(s) => {
@@ -608,7 +604,7 @@ pub fn calibrate_joint(
         // paper's method), so the deviations reported are UMMR's distance from that efficient
         // answer added to the answer's own: on the independent renderer's boards the terms'
         // deviations were 3-4 times too small (errors of up to 15 of them).
-        if let Ok(s) = bundle::Problem::new(cfg, input_views, square, &[])
+        if let Ok(s) = bundle::BundleAdjustment::new(cfg, input_views, square, &[])
             .and_then(|p| p.solve(&x, &BundleOptions::default()))
         {
             for (p, sd) in cfg.parameterisation.params.iter().zip(&s.std) {

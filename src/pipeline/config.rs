@@ -5,7 +5,7 @@
 //! fields), then validated once into [`DaemonConfig`]; every problem names the file and key.
 
 use super::tunables::{ImageSettings, TunableValues, Tunables};
-use crate::config::{ConfigError, Problem, SensorConfig};
+use crate::config::{ConfigError, InvalidValue, SensorConfig};
 use crate::limits::{MAX_IMAGE_SIDE, MAX_MARKERS, MAX_REST_FRAMES, MAX_SCRIPT_FRAMES};
 use crate::recording::Recording;
 use crate::ros::RosConfig;
@@ -347,9 +347,9 @@ impl DaemonConfig {
         };
         let s = &raw.source;
         let kind = s.kind.as_deref().unwrap_or("sim");
-        let range = |p: &mut Vec<Problem>, key: &str, v: Option<f64>, hi: f64, unit: &str| {
+        let range = |p: &mut Vec<InvalidValue>, key: &str, v: Option<f64>, hi: f64, unit: &str| {
             if let Some(x) = v {
-                p.extend(Problem::range(key, x, 0.0, hi, unit));
+                p.extend(InvalidValue::range(key, x, 0.0, hi, unit));
             }
         };
         range(&mut p, "source.rate_hz", s.rate_hz, MAX_RATE_HZ, "Hz");
@@ -368,7 +368,7 @@ impl DaemonConfig {
             "ms",
         );
         if let Some(t) = s.timestamp_offset {
-            p.extend(Problem::range(
+            p.extend(InvalidValue::range(
                 "source.timestamp_offset",
                 t as f64,
                 -MAX_TIMESTAMP_OFFSET_NS,
@@ -378,7 +378,12 @@ impl DaemonConfig {
         }
         for (k, v) in [("source.width", s.width), ("source.height", s.height)] {
             if let Some(n) = v {
-                p.extend(Problem::count(k, n as usize, 1, MAX_IMAGE_SIDE as usize));
+                p.extend(InvalidValue::count(
+                    k,
+                    n as usize,
+                    1,
+                    MAX_IMAGE_SIDE as usize,
+                ));
             }
         }
         // A script needs a press (a simulator without one never leaves its rest).
@@ -387,13 +392,13 @@ impl DaemonConfig {
             ("source.press_frames", s.press_frames, 1),
         ] {
             if let Some(n) = v {
-                p.extend(Problem::count(k, n, min, MAX_SCRIPT_FRAMES));
+                p.extend(InvalidValue::count(k, n, min, MAX_SCRIPT_FRAMES));
             }
         }
-        let unused = |p: &mut Vec<Problem>, keys: &[(&str, bool)]| {
+        let unused = |p: &mut Vec<InvalidValue>, keys: &[(&str, bool)]| {
             for (k, set) in keys {
                 if *set {
-                    p.push(Problem::new(
+                    p.push(InvalidValue::new(
                         format!("source.{k}"),
                         format!("does not apply to kind = \"{kind}\""),
                     ));
@@ -447,7 +452,7 @@ impl DaemonConfig {
                 unused(&mut p, &sim_keys);
                 unused(&mut p, &v4l2_keys);
                 if s.rate_hz.is_some() {
-                    p.push(Problem::new(
+                    p.push(InvalidValue::new(
                         "source.rate_hz",
                         "does not apply to kind = \"replay\" (the recording's time stamps set the pace)",
                     ));
@@ -456,7 +461,7 @@ impl DaemonConfig {
                     None | Some("realtime") => Some(Pace::RealTime),
                     Some("fast") => Some(Pace::Fast),
                     Some(x) => {
-                        p.push(Problem::new(
+                        p.push(InvalidValue::new(
                             "source.pace",
                             format!("unknown pace `{x}` (expected realtime or fast)"),
                         ));
@@ -469,7 +474,7 @@ impl DaemonConfig {
                     (Some(x), _) => match Stamps::from_name(x) {
                         Some(st) => Some(st),
                         None => {
-                            p.push(Problem::new(
+                            p.push(InvalidValue::new(
                                 "source.stamps",
                                 format!("unknown stamps `{x}` (expected recorded or now)"),
                             ));
@@ -479,7 +484,7 @@ impl DaemonConfig {
                 };
                 match &s.path {
                     None => {
-                        p.push(Problem::new(
+                        p.push(InvalidValue::new(
                             "source.path",
                             "missing: kind = \"replay\" needs a recording directory",
                         ));
@@ -489,7 +494,7 @@ impl DaemonConfig {
                         let dir = rel(dir);
                         match Recording::open(&dir) {
                             Ok(r) => recording_config = Some(r.config()),
-                            Err(e) => p.push(Problem::new("source.path", e.to_string())),
+                            Err(e) => p.push(InvalidValue::new("source.path", e.to_string())),
                         }
                         pace.zip(stamps).map(|(pace, stamps)| {
                             SourceConfig::Replay(ReplayConfig {
@@ -512,7 +517,7 @@ impl DaemonConfig {
                     }),
                     (None, None, Some(d)) => Some(V4l2Devices::SideBySide(d.clone())),
                     _ => {
-                        p.push(Problem::new(
+                        p.push(InvalidValue::new(
                             "source",
                             "kind = \"v4l2\" needs either `left` and `right` (two cameras) or \
                              `device` (one side-by-side camera)",
@@ -525,7 +530,7 @@ impl DaemonConfig {
                     Some(f) => match PixelFormat::from_name(f) {
                         Some(x) => Some(x),
                         None => {
-                            p.push(Problem::new(
+                            p.push(InvalidValue::new(
                                 "source.format",
                                 format!("unknown format `{f}` (expected mjpeg, yuyv or grey)"),
                             ));
@@ -534,7 +539,7 @@ impl DaemonConfig {
                     },
                 };
                 if s.rate_hz == Some(0.0) {
-                    p.push(Problem::new(
+                    p.push(InvalidValue::new(
                         "source.rate_hz",
                         "0 (as fast as possible) is for the simulator; a camera needs its frame \
                          rate, above 0",
@@ -560,7 +565,7 @@ impl DaemonConfig {
                 }
             }
             other => {
-                p.push(Problem::new(
+                p.push(InvalidValue::new(
                     "source.kind",
                     format!("unknown source `{other}` (expected sim, replay or v4l2)"),
                 ));
@@ -578,7 +583,7 @@ impl DaemonConfig {
                 match sensor_value(&arg) {
                     Ok(c) => Some(c),
                     Err(reason) => {
-                        p.push(Problem::new("sensor", reason));
+                        p.push(InvalidValue::new("sensor", reason));
                         None
                     }
                 }
@@ -592,7 +597,7 @@ impl DaemonConfig {
             Some("last_good") => StartupPolicy::LastGood,
             Some("nominal") => StartupPolicy::Nominal,
             Some(x) => {
-                p.push(Problem::new(
+                p.push(InvalidValue::new(
                     "startup.calibration",
                     format!("unknown policy `{x}` (expected self, last_good or nominal)"),
                 ));
@@ -600,14 +605,14 @@ impl DaemonConfig {
             }
         };
         let startup_rest_frames = raw.startup.rest_frames.unwrap_or(STARTUP_REST_FRAMES);
-        p.extend(Problem::count(
+        p.extend(InvalidValue::count(
             "startup.rest_frames",
             startup_rest_frames,
             1,
             MAX_REST_FRAMES,
         ));
         let max_wait_s = raw.startup.max_wait_s.unwrap_or(STARTUP_MAX_WAIT_S);
-        p.extend(Problem::range(
+        p.extend(InvalidValue::range(
             "startup.max_wait_s",
             max_wait_s,
             0.0,
@@ -619,13 +624,13 @@ impl DaemonConfig {
             raw.queues.clouds.unwrap_or(CLOUD_QUEUE),
         );
         // Checked before any queue exists: each slot of the frame queue may hold a whole frame.
-        p.extend(Problem::count(
+        p.extend(InvalidValue::count(
             "queues.frames",
             frame_queue,
             1,
             MAX_FRAME_QUEUE,
         ));
-        p.extend(Problem::count(
+        p.extend(InvalidValue::count(
             "queues.clouds",
             cloud_queue,
             1,
@@ -646,7 +651,7 @@ impl DaemonConfig {
             max_residual_excess: g.max_residual_excess.unwrap_or(dg.max_residual_excess),
         };
         if g.max_std_fraction.is_some() {
-            p.push(Problem::new(
+            p.push(InvalidValue::new(
                 "gate.max_std_fraction",
                 "is no longer read: the gate judges the predicted reconstruction error instead \
                  of each parameter's deviation (gate.max_predicted_error_mm, in mm); remove it",
@@ -678,10 +683,10 @@ impl DaemonConfig {
                 "",
             ),
         ] {
-            p.extend(Problem::range(k, v, 0.0, hi, unit));
+            p.extend(InvalidValue::range(k, v, 0.0, hi, unit));
         }
         if !(gate.bound_margin >= 0.0 && gate.bound_margin < 0.5) {
-            p.push(Problem::new(
+            p.push(InvalidValue::new(
                 "gate.bound_margin",
                 format!(
                     "{} is outside 0 to 0.5 (a fraction of the bound interval, below 0.5)",
@@ -689,7 +694,7 @@ impl DaemonConfig {
                 ),
             ));
         }
-        p.extend(Problem::count(
+        p.extend(InvalidValue::count(
             "gate.min_markers",
             gate.min_markers,
             0,
@@ -700,13 +705,13 @@ impl DaemonConfig {
             threshold_mm: raw.contact.threshold_mm.unwrap_or(dc.threshold_mm),
             min_markers: raw.contact.min_markers.unwrap_or(dc.min_markers),
         };
-        p.extend(Problem::positive(
+        p.extend(InvalidValue::positive(
             "contact.threshold_mm",
             contact.threshold_mm,
             100.0,
             "mm",
         ));
-        p.extend(Problem::count(
+        p.extend(InvalidValue::count(
             "contact.min_markers",
             contact.min_markers,
             1,
@@ -715,12 +720,12 @@ impl DaemonConfig {
         // Checked here, with or without ROS (`--no-ros` today, ROS tomorrow), so that a bad
         // value is a configuration error naming this file, exit code 2.
         for (k, reason) in raw.ros.problems() {
-            p.push(Problem::new(format!("ros.{k}"), reason));
+            p.push(InvalidValue::new(format!("ros.{k}"), reason));
         }
         if let Err(crate::ros::RosError::Config { key, reason }) =
             crate::ros::NodeNames::resolve(&raw.ros, &crate::ros::RosArgs::default())
         {
-            p.push(Problem::new(key, reason));
+            p.push(InvalidValue::new(key, reason));
         }
 
         let reference = match (&raw.startup.reference, &sensor) {
@@ -735,7 +740,7 @@ impl DaemonConfig {
                         anchor,
                     }),
                     Err(e) => {
-                        p.push(Problem::new("startup.reference", e));
+                        p.push(InvalidValue::new("startup.reference", e.to_string()));
                         None
                     }
                 }

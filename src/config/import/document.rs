@@ -4,7 +4,7 @@
 
 use super::opencv::K_NAMES;
 use super::ImportError;
-use crate::config::error::Problem;
+use crate::config::error::InvalidValue;
 use std::path::{Path, PathBuf};
 
 #[derive(Clone, Debug)]
@@ -156,7 +156,7 @@ impl Doc {
             .unwrap_or_else(|| default.to_string())
     }
 
-    pub(super) fn problems(&self, problems: Vec<Problem>) -> ImportError {
+    pub(super) fn problems(&self, problems: Vec<InvalidValue>) -> ImportError {
         ImportError::Invalid {
             file: self.file.clone(),
             problems,

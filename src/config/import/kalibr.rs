@@ -4,7 +4,7 @@
 use super::document::{Doc, Format, Node};
 use super::values::{build_camera, matrix, numbers, positive, size_pair};
 use super::ImportError;
-use crate::config::error::Problem;
+use crate::config::error::InvalidValue;
 use crate::geometry::camera::{Camera, Distortion, StereoRig};
 use crate::geometry::math::{check_rotation, Mat3, Vec3};
 use std::path::Path;
@@ -51,9 +51,9 @@ pub(super) fn kalibr_from_doc(doc: &Doc) -> Result<StereoRig, ImportError> {
     }
 }
 
-fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Camera> {
+fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<InvalidValue>) -> Option<Camera> {
     let Some((_, node)) = doc.find(&[cam]) else {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             cam,
             "missing: a stereo camchain needs cam0 (left) and cam1 (right)",
         ));
@@ -64,7 +64,7 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
         match node.get(&[name]) {
             Some((k, v)) => Some((format!("{cam}.{k}"), v)),
             None => {
-                problems.push(Problem::new(format!("{cam}.{name}"), "missing"));
+                problems.push(InvalidValue::new(format!("{cam}.{name}"), "missing"));
                 None
             }
         }
@@ -77,7 +77,7 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
     if let Some((key, m)) = &model {
         match m {
             Node::Str(s) if s == "pinhole" => {}
-            other => problems.push(Problem::new(
+            other => problems.push(InvalidValue::new(
                 key,
                 format!(
                     "{} is not supported: only `pinhole` cameras (Kalibr's pinhole-radtan or \
@@ -89,7 +89,7 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
     }
     let distortion = match dist_model {
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 format!("{cam}.distortion_model"),
                 "missing (radtan or none)",
             ));
@@ -110,7 +110,7 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
             };
             match c {
                 Some(c) if s == "radtan" && c.len() != 4 => {
-                    problems.push(Problem::new(
+                    problems.push(InvalidValue::new(
                         ckey,
                         format!(
                             "radtan needs 4 coefficients [k1, k2, r1, r2], got {}",
@@ -120,7 +120,7 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
                     None
                 }
                 Some(c) if s == "none" && c.iter().any(|x| *x != 0.0) => {
-                    problems.push(Problem::new(
+                    problems.push(InvalidValue::new(
                         ckey,
                         format!("coefficients {c:?} given with distortion_model `none` ({dkey})"),
                     ));
@@ -139,7 +139,7 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
                 Node::Str(s) => format!("`{s}`"),
                 o => o.describe(),
             };
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 format!("{cam}.{dk}"),
                 format!(
                     "{what} is not supported: only radtan (plumb_bob) or none; recalibrate with \
@@ -171,10 +171,10 @@ fn kalibr_camera(doc: &Doc, cam: &str, problems: &mut Vec<Problem>) -> Option<Ca
     build_camera(&kmat, &k_key, distortion?, size, &size_key, problems)
 }
 
-fn kalibr_extrinsics(doc: &Doc, problems: &mut Vec<Problem>) -> Option<(Mat3, Vec3)> {
+fn kalibr_extrinsics(doc: &Doc, problems: &mut Vec<InvalidValue>) -> Option<(Mat3, Vec3)> {
     let (_, cam1) = doc.find(&["cam1"])?;
     let Some((k, n)) = cam1.get(&["T_cn_cnm1"]) else {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             "cam1.T_cn_cnm1",
             "missing: the cam0-to-cam1 transformation",
         ));
@@ -190,7 +190,7 @@ fn kalibr_extrinsics(doc: &Doc, problems: &mut Vec<Problem>) -> Option<(Mat3, Ve
     };
     let last = [m[12], m[13], m[14], m[15]];
     if last != [0.0, 0.0, 0.0, 1.0] {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             &key,
             format!("the last row must be [0, 0, 0, 1], got {last:?}"),
         ));
@@ -198,13 +198,13 @@ fn kalibr_extrinsics(doc: &Doc, problems: &mut Vec<Problem>) -> Option<(Mat3, Ve
     }
     let r = Mat3::from_fn(|i, j| m[4 * i + j]);
     if let Err(e) = check_rotation(&r) {
-        problems.push(Problem::new(&key, e));
+        problems.push(InvalidValue::new(&key, e));
         return None;
     }
     // X1 = R X0 + t (metres)  =>  X0 = R^T X1 - R^T t, in mm.
     let t = Vec3::new(m[3], m[7], m[11]) * 1000.0;
     if !positive(t.norm()) {
-        problems.push(Problem::new(&key, "the stereo baseline is zero"));
+        problems.push(InvalidValue::new(&key, "the stereo baseline is zero"));
         return None;
     }
     Some((r.transpose(), -(r.transpose() * t)))

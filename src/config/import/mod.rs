@@ -44,7 +44,7 @@ pub use opencv::load_opencv;
 pub use ros::load_ros_pair;
 pub use write::{opencv_stereo_yaml, ros_camera_info_yaml};
 
-use super::error::Problem;
+use super::error::InvalidValue;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
@@ -70,7 +70,7 @@ pub enum ImportError {
     #[error("{}", ProblemList(file, problems))]
     Invalid {
         file: PathBuf,
-        problems: Vec<Problem>,
+        problems: Vec<InvalidValue>,
     },
     /// A problem that belongs to no single key.
     #[error("{}: {reason}", file.display())]
@@ -100,7 +100,7 @@ impl ImportError {
     fn invalid(file: &Path, key: impl Into<String>, reason: impl Into<String>) -> Self {
         ImportError::Invalid {
             file: file.to_path_buf(),
-            problems: vec![Problem::new(key, reason)],
+            problems: vec![InvalidValue::new(key, reason)],
         }
     }
 
@@ -123,7 +123,7 @@ impl fmt::Display for KeyPrefix<'_> {
     }
 }
 
-struct ProblemList<'a>(&'a PathBuf, &'a [Problem]);
+struct ProblemList<'a>(&'a PathBuf, &'a [InvalidValue]);
 
 impl fmt::Display for ProblemList<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {

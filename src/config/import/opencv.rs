@@ -4,7 +4,7 @@
 use super::document::{Doc, Format};
 use super::values::{build_camera, dimension, mat3, matrix, numbers, plumb_bob, size_pair};
 use super::ImportError;
-use crate::config::error::Problem;
+use crate::config::error::InvalidValue;
 use crate::geometry::camera::{Camera, StereoRig};
 use crate::geometry::math::{check_rotation, Mat3, Rot3, Vec3};
 use std::path::Path;
@@ -105,7 +105,7 @@ pub(super) fn opencv_from_doc(
 fn opencv_image_size(
     doc: &Doc,
     given: Option<(u32, u32)>,
-    problems: &mut Vec<Problem>,
+    problems: &mut Vec<InvalidValue>,
 ) -> Option<(u32, u32)> {
     let mut from_file = None;
     if let Some((k, n)) = doc.find(&["imageSize", "image_size"]) {
@@ -132,7 +132,7 @@ fn opencv_image_size(
     }
     match (from_file, given) {
         (Some((k, s)), Some(g)) if s != g => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 k,
                 format!(
                     "the file's image size {} x {} disagrees with width = {}, height = {} in the \
@@ -145,7 +145,7 @@ fn opencv_image_size(
         (Some((_, s)), _) => Some(s),
         (None, Some(g)) => Some(g),
         (None, None) => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "imageSize",
                 "missing: the file does not store the image size; give `width` and `height` in \
                  the [cameras] table",
@@ -169,7 +169,7 @@ fn opencv_camera(
     doc: &Doc,
     i: u8,
     size: Option<(u32, u32)>,
-    problems: &mut Vec<Problem>,
+    problems: &mut Vec<InvalidValue>,
 ) -> Option<Camera> {
     let (k_names, d_names) = (K_NAMES[usize::from(i - 1)], D_NAMES[usize::from(i - 1)]);
     let k = match doc.find(&k_names) {
@@ -181,7 +181,7 @@ fn opencv_camera(
             }
         },
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 k_names[0],
                 format!(
                     "missing: the camera {i} matrix (also looked for {})",
@@ -195,7 +195,7 @@ fn opencv_camera(
         Some((key, n)) => match numbers(n, key).and_then(|a| {
             // cv::FileStorage always writes a consistent shape (unlike ROS camera_calibration).
             match a.shape {
-                Some((r, c)) if r * c != a.data.len() => Err(Problem::new(
+                Some((r, c)) if r * c != a.data.len() => Err(InvalidValue::new(
                     key,
                     format!(
                         "rows {r} x cols {c} do not match its {} numbers",
@@ -218,7 +218,7 @@ fn opencv_camera(
             }
         },
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 d_names[0],
                 format!(
                     "missing: the camera {i} distortion coefficients (also looked for {})",
@@ -241,13 +241,13 @@ fn opencv_camera(
 pub(super) fn opencv_extrinsics(
     doc: &Doc,
     unit_scale: f64,
-    problems: &mut Vec<Problem>,
+    problems: &mut Vec<InvalidValue>,
 ) -> Option<(Mat3, Vec3)> {
     let before = problems.len();
     let hint = " (OpenCV's stereo_calib sample writes R and T to a separate extrinsics.yml)";
     let r = match doc.find(&["R", "rotation"]) {
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "R",
                 format!("missing: the rotation from camera 1 to camera 2{hint}"),
             ));
@@ -264,7 +264,7 @@ pub(super) fn opencv_extrinsics(
                 Ok(m) => match check_rotation(&m) {
                     Ok(()) => Some(m),
                     Err(e) => {
-                        problems.push(Problem::new(key, e));
+                        problems.push(InvalidValue::new(key, e));
                         None
                     }
                 },
@@ -277,7 +277,7 @@ pub(super) fn opencv_extrinsics(
     };
     let t = match doc.find(&["T", "translation"]) {
         None => {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 "T",
                 format!("missing: the translation from camera 1 to camera 2{hint}"),
             ));
@@ -289,7 +289,7 @@ pub(super) fn opencv_extrinsics(
                 if t.norm() > 0.0 {
                     Some(t)
                 } else {
-                    problems.push(Problem::new(key, "the stereo baseline is zero"));
+                    problems.push(InvalidValue::new(key, "the stereo baseline is zero"));
                     None
                 }
             }

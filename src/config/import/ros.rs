@@ -5,7 +5,7 @@ use super::document::{Doc, Format, Node};
 use super::opencv::opencv_extrinsics;
 use super::values::{build_camera, dimension, mat3, matrix, numbers, plumb_bob, positive};
 use super::ImportError;
-use crate::config::error::Problem;
+use crate::config::error::InvalidValue;
 use crate::geometry::camera::{Camera, StereoRig};
 use crate::geometry::math::{check_rotation, Mat3, Real, Vec3};
 use std::path::{Path, PathBuf};
@@ -89,7 +89,7 @@ impl RosInfo {
         let mut req = |names: &[&str], what: &str| match doc.find(names) {
             Some((k, n)) => Some((k.to_string(), n)),
             None => {
-                problems.push(Problem::new(names[0], format!("missing: {what}")));
+                problems.push(InvalidValue::new(names[0], format!("missing: {what}")));
                 None
             }
         };
@@ -118,7 +118,7 @@ impl RosInfo {
                     Node::Str(s) => format!("`{s}`"),
                     o => o.describe(),
                 };
-                problems.push(Problem::new(
+                problems.push(InvalidValue::new(
                     key,
                     format!(
                         "{what} is not supported: only plumb_bob (or rational_polynomial with \
@@ -158,7 +158,7 @@ impl RosInfo {
                     match nearest_rotation(&m) {
                         Ok(r) => Some((r, identity)),
                         Err(e) => {
-                            problems.push(Problem::new(key, e));
+                            problems.push(InvalidValue::new(key, e));
                             None
                         }
                     }
@@ -176,7 +176,7 @@ impl RosInfo {
                     Some(v)
                 }
                 Ok(v) => {
-                    problems.push(Problem::new(
+                    problems.push(InvalidValue::new(
                         key,
                         format!(
                             "not a rectified projection [fx' 0 cx' Tx; 0 fy' cy' Ty; 0 0 1 0]: \

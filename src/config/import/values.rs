@@ -3,7 +3,7 @@
 //! coefficients, and the validated camera built from them.
 
 use super::document::Node;
-use crate::config::error::Problem;
+use crate::config::error::InvalidValue;
 use crate::geometry::camera::{Camera, Distortion};
 use crate::geometry::math::{Mat3, Real};
 
@@ -16,10 +16,13 @@ pub(super) struct Array {
     pub(super) data_key: String,
 }
 
-pub(super) fn number(n: &Node, key: &str) -> Result<f64, Problem> {
+pub(super) fn number(n: &Node, key: &str) -> Result<f64, InvalidValue> {
     match n {
         Node::Num(x) if x.is_finite() => Ok(*x),
-        Node::Num(x) => Err(Problem::new(key, format!("{x} is not a finite number"))),
+        Node::Num(x) => Err(InvalidValue::new(
+            key,
+            format!("{x} is not a finite number"),
+        )),
         // cv::FileStorage writes `.Nan` / `.Inf`, which YAML 1.2 reads as strings.
         Node::Str(s)
             if matches!(
@@ -27,19 +30,22 @@ pub(super) fn number(n: &Node, key: &str) -> Result<f64, Problem> {
                 ".nan" | ".inf" | "-.inf" | "+.inf"
             ) =>
         {
-            Err(Problem::new(key, format!("{s} is not a finite number")))
+            Err(InvalidValue::new(
+                key,
+                format!("{s} is not a finite number"),
+            ))
         }
-        other => Err(Problem::new(
+        other => Err(InvalidValue::new(
             key,
             format!("expected a number, found {}", other.describe()),
         )),
     }
 }
 
-pub(super) fn count(n: &Node, key: &str) -> Result<usize, Problem> {
+pub(super) fn count(n: &Node, key: &str) -> Result<usize, InvalidValue> {
     match n {
         Node::Num(x) if *x >= 0.0 && x.fract() == 0.0 && *x < 1e9 => Ok(*x as usize),
-        other => Err(Problem::new(
+        other => Err(InvalidValue::new(
             key,
             format!(
                 "expected a non-negative whole number, found {}",
@@ -49,18 +55,18 @@ pub(super) fn count(n: &Node, key: &str) -> Result<usize, Problem> {
     }
 }
 
-pub(super) fn numbers(node: &Node, key: &str) -> Result<Array, Problem> {
+pub(super) fn numbers(node: &Node, key: &str) -> Result<Array, InvalidValue> {
     match node {
         Node::Map(_) => {
             let Some((dk, data)) = node.get(&["data"]) else {
-                return Err(Problem::new(
+                return Err(InvalidValue::new(
                     format!("{key}.data"),
                     "missing: expected a matrix with rows, cols and data, or a list of numbers",
                 ));
             };
             let data_key = format!("{key}.{dk}");
             let inner = numbers(data, &data_key)?;
-            let dim = |name: &str| -> Result<Option<usize>, Problem> {
+            let dim = |name: &str| -> Result<Option<usize>, InvalidValue> {
                 node.get(&[name])
                     .map(|(k, v)| count(v, &format!("{key}.{k}")))
                     .transpose()
@@ -95,7 +101,7 @@ pub(super) fn numbers(node: &Node, key: &str) -> Result<Array, Problem> {
             for (r, row) in items.iter().enumerate() {
                 let Node::Seq(row) = row else { continue };
                 if *cols.get_or_insert(row.len()) != row.len() {
-                    return Err(Problem::new(
+                    return Err(InvalidValue::new(
                         format!("{key}[{r}]"),
                         format!(
                             "rows of different lengths ({} and {})",
@@ -126,7 +132,7 @@ pub(super) fn numbers(node: &Node, key: &str) -> Result<Array, Problem> {
                 data_key: key.to_string(),
             })
         }
-        other => Err(Problem::new(
+        other => Err(InvalidValue::new(
             key,
             format!(
                 "expected a matrix (rows, cols, data) or a list of numbers, found {}",
@@ -142,11 +148,11 @@ pub(super) fn matrix(
     key: &str,
     rows: usize,
     cols: usize,
-) -> Result<Vec<f64>, Problem> {
+) -> Result<Vec<f64>, InvalidValue> {
     let a = numbers(node, key)?;
     let n = rows * cols;
     if a.data.len() != n {
-        return Err(Problem::new(
+        return Err(InvalidValue::new(
             &a.data_key,
             format!("expected {n} numbers, got {}", a.data.len()),
         ));
@@ -154,13 +160,13 @@ pub(super) fn matrix(
     if let Some((r, c)) = a.shape {
         let vector = (rows == 1 || cols == 1) && (r == 1 || c == 1);
         if r * c != n {
-            return Err(Problem::new(
+            return Err(InvalidValue::new(
                 key,
                 format!("rows {r} x cols {c} do not match its {n} numbers"),
             ));
         }
         if (r, c) != (rows, cols) && !vector {
-            return Err(Problem::new(
+            return Err(InvalidValue::new(
                 key,
                 format!("expected a {rows} x {cols} matrix, got {r} x {c}"),
             ));
@@ -173,10 +179,10 @@ pub(super) fn mat3(d: &[f64]) -> Mat3 {
     Mat3::from_fn(|i, j| d[3 * i + j])
 }
 
-pub(super) fn dimension(n: &Node, key: &str) -> Result<u32, Problem> {
+pub(super) fn dimension(n: &Node, key: &str) -> Result<u32, InvalidValue> {
     match n {
         Node::Num(x) if *x >= 1.0 && x.fract() == 0.0 && *x <= u32::MAX as f64 => Ok(*x as u32),
-        other => Err(Problem::new(
+        other => Err(InvalidValue::new(
             key,
             format!(
                 "expected a positive whole number of pixels, found {}",
@@ -187,7 +193,7 @@ pub(super) fn dimension(n: &Node, key: &str) -> Result<u32, Problem> {
 }
 
 /// `[width, height]` or `{width, height}`.
-pub(super) fn size_pair(key: &str, n: &Node) -> Result<(u32, u32), Problem> {
+pub(super) fn size_pair(key: &str, n: &Node) -> Result<(u32, u32), InvalidValue> {
     match n {
         Node::Seq(v) if v.len() == 2 => Ok((
             dimension(&v[0], &format!("{key}[0]"))?,
@@ -196,16 +202,16 @@ pub(super) fn size_pair(key: &str, n: &Node) -> Result<(u32, u32), Problem> {
         Node::Map(_) => {
             let w = n
                 .get(&["width", "w"])
-                .ok_or_else(|| Problem::new(format!("{key}.width"), "missing"))?;
+                .ok_or_else(|| InvalidValue::new(format!("{key}.width"), "missing"))?;
             let h = n
                 .get(&["height", "h"])
-                .ok_or_else(|| Problem::new(format!("{key}.height"), "missing"))?;
+                .ok_or_else(|| InvalidValue::new(format!("{key}.height"), "missing"))?;
             Ok((
                 dimension(w.1, &format!("{key}.{}", w.0))?,
                 dimension(h.1, &format!("{key}.{}", h.0))?,
             ))
         }
-        other => Err(Problem::new(
+        other => Err(InvalidValue::new(
             key,
             format!("expected [width, height], found {}", other.describe()),
         )),
@@ -219,12 +225,12 @@ pub(super) fn build_camera(
     distortion: Distortion,
     (width, height): (u32, u32),
     size_key: &str,
-    problems: &mut Vec<Problem>,
+    problems: &mut Vec<InvalidValue>,
 ) -> Option<Camera> {
     let before = problems.len();
     let (fx, skew, cx, fy, cy) = (k[0], k[1], k[2], k[4], k[5]);
     if k[3] != 0.0 || k[6] != 0.0 || k[7] != 0.0 || (k[8] - 1.0).abs() > 1e-12 {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             k_key,
             format!(
                 "not a camera matrix [fx 0 cx; 0 fy cy; 0 0 1]: got [{}, {}, {}; {}, {}, {}; {}, {}, {}]",
@@ -234,20 +240,20 @@ pub(super) fn build_camera(
     }
     for (name, f) in [("fx", fx), ("fy", fy)] {
         if !positive(f) {
-            problems.push(Problem::new(
+            problems.push(InvalidValue::new(
                 k_key,
                 format!("focal length {name} = {f} must be positive"),
             ));
         }
     }
     if skew.abs() > 1e-9 * fx.abs().max(1.0) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             k_key,
             format!("skew K[0][1] = {skew} is not supported (cameras have square pixel axes)"),
         ));
     }
     if !(0.0..=width as Real).contains(&cx) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             k_key,
             format!(
                 "principal point cx = {cx} is outside the image width {width} (is `{size_key}` right?)"
@@ -255,7 +261,7 @@ pub(super) fn build_camera(
         ));
     }
     if !(0.0..=height as Real).contains(&cy) {
-        problems.push(Problem::new(
+        problems.push(InvalidValue::new(
             k_key,
             format!(
                 "principal point cy = {cy} is outside the image height {height} (is `{size_key}` right?)"
@@ -281,7 +287,7 @@ pub(super) fn plumb_bob(
     key: &str,
     lengths: &[usize],
     fix: &str,
-) -> Result<Distortion, Problem> {
+) -> Result<Distortion, InvalidValue> {
     if !lengths.contains(&d.len()) {
         let mut list = lengths.iter().map(|n| n.to_string()).collect::<Vec<_>>();
         let last = list.pop().unwrap_or_default();
@@ -290,7 +296,7 @@ pub(super) fn plumb_bob(
         } else {
             format!("{} or {last}", list.join(", "))
         };
-        return Err(Problem::new(
+        return Err(InvalidValue::new(
             key,
             format!(
                 "expected {list} coefficients (k1, k2, p1, p2[, k3[, k4, ...]]), got {}",
@@ -300,7 +306,7 @@ pub(super) fn plumb_bob(
     }
     if let Some((i, v)) = d.iter().enumerate().skip(5).find(|(_, v)| **v != 0.0) {
         let name = EXTRA_COEFFS.get(i - 5).copied().unwrap_or("?");
-        return Err(Problem::new(
+        return Err(InvalidValue::new(
             key,
             format!(
                 "coefficient {name} = {v} is not zero: only k1, k2, p1, p2, k3 are supported \
