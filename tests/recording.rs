@@ -3,8 +3,8 @@
 
 use gelstereo::geometry::{Vec2, Vec3};
 use gelstereo::recording::{
-    frame_path, truth_path, FrameTruth, GrayImage, ImageSize, Layout, MarkerTruth, Recording,
-    RecordingError, RecordingHeader, RecordingWriter,
+    frame_path, stamp_time, truth_path, FrameTruth, GrayImage, ImageSize, Layout, MarkerTruth,
+    Recording, RecordingError, RecordingHeader, RecordingWriter,
 };
 use gelstereo::sensor::Values;
 use std::path::{Path, PathBuf};
@@ -75,8 +75,9 @@ fn written_recordings_read_back_in_both_layouts() {
         assert_eq!(rec.true_values().unwrap().get("mu1").unwrap(), 1.47);
         for i in 0..3 {
             let f = rec.frame(i).unwrap();
-            assert_eq!(f.index, i);
-            assert!((f.stamp_s - i as f64 / 30.0).abs() < 1e-12);
+            assert_eq!(f.seq, i as u64);
+            assert!((rec.stamp(i).unwrap() - i as f64 / 30.0).abs() < 1e-12);
+            assert_eq!(f.stamp, Some(stamp_time(i as f64 / 30.0)));
             assert_eq!(f.left, image(i as u8));
             assert_eq!(f.right, image(i as u8 + 100));
         }
@@ -286,7 +287,8 @@ fn simulate_writes_a_recording_every_reader_can_open() {
     assert!(t.markers.len() > 100);
     let f = rec.frame(2).unwrap();
     assert_eq!(f.left.dimensions(), (640, 480));
-    assert!((f.stamp_s - 2.0 / 30.0).abs() < 1e-12);
+    assert!((rec.stamp(2).unwrap() - 2.0 / 30.0).abs() < 1e-12);
+    assert_eq!(f.stamp, Some(stamp_time(2.0 / 30.0)));
 
     // Again: refused without --force, same bytes with it.
     let first = std::fs::read(frame_path(&dir, 2, None)).unwrap();

@@ -83,6 +83,7 @@ use crate::sensor::Values;
 use image::ImageEncoder;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
 
 pub use image::GrayImage;
 
@@ -217,13 +218,54 @@ pub struct FrameTruth {
     pub board_pose: Option<PoseTruth>,
 }
 
-/// One stereo frame.
+/// One stereo frame: what [`Recording::frame`] gives the recording tools and what the daemon's
+/// sources hand through its pipeline (`source` re-exports it), so a frame keeps one shape from
+/// the file or camera to the published cloud. The images are the frame's own, moved from stage
+/// to stage, never copied.
 #[derive(Clone, Debug, PartialEq)]
-pub struct StereoFrame {
-    pub index: usize,
-    pub stamp_s: Real,
+pub struct Frame {
+    /// Position in the stream, from 0: a recording's frame index. A replayed recording numbers
+    /// frames by their index (plus the recording's length per completed loop), skipped frames
+    /// included, so `seq % len` is the frame's index in the recording.
+    pub seq: u64,
+    /// When the frame was captured (read, rendered): what latency is measured from, and the
+    /// stamp of every downstream message unless `stamp` gives another.
+    pub capture: SystemTime,
+    /// The frame's own time stamp when it has one that is not the capture time: a recording's
+    /// ([`stamp_time`] of the manifest's `stamp_s`).
+    pub stamp: Option<SystemTime>,
     pub left: GrayImage,
     pub right: GrayImage,
+}
+
+/// A manifest time stamp (seconds from the start of the recording) as a time from the Unix
+/// epoch, as recorded frames are stamped (a stamp before the start is the start).
+pub fn stamp_time(stamp_s: Real) -> SystemTime {
+    SystemTime::UNIX_EPOCH + Duration::from_secs_f64(stamp_s.max(0.0))
+}
+
+/// One image file of a frame as read, not yet decoded ([`FrameFile::decode`]); its frame index
+/// and path name it in errors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameFile {
+    pub index: usize,
+    pub file: PathBuf,
+    pub bytes: Vec<u8>,
+}
+
+impl FrameFile {
+    /// The file's PNG as 8-bit grey of `width` x `height` ([`decode_gray`]).
+    pub fn decode(&self, width: u32, height: u32) -> Result<GrayImage, RecordingError> {
+        decode_gray(self.index, &self.file, &self.bytes, width, height)
+    }
+}
+
+/// The image files of one frame, as the recording's layout stores them.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameFiles {
+    Pair(FrameFile, FrameFile),
+    /// One file twice as wide as a camera image, the left camera in its left half.
+    SideBySide(FrameFile),
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -484,28 +526,55 @@ impl Recording {
         }
     }
 
-    /// Reads and decodes a frame.
-    pub fn frame(&self, index: usize) -> Result<StereoFrame, RecordingError> {
-        let entry = *self.entry(index)?;
+    /// Reads frame `index`'s image files without decoding them: the one reader of frames, which
+    /// [`frame`](Self::frame) decodes and a replay hands to the daemon's decode stage. Each file
+    /// is capped at what a PNG of its size needs ([`read_frame_file`]).
+    pub fn read_files(&self, index: usize) -> Result<FrameFiles, RecordingError> {
+        self.entry(index)?;
+        Ok(match self.manifest.layout {
+            Layout::Pair => FrameFiles::Pair(
+                self.read_file(index, Some("left"))?,
+                self.read_file(index, Some("right"))?,
+            ),
+            Layout::SideBySide => FrameFiles::SideBySide(self.read_file(index, None)?),
+        })
+    }
+
+    /// One image file of a frame (`side` as in [`frame_path`]), read.
+    fn read_file(&self, index: usize, side: Option<&str>) -> Result<FrameFile, RecordingError> {
+        let ImageSize { width, height } = self.manifest.image;
+        let width = if side.is_some() { width } else { 2 * width };
+        let file = frame_path(&self.dir, index, side);
+        let bytes = read_frame_file(index, &file, width, height)?;
+        Ok(FrameFile { index, file, bytes })
+    }
+
+    /// Reads and decodes a frame: `seq` is its index, `capture` now, `stamp` the recorded one.
+    pub fn frame(&self, index: usize) -> Result<Frame, RecordingError> {
+        let stamp = stamp_time(self.entry(index)?.stamp_s);
+        let capture = SystemTime::now();
         let ImageSize { width, height } = self.manifest.image;
         let (left, right) = match self.manifest.layout {
+            // Each image read and decoded in turn, so a bad left image is the error even when
+            // the right one is bad too.
             Layout::Pair => {
-                let files = self.frame_files(index);
-                let l = read_frame_png(index, &files[0], width, height)?;
-                let r = read_frame_png(index, &files[1], width, height)?;
+                let l = self.read_file(index, Some("left"))?.decode(width, height)?;
+                let r = self
+                    .read_file(index, Some("right"))?
+                    .decode(width, height)?;
                 (l, r)
             }
             Layout::SideBySide => {
-                let file = frame_path(&self.dir, index, None);
-                let img = read_frame_png(index, &file, 2 * width, height)?;
+                let img = self.read_file(index, None)?.decode(2 * width, height)?;
                 let (mut l, mut r) = (GrayImage::new(width, height), GrayImage::new(width, height));
                 split_side_by_side(&img, &mut l, &mut r);
                 (l, r)
             }
         };
-        Ok(StereoFrame {
-            index,
-            stamp_s: entry.stamp_s,
+        Ok(Frame {
+            seq: index as u64,
+            capture,
+            stamp: Some(stamp),
             left,
             right,
         })

@@ -173,10 +173,7 @@ impl Encoded {
     pub fn decode(self, width: u32, height: u32) -> Result<GrayImage, String> {
         match self {
             Encoded::Gray(g) => Ok(g),
-            Encoded::Png { bytes, index, file } => {
-                crate::recording::decode_gray(index, &file, &bytes, width, height)
-                    .map_err(|e| e.to_string())
-            }
+            Encoded::Png(file) => file.decode(width, height).map_err(|e| e.to_string()),
             Encoded::Jpeg { bytes, camera } => {
                 let mut g = GrayImage::new(0, 0);
                 gray_from_jpeg(&bytes, width, height, &mut g)

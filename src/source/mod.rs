@@ -28,9 +28,12 @@ pub mod sim;
 #[cfg(feature = "v4l2")]
 pub mod v4l2;
 
-use crate::recording::GrayImage;
+/// The one frame type, from the recording format: sources stamp it at capture
+/// ([`Frame::capture`]) and number it ([`Frame::seq`]).
+pub use crate::recording::Frame;
+
+use crate::recording::{FrameFile, GrayImage};
 use convert::PixelFormat;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::time::{Duration, SystemTime};
 
@@ -67,34 +70,13 @@ impl TimestampOffset for AtomicI64 {
     }
 }
 
-/// One stereo frame.
-#[derive(Clone, Debug)]
-pub struct Frame {
-    /// Position in the source's stream, from 0. A replayed recording numbers frames by their
-    /// index (plus the recording's length per completed loop), skipped frames included, so
-    /// `seq % len` is the frame's index in the recording.
-    pub seq: u64,
-    /// When the frame was captured (read, rendered): what latency is measured from, and the
-    /// stamp of every downstream message unless `stamp` gives another.
-    pub capture: SystemTime,
-    /// The source's own time stamp for the messages, when it has one that is not the capture
-    /// time (a replay's recorded stamps).
-    pub stamp: Option<SystemTime>,
-    pub left: GrayImage,
-    pub right: GrayImage,
-}
-
 /// One camera image as a source read it.
 #[derive(Debug)]
 pub enum Encoded {
     /// Already grey (rendered, or a GREY or YUYV buffer converted while the camera held it).
     Gray(GrayImage),
-    /// A recording's PNG file; its frame index and path name it in errors.
-    Png {
-        bytes: Vec<u8>,
-        index: usize,
-        file: PathBuf,
-    },
+    /// A recording's PNG file, as [`crate::recording::Recording::read_files`] read it.
+    Png(FrameFile),
     /// One MJPEG buffer of the named camera.
     Jpeg { bytes: Vec<u8>, camera: String },
 }

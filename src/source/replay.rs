@@ -1,10 +1,11 @@
 //! Replay of a recording directory ([`crate::recording`]) as a live source: in real time (the
-//! manifest's time stamps), as fast as possible, or looped. The frame files are read here and
-//! decoded by the pipeline's decode stage; a frame that cannot be read or decoded (missing,
+//! manifest's time stamps), as fast as possible, or looped: pacing, loops and stamps on top of
+//! the recording's one frame reader ([`Recording::read_files`]), whose files the pipeline's
+//! decode stage decodes; a frame that cannot be read or decoded (missing,
 //! truncated, corrupt, wrong size) is skipped with its reason, not fatal.
 
 use super::{sleep_until, Encoded, EncodedFrame, Images, Next, Source, SourceError};
-use crate::recording::{frame_path, read_frame_file, Layout, Recording, RecordingError};
+use crate::recording::{stamp_time, FrameFiles, Recording, RecordingError};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -175,30 +176,14 @@ impl Source for ReplaySource {
                 return Ok(Next::End);
             }
         }
-        // The files are read here (capped at what a PNG of their size needs) and decoded by
-        // the pipeline's decode stage.
-        let size = self.rec.image_size();
-        let read = |file: PathBuf, width: u32| {
-            let bytes = read_frame_file(i, &file, width, size.height)?;
-            Ok(Encoded::Png {
-                bytes,
-                index: i,
-                file,
-            })
-        };
-        let images = match self.rec.layout() {
-            Layout::Pair => {
-                let file = |side| frame_path(&self.dir, i, Some(side));
-                read(file("left"), size.width)
-                    .and_then(|l| Ok(Images::Pair(l, read(file("right"), size.width)?)))
-            }
-            Layout::SideBySide => {
-                read(frame_path(&self.dir, i, None), 2 * size.width).map(Images::SideBySide)
-            }
-        };
+        // The files are read here and decoded by the pipeline's decode stage.
+        let images = self.rec.read_files(i).map(|files| match files {
+            FrameFiles::Pair(l, r) => Images::Pair(Encoded::Png(l), Encoded::Png(r)),
+            FrameFiles::SideBySide(both) => Images::SideBySide(Encoded::Png(both)),
+        });
         let stamp = (self.stamps == Stamps::Recorded).then(|| {
             let t = self.rec.stamp(i).unwrap_or(0.0) + self.loops as f64 * self.pass_seconds();
-            SystemTime::UNIX_EPOCH + Duration::from_secs_f64(t.max(0.0))
+            stamp_time(t)
         });
         match images {
             Ok(images) => Ok(Next::Encoded(EncodedFrame {
