@@ -46,6 +46,7 @@ pub mod tunables;
 mod worker;
 
 use crate::recording::GrayImage;
+use crate::source::convert::DecodeError;
 use crate::source::{Backoff, Encoded, EncodedFrame, Frame, Next, Source};
 use config::{DaemonConfig, SourceConfig};
 use output::{CalibrationStatus, Command, Health, Level, MarkerCloud, Output};
@@ -379,7 +380,7 @@ fn decode_loop(
     input: &DropQueue<EncodedFrame>,
     output: &DropQueue<Frame>,
     (w, h): (u32, u32),
-    right: &helper::Helper<Encoded, Result<GrayImage, String>>,
+    right: &helper::Helper<Encoded, Result<GrayImage, DecodeError>>,
     sh: &Shared,
 ) {
     let (_close_in, _close_out) = (input.closer(), output.closer());

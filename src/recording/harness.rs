@@ -172,21 +172,30 @@ fn design_of(sensor: &str) -> Option<&'static str> {
     }
 }
 
-fn num(design: &BTreeMap<String, serde_json::Value>, key: &str) -> Result<Real, String> {
+/// A value of the harness's `design` table that is missing or not what it must be.
+#[derive(Debug, thiserror::Error)]
+enum DesignValue {
+    #[error("`design.{0}` is missing or not a finite number")]
+    Number(String),
+    #[error("`design.{0}` is missing or not three finite numbers")]
+    Vector(String),
+}
+
+fn num(design: &BTreeMap<String, serde_json::Value>, key: &str) -> Result<Real, DesignValue> {
     design
         .get(key)
         .and_then(serde_json::Value::as_f64)
         .filter(|x| x.is_finite())
-        .ok_or_else(|| format!("`design.{key}` is missing or not a finite number"))
+        .ok_or_else(|| DesignValue::Number(key.to_string()))
 }
 
-fn vec3(design: &BTreeMap<String, serde_json::Value>, key: &str) -> Result<Vec3, String> {
+fn vec3(design: &BTreeMap<String, serde_json::Value>, key: &str) -> Result<Vec3, DesignValue> {
     let v: Option<[Real; 3]> = design
         .get(key)
         .and_then(|v| serde_json::from_value(v.clone()).ok());
     v.filter(|a| a.iter().all(|x| x.is_finite()))
         .map(Vec3::from)
-        .ok_or_else(|| format!("`design.{key}` is missing or not three finite numbers"))
+        .ok_or_else(|| DesignValue::Vector(key.to_string()))
 }
 
 /// `z` axis `zdir`, `x` axis the camera's x projected (the harness's `rotation_from_z_axis`, which
@@ -283,7 +292,7 @@ fn config_toml(s: &Scene, path: &Path) -> Result<String, HarnessError> {
     // Surfaces, contact and the layout in {S}.
     let (frame, surfaces, contact, layout): (&str, String, String, Vec<Vec3>) = match design {
         "tip" | "palm2" => {
-            let tp = num(d, "plate_thickness").map_err(&bad)?;
+            let tp = num(d, "plate_thickness").map_err(|e| bad(e.to_string()))?;
             let (zx, zy, dxy) = (
                 values.get("z_x").expect("z_x"),
                 values.get("z_y").expect("z_y"),
@@ -299,14 +308,14 @@ fn config_toml(s: &Scene, path: &Path) -> Result<String, HarnessError> {
             // The origin of the harness's sensor frame in ours: on the contact (Tip) or apex
             // (Palm2.0) plane, between the views, at the nominal values.
             let (top, contact) = if design == "tip" {
-                let tg = num(d, "gel_thickness").map_err(&bad)?;
+                let tg = num(d, "gel_thickness").map_err(|e| bad(e.to_string()))?;
                 let top = tp + tg;
                 (
                     top,
                     format!("shape = {{ type = \"plane\", offset = {top:?} }}"),
                 )
             } else {
-                let tg = num(d, "gel_thickness_at_apex").map_err(&bad)?;
+                let tg = num(d, "gel_thickness_at_apex").map_err(|e| bad(e.to_string()))?;
                 (tp + tg, String::new())
             };
             let origin_c = between_the_views(&n, dxy + top, &r, &t);
@@ -315,7 +324,7 @@ fn config_toml(s: &Scene, path: &Path) -> Result<String, HarnessError> {
             let contact = if design == "tip" {
                 contact
             } else {
-                let rc = num(d, "cap_radius").map_err(&bad)?;
+                let rc = num(d, "cap_radius").map_err(|e| bad(e.to_string()))?;
                 let c = Vec3::new(origin.x, origin.y, top - rc);
                 format!(
                     "shape = {{ type = \"sphere\", radius = {rc:?}, center = {}, hemisphere = true }}",
@@ -326,7 +335,7 @@ fn config_toml(s: &Scene, path: &Path) -> Result<String, HarnessError> {
             ("plane", surfaces, contact, layout)
         }
         "palm1" => {
-            let axis = vec3(d, "dome_axis_left").map_err(&bad)?;
+            let axis = vec3(d, "dome_axis_left").map_err(|e| bad(e.to_string()))?;
             let rd = frame_from_z(&axis);
             let a = rd.column(2).into_owned();
             let clip = format!("clips = [{{ normal = {}, offset = 0.0 }}]", fmt3(&(-a)));
@@ -336,21 +345,21 @@ fn config_toml(s: &Scene, path: &Path) -> Result<String, HarnessError> {
                 ("r2", "acrylic shell inner face", "mu2"),
                 ("r3", "acrylic shell outer face / gel", "mu1"),
             ] {
-                let radius = num(d, key).map_err(&bad)?;
+                let radius = num(d, key).map_err(|e| bad(e.to_string()))?;
                 surfaces += &format!(
                     "[[refraction.surfaces]]\nname = \"{name}\"\n\
                      shape = {{ type = \"sphere\", radius = {radius:?}, {clip} }}\nmedium = \"{medium}\"\n\n"
                 );
             }
-            let rc = num(d, "r_contact").map_err(&bad)?;
+            let rc = num(d, "r_contact").map_err(|e| bad(e.to_string()))?;
             let contact = format!("shape = {{ type = \"sphere\", radius = {rc:?}, {clip} }}");
             let layout = q.iter().map(|p| rd * p).collect();
             ("origin", surfaces, contact, layout)
         }
         _ => {
-            let e1 = vec3(d, "inner_semi_axes").map_err(&bad)?;
-            let e2 = vec3(d, "shell_outer_semi_axes").map_err(&bad)?;
-            let e3 = vec3(d, "contact_semi_axes").map_err(&bad)?;
+            let e1 = vec3(d, "inner_semi_axes").map_err(|e| bad(e.to_string()))?;
+            let e2 = vec3(d, "shell_outer_semi_axes").map_err(|e| bad(e.to_string()))?;
+            let e3 = vec3(d, "contact_semi_axes").map_err(|e| bad(e.to_string()))?;
             let surfaces = format!(
                 "[[refraction.surfaces]]\nname = \"shell inner face\"\n\
                  shape = {{ type = \"ellipsoid\", semi_axes = {}, hemisphere = true }}\nmedium = \"mu1\"\n\n\

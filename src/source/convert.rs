@@ -79,6 +79,21 @@ pub enum ConvertError {
     },
 }
 
+/// Why an image of a frame could not be decoded, naming it.
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    /// A recording's PNG file (the error names the frame and the file).
+    #[error("{0}")]
+    Png(#[source] crate::recording::RecordingError),
+    /// A camera's MJPEG buffer.
+    #[error("{camera}: {source}")]
+    Jpeg {
+        camera: String,
+        #[source]
+        source: ConvertError,
+    },
+}
+
 fn reshape(img: &mut GrayImage, width: u32, height: u32) {
     if img.width() != width || img.height() != height {
         *img = GrayImage::new(width, height);
@@ -170,14 +185,14 @@ impl Encoded {
     /// The image as grey of `width` x `height`: decoded (a PNG straight into the image, a JPEG
     /// from its luma plane) or, already grey, as it is (the detector checks its size). The error
     /// names the frame's file or camera.
-    pub fn decode(self, width: u32, height: u32) -> Result<GrayImage, String> {
+    pub fn decode(self, width: u32, height: u32) -> Result<GrayImage, DecodeError> {
         match self {
             Encoded::Gray(g) => Ok(g),
-            Encoded::Png(file) => file.decode(width, height).map_err(|e| e.to_string()),
+            Encoded::Png(file) => file.decode(width, height).map_err(DecodeError::Png),
             Encoded::Jpeg { bytes, camera } => {
                 let mut g = GrayImage::new(0, 0);
                 gray_from_jpeg(&bytes, width, height, &mut g)
-                    .map_err(|e| format!("{camera}: {e}"))?;
+                    .map_err(|source| DecodeError::Jpeg { camera, source })?;
                 Ok(g)
             }
         }
@@ -192,8 +207,14 @@ impl EncodedFrame {
     pub fn decode(
         self,
         (width, height): (u32, u32),
-        pair: impl FnOnce(Encoded, Encoded) -> (Result<GrayImage, String>, Result<GrayImage, String>),
-    ) -> Result<Frame, String> {
+        pair: impl FnOnce(
+            Encoded,
+            Encoded,
+        ) -> (
+            Result<GrayImage, DecodeError>,
+            Result<GrayImage, DecodeError>,
+        ),
+    ) -> Result<Frame, DecodeError> {
         let (left, right) = match self.images {
             Images::Pair(Encoded::Gray(l), Encoded::Gray(r)) => (l, r),
             Images::Pair(l, r) => {

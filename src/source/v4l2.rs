@@ -16,7 +16,7 @@
 //! followed), plus `source.timestamp_offset` (ns, settable at run time), so every frame keeps
 //! the time it was exposed, not when we read it.
 
-use super::convert::{to_gray, Pairer, PixelFormat, Stamped};
+use super::convert::{to_gray, ConvertError, Pairer, PixelFormat, Stamped};
 use super::{Encoded, EncodedFrame, Images, Next, Source, SourceError};
 use super::{TimestampOffset, V4l2Config, V4l2Devices};
 use crate::recording::GrayImage;
@@ -77,10 +77,67 @@ pub fn clock_offset() -> Duration {
 }
 
 /// A device name as given and the node it resolves to (stable links followed), for messages.
-pub fn resolve(name: &str) -> Result<PathBuf, String> {
+pub fn resolve(name: &str) -> Result<PathBuf, CameraError> {
     let p = Path::new(name);
-    std::fs::canonicalize(p).map_err(|e| format!("{name}: {e}"))
+    std::fs::canonicalize(p).map_err(|source| CameraError::Resolve {
+        device: name.to_string(),
+        source,
+    })
 }
+
+/// What went wrong with one camera; each names its device as configured. What the device
+/// itself says ([`Camera`], [`Devices`]) is its own text, as the driver gives it.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    /// The name leads to no device node.
+    #[error("{device}: {source}")]
+    Resolve {
+        device: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The device refused: opening, setting the format, streaming, waiting or reading.
+    #[error("{device}: {reason}")]
+    Device { device: String, reason: String },
+    /// The device offers a pixel format gelstereo does not read.
+    #[error(
+        "{device}: the device offers {} instead of {}, which gelstereo does not read \
+         (it reads MJPG, YUYV and GREY)",
+        fourcc_text(*offered),
+        fourcc_text(*wanted)
+    )]
+    Format {
+        device: String,
+        offered: [u8; 4],
+        wanted: [u8; 4],
+    },
+    /// The device gives another image size than the calibration's.
+    #[error(
+        "{device}: asked for {}x{}, the device gives {}x{}: the sensor's \
+         calibration is for {}x{} (`gelstereo devices` lists its sizes)",
+        wanted.0, wanted.1, got.0, got.1, wanted.0, wanted.1
+    )]
+    Size {
+        device: String,
+        wanted: (u32, u32),
+        got: (u32, u32),
+    },
+    /// No buffer came within `timeout`.
+    #[error("{device}: no frame within {} s", timeout.as_secs_f64())]
+    Timeout { device: String, timeout: Duration },
+    /// A buffer did not convert to grey (skipped, the camera goes on).
+    #[error("{device}: {source}")]
+    Convert {
+        device: String,
+        #[source]
+        source: ConvertError,
+    },
+}
+
+/// `gelstereo devices` found no video node.
+#[derive(Debug, thiserror::Error)]
+#[error("no video devices (/dev/video*) found")]
+pub struct NoDevices;
 
 /// A capture format: size, four-character code and bytes per row.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -128,7 +185,7 @@ struct V4lCamera {
 
 impl Devices for V4lDevices {
     fn open(&self, name: &str) -> Result<Box<dyn Camera>, String> {
-        let node = resolve(name)?;
+        let node = resolve(name).map_err(|e| e.to_string())?;
         let dev = Device::with_path(&node).map_err(|e| format!("cannot open: {e}"))?;
         Ok(Box::new(V4lCamera {
             dev,
@@ -198,7 +255,7 @@ fn fourcc_text(c: [u8; 4]) -> String {
 /// A camera's read: `Err` fails the camera; `Ok(None)` when stopped while waiting; `Ok(Some(Err))`
 /// for a buffer that does not convert, skipped without failing the camera; else the buffer's
 /// monotonic stamp and what it holds.
-type Buffer<T> = Result<Option<Result<(Duration, T), String>>, String>;
+type Buffer<T> = Result<Option<Result<(Duration, T), CameraError>>, CameraError>;
 
 /// One open, streaming camera.
 struct OpenCamera {
@@ -220,29 +277,31 @@ impl OpenCamera {
         height: u32,
         rate: f64,
         stop: Arc<AtomicBool>,
-    ) -> Result<Self, String> {
-        let mut cam = devices.open(name).map_err(|e| format!("{name}: {e}"))?;
+    ) -> Result<Self, CameraError> {
+        let refused = |reason: String| CameraError::Device {
+            device: name.to_string(),
+            reason,
+        };
+        let mut cam = devices.open(name).map_err(refused)?;
         let want = CaptureFormat {
             width,
             height,
             fourcc: format.fourcc(),
             stride: 0,
         };
-        let got = cam.set_format(want).map_err(|e| format!("{name}: {e}"))?;
-        let got_format = PixelFormat::from_fourcc(&got.fourcc).ok_or_else(|| {
-            format!(
-                "{name}: the device offers {} instead of {}, which gelstereo does not read \
-                 (it reads MJPG, YUYV and GREY)",
-                fourcc_text(got.fourcc),
-                fourcc_text(want.fourcc)
-            )
-        })?;
+        let got = cam.set_format(want).map_err(refused)?;
+        let got_format =
+            PixelFormat::from_fourcc(&got.fourcc).ok_or_else(|| CameraError::Format {
+                device: name.to_string(),
+                offered: got.fourcc,
+                wanted: want.fourcc,
+            })?;
         if (got.width, got.height) != (width, height) {
-            return Err(format!(
-                "{name}: asked for {width}x{height}, the device gives {}x{}: the sensor's \
-                 calibration is for {width}x{height} (`gelstereo devices` lists its sizes)",
-                got.width, got.height
-            ));
+            return Err(CameraError::Size {
+                device: name.to_string(),
+                wanted: (width, height),
+                got: (got.width, got.height),
+            });
         }
         if got_format != format {
             tracing::warn!(
@@ -259,7 +318,7 @@ impl OpenCamera {
             Ok(_) => {}
             Err(e) => tracing::warn!("{name}: {e}"),
         }
-        cam.start().map_err(|e| format!("{name}: {e}"))?;
+        cam.start().map_err(refused)?;
         tracing::info!(
             "{name}: {}x{} {}",
             got.width,
@@ -277,10 +336,18 @@ impl OpenCamera {
         })
     }
 
+    /// What the device said when it refused, naming it.
+    fn refused(&self, reason: String) -> CameraError {
+        CameraError::Device {
+            device: self.name.clone(),
+            reason,
+        }
+    }
+
     /// Waits for a filled buffer: `false` when stopped while waiting. Waits in slices of
     /// [`STOP_POLL`], so that the stop flag is seen, and fails after [`READ_TIMEOUT`] without a
     /// frame.
-    fn wait(&mut self) -> Result<bool, String> {
+    fn wait(&mut self) -> Result<bool, CameraError> {
         let until = std::time::Instant::now() + READ_TIMEOUT;
         loop {
             if self.stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -288,17 +355,16 @@ impl OpenCamera {
             }
             let now = std::time::Instant::now();
             if now >= until {
-                return Err(format!(
-                    "{}: no frame within {} s",
-                    self.name,
-                    READ_TIMEOUT.as_secs_f64()
-                ));
+                return Err(CameraError::Timeout {
+                    device: self.name.clone(),
+                    timeout: READ_TIMEOUT,
+                });
             }
             let slice = STOP_POLL.min(until - now);
             if self
                 .cam
                 .ready(slice)
-                .map_err(|e| format!("{}: {e}", self.name))?
+                .map_err(|reason| self.refused(reason))?
             {
                 return Ok(true);
             }
@@ -314,7 +380,10 @@ impl OpenCamera {
             return Ok(None);
         }
         let (format, w, h, stride) = (self.format, self.width, self.height, self.stride);
-        let (bytes, stamp) = self.cam.next().map_err(|e| format!("{}: {e}", self.name))?;
+        let (bytes, stamp) = self.cam.next().map_err(|reason| CameraError::Device {
+            device: self.name.clone(),
+            reason,
+        })?;
         if format == PixelFormat::Mjpeg {
             let camera = self.name.clone();
             let bytes = bytes.to_vec();
@@ -324,7 +393,10 @@ impl OpenCamera {
         Ok(Some(
             to_gray(format, bytes, w, h, stride, &mut g)
                 .map(|()| (stamp, Encoded::Gray(g)))
-                .map_err(|e| format!("{}: {e}", self.name)),
+                .map_err(|source| CameraError::Convert {
+                    device: self.name.clone(),
+                    source,
+                }),
         ))
     }
 
@@ -341,7 +413,10 @@ impl OpenCamera {
             return Ok(None);
         }
         let (format, width, h, stride) = (self.format, self.width, self.height, self.stride);
-        let (bytes, stamp) = self.cam.next().map_err(|e| format!("{}: {e}", self.name))?;
+        let (bytes, stamp) = self.cam.next().map_err(|reason| CameraError::Device {
+            device: self.name.clone(),
+            reason,
+        })?;
         let bpp = if format == PixelFormat::Yuyv { 2 } else { 1 };
         let w = width / 2;
         let stride = if stride == 0 {
@@ -355,7 +430,10 @@ impl OpenCamera {
             to_gray(format, bytes, w, h, stride, &mut l)
                 .and_then(|()| to_gray(format, right_bytes, w, h, stride, &mut r))
                 .map(|()| (stamp, Images::Pair(Encoded::Gray(l), Encoded::Gray(r))))
-                .map_err(|e| format!("{}: {e}", self.name)),
+                .map_err(|source| CameraError::Convert {
+                    device: self.name.clone(),
+                    source,
+                }),
         ))
     }
 }
@@ -427,9 +505,9 @@ impl V4l2Source {
                 c.rate_hz,
                 self.stop.clone(),
             )
-            .map_err(|reason| SourceError::Open {
+            .map_err(|e| SourceError::Open {
                 source_name: self.name.clone(),
-                reason,
+                reason: e.to_string(),
             })
         };
         self.cams = match &c.devices {
@@ -467,7 +545,10 @@ impl Source for V4l2Source {
             return Err(self.fail("not open".into()));
         }
         if self.cams.len() == 1 {
-            let Some(r) = self.cams[0].read_side_by_side().map_err(|e| self.fail(e))? else {
+            let Some(r) = self.cams[0]
+                .read_side_by_side()
+                .map_err(|e| self.fail(e.to_string()))?
+            else {
                 return Ok(Next::End);
             };
             self.seq += 1;
@@ -478,12 +559,15 @@ impl Source for V4l2Source {
                     stamp: None,
                     images,
                 }),
-                Err(reason) => Next::Skipped { seq, reason },
+                Err(e) => Next::Skipped {
+                    seq,
+                    reason: e.to_string(),
+                },
             });
         }
         // Alternate between the cameras until two buffers pair up.
         for k in (0..2).cycle() {
-            let Some(r) = self.cams[k].read().map_err(|e| self.fail(e))? else {
+            let Some(r) = self.cams[k].read().map_err(|e| self.fail(e.to_string()))? else {
                 return Ok(Next::End);
             };
             match r {
@@ -500,9 +584,12 @@ impl Source for V4l2Source {
                         }));
                     }
                 }
-                Err(reason) => {
+                Err(e) => {
                     self.seq += 1;
-                    return Ok(Next::Skipped { seq, reason });
+                    return Ok(Next::Skipped {
+                        seq,
+                        reason: e.to_string(),
+                    });
                 }
             }
         }
@@ -517,13 +604,13 @@ impl Source for V4l2Source {
 
 /// `gelstereo devices`: every video node, its stable names, driver and card, and its formats
 /// with their frame sizes and rates.
-pub fn list_devices() -> Result<String, String> {
+pub fn list_devices() -> Result<String, NoDevices> {
     use std::fmt::Write;
     let mut out = String::new();
     let mut nodes = v4l::context::enum_devices();
     nodes.sort_by_key(|n| n.index());
     if nodes.is_empty() {
-        return Err("no video devices (/dev/video*) found".into());
+        return Err(NoDevices);
     }
     let links: Vec<(PathBuf, PathBuf)> = ["/dev/v4l/by-id", "/dev/v4l/by-path"]
         .iter()
@@ -631,7 +718,9 @@ mod tests {
             resolve(link.to_str().unwrap()).unwrap(),
             std::fs::canonicalize(&node).unwrap()
         );
-        let e = resolve("/dev/v4l/by-id/no-such-camera").unwrap_err();
+        let e = resolve("/dev/v4l/by-id/no-such-camera")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("no-such-camera"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
