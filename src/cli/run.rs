@@ -8,7 +8,6 @@ use super::{CliResult, Failure};
 use crate::pipeline::config::{DaemonConfig, RawDaemonConfig, EMBEDDED};
 use crate::pipeline::log::{health_line, source_text, LogOutput};
 use crate::pipeline::output::{Command, Health, MarkerCloud, Output, OutputError};
-use crate::pipeline::PipelineError;
 use anyhow::anyhow;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -493,7 +492,7 @@ pub fn run(args: RunArgs) -> CliResult {
             ));
             Ok(())
         }
-        Err(e @ PipelineError::Setup(_)) => Err(Failure::usage(e)),
+        Err(e) if e.is_bad_input() => Err(Failure::usage(e)),
         Err(e) => Err(Failure::from(e)),
     }
 }

@@ -7,14 +7,35 @@
 use super::config::QualityGate;
 use crate::calibration::mbsc::{self, MbscOptions, Method, Observation, Outcome};
 use crate::calibration::predict::{self, PredictedError};
-use crate::calibration::{CalibrationFile, Cancel};
+use crate::calibration::{CalibrationFile, CalibrationFileError, Cancel};
 use crate::config::SensorConfig;
 use crate::geometry::StereoModel;
 use crate::pipeline::output::{CalibrationSource, CalibrationStatus};
+use crate::sensor::design::DesignError;
 use crate::sensor::Values;
 use crate::track::RestMarkers;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::SystemTime;
+
+/// Why calibrated values cannot be used: they do not make a sensor the design can build.
+#[derive(Debug, thiserror::Error)]
+#[error("the calibrated values do not give a valid sensor: {0}")]
+pub struct InvalidValues(#[source] pub DesignError);
+
+/// Why there is no usable last good calibration.
+#[derive(Debug, thiserror::Error)]
+pub enum LastGoodError {
+    /// The file is missing, unreadable, or not for this configuration.
+    #[error("{0}")]
+    File(#[source] CalibrationFileError),
+    /// The file's values do not give a valid sensor.
+    #[error("{}: {source}", path.display())]
+    Values {
+        path: PathBuf,
+        #[source]
+        source: InvalidValues,
+    },
+}
 
 /// The calibration the pipeline reconstructs with: the model and where it came from.
 #[derive(Clone, Debug)]
@@ -221,14 +242,12 @@ pub fn active(
     cfg: &SensorConfig,
     over: &Values,
     status: CalibrationStatus,
-) -> Result<Active, String> {
+) -> Result<Active, InvalidValues> {
     let mut values = cfg.values.clone();
     for (k, x) in over.iter() {
         values.set(k, *x);
     }
-    let model = cfg
-        .model_at(&values)
-        .map_err(|e| format!("the calibrated values do not give a valid sensor: {e}"))?;
+    let model = cfg.model_at(&values).map_err(InvalidValues)?;
     Ok(Active {
         values,
         model,
@@ -363,7 +382,7 @@ pub fn resolve_ambiguity(mut o: Outcome, reference: Option<Reference>) -> Outcom
 }
 
 /// The last good calibration file, if there is a usable one.
-pub fn last_good(cfg: &SensorConfig, path: &Path) -> Result<Active, String> {
+pub fn last_good(cfg: &SensorConfig, path: &Path) -> Result<Active, LastGoodError> {
     last_good_file(cfg, path).map(|(a, _)| a)
 }
 
@@ -371,8 +390,8 @@ pub fn last_good(cfg: &SensorConfig, path: &Path) -> Result<Active, String> {
 pub fn last_good_file(
     cfg: &SensorConfig,
     path: &Path,
-) -> Result<(Active, CalibrationFile), String> {
-    let (f, values) = CalibrationFile::read_checked(path, cfg).map_err(|e| e.to_string())?;
+) -> Result<(Active, CalibrationFile), LastGoodError> {
+    let (f, values) = CalibrationFile::read_checked(path, cfg).map_err(LastGoodError::File)?;
     let mut status = file_status(
         path,
         &f.method,
@@ -380,7 +399,10 @@ pub fn last_good_file(
         CalibrationSource::LastGood,
     );
     status.predicted_error_mm = f.predicted_calibration_mm();
-    let a = active(cfg, &values, status).map_err(|e| format!("{}: {e}", path.display()))?;
+    let a = active(cfg, &values, status).map_err(|source| LastGoodError::Values {
+        path: path.to_path_buf(),
+        source,
+    })?;
     Ok((a, f))
 }
 

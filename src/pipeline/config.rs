@@ -259,40 +259,56 @@ pub const EMBEDDED: &str = "<embedded default>";
 /// The sensor a `sensor` value names, or why it names none, as one reason for the `sensor`
 /// key: the sensor loader's own errors name a command-line option and their file again, which
 /// inside the daemon configuration's message would be nested and repeated.
-pub(crate) fn sensor_value(arg: &str) -> Result<SensorConfig, String> {
+pub(crate) fn sensor_value(arg: &str) -> Result<SensorConfig, SensorValueError> {
     let path = Path::new(arg);
     if !path.exists() {
         if let Some(c) = SensorConfig::builtin(arg) {
             return Ok(c);
         }
         if !arg.contains(['/', '.']) {
-            return Err(format!(
-                "`{arg}` is neither a built-in sensor (tip, palm2, palm1, biotip) nor a sensor \
-                 configuration file"
-            ));
+            return Err(SensorValueError::Unknown {
+                name: arg.to_string(),
+            });
         }
     }
     SensorConfig::load(path).map_err(|e| match e {
-        ConfigError::Read { file, source } => {
-            format!(
-                "cannot read the sensor configuration {}: {source}",
-                file.display()
-            )
-        }
-        ConfigError::Parse { file, message } => format!(
-            "the sensor configuration {} is not valid: {message}",
-            file.display()
-        ),
-        ConfigError::Invalid { file, problems } => format!(
-            "the sensor configuration {} is invalid: {}",
-            file.display(),
-            problems
-                .iter()
-                .map(|p| format!("{}: {}", p.key, p.reason))
-                .collect::<Vec<_>>()
-                .join("; ")
-        ),
+        ConfigError::Read { file, source } => SensorValueError::Read { file, source },
+        ConfigError::Parse { file, message } => SensorValueError::Parse { file, message },
+        ConfigError::Invalid { file, problems } => SensorValueError::Invalid { file, problems },
     })
+}
+
+/// Why a `sensor` value names no sensor (`sensor_value`): the sensor loader's errors, each
+/// saying its file once.
+#[derive(Debug, thiserror::Error)]
+pub enum SensorValueError {
+    /// Neither a built-in name nor a file.
+    #[error(
+        "`{name}` is neither a built-in sensor (tip, palm2, palm1, biotip) nor a sensor \
+         configuration file"
+    )]
+    Unknown { name: String },
+    #[error("cannot read the sensor configuration {}: {source}", file.display())]
+    Read {
+        file: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the sensor configuration {} is not valid: {message}", file.display())]
+    Parse { file: PathBuf, message: String },
+    #[error(
+        "the sensor configuration {} is invalid: {}",
+        file.display(),
+        problems
+            .iter()
+            .map(|p| format!("{}: {}", p.key, p.reason))
+            .collect::<Vec<_>>()
+            .join("; ")
+    )]
+    Invalid {
+        file: PathBuf,
+        problems: Vec<crate::config::Problem>,
+    },
 }
 
 /// Where a sensor's calibration lives when the configuration does not say:
@@ -578,7 +594,7 @@ impl DaemonConfig {
                 match sensor_value(&arg) {
                     Ok(c) => Some(c),
                     Err(reason) => {
-                        p.push(Problem::new("sensor", reason));
+                        p.push(Problem::new("sensor", reason.to_string()));
                         None
                     }
                 }

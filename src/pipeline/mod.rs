@@ -52,11 +52,13 @@ use config::{DaemonConfig, SourceConfig};
 use output::{CalibrationStatus, Command, Health, Level, MarkerCloud, Output};
 use queue::{DropQueue, Pop};
 use std::future::Future;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 use tokio::sync::mpsc;
 use worker::lock;
+pub use worker::WorkerError;
 
 /// Health snapshots are this far apart.
 pub const HEALTH_INTERVAL: Duration = Duration::from_secs(1);
@@ -65,15 +67,71 @@ pub const HEALTH_INTERVAL: Duration = Duration::from_secs(1);
 /// calibration is cancelled at once, the queues hold a few frames, sources wake every 50 ms).
 pub const DRAIN_DEADLINE: Duration = Duration::from_millis(1500);
 
-/// Why the pipeline could not run.
+/// Why the pipeline could not run: the configuration cannot work (bad input,
+/// [`PipelineError::is_bad_input`]), or the pipeline itself failed.
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
-    /// The configuration cannot work (a source that cannot open, a size mismatch): bad input.
+    /// The simulated source cannot start.
+    #[error("simulated source: {0}")]
+    SimSource(#[source] crate::sim::SimError),
+    /// The replayed recording cannot be opened.
     #[error("{0}")]
-    Setup(String),
-    /// A thread died or would not stop.
+    Replay(#[source] crate::recording::RecordingError),
+    /// The cameras cannot be opened.
     #[error("{0}")]
-    Internal(String),
+    Cameras(#[source] crate::source::SourceError),
+    /// `source.kind = "v4l2"` in a build without the `v4l2` feature.
+    #[error(
+        "{}: source.kind = \"v4l2\": this gelstereo was built without the `v4l2` feature \
+         (cargo build --features v4l2)",
+        config.display()
+    )]
+    NoV4l2 { config: PathBuf },
+    /// The source's images are not the size of the sensor configuration's cameras.
+    #[error(
+        "{source_name}: images are {}x{}, but the sensor configuration's cameras are {}x{}",
+        images.0,
+        images.1,
+        cameras.0,
+        cameras.1
+    )]
+    ImageSize {
+        source_name: String,
+        images: (u32, u32),
+        cameras: (u32, u32),
+    },
+    /// The worker cannot be set up for the sensor configuration (file `sensor`).
+    #[error("{}: {source}", sensor.display())]
+    Worker {
+        sensor: PathBuf,
+        #[source]
+        source: WorkerError,
+    },
+    /// A thread of the pipeline cannot be started.
+    #[error("cannot start the {thread} thread: {source}")]
+    Thread {
+        thread: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A thread died.
+    #[error("a pipeline thread panicked")]
+    Panicked,
+    /// The threads would not stop within `deadline` of shutdown.
+    #[error("the pipeline did not drain within {:.1} s", deadline.as_secs_f64())]
+    Drain { deadline: Duration },
+}
+
+impl PipelineError {
+    /// Whether the configuration is at fault (exit code 2), not the pipeline. A worker that
+    /// cannot be set up counts as the configuration's, its helper thread included, as it
+    /// always has.
+    pub fn is_bad_input(&self) -> bool {
+        !matches!(
+            self,
+            PipelineError::Thread { .. } | PipelineError::Panicked | PipelineError::Drain { .. }
+        )
+    }
 }
 
 /// What a run did.
@@ -123,28 +181,25 @@ pub fn open_source(
     cfg: &DaemonConfig,
     stop: Arc<AtomicBool>,
 ) -> Result<Box<dyn Source>, PipelineError> {
-    let setup = |e: String| PipelineError::Setup(e);
     Ok(match &cfg.source {
         SourceConfig::Sim(s) => Box::new(
             crate::source::sim::SimSource::new(&cfg.sensor, s.clone(), stop)
-                .map_err(|e| setup(format!("simulated source: {e}")))?,
+                .map_err(PipelineError::SimSource)?,
         ),
         SourceConfig::Replay(r) => Box::new(
             crate::source::replay::ReplaySource::from_config(r, stop)
-                .map_err(|e| setup(e.to_string()))?,
+                .map_err(PipelineError::Replay)?,
         ),
         #[cfg(feature = "v4l2")]
         SourceConfig::V4l2(v) => Box::new(
             crate::source::v4l2::V4l2Source::open(v.clone(), cfg.tunables.clone(), stop)
-                .map_err(|e| setup(e.to_string()))?,
+                .map_err(PipelineError::Cameras)?,
         ),
         #[cfg(not(feature = "v4l2"))]
         SourceConfig::V4l2(_) => {
-            return Err(setup(format!(
-                "{}: source.kind = \"v4l2\": this gelstereo was built without the `v4l2` \
-                 feature (cargo build --features v4l2)",
-                cfg.path.display()
-            )))
+            return Err(PipelineError::NoV4l2 {
+                config: cfg.path.clone(),
+            })
         }
     })
 }
@@ -175,14 +230,11 @@ pub async fn run_with_source(
     let size = source.image_size();
     let cam = config.sensor.rig.left;
     if size != (cam.width, cam.height) {
-        return Err(PipelineError::Setup(format!(
-            "{}: images are {}x{}, but the sensor configuration's cameras are {}x{}",
-            source.name(),
-            size.0,
-            size.1,
-            cam.width,
-            cam.height
-        )));
+        return Err(PipelineError::ImageSize {
+            source_name: source.name(),
+            images: size,
+            cameras: (cam.width, cam.height),
+        });
     }
     let cfg = Arc::new(config);
     let shared = Arc::new(Shared {
@@ -216,18 +268,24 @@ pub async fn run_with_source(
         frames.clone(),
         clouds.clone(),
     )
-    .map_err(|e| PipelineError::Setup(format!("{}: {e}", cfg.sensor.path.display())))?;
+    .map_err(|source| PipelineError::Worker {
+        sensor: cfg.sensor.path.clone(),
+        source,
+    })?;
+    let thread = |thread: &str| {
+        let thread = thread.to_string();
+        move |source| PipelineError::Thread { thread, source }
+    };
     let decode_right =
-        helper::Helper::spawn("decode-right", move |e: Encoded| e.decode(size.0, size.1)).map_err(
-            |e| PipelineError::Internal(format!("cannot start the decode-right thread: {e}")),
-        )?;
+        helper::Helper::spawn("decode-right", move |e: Encoded| e.decode(size.0, size.1))
+            .map_err(thread("decode-right"))?;
     tracing::info!("pipeline: {} -> {}", shared.source_name, cfg.sensor.name);
 
     let spawn = |name: &str, f: Box<dyn FnOnce() + Send>| {
         std::thread::Builder::new()
             .name(format!("gelstereo-{name}"))
             .spawn(f)
-            .map_err(|e| PipelineError::Internal(format!("cannot start the {name} thread: {e}")))
+            .map_err(thread(name))
     };
     let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
     let threads = [
@@ -285,12 +343,11 @@ pub async fn run_with_source(
     .await;
     match joined {
         Ok(Ok(true)) => {}
-        Ok(_) => return Err(PipelineError::Internal("a pipeline thread panicked".into())),
+        Ok(_) => return Err(PipelineError::Panicked),
         Err(_) => {
-            return Err(PipelineError::Internal(format!(
-                "the pipeline did not drain within {:.1} s",
-                DRAIN_DEADLINE.as_secs_f64()
-            )))
+            return Err(PipelineError::Drain {
+                deadline: DRAIN_DEADLINE,
+            })
         }
     }
     let n = |a: &AtomicU64| a.load(Ordering::Relaxed);

@@ -18,7 +18,7 @@ use crate::detect::markers::{Blob, DetectError, Detector};
 use crate::geometry::{PixelPair, StereoPoint, Vec3};
 use crate::recording::GrayImage;
 use crate::source::Frame;
-use crate::track::frontend::FrontEnd;
+use crate::track::frontend::{FrontEnd, FrontEndError};
 use crate::track::overlay::Overlay;
 use crate::track::{average_rest, Tracker};
 use std::sync::atomic::Ordering;
@@ -94,6 +94,17 @@ pub(super) struct Worker {
     clouds: Arc<DropQueue<MarkerCloud>>,
 }
 
+/// Why the worker cannot be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The marker front end (detectors, tracker) does not fit the sensor configuration.
+    #[error("{0}")]
+    FrontEnd(#[from] FrontEndError),
+    /// The right image's detection thread cannot be started.
+    #[error("cannot start the detect-right thread: {0}")]
+    Thread(#[source] std::io::Error),
+}
+
 impl Worker {
     pub(super) fn new(
         cfg: Arc<DaemonConfig>,
@@ -102,22 +113,21 @@ impl Worker {
         commands: mpsc::Receiver<Command>,
         frames: Arc<DropQueue<Frame>>,
         clouds: Arc<DropQueue<MarkerCloud>>,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, WorkerError> {
         let s = &cfg.sensor;
         let nominal = calibrate::nominal(s);
         // The front end's detectors and tracker (track::frontend), with the right image's
         // detection on a persistent thread of ours.
-        let detector = FrontEnd::new_detector(size).map_err(|e| e.to_string())?;
-        let mut right_detector = FrontEnd::new_detector(size).map_err(|e| e.to_string())?;
+        let detector = FrontEnd::new_detector(size)?;
+        let mut right_detector = FrontEnd::new_detector(size)?;
         let right = Helper::spawn("detect-right", move |(img, mut blobs): (GrayImage, _)| {
             let r = right_detector.detect(&img, &mut blobs);
             (img, blobs, r)
         })
-        .map_err(|e| format!("cannot start the detect-right thread: {e}"))?;
+        .map_err(WorkerError::Thread)?;
         // Identification and the rim bias only need the nominal model: they locate markers to a
         // fraction of their spacing, far coarser than any calibration changes.
-        let tracker = FrontEnd::new_tracker(s, &nominal.model, &s.values, false)
-            .map_err(|e| e.to_string())?;
+        let tracker = FrontEnd::new_tracker(s, &nominal.model, &s.values, false)?;
         let n = tracker.markers().len();
         Ok(Self {
             detector,
@@ -714,9 +724,7 @@ impl Worker {
         let r = match result.try_recv() {
             Ok(r) => r,
             Err(mpsc::TryRecvError::Empty) => return,
-            Err(mpsc::TryRecvError::Disconnected) => {
-                Err(NotFresh::Failed("the calibration thread died".into()))
-            }
+            Err(mpsc::TryRecvError::Disconnected) => Err(NotFresh::ThreadDied),
         };
         let Recal::Running { reply, thread, .. } = std::mem::replace(&mut self.recal, Recal::Idle)
         else {
@@ -760,26 +768,34 @@ impl Worker {
 }
 
 /// Why a fresh calibration gave nothing.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 enum NotFresh {
     /// Shutdown cancelled it: nothing to use, nothing saved, nothing to warn about.
+    #[error("cancelled by shutdown")]
     Cancelled,
-    Failed(String),
-}
-
-impl std::fmt::Display for NotFresh {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            NotFresh::Cancelled => write!(f, "cancelled by shutdown"),
-            NotFresh::Failed(why) => write!(f, "{why}"),
-        }
-    }
-}
-
-impl From<String> for NotFresh {
-    fn from(why: String) -> Self {
-        NotFresh::Failed(why)
-    }
+    /// MBSC itself failed.
+    #[error("{0}")]
+    Mbsc(#[source] crate::calibration::mbsc::MbscError),
+    /// The quality gate finds it unfit.
+    #[error("the quality gate rejects it: {why}")]
+    Rejected { why: String },
+    /// The gate doubts it and the fallback predicts no larger an error.
+    #[error(
+        "the quality gate doubts it ({why}), and it predicts no smaller an error \
+         ({predicted_mm:.4} mm) than {fallback} ({fallback_mm:.4} mm)"
+    )]
+    NotBetter {
+        why: String,
+        predicted_mm: f64,
+        fallback: String,
+        fallback_mm: f64,
+    },
+    /// Its values do not make a sensor.
+    #[error("{0}")]
+    Invalid(#[from] calibrate::InvalidValues),
+    /// The recalibration's thread ended without an answer.
+    #[error("the calibration thread died")]
+    ThreadDied,
 }
 
 /// A self-calibration the daemon uses.
@@ -812,7 +828,7 @@ fn fresh(
     let o = match calibrate::self_calibrate(s, obs, rest.noise_floor_px(), anchor, &cancel) {
         Ok(o) => o,
         Err(crate::calibration::mbsc::MbscError::Cancelled) => return Err(NotFresh::Cancelled),
-        Err(e) => return Err(NotFresh::Failed(e.to_string())),
+        Err(e) => return Err(NotFresh::Mbsc(e)),
     };
     let o = if o.alternatives.is_empty() {
         o
@@ -841,14 +857,15 @@ fn fresh(
     let warning = match &judged.verdict {
         calibrate::Verdict::Pass => None,
         calibrate::Verdict::Unfit(why) => {
-            return Err(format!("the quality gate rejects it: {why}").into());
+            return Err(NotFresh::Rejected { why: why.clone() });
         }
         calibrate::Verdict::Doubtful(why) if !calibrate::use_fresh(&judged, fallback_mm) => {
-            return Err(format!(
-                "the quality gate doubts it ({why}), and it predicts no smaller an error \
-                 ({predicted:.4} mm) than {fallback_name} ({fallback_mm:.4} mm)"
-            )
-            .into());
+            return Err(NotFresh::NotBetter {
+                why: why.clone(),
+                predicted_mm: predicted,
+                fallback: fallback_name,
+                fallback_mm,
+            });
         }
         calibrate::Verdict::Doubtful(why) => Some(format!(
             "self-calibration used although {why}: that is still below the predicted error of \
