@@ -73,6 +73,10 @@
 //!
 //! Readers work on recordings without any truth (real sensors). A missing, truncated or
 //! mismatched frame (wrong size, unreadable PNG) is an error naming the frame and the file.
+//!
+//! [`Recording::read_files`] is the one reader of frame files (each capped at what a PNG of its
+//! size needs), which [`Recording::frame`] decodes and the daemon's replay source paces; the
+//! [`Frame`] it gives is the one frame type, which the daemon's sources hand on too.
 
 pub mod harness;
 
