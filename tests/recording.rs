@@ -77,7 +77,7 @@ fn written_recordings_read_back_in_both_layouts() {
             let f = rec.frame(i).unwrap();
             assert_eq!(f.seq, i as u64);
             assert!((rec.stamp(i).unwrap() - i as f64 / 30.0).abs() < 1e-12);
-            assert_eq!(f.stamp, Some(stamp_time(i as f64 / 30.0)));
+            assert_eq!(f.stamp, stamp_time(i as f64 / 30.0));
             assert_eq!(f.left, image(i as u8));
             assert_eq!(f.right, image(i as u8 + 100));
         }
@@ -288,7 +288,7 @@ fn simulate_writes_a_recording_every_reader_can_open() {
     let f = rec.frame(2).unwrap();
     assert_eq!(f.left.dimensions(), (640, 480));
     assert!((rec.stamp(2).unwrap() - 2.0 / 30.0).abs() < 1e-12);
-    assert_eq!(f.stamp, Some(stamp_time(2.0 / 30.0)));
+    assert_eq!(f.stamp, stamp_time(2.0 / 30.0));
 
     // Again: refused without --force, same bytes with it.
     let first = std::fs::read(frame_path(&dir, 2, None)).unwrap();

@@ -236,16 +236,19 @@ pub struct Frame {
     /// stamp of every downstream message unless `stamp` gives another.
     pub capture: SystemTime,
     /// The frame's own time stamp when it has one that is not the capture time: a recording's
-    /// ([`stamp_time`] of the manifest's `stamp_s`).
+    /// ([`stamp_time`] of the manifest's `stamp_s`, when a system time can hold it).
     pub stamp: Option<SystemTime>,
     pub left: GrayImage,
     pub right: GrayImage,
 }
 
 /// A manifest time stamp (seconds from the start of the recording) as a time from the Unix
-/// epoch, as recorded frames are stamped (a stamp before the start is the start).
-pub fn stamp_time(stamp_s: Real) -> SystemTime {
-    SystemTime::UNIX_EPOCH + Duration::from_secs_f64(stamp_s.max(0.0))
+/// epoch, as recorded frames are stamped (a stamp before the start is the start); `None` for a
+/// stamp no system time can hold (a manifest may say 1e300 s), which leaves the frame stamped
+/// with its capture time.
+pub fn stamp_time(stamp_s: Real) -> Option<SystemTime> {
+    let d = Duration::try_from_secs_f64(stamp_s.max(0.0)).ok()?;
+    SystemTime::UNIX_EPOCH.checked_add(d)
 }
 
 /// One image file of a frame as read, not yet decoded ([`FrameFile::decode`]); its frame index
@@ -578,7 +581,7 @@ impl Recording {
         Ok(Frame {
             seq: index as u64,
             capture,
-            stamp: Some(stamp),
+            stamp,
             left,
             right,
         })

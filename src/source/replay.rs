@@ -181,10 +181,12 @@ impl Source for ReplaySource {
             FrameFiles::Pair(l, r) => Images::Pair(Encoded::Png(l), Encoded::Png(r)),
             FrameFiles::SideBySide(both) => Images::SideBySide(Encoded::Png(both)),
         });
-        let stamp = (self.stamps == Stamps::Recorded).then(|| {
-            let t = self.rec.stamp(i).unwrap_or(0.0) + self.loops as f64 * self.pass_seconds();
-            stamp_time(t)
-        });
+        let stamp = match self.stamps {
+            Stamps::Recorded => stamp_time(
+                self.rec.stamp(i).unwrap_or(0.0) + self.loops as f64 * self.pass_seconds(),
+            ),
+            Stamps::Now => None,
+        };
         match images {
             Ok(images) => Ok(Next::Encoded(EncodedFrame {
                 seq,
