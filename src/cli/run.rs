@@ -195,11 +195,14 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
             raw.source.looped = Some(true);
         }
     }
+    let mut sensor = None;
     if let Some(s) = &args.sensor {
         // Its problems are the argument's, not the configuration file's `sensor` key; a file
         // given here is relative to the working directory, not to the configuration's folder.
-        if let Err(reason) = crate::pipeline::config::sensor_value(s) {
-            return Err(Failure::usage(anyhow!("--sensor: {reason}")));
+        // Loaded once, here: validation uses it as loaded.
+        match crate::pipeline::config::sensor_value(s) {
+            Ok(c) => sensor = Some(c),
+            Err(reason) => return Err(Failure::usage(anyhow!("--sensor: {reason}"))),
         }
         raw.sensor = Some(if Path::new(s).exists() {
             absolute(Path::new(s)).to_string_lossy().into_owned()
@@ -219,7 +222,8 @@ pub fn load_config(args: &RunArgs) -> CliResult<DaemonConfig> {
     if args.no_ros {
         raw.ros.enabled = false;
     }
-    DaemonConfig::validate(raw, &path).map_err(|e| Failure::usage(with_origins(e, &origins)))
+    DaemonConfig::validate_with_sensor(raw, &path, sensor)
+        .map_err(|e| Failure::usage(with_origins(e, &origins)))
 }
 
 /// A configuration error whose keys were set by ROS parameters says so, naming where.

@@ -349,6 +349,16 @@ impl DaemonConfig {
 
     /// Validates a raw configuration; `path` names it in messages and anchors relative paths.
     pub fn validate(raw: RawDaemonConfig, path: &Path) -> Result<Self, ConfigError> {
+        Self::validate_with_sensor(raw, path, None)
+    }
+
+    /// [`Self::validate`], with the sensor `raw.sensor` names already loaded by the caller (the
+    /// CLI's `--sensor`, whose problems are the argument's): it is used as given, not read again.
+    pub fn validate_with_sensor(
+        raw: RawDaemonConfig,
+        path: &Path,
+        loaded: Option<SensorConfig>,
+    ) -> Result<Self, ConfigError> {
         let mut p = Vec::new();
         let base = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() && path != Path::new(EMBEDDED) => d.to_path_buf(),
@@ -590,6 +600,7 @@ impl DaemonConfig {
         };
 
         let sensor = match (&raw.sensor, recording_config) {
+            (Some(_), _) if loaded.is_some() => loaded,
             (Some(name), _) => {
                 let arg = if Path::new(name).exists() || !name.contains(['/', '.']) {
                     name.clone()

@@ -163,17 +163,62 @@ pub(crate) struct Shared {
     source_error: Mutex<Option<String>>,
     calibration: Mutex<CalibrationStatus>,
     calibration_warning: Mutex<Option<String>>,
-    /// Why the start-up never finished (set by the worker when its frames end).
-    startup_failure: Mutex<Option<String>>,
-    /// What the start-up is doing (collecting rest frames, waiting for a still gel), until it
-    /// has finished; sources that can wait for it do.
-    startup_status: Mutex<Option<String>>,
-    starting: AtomicBool,
+    startup: Startup,
     recalibrating: AtomicBool,
     markers_total: AtomicUsize,
     /// The source waits for the pipeline (a replay as fast as possible): then no stage drops
     /// anything, the clouds wait for the publisher as the frames wait for the worker.
     lossless: bool,
+}
+
+/// The start-up as the other threads see it, in one place; only the worker writes it. What it
+/// is doing until it has finished (collecting rest frames, waiting for a still gel: the health
+/// line's status), whether it still runs (an atomic beside the text, since a source that can
+/// wait for the start-up reads it every frame), and why it never finished (the worker's frames
+/// ended first).
+#[derive(Debug)]
+struct Startup {
+    status: Mutex<Option<String>>,
+    running: AtomicBool,
+    failure: Mutex<Option<String>>,
+}
+
+impl Startup {
+    fn new() -> Self {
+        Self {
+            status: Mutex::new(Some("starting".into())),
+            running: AtomicBool::new(true),
+            failure: Mutex::new(None),
+        }
+    }
+
+    /// What the start-up is doing now.
+    fn report(&self, what: String) {
+        *worker::lock(&self.status) = Some(what);
+    }
+
+    /// The start-up has finished: sources that held back for it run at their own pace.
+    fn finish(&self) {
+        *worker::lock(&self.status) = None;
+        self.running.store(false, Ordering::Relaxed);
+    }
+
+    /// The start-up never finished, and why.
+    fn fail(&self, why: String) {
+        *worker::lock(&self.failure) = Some(why);
+    }
+
+    fn running(&self) -> bool {
+        self.running.load(Ordering::Relaxed)
+    }
+
+    fn status(&self) -> Option<String> {
+        worker::lock(&self.status).clone()
+    }
+
+    fn failure(&self) -> Option<String> {
+        worker::lock(&self.failure).clone()
+    }
 }
 
 /// Opens the configured frame source; `stop` interrupts its waits at shutdown.
@@ -248,9 +293,7 @@ pub async fn run_with_source(
         source_error: Mutex::new(None),
         calibration: Mutex::new(calibrate::nominal(&cfg.sensor).status),
         calibration_warning: Mutex::new(None),
-        startup_failure: Mutex::new(None),
-        startup_status: Mutex::new(Some("starting".into())),
-        starting: AtomicBool::new(true),
+        startup: Startup::new(),
         recalibrating: AtomicBool::new(false),
         markers_total: AtomicUsize::new(0),
         lossless: source.can_wait(),
@@ -352,7 +395,7 @@ pub async fn run_with_source(
     }
     let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
     let calibration = lock(&shared.calibration).clone();
-    let startup_failure = lock(&shared.startup_failure).clone();
+    let startup_failure = shared.startup.failure();
     Ok(Summary {
         frames_captured: n(&shared.captured),
         frames_published: n(&shared.published),
@@ -417,7 +460,7 @@ fn source_loop(mut source: Box<dyn Source>, sh: &Shared, q: &DropQueue<EncodedFr
             if q.push_wait(f, &sh.stop).is_err() {
                 break;
             }
-        } else if can_wait_at_startup && sh.starting.load(Ordering::Relaxed) {
+        } else if can_wait_at_startup && sh.startup.running() {
             let t = Instant::now();
             if q.push_wait(f, &sh.stop).is_err() {
                 break;
@@ -501,7 +544,7 @@ impl Shared {
             .max(1e-3);
         w.latencies.sort_unstable();
         let calibration = lock(&self.calibration).clone();
-        let startup = lock(&self.startup_status).clone();
+        let startup = self.startup.status();
         let (level, message) = if let Some(e) = lock(&self.source_error).clone() {
             (Level::Error, e)
         } else if let Some(s) = startup.clone() {

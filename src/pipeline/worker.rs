@@ -195,7 +195,7 @@ impl Worker {
                 )
             };
             tracing::warn!("nothing was published: {why}");
-            *lock(&self.shared.startup_failure) = Some(why);
+            self.shared.startup.fail(why);
         }
         // A recalibration still running finishes (and writes its file whole) before we go.
         if let Recal::Running { thread, .. } = std::mem::replace(&mut self.recal, Recal::Idle) {
@@ -257,7 +257,7 @@ impl Worker {
             self.startup_began.get_or_insert_with(Instant::now);
             frames.push(self.pairs.clone());
             if self.startup_contact.is_none() {
-                *lock(&self.shared.startup_status) = Some(format!(
+                self.shared.startup.report(format!(
                     "calibrating: {} of {} rest frames",
                     frames.len(),
                     self.cfg.startup_rest_frames
@@ -438,8 +438,9 @@ impl Worker {
                 max.as_secs_f64()
             );
         }
-        *lock(&self.shared.startup_status) =
-            Some(format!("starting: {what}; waiting for still frames"));
+        self.shared
+            .startup
+            .report(format!("starting: {what}; waiting for still frames"));
         self.startup_contact = Some(what);
         // The oldest frame goes: the next full window is the latest frames.
         frames.remove(0);
@@ -460,8 +461,9 @@ impl Worker {
         self.shared
             .markers_total
             .store(self.ids.len(), Ordering::Relaxed);
-        *lock(&self.shared.startup_status) =
-            Some(format!("calibrating: {} markers at rest", self.ids.len()));
+        self.shared
+            .startup
+            .report(format!("calibrating: {} markers at rest", self.ids.len()));
         tracing::info!(
             "start-up: {} markers at rest in {} frames",
             self.ids.len(),
@@ -588,9 +590,7 @@ impl Worker {
         self.rest_px = rest;
         self.set_active(active, warning);
         self.set_rest(self.rest_px.clone());
-        // Sources that held back for the start-up run at their own pace from here.
-        *lock(&self.shared.startup_status) = None;
-        self.shared.starting.store(false, Ordering::Relaxed);
+        self.shared.startup.finish();
     }
 
     fn poll_commands(&mut self) {
