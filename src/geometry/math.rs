@@ -472,8 +472,8 @@ mod imp {
     }
 }
 
-/// What the distortion polynomial needs of a number, so one formula serves a single camera (f64)
-/// and a pair in lanes ([`F2`]) with the same rounding.
+/// What the distortion polynomial and Snell's law need of a number, so one formula serves a
+/// single ray or camera (f64) and a stereo pair in lanes ([`F2`]) with the same rounding.
 pub trait Lanes:
     Copy
     + From<f64>
@@ -484,6 +484,7 @@ pub trait Lanes:
     + std::ops::Neg<Output = Self>
 {
     fn abs(self) -> Self;
+    fn sqrt(self) -> Self;
     /// Every lane `< b` (false for NaN).
     fn all_lt(self, b: f64) -> bool;
     /// Every lane `>= b` (false for NaN).
@@ -496,6 +497,10 @@ impl Lanes for f64 {
     #[inline(always)]
     fn abs(self) -> Self {
         f64::abs(self)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
     }
     #[inline(always)]
     fn all_lt(self, b: f64) -> bool {
@@ -515,6 +520,10 @@ impl Lanes for F2 {
     #[inline(always)]
     fn abs(self) -> Self {
         F2::abs(self)
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Self {
+        F2::sqrt(self)
     }
     #[inline(always)]
     fn all_lt(self, b: f64) -> bool {

@@ -4,19 +4,45 @@
 //! of the medium behind it; the medium in front of the first is air (index 1). Tracing returns the
 //! ray in the last medium (the gel), in which markers and board corners lie.
 
-use super::math::{Mat3x2, Ray, Real, Vec3, F2, T_MIN};
+use super::math::{Lanes, Mat3x2, Ray, Real, Vec3, F2, T_MIN};
 use super::surface::{Hit, LaneHit, Surface};
 
-/// Vector Snell's law. `dir` is the unit incident direction, `normal` the unit normal oriented along
-/// the travel (`dot(dir, normal) > 0`), `ratio` = mu_in / mu_out. `None` on total internal reflection.
-#[inline]
-pub fn refract(dir: &Vec3, normal: &Vec3, ratio: Real) -> Option<Vec3> {
-    let c = dir.dot(normal);
-    let k = 1.0 - ratio * ratio * (1.0 - c * c);
-    if k < 0.0 {
+/// Snell's law in vector form, the one place it is written; every tracing route calls it, for
+/// one ray (f64) or a stereo pair in lanes ([`F2`]). `d` is the unit incident direction, `n` the
+/// unit normal oriented along the travel, `c = d . n > 0` their cosine (the callers have it
+/// already), `ratio` = mu_in / mu_out. The refracted direction `ratio d + (s - ratio c) n` and
+/// the transmitted cosine `s` (which the ray derivatives need); `None` on total internal
+/// reflection (in any lane).
+#[inline(always)]
+pub fn snell<T: Lanes>(d: [T; 3], n: [T; 3], c: T, ratio: Real) -> Option<([T; 3], T)> {
+    let r = T::from(ratio);
+    let k = T::from(1.0) - r * r * (T::from(1.0) - c * c);
+    if !k.all_ge(0.0) {
         return None;
     }
-    Some(ratio * dir + (k.sqrt() - ratio * c) * normal)
+    let s = k.sqrt();
+    let g = s - r * c;
+    Some((
+        [
+            r * d[0] + g * n[0],
+            r * d[1] + g * n[1],
+            r * d[2] + g * n[2],
+        ],
+        s,
+    ))
+}
+
+fn components(v: &Vec3) -> [Real; 3] {
+    [v.x, v.y, v.z]
+}
+
+/// Vector Snell's law for one ray ([`snell`]). `dir` is the unit incident direction, `normal` the
+/// unit normal oriented along the travel (`dot(dir, normal) > 0`), `ratio` = mu_in / mu_out.
+/// `None` on total internal reflection.
+#[inline]
+pub fn refract(dir: &Vec3, normal: &Vec3, ratio: Real) -> Option<Vec3> {
+    let (t, _) = snell(components(dir), components(normal), dir.dot(normal), ratio)?;
+    Some(Vec3::from(t))
 }
 
 /// The ray after crossing one surface. Unclipped planes (every interface of the flat designs) take
@@ -31,14 +57,8 @@ fn refract_at(surface: &Surface, ray: &Ray, ratio: Real) -> Option<Ray> {
             return None;
         }
         let (n, c) = if dn < 0.0 { (-n, -dn) } else { (n, dn) };
-        let k = 1.0 - ratio * ratio * (1.0 - c * c);
-        if k < 0.0 {
-            return None;
-        }
-        return Some(Ray::new(
-            ray.at(t),
-            ratio * ray.dir + (k.sqrt() - ratio * c) * n,
-        ));
+        let (dir, _) = snell(components(&ray.dir), components(&n), c, ratio)?;
+        return Some(Ray::new(ray.at(t), Vec3::from(dir)));
     }
     let hit = surface.intersect(ray)?;
     Some(Ray::new(hit.point, refract(&ray.dir, &hit.normal, ratio)?))
@@ -99,41 +119,21 @@ fn refract_pair_at(surface: &Surface, rays: &RayPair, ratio: Real) -> Option<Ray
         if !(F2::splat(T_MIN).lt(t) & t.abs().lt(Real::INFINITY)).all() {
             return None;
         }
-        // Orient the normal along the travel: n * sign(dn), and c = |dn|.
+        // Orient the normal along the travel: n * sign(dn) (exact), and c = |dn|.
         let sign = F2::splat(1.0).copysign(dn);
-        let c = dn.abs();
-        let k = 1.0 - ratio * ratio * (1.0 - c * c);
-        if !k.all_ge(0.0) {
-            return None;
-        }
-        let g = (k.sqrt() - ratio * c) * sign;
+        let (dir, _) = snell(*d, [sign * n.x, sign * n.y, sign * n.z], dn.abs(), ratio)?;
         let o = &rays.origin;
         return Some(RayPair {
             origin: [o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t],
-            dir: [
-                ratio * d[0] + g * n.x,
-                ratio * d[1] + g * n.y,
-                ratio * d[2] + g * n.z,
-            ],
+            dir,
         });
     }
     match surface.intersect_lanes(&rays.origin, &rays.dir) {
         LaneHit::Both { point, normal: n } => {
             let d = &rays.dir;
             let c = d[0] * n[0] + d[1] * n[1] + d[2] * n[2];
-            let k = 1.0 - ratio * ratio * (1.0 - c * c);
-            if !k.all_ge(0.0) {
-                return None;
-            }
-            let g = k.sqrt() - ratio * c;
-            Some(RayPair {
-                origin: point,
-                dir: [
-                    ratio * d[0] + g * n[0],
-                    ratio * d[1] + g * n[1],
-                    ratio * d[2] + g * n[2],
-                ],
-            })
+            let (dir, _) = snell(*d, n, c, ratio)?;
+            Some(RayPair { origin: point, dir })
         }
         LaneHit::Miss => None,
         LaneHit::Unsupported => {
@@ -254,14 +254,10 @@ impl LayerStack {
             let dp: Mat3x2 = base + d * dt;
             let dn: Mat3x2 = iface.surface.normal_derivative(&hit) * dp;
             let c = dn_dot;
-            let k = 1.0 - ratio * ratio * (1.0 - c * c);
-            if k < 0.0 {
-                return None;
-            }
-            let s = k.sqrt();
+            let (dir, s) = snell(components(&d), components(&n), c, ratio)?;
+            let dir = Vec3::from(dir);
             let dc = n.transpose() * jet.d_dir + d.transpose() * dn; // 1x2
             let ds = dc * (ratio * ratio * c / s);
-            let dir = ratio * d + (s - ratio * c) * n;
             let ddir: Mat3x2 = jet.d_dir * ratio + n * (ds - dc * ratio) + dn * (s - ratio * c);
             jet = RayJet {
                 ray: Ray::new(hit.point, dir),
