@@ -600,7 +600,7 @@ fn bad_values_name_their_keys() {
 }
 
 /// Truncated files fail with the file's name (every single cut is tried in memory by the unit
-/// tests in src/config/import.rs; this goes through the file system at a coarser stride).
+/// tests in src/config/import/mod.rs; this goes through the file system at a coarser stride).
 #[test]
 fn truncations_are_errors_naming_the_file_not_panics() {
     let dir = scratch("truncations");
