@@ -872,6 +872,29 @@ fn convert_refuses_to_replace_a_recording_without_force() {
 }
 
 #[test]
+fn convert_refuses_to_replace_a_configuration_without_force() {
+    // The configuration is checked before anything is converted: a user's edits are theirs.
+    let cfg = tmp("convert-existing.toml");
+    std::fs::write(&cfg, "# edited by hand\n").unwrap();
+    let input = tmp("convert-existing-cfg-input");
+    std::fs::create_dir_all(&input).unwrap();
+    let out = run(bin()
+        .arg("convert")
+        .arg(&input)
+        .arg("-o")
+        .arg(tmp("convert-existing-cfg.rec"))
+        .arg("--config-out")
+        .arg(&cfg));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("--config-out") && stderr(&out).contains("exists (use --force"),
+        "{}",
+        stderr(&out)
+    );
+    assert_eq!(std::fs::read_to_string(&cfg).unwrap(), "# edited by hand\n");
+}
+
+#[test]
 fn run_names_its_sensor_argument_in_the_sensors_errors() {
     let out = run(bin().args(["run", "--no-ros", "--sensor", "tipp"]));
     let e = stderr(&out);

@@ -486,7 +486,8 @@ fn calibrate_stereo_on_a_simulated_recording_writes_loadable_files() {
     let missing = dir.join("nothing").to_string_lossy().to_string();
     let o = gelstereo(&["calibrate", "stereo", &missing, "--out", &out_s]);
     assert_eq!(o.status.code(), Some(2));
-    // A board the views do not show: every view rejected, the calibration fails (exit code 1).
+    // A board the views do not show: every view rejected, the calibration fails, the input's
+    // fault (exit code 2).
     let o = gelstereo(&[
         "calibrate",
         "stereo",
@@ -498,7 +499,7 @@ fn calibrate_stereo_on_a_simulated_recording_writes_loadable_files() {
     ]);
     assert_eq!(
         o.status.code(),
-        Some(1),
+        Some(2),
         "{}",
         String::from_utf8_lossy(&o.stdout)
     );

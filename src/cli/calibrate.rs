@@ -11,7 +11,7 @@ use crate::calibration::zhang::{
 use crate::detect::checkerboard::{detect_stereo, Board, Corners, DetectError, DetectOptions};
 use crate::geometry::{Real, StereoRig};
 use crate::recording::{CornerTruth, FrameTruth, Recording};
-use anyhow::anyhow;
+use anyhow::{anyhow, Context};
 use rayon::prelude::*;
 use std::path::PathBuf;
 
@@ -224,7 +224,8 @@ fn stereo(a: StereoArgs) -> CliResult {
     } else {
         calibrate_stereo(&board, &views, size, size, &zopts)
     }
-    .map_err(|e| anyhow!("calibration failed: {e}"))?;
+    // The views do not make a calibration: the recording's or the board's fault (exit 2).
+    .map_err(|e| Failure::usage(anyhow!("calibration failed: {e}")))?;
     // In air, the lenses just calibrated straighten the board's edges for a second look at the
     // corners (through the gel the edges are not straight lines, so CPAM keeps the detections).
     let calib = if a.cpam {
@@ -232,7 +233,8 @@ fn stereo(a: StereoArgs) -> CliResult {
     } else {
         refine_rounds(&rec, &board, &mut frames, views, calib, size, &zopts, &opts)?
     };
-    let files = write_outputs(&calib, &a.out)?;
+    let files = write_outputs(&calib, &a.out)
+        .with_context(|| format!("{}: cannot write the calibration files", a.out.display()))?;
     println!();
     print!("{}", summary_table(&calib));
     truth_report(&rec, &frames, &calib, &board, a.cpam);

@@ -3,7 +3,7 @@
 
 use super::{CliResult, Failure};
 use crate::recording::harness::{self, HarnessError};
-use anyhow::Context;
+use anyhow::{anyhow, Context};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -20,7 +20,7 @@ pub struct ConvertArgs {
     /// Convert at most this many frames.
     #[arg(long, value_parser = super::frame_count)]
     pub frames: Option<usize>,
-    /// Replace a recording at `--out`.
+    /// Replace a recording at `--out` and a file at `--config-out`.
     #[arg(long)]
     pub force: bool,
 }
@@ -28,6 +28,13 @@ pub struct ConvertArgs {
 pub fn convert(a: ConvertArgs) -> CliResult {
     let max = a.frames.unwrap_or(harness::MAX_FRAMES);
     super::check_out_dir(&a.out, a.force)?;
+    // Refused before anything is converted: a configuration the user has edited since is theirs.
+    if let Some(p) = a.config_out.as_ref().filter(|p| p.exists() && !a.force) {
+        return Err(Failure::usage(anyhow!(
+            "--config-out {}: exists (use --force to replace it)",
+            p.display()
+        )));
+    }
     let done =
         harness::convert(&a.input, &a.out, max, a.force, |_, _| {}).map_err(|e| match e {
             // Bad input (a file that is not a harness run, a frame that does not decode) is the

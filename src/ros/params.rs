@@ -428,11 +428,21 @@ pub struct Override {
 
 /// A bad parameter override: where, which, and why.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{origin}: parameter {name}: {reason}")]
+#[error("{origin}: {}{reason}", parameter(name))]
 pub struct ParamError {
     pub origin: String,
+    /// Empty for a problem of the whole parameter file (unreadable, not YAML, nothing for this
+    /// node), which names no parameter.
     pub name: String,
     pub reason: String,
+}
+
+fn parameter(name: &str) -> String {
+    if name.is_empty() {
+        String::new()
+    } else {
+        format!("parameter {name}: ")
+    }
 }
 
 /// Largest parameter file read (bytes): a parameter file is a few kilobytes.
@@ -478,7 +488,7 @@ pub fn read_params_file(path: &Path, names: &NodeNames) -> Result<Vec<Override>,
     let origin = path.display().to_string();
     let fail = |reason: String| ParamError {
         origin: origin.clone(),
-        name: "-".into(),
+        name: String::new(),
         reason,
     };
     let meta = std::fs::metadata(path).map_err(|e| fail(format!("cannot read: {e}")))?;

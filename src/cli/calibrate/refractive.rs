@@ -389,10 +389,8 @@ fn determinacy_text(o: &Outcome) -> String {
     if rows.iter().any(|r| !r.2) {
         s += &format!(
             "  an index the boards leave open is known only as well as the rest markers (and the \
-             prior) fix it, above; to determine it press the boards in at a larger tilt (our \
-             simulator's checkerboard scene, whose boards do determine it, tilts them up to 8-10 \
-             degrees in different directions), or add poses, until its deviation here is below \
-             {}\n",
+             prior) fix it, above; to determine it press the boards in at larger tilts, in \
+             different directions, or add poses, until its deviation here is below {}\n",
             ummr::INDEX_DETERMINED
         );
     }
