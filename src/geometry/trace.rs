@@ -32,16 +32,12 @@ pub fn snell<T: Lanes>(d: [T; 3], n: [T; 3], c: T, ratio: Real) -> Option<([T; 3
     ))
 }
 
-fn components(v: &Vec3) -> [Real; 3] {
-    [v.x, v.y, v.z]
-}
-
 /// Vector Snell's law for one ray ([`snell`]). `dir` is the unit incident direction, `normal` the
 /// unit normal oriented along the travel (`dot(dir, normal) > 0`), `ratio` = mu_in / mu_out.
 /// `None` on total internal reflection.
 #[inline]
 pub fn refract(dir: &Vec3, normal: &Vec3, ratio: Real) -> Option<Vec3> {
-    let (t, _) = snell(components(dir), components(normal), dir.dot(normal), ratio)?;
+    let (t, _) = snell((*dir).into(), (*normal).into(), dir.dot(normal), ratio)?;
     Some(Vec3::from(t))
 }
 
@@ -57,7 +53,7 @@ fn refract_at(surface: &Surface, ray: &Ray, ratio: Real) -> Option<Ray> {
             return None;
         }
         let (n, c) = if dn < 0.0 { (-n, -dn) } else { (n, dn) };
-        let (dir, _) = snell(components(&ray.dir), components(&n), c, ratio)?;
+        let (dir, _) = snell(ray.dir.into(), n.into(), c, ratio)?;
         return Some(Ray::new(ray.at(t), Vec3::from(dir)));
     }
     let hit = surface.intersect(ray)?;
@@ -254,7 +250,7 @@ impl LayerStack {
             let dp: Mat3x2 = base + d * dt;
             let dn: Mat3x2 = iface.surface.normal_derivative(&hit) * dp;
             let c = dn_dot;
-            let (dir, s) = snell(components(&d), components(&n), c, ratio)?;
+            let (dir, s) = snell(d.into(), n.into(), c, ratio)?;
             let dir = Vec3::from(dir);
             let dc = n.transpose() * jet.d_dir + d.transpose() * dn; // 1x2
             let ds = dc * (ratio * ratio * c / s);
