@@ -42,6 +42,12 @@ pub const MAX_BOARD_SQUARES: u32 = 64;
 
 /// Most frames of a recording (about nine hours at 30 fps).
 pub const MAX_RECORDING_FRAMES: usize = 1_000_000;
+/// Largest time stamp of a recorded frame (s): seconds from the recording's start, or from the
+/// Unix epoch as a recorder that writes system times gives them (1e10 s is the year 2286).
+pub const MAX_FRAME_STAMP_S: f64 = 1e10;
+/// Largest step between consecutive frames' time stamps (s): a real-time replay waits that long
+/// for the next frame, so a larger step (a stamp typed in the wrong unit) would stall it silently.
+pub const MAX_FRAME_GAP_S: f64 = 3600.0;
 /// Most frames the daemon's simulated source scripts (rest and press each), and rest frames a
 /// start-up averages.
 pub const MAX_SCRIPT_FRAMES: usize = 100_000;

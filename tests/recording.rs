@@ -239,6 +239,71 @@ fn bad_manifests_are_rejected_with_the_reason() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Frame stamps are bounded (README, "Limits of the inputs"): a stamp typed in the wrong unit
+/// made a real-time replay wait silently for months.
+#[test]
+fn frame_stamps_are_bounded_and_in_order() {
+    let dir = tmp("stamps");
+    write(&dir, Layout::Pair);
+    let file = dir.join("manifest.json");
+    let good: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    let with = |stamps: [f64; 3]| {
+        let mut m = good.clone();
+        for (k, s) in stamps.iter().enumerate() {
+            m["frames"][k]["stamp_s"] = serde_json::json!(s);
+        }
+        std::fs::write(&file, serde_json::to_string(&m).unwrap()).unwrap();
+        Recording::open(&dir)
+    };
+    let cases: [([f64; 3], &str); 5] = [
+        (
+            [0.0, -1.0, 2.0],
+            "frames[1].stamp_s -1.0 is outside 0 to 1e10 s",
+        ),
+        ([1e300, 1e300, 1e300], "frames[0].stamp_s 1e300 is outside"),
+        (
+            [0.0, 0.5, 0.4],
+            "frames[2].stamp_s 0.4 is earlier than the previous frame's 0.5",
+        ),
+        (
+            [0.0, 0.1, 1e7],
+            "frames[2].stamp_s 10000000.0 is 9999999.9 s after",
+        ),
+        (
+            [0.0, 3600.5, 3600.6],
+            "more than the 3600 s a replay would wait",
+        ),
+    ];
+    for (stamps, want) in cases {
+        let e = err_text(with(stamps));
+        assert!(
+            e.contains(want) && e.contains("manifest.json"),
+            "want `{want}` in: {e}"
+        );
+    }
+    // Equal stamps, an hour's step and stamps from the Unix epoch are recordings.
+    for stamps in [
+        [0.0, 0.0, 0.0],
+        [0.0, 3600.0, 3600.0],
+        [1.7e9, 1.7e9 + 0.033, 1.7e9 + 0.067],
+    ] {
+        let rec = with(stamps).unwrap_or_else(|e| panic!("{stamps:?}: {e}"));
+        assert_eq!(rec.stamp(2).unwrap(), stamps[2]);
+    }
+    // The writer refuses what the reader would.
+    let dir2 = tmp("stamps-write");
+    let mut w = RecordingWriter::create(&dir2, header(Layout::Pair), false).unwrap();
+    w.write_frame(1.0, &image(0), &image(1), None).unwrap();
+    let e = w
+        .write_frame(0.5, &image(0), &image(1), None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frame 1: time stamp 0.5 is earlier"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&dir2).unwrap();
+}
+
 fn gelstereo(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_gelstereo"))
         .args(args)

@@ -42,8 +42,9 @@
 //!   with, so a recording is self-contained (a configuration that imports its cameras from other
 //!   files still refers to them, relative to the recording directory).
 //! - `image` is the size of one camera image; `frame_rate` is nominal (frames per second).
-//! - `frames` lists every frame with its time stamp in seconds from the start of the recording;
-//!   indices run 0, 1, 2, ... in order.
+//! - `frames` lists every frame with its time stamp in seconds from the start of the recording
+//!   (or from the Unix epoch), non-decreasing and bounded ([`stamp_problem`]); indices run 0, 1,
+//!   2, ... in order.
 //! - `scene` (`rest`, `press`, `checkerboard`, `air`, `probe`), `true_values` (the geometry values
 //!   the simulator rendered with) and `simulation` (the simulator's settings) are present for
 //!   simulated recordings and absent or `null` for real sensors. A checkerboard recording's
@@ -242,10 +243,40 @@ pub struct Frame {
     pub right: GrayImage,
 }
 
+/// Why a frame's time stamp `stamp_s` cannot follow the previous frame's (`None` for the first
+/// frame), or `None` when it can: stamps are finite, 0 to [`limits::MAX_FRAME_STAMP_S`], and
+/// non-decreasing by at most [`limits::MAX_FRAME_GAP_S`] a frame. The reader and the writer both
+/// ask it, so a recording we write is one we read.
+pub fn stamp_problem(previous: Option<Real>, stamp_s: Real) -> Option<String> {
+    if !stamp_s.is_finite() {
+        return Some(format!("{stamp_s:?} is not a finite number of seconds"));
+    }
+    if !(0.0..=limits::MAX_FRAME_STAMP_S).contains(&stamp_s) {
+        return Some(format!(
+            "{stamp_s:?} is outside 0 to {:e} s",
+            limits::MAX_FRAME_STAMP_S
+        ));
+    }
+    let p = previous?;
+    if stamp_s < p {
+        return Some(format!(
+            "{stamp_s:?} is earlier than the previous frame's {p:?}: stamps must not decrease"
+        ));
+    }
+    if stamp_s - p > limits::MAX_FRAME_GAP_S {
+        return Some(format!(
+            "{stamp_s:?} is {:?} s after the previous frame's {p:?}, more than the {} s a replay would wait",
+            stamp_s - p,
+            limits::MAX_FRAME_GAP_S
+        ));
+    }
+    None
+}
+
 /// A manifest time stamp (seconds from the start of the recording) as a time from the Unix
 /// epoch, as recorded frames are stamped (a stamp before the start is the start); `None` for a
-/// stamp no system time can hold (a manifest may say 1e300 s), which leaves the frame stamped
-/// with its capture time.
+/// stamp no system time can hold (the manifest's stamps are bounded, [`stamp_problem`], but a
+/// replay adds a pass per loop), which leaves the frame stamped with its capture time.
 pub fn stamp_time(stamp_s: Real) -> Option<SystemTime> {
     let d = Duration::try_from_secs_f64(stamp_s.max(0.0)).ok()?;
     SystemTime::UNIX_EPOCH.checked_add(d)
@@ -418,10 +449,9 @@ impl Recording {
                     f.index
                 )));
             }
-            if !f.stamp_s.is_finite() {
-                return Err(bad(format!(
-                    "frames[{k}] has a time stamp that is not finite"
-                )));
+            let previous = k.checked_sub(1).map(|j| manifest.frames[j].stamp_s);
+            if let Some(reason) = stamp_problem(previous, f.stamp_s) {
+                return Err(bad(format!("frames[{k}].stamp_s {reason}")));
             }
         }
         let cfg_name = file.with_file_name("manifest.json#sensor_config");
@@ -821,6 +851,12 @@ impl RecordingWriter {
         truth: Option<&FrameTruth>,
     ) -> Result<usize, RecordingError> {
         let index = self.manifest.frames.len();
+        let previous = self.manifest.frames.last().map(|f| f.stamp_s);
+        if let Some(reason) = stamp_problem(previous, stamp_s) {
+            return Err(RecordingError::Write(format!(
+                "frame {index}: time stamp {reason}"
+            )));
+        }
         let ImageSize { width, height } = self.manifest.image;
         for (name, img) in [("left", left), ("right", right)] {
             if (img.width(), img.height()) != (width, height) {

@@ -11,6 +11,9 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
+/// A real-time replay's wait for its next frame beyond which it logs why nothing comes.
+const LONG_WAIT: Duration = Duration::from_secs(5);
+
 /// How fast a recording is played.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Pace {
@@ -172,6 +175,14 @@ impl Source for ReplaySource {
             let due = self.rec.stamp(i).unwrap_or(t0) - t0;
             let start = *self.start.get_or_insert_with(Instant::now);
             let deadline = start + Duration::from_secs_f64(due.max(0.0));
+            let wait = deadline.saturating_duration_since(Instant::now());
+            // Stamps may step up to an hour (limits::MAX_FRAME_GAP_S): say why nothing comes.
+            if wait > LONG_WAIT {
+                tracing::info!(
+                    "replay: frame {i} is due in {:.1} s, by the recording's time stamps",
+                    wait.as_secs_f64()
+                );
+            }
             if !sleep_until(deadline, &self.stop, Duration::from_millis(50)) {
                 return Ok(Next::End);
             }
