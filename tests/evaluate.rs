@@ -97,6 +97,38 @@ fn truth_pairs(dir: &Path) -> Vec<([f64; 4], [f64; 3])> {
     out
 }
 
+/// A fit that does not describe the markers (here: another sensor's configuration) is not
+/// written, as the daemon's gate would not use it; `--no-gate` writes it anyway.
+#[test]
+fn calibrate_mbsc_does_not_write_a_fit_the_gate_refuses() {
+    let d = recordings();
+    let cal = d.join("other-sensor.json");
+    let _ = std::fs::remove_file(&cal);
+    let mbsc = |extra: &[&str]| {
+        run(bin()
+            .args(["calibrate", "mbsc", "--config", "palm2"])
+            .args(extra)
+            .arg(d.join("rest"))
+            .arg("--out")
+            .arg(&cal))
+    };
+    let out = mbsc(&[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("not written")
+            && err.contains("--no-gate")
+            && err.contains("other-sensor.json"),
+        "{err}"
+    );
+    assert!(!cal.exists(), "a refused calibration is not written");
+    let out = mbsc(&["--no-gate"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("written anyway (--no-gate)"), "{err}");
+    assert!(cal.exists());
+}
+
 #[test]
 fn calibrate_mbsc_writes_a_file_that_reconstruct_uses() {
     let d = recordings();

@@ -10,6 +10,7 @@ use crate::calibration::CalibrationFile;
 use crate::cli::common::{bar, config_for, warn_if_other_sensor};
 use crate::cli::{CliResult, Failure};
 use crate::config::SensorConfig;
+use crate::pipeline::calibrate::Verdict;
 use crate::recording::Recording;
 use anyhow::anyhow;
 use std::path::{Path, PathBuf};
@@ -93,6 +94,11 @@ pub struct MbscArgs {
     /// no rest shape, and bias the calibration).
     #[arg(long)]
     pub force: bool,
+    /// Write the calibration even where it does not describe the markers (too few of them, or
+    /// residuals far above the noise floor: the daemon's default gate refuses it, and so does
+    /// this command without the flag).
+    #[arg(long)]
+    pub no_gate: bool,
 }
 
 pub(crate) fn parse_method(s: &str) -> CliResult<Method> {
@@ -573,5 +579,32 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
             );
         }
     }
-    report_and_write(&cfg, &o, rest.noise_px, &a.out)
+    if method == Method::Paper {
+        // The paper's method has no reprojection residual to judge.
+        return report_and_write(&cfg, &o, rest.noise_px, &a.out);
+    }
+    let gate = crate::pipeline::config::QualityGate::default();
+    let judged = crate::pipeline::calibrate::judge(&cfg, o, &rest, &gate);
+    print!(
+        "{}",
+        outcome_table(&judged.outcome, judged.predicted.as_ref())
+    );
+    match &judged.verdict {
+        Verdict::Unfit(why) if !a.no_gate => {
+            return Err(Failure::from(anyhow!(
+                "{}: not written: {why} (the daemon's gate would refuse this calibration too; is \
+                 the configuration this sensor's?); --no-gate writes it anyway",
+                a.out.display()
+            )))
+        }
+        Verdict::Unfit(why) => eprintln!("warning: {why}; written anyway (--no-gate)"),
+        Verdict::Doubtful(why) => eprintln!(
+            "warning: {why}: the daemon would use this calibration only where it predicts less \
+             error than its fallback"
+        ),
+        Verdict::Pass => {}
+    }
+    write_calibration(&cfg, &judged.outcome, judged.predicted, &a.out)?;
+    println!("\nwrote {}", a.out.display());
+    Ok(())
 }
