@@ -378,6 +378,10 @@ fn simulate_refuses_a_directory_that_is_not_a_recording_without_force() {
         std::fs::read_to_string(dir.join("notes.txt")).unwrap(),
         "mine"
     );
+    // A folder that cannot be created is a failure while working, exit 1 as for every tool.
+    let out = run(bin().args(args).arg(dir.join("notes.txt/rec")));
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    assert!(stderr(&out).contains("notes.txt"), "{}", stderr(&out));
 }
 
 #[test]

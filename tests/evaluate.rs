@@ -209,6 +209,23 @@ fn calibrate_mbsc_writes_a_file_that_reconstruct_uses() {
     );
     assert!(pred > 0.0 && meas > 0.0, "{mine}");
     assert!(mine["worst_z"].as_f64().unwrap().abs() < 10.0, "{mine}");
+    // A report's missing folders are created; one under a regular file cannot be: exit 1.
+    let nested = d.join("reports/of/today.json");
+    ok(&run(bin()
+        .args(["evaluate", "--config", "tip", "--json"])
+        .arg(&nested)
+        .arg(d.join("probe"))));
+    assert!(nested.exists());
+    let out = run(bin()
+        .args(["evaluate", "--config", "tip", "--json"])
+        .arg(json.join("x.json"))
+        .arg(d.join("probe")));
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     // Exact probe pixels through the calibrated and the nominal model.
     let pairs = truth_pairs(&d.join("probe"));

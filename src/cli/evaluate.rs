@@ -164,6 +164,13 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
     let (cfg, _) = config_for(&a.config, &None, &rec)?;
     // Checked before the minutes of detection and calibration.
     let extra = calibration_args(&a.calibrations, &cfg)?;
+    // The report's folder, created first so that one that cannot be fails at once (exit 1).
+    if let Some(dir) = a.json.as_deref().and_then(Path::parent) {
+        if !dir.as_os_str().is_empty() {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("--json: {}: cannot create", dir.display()))?;
+        }
+    }
     let (samples, missed) = probe_samples(&rec)?;
     if samples.is_empty() {
         return Err(Failure::usage(anyhow!(
@@ -375,9 +382,9 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
             }).collect::<Vec<_>>(),
             "calibrations": checks,
         });
-        let text = serde_json::to_string_pretty(&report).map_err(|e| Failure::usage(anyhow!(e)))?;
+        let text = serde_json::to_string_pretty(&report)?;
         std::fs::write(path, text + "\n")
-            .map_err(|e| Failure::usage(anyhow!("{}: cannot write: {e}", path.display())))?;
+            .map_err(|e| anyhow!("{}: cannot write: {e}", path.display()))?;
     }
     for n in &notes {
         println!("note: {n}");

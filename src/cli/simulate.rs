@@ -3,7 +3,7 @@
 use super::{CliResult, Failure};
 use crate::config::SensorConfig;
 use crate::limits::MAX_RECORDING_FRAMES;
-use crate::recording::{Layout, RecordingWriter};
+use crate::recording::{Layout, RecordingError, RecordingWriter};
 use crate::sim::{RenderOptions, Scene, SimConfig, Simulation};
 use anyhow::anyhow;
 use std::path::PathBuf;
@@ -198,8 +198,14 @@ pub fn simulate(a: SimulateArgs) -> CliResult {
         LayoutArg::SideBySide => Layout::SideBySide,
     };
     super::check_out_dir(&a.out, a.force)?;
-    let mut writer = RecordingWriter::create(&a.out, sim.header(text, layout), a.force)
-        .map_err(Failure::usage)?;
+    // A directory that cannot be created is a failure while working (exit 1, as every tool's
+    // unwritable output); a recording already there is the argument's problem.
+    let mut writer = RecordingWriter::create(&a.out, sim.header(text, layout), a.force).map_err(
+        |e| match e {
+            RecordingError::Io { .. } => Failure::from(e),
+            e => Failure::usage(e),
+        },
+    )?;
     let bar = super::common::bar_with_eta(
         sim.len() as u64,
         &format!("{} {}", cfg.name, a.scene_name()),
