@@ -853,6 +853,14 @@ fn convert_names_a_directory_that_is_not_a_harness_run() {
         e.contains("not-a-harness-run") && e.contains("not a run of the harness"),
         "{e}"
     );
+    let out = run(bin()
+        .arg("convert")
+        .arg(dir.join("nothere"))
+        .arg("-o")
+        .arg(tmp("not-a-harness-run.rec")));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{e}");
+    assert!(e.contains("nothere: no such file or directory"), "{e}");
 }
 
 #[test]

@@ -123,6 +123,24 @@ fn an_unknown_surface_type_is_reported_with_its_location() {
     );
 }
 
+/// `[markers]` is read as a tagged enum, whose errors the TOML crate places at the table's
+/// header: the message names the unknown key's own line.
+#[test]
+fn an_unknown_marker_key_is_reported_at_its_own_line() {
+    let text = tip_text().replace("[markers]\n", "[markers]\nbogus_key = 3\n");
+    let line = 1 + text
+        .lines()
+        .position(|l| l.starts_with("bogus_key"))
+        .unwrap();
+    let e = error_of(&text);
+    assert!(
+        e.contains(&format!(
+            "line {line}: bogus_key: unknown field `bogus_key`"
+        )),
+        "{e}"
+    );
+}
+
 #[test]
 fn bounds_that_exclude_the_nominal_value_are_reported() {
     let text = tip_text().replace(

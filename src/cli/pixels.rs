@@ -226,8 +226,11 @@ pub fn info(a: InfoArgs) -> CliResult {
                 " (half the bounds)"
             };
             println!(
-                "  {:<8} [{}, {}]  tolerance {t}{stated}",
-                p.name, p.lower, p.upper
+                "  {:<8} [{}, {}]  tolerance {}{stated}",
+                p.name,
+                p.lower,
+                p.upper,
+                short(t)
             );
         }
     }

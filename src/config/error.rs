@@ -113,7 +113,31 @@ impl ConfigError {
             .join(": ");
         if let Some(span) = e.span() {
             let start = span.start.min(text.len());
-            let line_no = text[..start].matches('\n').count() + 1;
+            let mut line_no = text[..start].matches('\n').count() + 1;
+            // A table read as a tagged enum (`[markers]`) reports its unknown keys at its header:
+            // the key's own line is the one to show.
+            let at_header = text
+                .lines()
+                .nth(line_no - 1)
+                .is_some_and(|l| l.trim_start().starts_with('['));
+            if let Some(unknown) = Some(e.message())
+                .filter(|_| at_header)
+                .and_then(|m| m.strip_prefix("unknown field `"))
+                .and_then(|m| m.split_once('`'))
+                .map(|(k, _)| k)
+            {
+                let key_of = |l: &str| l.split_once('=').map(|(k, _)| k.trim().to_string());
+                if let Some(k) = text
+                    .lines()
+                    .enumerate()
+                    .skip(line_no)
+                    .take_while(|(_, l)| !l.trim_start().starts_with('['))
+                    .find(|(_, l)| key_of(l).as_deref() == Some(unknown))
+                    .map(|(k, _)| k)
+                {
+                    line_no = k + 1;
+                }
+            }
             let line = text.lines().nth(line_no - 1).unwrap_or("");
             let key = line
                 .split_once('=')

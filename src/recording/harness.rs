@@ -451,6 +451,12 @@ pub fn convert(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Converted, HarnessError> {
     let scene_path = dir.join("scene.json");
+    if !dir.exists() {
+        return Err(HarnessError::Scene {
+            path: dir.to_path_buf(),
+            reason: "no such file or directory".into(),
+        });
+    }
     if !dir.is_dir() || !scene_path.is_file() {
         return Err(HarnessError::Scene {
             path: dir.to_path_buf(),
