@@ -448,10 +448,11 @@ fn sigterm_in_the_first_moments_is_a_drain_and_exit_0() {
     // Before the signal handlers are in place (parsing the arguments, starting the runtime) a
     // SIGTERM is held, then handled: exit 0, not a death by the signal. The window is a few
     // milliseconds: a run that finds the handler already there is signalled too, and at least
-    // 3 runs must have been signalled inside the window.
+    // 3 runs must have been signalled inside the window (on a loaded machine the poll misses it
+    // more often: 2 of 40 once, so up to 150 runs are tried; a quiet one needs 3 to 10).
     let dir = scratch("first-moments");
     let mut held = 0;
-    for run in 0..40 {
+    for run in 0..150 {
         let (mut child, _err) = daemon(&["run", "--no-ros"], &dir, false);
         let t = Instant::now();
         loop {
@@ -476,7 +477,7 @@ fn sigterm_in_the_first_moments_is_a_drain_and_exit_0() {
             return;
         }
     }
-    panic!("only {held} of 40 runs were signalled while SIGTERM was held");
+    panic!("only {held} of 150 runs were signalled while SIGTERM was held");
 }
 
 #[test]
