@@ -70,6 +70,20 @@ pub fn png_file_cap(pixels: u64) -> u64 {
     pixels.saturating_mul(8).saturating_add(1 << 20)
 }
 
+/// Parses JSON (a manifest, a truth file, a calibration file, a harness file) into `T`; an error
+/// names the key path where it arose, `frames[3].stamp_s: invalid type: string "x", expected f64
+/// at line 18 column 17`, where serde_json alone gives only the line and column.
+pub fn json_from_str<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, String> {
+    let de = &mut serde_json::Deserializer::from_str(text);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        match path.as_str() {
+            "" | "." => e.into_inner().to_string(),
+            _ => format!("{path}: {}", e.into_inner()),
+        }
+    })
+}
+
 /// Formats a byte count as a person reads it: `1 MiB`, `64 MiB`, `512 kiB`.
 pub fn bytes_text(n: u64) -> String {
     match n {

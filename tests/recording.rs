@@ -222,6 +222,15 @@ fn bad_manifests_are_rejected_with_the_reason() {
             good.replace("\"frame_rate\": 30.0", "\"frame_rate\": -1.0"),
             "frame_rate",
         ),
+        // A value of the wrong type is named by its key path.
+        (
+            good.replace("\"frame_rate\": 30.0", "\"frame_rate\": \"fast\""),
+            "not a valid manifest: frame_rate: invalid type: string \"fast\"",
+        ),
+        (
+            good.replace("\"width\": 640", "\"width\": [640]"),
+            "not a valid manifest: image.width: invalid type: sequence",
+        ),
     ];
     for (text, want) in cases {
         std::fs::write(&file, text).unwrap();

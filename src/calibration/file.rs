@@ -197,7 +197,7 @@ impl CalibrationFile {
             },
         )?;
         let f: CalibrationFile =
-            serde_json::from_str(&text).map_err(|e| CalibrationFileError::Parse {
+            crate::limits::json_from_str(&text).map_err(|e| CalibrationFileError::Parse {
                 path: path.to_path_buf(),
                 message: format!("{e}{}", stereo_report_hint(&text, path)),
             })?;

@@ -154,7 +154,7 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, HarnessEr
     };
     let text = crate::limits::read_to_string(path, MAX_JSON_BYTES)
         .map_err(|e| file_err(format!("cannot read: {e}")))?;
-    serde_json::from_str(&text).map_err(|e| file_err(format!("not a harness file: {e}")))
+    crate::limits::json_from_str(&text).map_err(|e| file_err(format!("not a harness file: {e}")))
 }
 
 fn mat(m: &[[Real; 3]; 3]) -> Mat3 {

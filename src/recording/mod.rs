@@ -401,7 +401,7 @@ impl Recording {
             reason,
         };
         let manifest: Manifest =
-            serde_json::from_str(&text).map_err(|e| bad(format!("not a valid manifest: {e}")))?;
+            limits::json_from_str(&text).map_err(|e| bad(format!("not a valid manifest: {e}")))?;
         if manifest.format != FORMAT {
             return Err(bad(format!(
                 "format is `{}`, expected `{FORMAT}`",
@@ -638,7 +638,7 @@ impl Recording {
                 })
             }
         };
-        let t: FrameTruth = serde_json::from_str(&text).map_err(|e| RecordingError::Truth {
+        let t: FrameTruth = limits::json_from_str(&text).map_err(|e| RecordingError::Truth {
             index,
             file: file.clone(),
             reason: format!("not valid ground truth: {e}"),
