@@ -335,9 +335,24 @@ fn detect_exits_2_for_corrupt_frames_truth_and_a_wrong_configuration() {
             // Markers found, but never identified with another design's layout.
             cmd.args(["--config", "palm1"]);
         }
+        let csv = d.join("markers.csv");
+        cmd.arg("-o").arg(&csv);
         let out = run(&mut cmd);
         let err = stderr(&out);
         assert_eq!(out.status.code(), Some(2), "{name}: {err}");
+        if name == "truncated" {
+            // The rows of the frames before the bad one are written (README), none after.
+            let text = std::fs::read_to_string(&csv).unwrap();
+            let frames: Vec<&str> = text
+                .lines()
+                .skip(1)
+                .filter_map(|l| l.split(',').next())
+                .collect();
+            assert!(
+                !frames.is_empty() && frames.iter().all(|f| *f == "0"),
+                "{text}"
+            );
+        }
         let want = if want.is_empty() {
             "right configuration"
         } else {
