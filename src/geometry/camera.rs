@@ -280,14 +280,16 @@ pub struct Undistorter {
     inv_focal: F2,
     /// No distortion at all: undistortion is the identity.
     identity: bool,
-    /// Cells per table row.
-    ncx: usize,
+    /// Nodes per table row.
+    nx: usize,
     /// Table coordinates (u, v) below these have a cell.
     end: F2,
-    /// Per cell between the table's nodes (undistorted (x, y) at pixel (-MARGIN + i STEP,
-    /// -MARGIN + j STEP)): bilinear coefficients of (x, y), so that the start at fractions
-    /// (fx, fy) of the cell is c0 + fx c1 + fy (c2 + fx c3). NaN where a corner is undefined.
-    cells: Vec<[F2; 4]>,
+    /// The table's nodes, row by row: undistorted (x, y) at pixel (-MARGIN + i STEP, -MARGIN +
+    /// j STEP), NaN where undefined. A cell's bilinear coefficients are formed from its four
+    /// corners at each lookup rather than stored: a quarter of the memory (0.35 MB a 640x480
+    /// camera, so both cameras' tables stay in a core's L2 cache; stored, the random lookups of
+    /// a batch missed it), the same operations, so the same values.
+    nodes: Vec<F2>,
 }
 
 impl Undistorter {
@@ -299,27 +301,19 @@ impl Undistorter {
             let v = -LUT_MARGIN + j as Real * LUT_STEP;
             F2::from_array(cam.undistort(u, v).map_or([Real::NAN; 2], |n| [n.x, n.y]))
         };
-        let grid: Vec<F2> = (0..ny)
+        let nodes: Vec<F2> = (0..ny)
             .flat_map(|j| (0..nx).map(move |i| (i, j)))
             .map(|(i, j)| node(i, j))
             .collect();
-        let mut cells = Vec::with_capacity((nx - 1) * (ny - 1));
-        for j in 0..ny - 1 {
-            for i in 0..nx - 1 {
-                let k = j * nx + i;
-                let (a, b, c, d) = (grid[k], grid[k + 1], grid[k + nx], grid[k + nx + 1]);
-                cells.push([a, b - a, c - a, (d - c) - (b - a)]);
-            }
-        }
         Self {
             cam: *cam,
             coeffs: cam.distortion.coeffs(),
             center: F2::new(cam.cx, cam.cy),
             inv_focal: F2::new(1.0 / cam.fx, 1.0 / cam.fy),
             identity: cam.distortion.is_zero(),
-            ncx: nx - 1,
+            nx,
             end: F2::new((nx - 1) as Real, (ny - 1) as Real),
-            cells,
+            nodes,
         }
     }
 
@@ -376,9 +370,14 @@ impl Undistorter {
             return None;
         }
         let (ij, f) = g.split_int();
-        let cell = self.cells.get(ij[1] as usize * self.ncx + ij[0] as usize)?;
+        let k = ij[1] as usize * self.nx + ij[0] as usize;
+        let (a, b) = (*self.nodes.get(k)?, *self.nodes.get(k + 1)?);
+        let (c, d) = (
+            *self.nodes.get(k + self.nx)?,
+            *self.nodes.get(k + self.nx + 1)?,
+        );
         let (fx, fy) = (F2::splat(f.lo()), F2::splat(f.hi()));
-        Some(cell[0] + fx * cell[1] + fy * (cell[2] + fx * cell[3]))
+        Some(a + fx * (b - a) + fy * ((c - a) + fx * ((d - c) - (b - a))))
     }
 }
 
