@@ -127,6 +127,11 @@ fn calibrate_mbsc_does_not_write_a_fit_the_gate_refuses() {
     assert!(out.status.success(), "{err}");
     assert!(err.contains("written anyway (--no-gate)"), "{err}");
     assert!(cal.exists());
+    // The paper's method is not judged, so the flag would do nothing there: refused by name.
+    let out = mbsc(&["--no-gate", "--method", "paper"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--no-gate needs --method ours"), "{err}");
 }
 
 #[test]

@@ -96,7 +96,7 @@ pub struct MbscArgs {
     pub force: bool,
     /// Write the calibration even where it does not describe the markers (too few of them, or
     /// residuals far above the noise floor: the daemon's default gate refuses it, and so does
-    /// this command without the flag).
+    /// this command without the flag). Ours only: the paper's method is not judged.
     #[arg(long)]
     pub no_gate: bool,
 }
@@ -509,6 +509,11 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         a.force,
     )?;
     let (mut cfg, values) = config_for(&a.config, &a.calibration, &rec)?;
+    if a.no_gate && method != Method::Absolute {
+        return Err(Failure::usage(anyhow!(
+            "--no-gate needs --method ours (the paper's method is not judged by the gate)"
+        )));
+    }
     if let Some(bound) = a.shell_deviation {
         if method != Method::Absolute {
             return Err(Failure::usage(anyhow!(
@@ -579,17 +584,17 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
             );
         }
     }
-    if method == Method::Paper {
-        // The paper's method has no reprojection residual to judge.
-        return report_and_write(&cfg, &o, rest.noise_px, &a.out);
-    }
-    let gate = crate::pipeline::config::QualityGate::default();
-    let judged = crate::pipeline::calibrate::judge(&cfg, o, &rest, &gate);
-    print!(
-        "{}",
-        outcome_table(&judged.outcome, judged.predicted.as_ref())
-    );
-    match &judged.verdict {
+    let (o, predicted, verdict) = if method == Method::Paper {
+        // The paper's method has no reprojection residual to judge (`--no-gate` is refused).
+        let predicted = crate::calibration::predict::of_outcome(&cfg, &o, rest.noise_px);
+        (o, predicted, Verdict::Pass)
+    } else {
+        let gate = crate::pipeline::config::QualityGate::default();
+        let j = crate::pipeline::calibrate::judge(&cfg, o, &rest, &gate);
+        (j.outcome, j.predicted, j.verdict)
+    };
+    print!("{}", outcome_table(&o, predicted.as_ref()));
+    match &verdict {
         Verdict::Unfit(why) if !a.no_gate => {
             return Err(Failure::from(anyhow!(
                 "{}: not written: {why} (the daemon's gate would refuse this calibration too; is \
@@ -604,7 +609,7 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
         ),
         Verdict::Pass => {}
     }
-    write_calibration(&cfg, &judged.outcome, judged.predicted, &a.out)?;
+    write_calibration(&cfg, &o, predicted, &a.out)?;
     println!("\nwrote {}", a.out.display());
     Ok(())
 }
