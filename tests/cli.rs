@@ -857,25 +857,18 @@ fn calibrate_ummr_refuses_recordings_of_the_wrong_scene() {
 fn convert_names_a_directory_that_is_not_a_harness_run() {
     let dir = tmp("not-a-harness-run");
     std::fs::create_dir_all(&dir).unwrap();
-    let out = run(bin()
-        .arg("convert")
-        .arg(&dir)
-        .arg("-o")
-        .arg(tmp("not-a-harness-run.rec")));
-    let e = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{e}");
-    assert!(
-        e.contains("not-a-harness-run") && e.contains("not a run of the harness"),
-        "{e}"
-    );
-    let out = run(bin()
-        .arg("convert")
-        .arg(dir.join("nothere"))
-        .arg("-o")
-        .arg(tmp("not-a-harness-run.rec")));
-    let e = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{e}");
-    assert!(e.contains("nothere: no such file or directory"), "{e}");
+    for (input, want) in [
+        (dir.clone(), "not-a-harness-run: not a run of the harness"),
+        (dir.join("nothere"), "nothere: no such file or directory"),
+    ] {
+        let out = run(bin()
+            .arg("convert")
+            .arg(&input)
+            .arg("-o")
+            .arg(tmp("not-a-harness-run.rec")));
+        assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+        assert!(stderr(&out).contains(want), "{}", stderr(&out));
+    }
 }
 
 #[test]
