@@ -5,7 +5,7 @@ mod common;
 use common::render;
 
 use gelstereo::detect::checkerboard::{
-    detect, detect_stereo, Board, DetectError, DetectOptions, OrderingRule,
+    detect, detect_stereo, noise_floor, Board, DetectError, DetectOptions, OrderingRule,
 };
 use gelstereo::geometry::{Distortion, Rng, Vec2};
 use nalgebra::{Rotation3, Vector3};
@@ -46,6 +46,52 @@ fn corners_are_within_0_05_px_rms_of_the_exact_projections_at_default_noise() {
     eprintln!("corner RMS {e:.4} px, worst {worst:.4} px over {n} corners");
     assert!(e < 0.05, "corner RMS {e} px");
     assert!(worst < 0.25, "worst corner {worst} px");
+}
+
+/// The corners' noise floor, predicted from one image, against the scatter of the corners of
+/// the same view over fresh noise: the floor must be what independent noise does to them, since
+/// a calibration counts everything above it as bias.
+#[test]
+fn the_noise_floor_predicts_the_corners_scatter_over_fresh_noise() {
+    let rig = rig();
+    let board = board();
+    let mut rng = Rng::new(21);
+    let opts = DetectOptions::default();
+    for sigma in [1.0, 3.0, 6.0] {
+        let pose = random_pose(&rig, &board, &mut rng, 15.0);
+        let clean = render(&rig.left, &board, &pose, 0.0, 0.8, &mut rng);
+        let noisy = |rng: &mut Rng| {
+            image::GrayImage::from_fn(clean.width(), clean.height(), |x, y| {
+                let v = clean.get_pixel(x, y)[0] as f64 + sigma * rng.normal();
+                image::Luma([v.round().clamp(0.0, 255.0) as u8])
+            })
+        };
+        let runs: Vec<Vec<Vec2>> = (0..24)
+            .map(|_| {
+                detect(&noisy(&mut rng), &board, &opts)
+                    .expect("detected")
+                    .points
+            })
+            .collect();
+        let n = board.len();
+        let mut sq = 0.0;
+        for k in 0..n {
+            let mean = runs.iter().map(|r| r[k]).sum::<Vec2>() / runs.len() as f64;
+            sq += runs
+                .iter()
+                .map(|r| (r[k] - mean).norm_squared())
+                .sum::<f64>();
+        }
+        let scatter = (sq / (2 * n * (runs.len() - 1)) as f64).sqrt();
+        let img = noisy(&mut rng);
+        let c = detect(&img, &board, &opts).expect("detected");
+        let floor = noise_floor(&img, &c, &opts, 1).expect("a floor");
+        eprintln!("noise {sigma} DN: floor {floor:.5} px, scatter {scatter:.5} px");
+        assert!(
+            (floor / scatter - 1.0).abs() < 0.2,
+            "noise {sigma} DN: floor {floor} px against a scatter of {scatter} px"
+        );
+    }
 }
 
 #[test]

@@ -312,3 +312,67 @@ fn the_joint_calibration_says_whether_the_boards_determine_the_gel_index() {
     assert!(gel(10.0), "boards at 10 degrees determine the gel index");
     assert!(!gel(1.0), "boards within 1 degree do not");
 }
+
+/// The corners' residuals above their noise floor are bias, correlated over neighbouring corners,
+/// and weaken what the boards report knowing: with a smooth bias of a few hundredths of a pixel
+/// on every corner (a detector's or a lens model's, alike on neighbours), the boards' deviations
+/// widen by the bias factor and still cover the errors, which they do not without the floor; at
+/// the floor they stay as they were.
+#[test]
+fn corner_bias_above_the_noise_floor_widens_the_boards_deviations() {
+    let cfg = SensorConfig::builtin("biotip").unwrap();
+    let square = cfg.board.unwrap().square;
+    let mut rng = Rng::new(5);
+    let truth = cfg
+        .parameterisation
+        .apply(&cfg.values, &cfg.parameterisation.sample(&mut rng, 0.15));
+    let clean = board_views(&cfg, &truth, 16, 10.0, 2.0, 5);
+    let mut biased = clean.clone();
+    for v in &mut biased {
+        for c in &mut v.corners {
+            let (a, b) = (c.row as f64, c.col as f64);
+            c.left += gelstereo::geometry::Vec2::new((0.7 * b).cos(), (0.5 * a).sin()) * 0.1;
+            c.right += gelstereo::geometry::Vec2::new((0.6 * a).sin(), (0.8 * b).cos()) * 0.1;
+        }
+    }
+    let run = |views: &[gelstereo::calibration::ummr::BoardView]| {
+        ummr::calibrate(
+            &cfg,
+            views,
+            square,
+            Weights::full(&cfg),
+            &UmmrOptions::default(),
+            |_, _| {},
+        )
+        .unwrap()
+    };
+    let worst = |o: &mbsc::Outcome| {
+        o.parameterisation
+            .params
+            .iter()
+            .enumerate()
+            .map(|(k, p)| (o.x[k] - truth.get(&p.name).unwrap()).abs() / o.std[k])
+            .fold(0.0, f64::max)
+    };
+    let at_floor = run(&clean);
+    let with_bias = run(&biased);
+    let mut unknown = biased.clone();
+    unknown.iter_mut().for_each(|v| v.noise_floor_px = None);
+    let no_floor = run(&unknown);
+    let factor = |o: &mbsc::Outcome| o.residuals["board_bias_factor"];
+    eprintln!(
+        "bias factor at the floor {:.2}, biased {:.2}; worst error / std: {:.2}, {:.2} (without a floor {:.2})",
+        factor(&at_floor),
+        factor(&with_bias),
+        worst(&at_floor),
+        worst(&with_bias),
+        worst(&no_floor)
+    );
+    assert!(factor(&at_floor) < 1.5, "{}", factor(&at_floor));
+    assert!((at_floor.residuals["board_noise_floor_px"] - PIXEL_NOISE / 2.0).abs() < 1e-12);
+    assert!(factor(&with_bias) > 3.0, "{}", factor(&with_bias));
+    assert_eq!(factor(&no_floor), 1.0);
+    assert!(worst(&no_floor) > 3.0, "{}", worst(&no_floor));
+    assert!(worst(&with_bias) <= 3.0, "{}", worst(&with_bias));
+    assert!(worst(&at_floor) <= 3.0, "{}", worst(&at_floor));
+}

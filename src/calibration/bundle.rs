@@ -8,7 +8,10 @@
 //! each corner a reprojection residual in both images through the candidate stack, and the rest
 //! markers add our MBSC's reprojection residuals of the known layout. The two groups' pixel noise
 //! is estimated from their own residuals, and the deviations come from the whole information
-//! matrix, the board poses marginalised, so a direction the data leaves open shows.
+//! matrix, the board poses marginalised, so a direction the data leaves open shows. Where a
+//! group's noise floor is known (the markers' frame-to-frame noise, the corners' response to their
+//! images' noise) its residuals' excess over it counts as bias correlated over neighbours, which
+//! weakens that group's information ([`super::mbsc::bias_factor`]).
 //!
 //! Why boards and markers together: a pose-free board cannot see where the reconstruction sits in
 //! depth (behind a flat plate a wrong plate distance is nearly a rigid shift), the markers can; a
@@ -85,6 +88,8 @@ struct Board {
     layout: Vec<Vec3>,
     /// Per corner: left x, left y, right x, right y.
     obs: Vec<f64>,
+    /// [`BoardView::noise_floor_px`].
+    noise_floor_px: Option<f64>,
 }
 
 /// A board's pose in {C_L}: x_camera = q * x_board + t.
@@ -123,6 +128,11 @@ pub struct Solution {
     pub poses: Vec<Pose>,
     /// Estimated pixel noise (per axis) of the board corners and of the rest markers.
     pub board_noise_px: f64,
+    /// The corners' detection noise over all boards, where every view knows its own, and the
+    /// factor their residuals' excess over it divides the boards' information by
+    /// ([`super::mbsc::bias_factor`]; 1 without a floor).
+    pub board_noise_floor_px: Option<f64>,
+    pub board_bias_factor: f64,
     pub marker_noise_px: f64,
     /// RMS reprojection error (px) of each group at the solution.
     pub board_rms_px: f64,
@@ -164,6 +174,7 @@ impl<'a> BundleAdjustment<'a> {
                     .iter()
                     .flat_map(|c| [c.left.x, c.left.y, c.right.x, c.right.y])
                     .collect(),
+                noise_floor_px: v.noise_floor_px,
             })
             .collect();
         if boards.is_empty() {
@@ -272,6 +283,19 @@ impl<'a> BundleAdjustment<'a> {
             .collect()
     }
 
+    /// The corners' detection noise (px per axis) over every board, where every view knows its
+    /// own ([`BoardView::noise_floor_px`]): the mean of their squares, by corners.
+    fn corner_noise_floor(&self) -> Option<f64> {
+        let (mut sq, mut n) = (0.0, 0usize);
+        for b in &self.boards {
+            let f = b.noise_floor_px.filter(|f| f.is_finite() && *f >= 0.0)?;
+            sq += f * f * b.layout.len() as f64;
+            n += b.layout.len();
+        }
+        // A floor of zero (noise-free images) leaves all of the residual to bias.
+        (n > 0).then(|| (sq / n as f64).sqrt().max(MIN_NOISE_PX))
+    }
+
     /// Per group, the pixel noise estimated from the unweighted residuals `r`: each board takes
     /// six degrees of freedom, the design's few are shared and ignored.
     fn noise(&self, r: &[f64]) -> (f64, f64) {
@@ -306,10 +330,20 @@ impl<'a> BundleAdjustment<'a> {
         }
         let nb = self.board_rows();
         let rms = |v: &[f64]| (v.iter().map(|a| a * a).sum::<f64>() / v.len().max(1) as f64).sqrt();
-        // Only the markers' rows are weakened by their bias: the boards' information and the
-        // poses stay as the residuals weigh them.
+        // Each group's excess over its noise floor is bias correlated over neighbours, which
+        // weakens that group's information (MBSC's rule): the markers' floor is their measured
+        // frame-to-frame noise, the corners' the detector's response to their images' noise
+        // (one frame per pose). The corners' estimate `sb` already counts each board's six
+        // pose unknowns. On the independent renderer's BioTip boards the joint's mu1 was 3.2
+        // deviations off without it.
+        let board_floor = self.corner_noise_floor();
+        let board_bias = super::mbsc::bias_factor(sb, board_floor);
         let bias = super::mbsc::bias_factor(rms(&r[nb..]), opts.marker_noise_floor_px);
-        let w = Weighted::new(self, 1.0 / sb, 1.0 / (sm * bias.sqrt()));
+        let w = Weighted::new(
+            self,
+            1.0 / (sb * board_bias.sqrt()),
+            1.0 / (sm * bias.sqrt()),
+        );
         let mut rw = Vec::new();
         if !solve::Problem::residuals(&w, &point, &mut rw) {
             return Err(BundleError::BadStart);
@@ -346,6 +380,8 @@ impl<'a> BundleAdjustment<'a> {
             x,
             poses,
             board_noise_px: sb,
+            board_noise_floor_px: board_floor,
+            board_bias_factor: board_bias,
             marker_noise_px: sm,
             iterations,
             evaluations,

@@ -5,7 +5,9 @@
 use super::ummr::{BoardCorner, BoardView};
 use crate::config::sensor::BoardSpec;
 use crate::config::SensorConfig;
-use crate::detect::checkerboard::{detect_stereo, Board, BoardError, DetectError, DetectOptions};
+use crate::detect::checkerboard::{
+    detect_stereo, noise_floor, Board, BoardError, DetectError, DetectOptions,
+};
 use crate::geometry::{Side, StereoModel};
 use crate::recording::{Recording, RecordingError};
 use crate::sensor::Values;
@@ -173,7 +175,15 @@ pub fn board_views(
                             right: r.points[k],
                         })
                         .collect();
-                    Ok(BoardView { corners })
+                    // Seeded by the frame, so a calibration is the same every run.
+                    let seed = 2 * i as u64;
+                    let floor = noise_floor(&f.left, &l, &opts, seed)
+                        .zip(noise_floor(&f.right, &r, &opts, seed + 1))
+                        .map(|(a, b)| ((a * a + b * b) / 2.0).sqrt());
+                    Ok(BoardView {
+                        corners,
+                        noise_floor_px: floor,
+                    })
                 }
                 (Ok(_), Ok(_)) => Err(Rejection::Shapes),
                 (Err(e), _) => Err(Rejection::Left(e)),

@@ -58,6 +58,11 @@ pub struct BoardCorner {
 #[derive(Clone, Debug, PartialEq, Default)]
 pub struct BoardView {
     pub corners: Vec<BoardCorner>,
+    /// The corners' detection noise (px per axis), where known: the part of their error that is
+    /// independent from corner to corner ([`crate::detect::checkerboard::noise_floor`]). The
+    /// bundle adjustment counts the residuals' excess over it as bias correlated over
+    /// neighbouring corners, as it does the rest markers'.
+    pub noise_floor_px: Option<f64>,
 }
 
 /// Which terms of the objective to use.
@@ -577,6 +582,8 @@ pub fn calibrate_joint(
     // What the boards determine by themselves (with rest markers: the bundle's boards-only
     // information), for `board_determinacy`.
     let mut boards_alone: Vec<(String, f64)> = Vec::new();
+    // The corners' noise floor and bias factor of whichever bundle adjustment ran.
+    let mut corner_bias: Option<(Option<f64>, f64)> = None;
     let mut covariance = lm.covariance.block(nd);
     if !rest.is_empty() && opts.bundle && !opts.board_on_contact {
         let bopts = BundleOptions {
@@ -588,6 +595,7 @@ pub fn calibrate_joint(
         {
             Ok(s) => {
                 bundle_terms = Some((s.board_rms_px, s.marker_rms_px));
+                corner_bias = Some((s.board_noise_floor_px, s.board_bias_factor));
                 for (p, sd) in cfg.parameterisation.params.iter().zip(&s.boards_std) {
                     boards_alone.push((p.name.clone(), *sd));
                 }
@@ -607,6 +615,7 @@ pub fn calibrate_joint(
         if let Ok(s) = bundle::BundleAdjustment::new(cfg, input_views, square, &[])
             .and_then(|p| p.solve(&x, &BundleOptions::default()))
         {
+            corner_bias = Some((s.board_noise_floor_px, s.board_bias_factor));
             for (p, sd) in cfg.parameterisation.params.iter().zip(&s.std) {
                 boards_alone.push((p.name.clone(), *sd));
             }
@@ -628,6 +637,12 @@ pub fn calibrate_joint(
         };
         // An open direction is written as a huge deviation: JSON has no infinity.
         residuals.insert(key, v.min(1e9));
+    }
+    if let Some((floor, factor)) = corner_bias {
+        if let Some(f) = floor {
+            residuals.insert("board_noise_floor_px".into(), f);
+        }
+        residuals.insert("board_bias_factor".into(), factor);
     }
     if let Some((b, m)) = bundle_terms {
         residuals.insert("board_reprojection_rms_px".into(), b);

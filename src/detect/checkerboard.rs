@@ -1005,14 +1005,7 @@ pub fn refine_with_camera(
     for a in 0..rows {
         for b in 0..cols {
             let p = points[a * cols + b];
-            let mut near = Real::MAX;
-            for (da, db) in STEPS {
-                let (aa, bb) = (a as i32 + da, b as i32 + db);
-                if aa >= 0 && bb >= 0 && (aa as usize) < rows && (bb as usize) < cols {
-                    near = near.min((points[aa as usize * cols + bb as usize] - p).norm());
-                }
-            }
-            let (sw, rad) = refine_window(near);
+            let (sw, rad) = refine_window(nearest_neighbour(points, rows, cols, a, b));
             let lit = illumination_gradient(&smooth, &known, rows, cols, a, b);
             if let Some(q) = refine_saddle_undistorted(&smooth, camera, p, sw, rad, lit) {
                 out[a * cols + b] = q;
@@ -1020,6 +1013,106 @@ pub fn refine_with_camera(
         }
     }
     out
+}
+
+/// Distance (px) from grid corner (a, b) of a complete `rows x cols` grid to its nearest
+/// neighbour along a grid line.
+fn nearest_neighbour(points: &[Vec2], rows: usize, cols: usize, a: usize, b: usize) -> Real {
+    let p = points[a * cols + b];
+    let mut near = Real::MAX;
+    for (da, db) in STEPS {
+        let (aa, bb) = (a as i32 + da, b as i32 + db);
+        if aa >= 0 && bb >= 0 && (aa as usize) < rows && (bb as usize) < cols {
+            near = near.min((points[aa as usize * cols + bb as usize] - p).norm());
+        }
+    }
+    near
+}
+
+/// Fresh noise images [`noise_floor`] detects the board in: 2 of them over a board's 20-100
+/// corners estimate a view's floor to 5-10 per cent, and a recording's pooled floor to a few.
+/// Each costs a detection.
+const NOISE_TRIALS: usize = 2;
+
+/// The detection noise of a view's corners (px per axis, RMS over the corners): how far the
+/// detector (steps 1-4, the refinement's window and illumination included) moves them when noise
+/// of the image's own level (estimated from the image itself) is added to it, a fresh draw in
+/// each of two trials. To first order that response is the one the image's own noise gave
+/// the corners, so this is the part of their error that is independent from corner to corner: a
+/// calibration's corner residuals above it are bias (of the detector, the lens or the refraction
+/// model), which does not average out over neighbouring corners. The noise is taken as
+/// independent per pixel, a camera's raw noise; noise correlated between pixels (demosaicing,
+/// compression) gives a lower estimate, which counts more of the residual as bias: wider
+/// deviations, never narrower. `seed` fixes the draws. `None` for a list that is not the
+/// `corners`' whole grid, an image too small to estimate its noise, or a board lost in every
+/// trial.
+pub fn noise_floor(
+    img: &GrayImage,
+    corners: &Corners,
+    opts: &DetectOptions,
+    seed: u64,
+) -> Option<Real> {
+    let (rows, cols) = (corners.corners_y, corners.corners_x);
+    let points = &corners.points;
+    if points.is_empty() || points.len() != rows * cols {
+        return None;
+    }
+    let board = Board::new(cols, rows, 1.0).ok()?;
+    let sigma = image_noise(&Plane::from_gray(img))?;
+    // Rounding the noisy image to grey levels adds a variance of 1/12 of its own.
+    let fresh = (sigma * sigma - 1.0 / 12.0).max(0.0).sqrt();
+    let mut rng = crate::geometry::math::Rng::new(seed);
+    let (mut sq, mut n) = (0.0, 0usize);
+    for _ in 0..NOISE_TRIALS {
+        let mut noisy = img.clone();
+        for v in noisy.iter_mut() {
+            *v = (*v as Real + fresh * rng.normal())
+                .round()
+                .clamp(0.0, 255.0) as u8;
+        }
+        let Ok(found) = find_grid(&noisy, &board, opts) else {
+            continue;
+        };
+        // The same corner in the trial: the nearest, within a fraction of the spacing (the
+        // grids' orderings need not agree).
+        let reach = 0.25 * found.spacing_px;
+        for p in points {
+            let near = found
+                .pts
+                .iter()
+                .map(|q| (q - p).norm_squared())
+                .fold(Real::INFINITY, Real::min);
+            if near < reach * reach {
+                sq += near;
+                n += 2;
+            }
+        }
+    }
+    (n > 0).then(|| (sq / n as Real).sqrt())
+}
+
+/// The image's noise (grey levels, sigma per pixel), by Immerkaer's mask
+/// `[1 -2 1; -2 4 -2; 1 -2 1]`, which cancels any plane and gives independent pixel noise of sigma
+/// a deviation of `6 sigma`. Its median absolute response is taken over the image (0.6745 of that
+/// deviation for Gaussian noise), so the edges and corners, a minority of a view's pixels, do not
+/// count: a camera's image of a board is mostly flat squares and background. `None` below 3 x 3.
+fn image_noise(p: &Plane) -> Option<Real> {
+    if p.w < 3 || p.h < 3 {
+        return None;
+    }
+    let mut r = Vec::with_capacity((p.w - 2) * (p.h - 2));
+    for y in 1..p.h - 1 {
+        for x in 1..p.w - 1 {
+            let at = |dx: usize, dy: usize| p.at(x + dx - 1, y + dy - 1);
+            let v = at(0, 0) + at(2, 0) + at(0, 2) + at(2, 2)
+                - 2.0 * (at(1, 0) + at(0, 1) + at(2, 1) + at(1, 2))
+                + 4.0 * at(1, 1);
+            r.push(v.abs());
+        }
+    }
+    let mid = r.len() / 2;
+    let (_, m, _) = r.select_nth_unstable_by(mid, f32::total_cmp);
+    Some(*m as Real / (6.0 * 0.6745))
 }
 
 /// [`refine_saddle_lit`] with the samples at their undistorted pixel positions
@@ -1382,6 +1475,36 @@ mod tests {
         assert!("2x6x1".parse::<Board>().is_err());
         assert!("9x6x-1".parse::<Board>().is_err());
         assert_eq!(b.points()[10], Vec3::new(5.5, 5.5, 0.0));
+    }
+
+    #[test]
+    fn image_noise_measures_pixel_noise_and_ignores_planes_and_edges() {
+        let mut rng = crate::geometry::math::Rng::new(3);
+        for sigma in [0.7, 2.0, 5.0] {
+            // A ramp and a step edge under the noise: the mask cancels the one, the median the
+            // other.
+            let (w, h) = (320, 240);
+            let d = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f64, (i / w) as f64);
+                    let base = 40.0 + 0.2 * x + 0.1 * y + if x > 160.0 { 80.0 } else { 0.0 };
+                    (base + sigma * rng.normal()) as f32
+                })
+                .collect();
+            let est = image_noise(&Plane { w, h, d }).unwrap();
+            assert!(
+                (est / sigma - 1.0).abs() < 0.05,
+                "sigma {sigma}: estimated {est}"
+            );
+        }
+        assert_eq!(
+            image_noise(&Plane {
+                w: 2,
+                h: 9,
+                d: vec![0.0; 18]
+            }),
+            None
+        );
     }
 
     #[test]

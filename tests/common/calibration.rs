@@ -161,7 +161,11 @@ pub fn board_views(
             }
         }
         if corners.len() == (nr * nc) as usize {
-            out.push(BoardView { corners });
+            // Each corner is the mean of four draws: independent noise of half the pixels'.
+            out.push(BoardView {
+                corners,
+                noise_floor_px: Some(PIXEL_NOISE / 2.0),
+            });
         }
     }
     out
@@ -216,7 +220,11 @@ pub fn boards_on_contact(
             }
         }
         if corners.len() == (nr * nc) as usize {
-            out.push(BoardView { corners });
+            // Each corner is the mean of four draws: independent noise of half the pixels'.
+            out.push(BoardView {
+                corners,
+                noise_floor_px: Some(PIXEL_NOISE / 2.0),
+            });
         }
     }
     out
