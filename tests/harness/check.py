@@ -6,7 +6,8 @@ beats); `evaluate`'s MBSC must beat the nominal values, be within RATIO of the o
 parameters on the same detections; None where the design is information-limited, see
 BENCHMARKS.md), predict its own MEDE within a factor PREDICTED, and report deviations that cover
 its parameter errors (|error| <= Z sigma). With `--boards DESIGN...`, UMMR from the boards alone
-must report deviations that cover its errors too. Prints every figure it judges, then what failed.
+must report deviations that cover its errors too, and with `--joint DESIGN...` the joint
+calibration of those boards and the rest markers. Prints every figure it judges, then what failed.
 """
 import json
 import sys
@@ -21,9 +22,11 @@ PREDICTED = 2.0  # predicted MEDE within this factor of the measured one
 Z = 3.0  # largest |parameter error| / reported deviation
 
 
-def boards(out: Path, s: str, failures: list) -> None:
-    """UMMR from the boards alone: every parameter within Z of its reported deviation."""
-    cal = json.loads((out / f"{s}-ummr.json").read_text())
+def boards(out: Path, s: str, failures: list, kind: str = "ummr") -> None:
+    """UMMR from the boards alone (`ummr`), or with the rest markers (`joint`): every parameter
+    within Z of its reported deviation."""
+    what = {"ummr": "boards alone (calibrate ummr)", "joint": "joint (calibrate ummr --rest)"}[kind]
+    cal = json.loads((out / f"{s}-{kind}.json").read_text())
     truth = json.loads((out / f"{s}-board-scene.json").read_text())["true_params"]
     worst = (0.0, None)
     for p in cal["parameters"]:
@@ -31,19 +34,23 @@ def boards(out: Path, s: str, failures: list) -> None:
         if t is None:
             continue
         if sd is None or not sd > 0:
-            failures.append(f"{s} boards: {p['name']} has no deviation")
+            failures.append(f"{s} {kind}: {p['name']} has no deviation")
             continue
         z = (p["value"] - t) / sd
         if abs(z) > abs(worst[0]):
             worst = (z, p["name"])
-    print(f"{s}: boards alone (calibrate ummr): largest |error|/std {worst[0]:+.2f} ({worst[1]})")
+    print(f"{s}: {what}: largest |error|/std {worst[0]:+.2f} ({worst[1]})")
     if abs(worst[0]) > Z:
-        failures.append(f"{s} boards: {worst[1]} is off by {worst[0]:+.2f} reported sigma (bound {Z})")
+        failures.append(f"{s} {kind}: {worst[1]} is off by {worst[0]:+.2f} reported sigma (bound {Z})")
 
 
 def main() -> int:
     out = Path(sys.argv[1])
     args = sys.argv[2:]
+    joint_designs = []
+    if "--joint" in args:
+        k = args.index("--joint")
+        args, joint_designs = args[:k], args[k + 1 :]
     board_designs = []
     if "--boards" in args:
         k = args.index("--boards")
@@ -51,6 +58,8 @@ def main() -> int:
     failures = []
     for s in board_designs:
         boards(out, s, failures)
+    for s in joint_designs:
+        boards(out, s, failures, "joint")
     for s in args:
         log = (out / f"{s}-run.log").read_text(errors="replace")
         started = [l for l in log.splitlines() if "self-calibration" in l]

@@ -62,4 +62,9 @@ for s in palm2 biotip; do
   # Its true values, only to judge the errors.
   cp "$run/scene.json" "$out/$s-board-scene.json"
 done
-python3 tests/harness/check.py "$out" tip biotip --boards palm2 biotip
+# The joint calibration (the same boards with the rest recording above): its corners' bias,
+# alike on neighbours, once left BioTip's plate index 3.2 reported sigma off.
+"$bin" calibrate ummr --config "$out/biotip-board.toml" --rest "$out/biotip-rest.rec" \
+  --out "$out/biotip-joint.json" --force "$out/biotip-board.rec" > "$out/biotip-joint.txt" 2>&1 \
+  || { cat "$out/biotip-joint.txt"; echo "harness check: the joint calibration failed on biotip"; exit 1; }
+python3 tests/harness/check.py "$out" tip biotip --boards palm2 biotip --joint biotip
