@@ -458,3 +458,58 @@ fn back_then_forward_projection_returns_every_pixel_up_to_a_domes_rim() {
     let l = model.project(Side::Left, &x);
     assert!(l.is_some(), "the rim point has no left pixel");
 }
+
+/// The batch reconstructs several pairs side by side; every pair's result must be the one it
+/// gives alone, bit for bit, including pairs that fail (outside the image, rays that miss) in
+/// the middle of a group and a batch that is not a whole number of groups.
+#[test]
+fn a_batch_reconstructs_every_pair_as_it_does_alone() {
+    for (design, cfg) in designs() {
+        let model = cfg.model();
+        // The markers' pixels: pairs that reconstruct.
+        let mut pixels: Vec<[f64; 4]> = cfg
+            .markers_at(&cfg.values)
+            .unwrap()
+            .iter()
+            .filter_map(|m| match model.project_pair(&m.position) {
+                (Some(l), Some(r)) => Some([l.x, l.y, r.x, r.y]),
+                _ => None,
+            })
+            .take(200)
+            .collect();
+        assert!(
+            pixels.len() > 150,
+            "{design:?}: {} markers seen",
+            pixels.len()
+        );
+        // Failures at scattered places: off the image, NaN, a pair whose rays diverge.
+        for (k, bad) in [
+            (3, [-5000.0, 10.0, 10.0, 10.0]),
+            (17, [f64::NAN, 100.0, 100.0, 100.0]),
+            (40, [0.0, 0.0, 639.0, 479.0]),
+            (41, [639.0, 0.0, 0.0, 479.0]),
+        ] {
+            pixels[k] = bad;
+        }
+        pixels.truncate(pixels.len() - 3 - pixels.len() % 8);
+        let mut out = vec![None; pixels.len()];
+        model.reconstruct_batch(&pixels, &mut out);
+        let mut failed = 0;
+        for (k, (p, o)) in pixels.iter().zip(&out).enumerate() {
+            let alone = model.reconstruct(p);
+            assert_eq!(
+                o.map(|s| (s.point.map(f64::to_bits), s.gap.to_bits())),
+                alone.map(|s| (s.point.map(f64::to_bits), s.gap.to_bits())),
+                "{design:?}: pair {k} {p:?}"
+            );
+            failed += usize::from(alone.is_none());
+        }
+        // Failures in some groups, and most groups whole (the side-by-side path).
+        assert!(failed >= 2, "{design:?}: only {failed} pairs failed");
+        assert!(
+            failed < 40,
+            "{design:?}: {failed} of {} pairs failed",
+            pixels.len()
+        );
+    }
+}

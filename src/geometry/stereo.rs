@@ -9,6 +9,9 @@ use super::trace::{closest_approach_lanes, LayerStack, RayJet, RayPair};
 use rayon::prelude::*;
 use std::sync::Arc;
 
+/// Pixel pairs [`StereoModel::reconstruct_batch`] reconstructs side by side.
+const BATCH_LANES: usize = 8;
+
 /// Which camera of the pair.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Side {
@@ -179,11 +182,56 @@ impl StereoModel {
     }
 
     /// Reconstructs a batch into caller-owned output, on this thread, allocating nothing.
+    /// [`BATCH_LANES`] pairs at a time ([`Self::reconstruct_many`]) where all of them
+    /// reconstruct; one at a time otherwise, with the same result.
     pub fn reconstruct_batch(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
         assert_eq!(pixels.len(), out.len(), "one output slot per pixel pair");
-        for (p, o) in pixels.iter().zip(out.iter_mut()) {
+        let mut many = pixels.chunks_exact(BATCH_LANES);
+        let mut slots = out.chunks_exact_mut(BATCH_LANES);
+        for (p, o) in (&mut many).zip(&mut slots) {
+            let p: &[PixelPair; BATCH_LANES] = p.try_into().expect("chunks of BATCH_LANES");
+            match self.reconstruct_many(p) {
+                Some(points) => {
+                    for (o, q) in o.iter_mut().zip(points) {
+                        *o = Some(q);
+                    }
+                }
+                None => {
+                    for (o, q) in o.iter_mut().zip(p) {
+                        *o = self.reconstruct(q);
+                    }
+                }
+            }
+        }
+        for (p, o) in many.remainder().iter().zip(slots.into_remainder()) {
             *o = self.reconstruct(p);
         }
+    }
+
+    /// `N` pairs reconstructed stage by stage side by side, the same operations as
+    /// [`Self::reconstruct`] on each: one pair's chain of divisions and square roots is
+    /// latency-bound, and independent ones in the same stretch of code let the core overlap
+    /// them. `None` where any fails (the caller then takes them one at a time).
+    #[inline(always)]
+    fn reconstruct_many<const N: usize>(&self, p: &[PixelPair; N]) -> Option<[StereoPoint; N]> {
+        let mut xy = [(F2::default(), F2::default()); N];
+        for (xy, p) in xy.iter_mut().zip(p) {
+            *xy = self.undistort.undistort(p)?;
+        }
+        let mut rays = xy.map(|(x, y)| self.air_rays(x, y));
+        self.stack.trace_lanes_many(&mut rays)?;
+        let mut out = [StereoPoint {
+            point: Vec3::zeros(),
+            gap: 0.0,
+        }; N];
+        for (o, r) in out.iter_mut().zip(&rays) {
+            let (point, gap) = closest_approach_lanes(r)?;
+            if !point.iter().all(|c| c.is_finite()) {
+                return None;
+            }
+            *o = StereoPoint { point, gap };
+        }
+        Some(out)
     }
 
     /// Like [`reconstruct_batch`](Self::reconstruct_batch), on all cores for large batches.

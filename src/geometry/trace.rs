@@ -211,6 +211,21 @@ impl LayerStack {
         Some(rays)
     }
 
+    /// [`Self::trace_lanes`] of several pairs in place, interface by interface side by side (see
+    /// `StereoModel::reconstruct_many`). `None` if any ray fails.
+    #[inline(always)]
+    pub fn trace_lanes_many<const N: usize>(&self, rays: &mut [RayPair; N]) -> Option<()> {
+        let mut mu = 1.0;
+        for iface in &self.interfaces {
+            let ratio = mu / iface.mu;
+            for r in rays.iter_mut() {
+                *r = refract_pair_at(&iface.surface, r, ratio)?;
+            }
+            mu = iface.mu;
+        }
+        Some(())
+    }
+
     /// Like [`trace`](Self::trace), recording every interface crossing.
     pub fn trace_path(&self, mut ray: Ray, path: &mut Vec<Vertex>) -> Option<Ray> {
         path.clear();
