@@ -159,31 +159,19 @@ impl StereoModel {
     /// The 3D point (left camera frame, mm) seen at a pixel pair.
     #[inline]
     pub fn reconstruct(&self, px: &PixelPair) -> Option<StereoPoint> {
-        let (x, y) = self.undistort.undistort(px)?;
-        self.reconstruct_lanes(x, y)
+        self.reconstruct_many(std::array::from_ref(px)).map(|[p]| p)
     }
 
     /// The 3D point from undistorted normalised coordinates of both cameras.
     #[inline]
     pub fn reconstruct_undistorted(&self, left: Vec2, right: Vec2) -> Option<StereoPoint> {
-        self.reconstruct_lanes(F2::new(left.x, right.x), F2::new(left.y, right.y))
+        self.points_of_lanes([(F2::new(left.x, right.x), F2::new(left.y, right.y))])
+            .map(|[p]| p)
     }
 
-    /// Undistorted coordinates in lanes (lane 0 left, lane 1 right) to the 3D point: both rays
-    /// traced in lockstep, then their closest approach.
-    #[inline(always)]
-    fn reconstruct_lanes(&self, x: F2, y: F2) -> Option<StereoPoint> {
-        let rays = self.stack.trace_lanes(self.air_rays(x, y))?;
-        let (point, gap) = closest_approach_lanes(&rays)?;
-        point
-            .iter()
-            .all(|c| c.is_finite())
-            .then_some(StereoPoint { point, gap })
-    }
-
-    /// Reconstructs a batch into caller-owned output, on this thread, allocating nothing.
-    /// [`BATCH_LANES`] pairs at a time ([`Self::reconstruct_many`]) where all of them
-    /// reconstruct; one at a time otherwise, with the same result.
+    /// Reconstructs a batch into caller-owned output, on this thread, allocating nothing:
+    /// eight pairs at a time, side by side, where all of them reconstruct; one at a time
+    /// otherwise. Every pair's result is the one [`Self::reconstruct`] gives it.
     pub fn reconstruct_batch(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
         assert_eq!(pixels.len(), out.len(), "one output slot per pixel pair");
         let mut many = pixels.chunks_exact(BATCH_LANES);
@@ -208,16 +196,23 @@ impl StereoModel {
         }
     }
 
-    /// `N` pairs reconstructed stage by stage side by side, the same operations as
-    /// [`Self::reconstruct`] on each: one pair's chain of divisions and square roots is
-    /// latency-bound, and independent ones in the same stretch of code let the core overlap
-    /// them. `None` where any fails (the caller then takes them one at a time).
+    /// `N` pairs reconstructed stage by stage side by side, the one path every reconstruction
+    /// takes (one pair is `N` = 1, so a batch's results are bit for bit a pair's alone): one
+    /// pair's chain of divisions and square roots is latency-bound, and independent ones in the
+    /// same stretch of code let the core overlap them. `None` where any fails.
     #[inline(always)]
     fn reconstruct_many<const N: usize>(&self, p: &[PixelPair; N]) -> Option<[StereoPoint; N]> {
         let mut xy = [(F2::default(), F2::default()); N];
         for (xy, p) in xy.iter_mut().zip(p) {
             *xy = self.undistort.undistort(p)?;
         }
+        self.points_of_lanes(xy)
+    }
+
+    /// Undistorted coordinates in lanes (lane 0 left, lane 1 right) of `N` pairs to their 3D
+    /// points: each pair's two rays traced in lockstep, then their closest approach.
+    #[inline(always)]
+    fn points_of_lanes<const N: usize>(&self, xy: [(F2, F2); N]) -> Option<[StereoPoint; N]> {
         let mut rays = xy.map(|(x, y)| self.air_rays(x, y));
         self.stack.trace_lanes_many(&mut rays)?;
         let mut out = [StereoPoint {

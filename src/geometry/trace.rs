@@ -202,17 +202,14 @@ impl LayerStack {
     /// Traces both rays of a pair in lockstep, in lanes (see [`RayPair`]). `None` if either
     /// ray fails.
     #[inline]
-    pub fn trace_lanes(&self, mut rays: RayPair) -> Option<RayPair> {
-        let mut mu = 1.0;
-        for iface in &self.interfaces {
-            rays = refract_pair_at(&iface.surface, &rays, mu / iface.mu)?;
-            mu = iface.mu;
-        }
-        Some(rays)
+    pub fn trace_lanes(&self, rays: RayPair) -> Option<RayPair> {
+        let mut r = [rays];
+        self.trace_lanes_many(&mut r)?;
+        Some(r[0])
     }
 
-    /// [`Self::trace_lanes`] of several pairs in place, interface by interface side by side (see
-    /// `StereoModel::reconstruct_many`). `None` if any ray fails.
+    /// [`Self::trace_lanes`] of several pairs in place, interface by interface side by side
+    /// (reconstruction's batches). `None` if any ray fails.
     #[inline(always)]
     pub fn trace_lanes_many<const N: usize>(&self, rays: &mut [RayPair; N]) -> Option<()> {
         let mut mu = 1.0;
