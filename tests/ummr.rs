@@ -314,10 +314,10 @@ fn the_joint_calibration_says_whether_the_boards_determine_the_gel_index() {
 }
 
 /// The corners' residuals above their noise floor are bias, correlated over neighbouring corners,
-/// and weaken what the boards report knowing: with a smooth bias of a few hundredths of a pixel
-/// on every corner (a detector's or a lens model's, alike on neighbours), the boards' deviations
-/// widen by the bias factor and still cover the errors, which they do not without the floor; at
-/// the floor they stay as they were.
+/// and weaken what the boards report knowing: with a smooth bias of 0.1 px amplitude on every
+/// corner (a detector's or a lens model's, alike on neighbours), the boards' deviations widen by
+/// the square root of the bias factor and still cover the errors, which they do not without the
+/// floor; at the floor they stay as they were.
 #[test]
 fn corner_bias_above_the_noise_floor_widens_the_boards_deviations() {
     let cfg = SensorConfig::builtin("biotip").unwrap();

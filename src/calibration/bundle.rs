@@ -132,6 +132,7 @@ pub struct Solution {
     /// factor their residuals' excess over it divides the boards' information by
     /// ([`super::mbsc::bias_factor`]; 1 without a floor).
     pub board_noise_floor_px: Option<f64>,
+    /// The factor the boards' information is divided by (see `board_noise_floor_px`).
     pub board_bias_factor: f64,
     pub marker_noise_px: f64,
     /// RMS reprojection error (px) of each group at the solution.
@@ -283,17 +284,20 @@ impl<'a> BundleAdjustment<'a> {
             .collect()
     }
 
-    /// The corners' detection noise (px per axis) over every board, where every view knows its
-    /// own ([`BoardView::noise_floor_px`]): the mean of their squares, by corners.
+    /// The corners' detection noise (px per axis) over the boards whose views know their own
+    /// ([`BoardView::noise_floor_px`]; a view can lose its board in the floor's noisy trials):
+    /// the mean of their squares, by corners. `None` where fewer than half the corners have one.
     fn corner_noise_floor(&self) -> Option<f64> {
-        let (mut sq, mut n) = (0.0, 0usize);
+        let (mut sq, mut n, mut all) = (0.0, 0usize, 0usize);
         for b in &self.boards {
-            let f = b.noise_floor_px.filter(|f| f.is_finite() && *f >= 0.0)?;
-            sq += f * f * b.layout.len() as f64;
-            n += b.layout.len();
+            all += b.layout.len();
+            if let Some(f) = b.noise_floor_px.filter(|f| f.is_finite() && *f >= 0.0) {
+                sq += f * f * b.layout.len() as f64;
+                n += b.layout.len();
+            }
         }
         // A floor of zero (noise-free images) leaves all of the residual to bias.
-        (n > 0).then(|| (sq / n as f64).sqrt().max(MIN_NOISE_PX))
+        (n > 0 && 2 * n >= all).then(|| (sq / n as f64).sqrt().max(MIN_NOISE_PX))
     }
 
     /// Per group, the pixel noise estimated from the unweighted residuals `r`: each board takes

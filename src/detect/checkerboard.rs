@@ -916,21 +916,14 @@ fn find_grid(img: &GrayImage, board: &Board, opts: &DetectOptions) -> Result<Fou
             let Some(p) = raw_pts[a * g.nb + b] else {
                 continue;
             };
-            let mut near = Real::MAX;
-            for (da, db) in STEPS {
-                let (aa, bb) = (a as i32 + da, b as i32 + db);
-                if aa < 0 || bb < 0 || aa >= g.na as i32 || bb >= g.nb as i32 {
-                    continue;
-                }
-                if let Some(q) = raw_pts[aa as usize * g.nb + bb as usize] {
-                    let d = (q - p).norm();
-                    near = near.min(d);
-                    if (da, db) == (0, 1) || (da, db) == (1, 0) {
-                        dists.push(d);
-                    }
+            // The spacing counts each grid edge once: to the next column and the next row.
+            let next = [(a, b + 1), (a + 1, b)];
+            for (aa, bb) in next.into_iter().filter(|&(aa, bb)| aa < g.na && bb < g.nb) {
+                if let Some(q) = raw_pts[aa * g.nb + bb] {
+                    dists.push((q - p).norm());
                 }
             }
-            let (sw, rad) = refine_window(near);
+            let (sw, rad) = refine_window(nearest_neighbour(&raw_pts, g.na, g.nb, a, b));
             let lit = illumination_gradient(&smooth, &raw_pts, g.na, g.nb, a, b);
             pts[a * g.nb + b] = refine_saddle_lit(&smooth, p, sw, rad, lit).unwrap_or(p);
         }
@@ -1005,7 +998,7 @@ pub fn refine_with_camera(
     for a in 0..rows {
         for b in 0..cols {
             let p = points[a * cols + b];
-            let (sw, rad) = refine_window(nearest_neighbour(points, rows, cols, a, b));
+            let (sw, rad) = refine_window(nearest_neighbour(&known, rows, cols, a, b));
             let lit = illumination_gradient(&smooth, &known, rows, cols, a, b);
             if let Some(q) = refine_saddle_undistorted(&smooth, camera, p, sw, rad, lit) {
                 out[a * cols + b] = q;
@@ -1015,37 +1008,48 @@ pub fn refine_with_camera(
     out
 }
 
-/// Distance (px) from grid corner (a, b) of a complete `rows x cols` grid to its nearest
-/// neighbour along a grid line.
-fn nearest_neighbour(points: &[Vec2], rows: usize, cols: usize, a: usize, b: usize) -> Real {
-    let p = points[a * cols + b];
+/// Distance (px) from grid corner (a, b) of a `rows x cols` grid (row-major, `None` where a
+/// corner is missing) to its nearest neighbour along a grid line; `Real::MAX` without one.
+fn nearest_neighbour(
+    points: &[Option<Vec2>],
+    rows: usize,
+    cols: usize,
+    a: usize,
+    b: usize,
+) -> Real {
+    let Some(p) = points[a * cols + b] else {
+        return Real::MAX;
+    };
     let mut near = Real::MAX;
     for (da, db) in STEPS {
         let (aa, bb) = (a as i32 + da, b as i32 + db);
         if aa >= 0 && bb >= 0 && (aa as usize) < rows && (bb as usize) < cols {
-            near = near.min((points[aa as usize * cols + bb as usize] - p).norm());
+            if let Some(q) = points[aa as usize * cols + bb as usize] {
+                near = near.min((q - p).norm());
+            }
         }
     }
     near
 }
 
 /// Fresh noise images [`noise_floor`] detects the board in: 2 of them over a board's 20-100
-/// corners estimate a view's floor to 5-10 per cent, and a recording's pooled floor to a few.
+/// corners estimate a view's floor to 4-8 per cent, and a recording's pooled floor to a few.
 /// Each costs a detection.
 const NOISE_TRIALS: usize = 2;
 
-/// The detection noise of a view's corners (px per axis, RMS over the corners): how far the
-/// detector (steps 1-4, the refinement's window and illumination included) moves them when noise
-/// of the image's own level (estimated from the image itself) is added to it, a fresh draw in
-/// each of two trials. To first order that response is the one the image's own noise gave
-/// the corners, so this is the part of their error that is independent from corner to corner: a
-/// calibration's corner residuals above it are bias (of the detector, the lens or the refraction
-/// model), which does not average out over neighbouring corners. The noise is taken as
-/// independent per pixel, a camera's raw noise; noise correlated between pixels (demosaicing,
-/// compression) gives a lower estimate, which counts more of the residual as bias: wider
-/// deviations, never narrower. `seed` fixes the draws. `None` for a list that is not the
-/// `corners`' whole grid, an image too small to estimate its noise, or a board lost in every
-/// trial.
+/// The detection noise of a view's corners (px per axis): how far the detector (steps 1-4, the
+/// refinement's window and illumination included) moves them when noise of the image's own
+/// level (estimated from the image itself) is added to it, a fresh draw in each of two trials.
+/// To first order that response is the one the image's own noise gave the corners, so this is
+/// the part of their error that is independent from corner to corner: a calibration's corner
+/// residuals above it are bias (of the detector, the lens or the refraction model), which does
+/// not average out over neighbouring corners. A corner the detector loses or mismatches in a
+/// trial does not count (shifts beyond five times their median's scale, the median squared
+/// shift of Gaussian noise in two axes being `2 ln 2 sigma^2`). The noise is taken as independent per pixel, a camera's raw noise; noise
+/// correlated between pixels (demosaicing, compression) gives a lower estimate, which counts
+/// more of the residual as bias: wider deviations, not narrower. `seed` fixes the draws. `None`
+/// for a list that is not the `corners`' whole grid, an image too small to estimate its noise,
+/// or a board lost in every trial.
 pub fn noise_floor(
     img: &GrayImage,
     corners: &Corners,
@@ -1058,11 +1062,11 @@ pub fn noise_floor(
         return None;
     }
     let board = Board::new(cols, rows, 1.0).ok()?;
-    let sigma = image_noise(&Plane::from_gray(img))?;
+    let sigma = image_noise(img)?;
     // Rounding the noisy image to grey levels adds a variance of 1/12 of its own.
     let fresh = (sigma * sigma - 1.0 / 12.0).max(0.0).sqrt();
     let mut rng = crate::geometry::math::Rng::new(seed);
-    let (mut sq, mut n) = (0.0, 0usize);
+    let mut shifts = Vec::with_capacity(NOISE_TRIALS * points.len());
     for _ in 0..NOISE_TRIALS {
         let mut noisy = img.clone();
         for v in noisy.iter_mut() {
@@ -1083,36 +1087,69 @@ pub fn noise_floor(
                 .map(|q| (q - p).norm_squared())
                 .fold(Real::INFINITY, Real::min);
             if near < reach * reach {
-                sq += near;
-                n += 2;
+                shifts.push(near);
             }
         }
     }
-    (n > 0).then(|| (sq / n as Real).sqrt())
-}
-
-/// The image's noise (grey levels, sigma per pixel), by Immerkaer's mask
-/// `[1 -2 1; -2 4 -2; 1 -2 1]`, which cancels any plane and gives independent pixel noise of sigma
-/// a deviation of `6 sigma`. Its median absolute response is taken over the image (0.6745 of that
-/// deviation for Gaussian noise), so the edges and corners, a minority of a view's pixels, do not
-/// count: a camera's image of a board is mostly flat squares and background. `None` below 3 x 3.
-fn image_noise(p: &Plane) -> Option<Real> {
-    if p.w < 3 || p.h < 3 {
+    if shifts.is_empty() {
         return None;
     }
-    let mut r = Vec::with_capacity((p.w - 2) * (p.h - 2));
-    for y in 1..p.h - 1 {
-        for x in 1..p.w - 1 {
-            let at = |dx: usize, dy: usize| p.at(x + dx - 1, y + dy - 1);
+    // The median's scale only bounds the shifts that count: the corners differ in how much the
+    // noise moves them, and the mean square over them is the floor.
+    let mid = shifts.len() / 2;
+    let (_, m, _) = shifts.select_nth_unstable_by(mid, Real::total_cmp);
+    let cut = OUTLIER_SCALES * OUTLIER_SCALES * *m / (2.0 * std::f64::consts::LN_2);
+    let kept: Vec<Real> = shifts.into_iter().filter(|&d| d <= cut).collect();
+    Some((kept.iter().sum::<Real>() / (2 * kept.len()) as Real).sqrt())
+}
+
+/// A trial's corner shift counts in [`noise_floor`] up to this many times the shifts' robust
+/// scale: beyond it a corner was lost or matched to another, which noise of a Gaussian's
+/// spread does not do (5 of its deviations in two axes: once in 270,000).
+const OUTLIER_SCALES: Real = 5.0;
+
+/// The image's noise (grey levels, sigma per pixel, its rounding to grey levels included), by
+/// Immerkaer's mask `[1 -2 1; -2 4 -2; 1 -2 1]`, which cancels any plane and gives independent
+/// pixel noise of sigma a deviation of `6 sigma`. The median absolute response is taken over the
+/// image (0.6745 of that deviation for Gaussian noise), so the edges and corners, a minority of a
+/// view's pixels, move it little. The responses are integers: the median is interpolated within
+/// its integer, as the median of values rounded from a continuous spread (a plain median would
+/// step by a quarter of a grey level in sigma). `None` below 3 x 3.
+fn image_noise(img: &GrayImage) -> Option<Real> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    if w < 3 || h < 3 {
+        return None;
+    }
+    let p = img.as_raw();
+    // |response| is at most 16 x 255.
+    let mut hist = vec![0u32; 16 * 255 + 1];
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let at = |dx: usize, dy: usize| i32::from(p[(y + dy - 1) * w + x + dx - 1]);
             let v = at(0, 0) + at(2, 0) + at(0, 2) + at(2, 2)
-                - 2.0 * (at(1, 0) + at(0, 1) + at(2, 1) + at(1, 2))
-                + 4.0 * at(1, 1);
-            r.push(v.abs());
+                - 2 * (at(1, 0) + at(0, 1) + at(2, 1) + at(1, 2))
+                + 4 * at(1, 1);
+            hist[v.unsigned_abs() as usize] += 1;
         }
     }
-    let mid = r.len() / 2;
-    let (_, m, _) = r.select_nth_unstable_by(mid, f32::total_cmp);
-    Some(*m as Real / (6.0 * 0.6745))
+    // |r| = k stands for |r| in [k - 1/2, k + 1/2), and 0 for [0, 1/2).
+    let half = ((w - 2) * (h - 2)) as Real / 2.0;
+    let mut below = 0.0;
+    let mut median = 0.0;
+    for (k, &n) in hist.iter().enumerate() {
+        let n = n as Real;
+        if below + n >= half && n > 0.0 {
+            let (lo, width) = if k == 0 {
+                (0.0, 0.5)
+            } else {
+                (k as Real - 0.5, 1.0)
+            };
+            median = lo + width * (half - below) / n;
+            break;
+        }
+        below += n;
+    }
+    Some(median / (6.0 * 0.6745))
 }
 
 /// [`refine_saddle_lit`] with the samples at their undistorted pixel positions
@@ -1478,33 +1515,27 @@ mod tests {
     }
 
     #[test]
-    fn image_noise_measures_pixel_noise_and_ignores_planes_and_edges() {
+    fn image_noise_measures_pixel_noise_under_planes_and_edges() {
         let mut rng = crate::geometry::math::Rng::new(3);
         for sigma in [0.7, 2.0, 5.0] {
-            // A ramp and a step edge under the noise: the mask cancels the one, the median the
-            // other.
-            let (w, h) = (320, 240);
-            let d = (0..w * h)
-                .map(|i| {
-                    let (x, y) = ((i % w) as f64, (i / w) as f64);
-                    let base = 40.0 + 0.2 * x + 0.1 * y + if x > 160.0 { 80.0 } else { 0.0 };
-                    (base + sigma * rng.normal()) as f32
-                })
-                .collect();
-            let est = image_noise(&Plane { w, h, d }).unwrap();
+            // A ramp and a diagonal step edge under the noise, rounded to grey levels: the mask
+            // cancels the ramp, the median all but ignores the edge.
+            let (w, h) = (320u32, 240u32);
+            let img = GrayImage::from_fn(w, h, |x, y| {
+                let (x, y) = (x as f64, y as f64);
+                let edge = if x + 0.7 * y > 200.0 { 80.0 } else { 0.0 };
+                let v = 40.0 + 0.2 * x + 0.1 * y + edge + sigma * rng.normal();
+                image::Luma([v.round().clamp(0.0, 255.0) as u8])
+            });
+            let est = image_noise(&img).unwrap();
+            // What it measures: the noise and its rounding.
+            let total = (sigma * sigma + 1.0 / 12.0).sqrt();
             assert!(
-                (est / sigma - 1.0).abs() < 0.05,
+                (est / total - 1.0).abs() < 0.05,
                 "sigma {sigma}: estimated {est}"
             );
         }
-        assert_eq!(
-            image_noise(&Plane {
-                w: 2,
-                h: 9,
-                d: vec![0.0; 18]
-            }),
-            None
-        );
+        assert_eq!(image_noise(&GrayImage::new(2, 9)), None);
     }
 
     #[test]
