@@ -128,11 +128,11 @@ pub struct Solution {
     pub poses: Vec<Pose>,
     /// Estimated pixel noise (per axis) of the board corners and of the rest markers.
     pub board_noise_px: f64,
-    /// The corners' detection noise over all boards, where every view knows its own, and the
-    /// factor their residuals' excess over it divides the boards' information by
-    /// ([`super::mbsc::bias_factor`]; 1 without a floor).
+    /// The corners' detection noise, pooled over the views that know their own (`None` where
+    /// fewer than half the corners have one).
     pub board_noise_floor_px: Option<f64>,
-    /// The factor the boards' information is divided by (see `board_noise_floor_px`).
+    /// The factor the boards' information is divided by: their residuals' excess over
+    /// `board_noise_floor_px` as bias ([`super::mbsc::bias_factor`]; 1 without a floor).
     pub board_bias_factor: f64,
     pub marker_noise_px: f64,
     /// RMS reprojection error (px) of each group at the solution.

@@ -1045,11 +1045,12 @@ const NOISE_TRIALS: usize = 2;
 /// residuals above it are bias (of the detector, the lens or the refraction model), which does
 /// not average out over neighbouring corners. A corner the detector loses or mismatches in a
 /// trial does not count (shifts beyond five times their median's scale, the median squared
-/// shift of Gaussian noise in two axes being `2 ln 2 sigma^2`). The noise is taken as independent per pixel, a camera's raw noise; noise
-/// correlated between pixels (demosaicing, compression) gives a lower estimate, which counts
-/// more of the residual as bias: wider deviations, not narrower. `seed` fixes the draws. `None`
-/// for a list that is not the `corners`' whole grid, an image too small to estimate its noise,
-/// or a board lost in every trial.
+/// shift of Gaussian noise in two axes being `2 ln 2 sigma^2`). The noise is taken as
+/// independent per pixel, a camera's raw noise; noise correlated between pixels (demosaicing,
+/// compression) gives a lower estimate, which counts more of the residual as bias: wider
+/// deviations, not narrower. `seed` fixes the draws. `None` for a list that is not the
+/// `corners`' whole grid, an image too small to estimate its noise, or a board lost in every
+/// trial.
 pub fn noise_floor(
     img: &GrayImage,
     corners: &Corners,
