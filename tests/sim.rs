@@ -433,7 +433,7 @@ fn board_corners_sit_between_squares_of_the_right_colours() {
             };
             let mut checked = 0;
             for (r, c, p) in board.corners() {
-                let q = 0.3 * board.square;
+                let q = 0.3 * board.square();
                 // Square (col + 1, row + 1) lies down-right of corner (row, col): black when its
                 // index sum is even.
                 let (Some(dr), Some(ul), Some(ur)) = (

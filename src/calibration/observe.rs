@@ -6,7 +6,7 @@ use super::ummr::{BoardCorner, BoardView};
 use crate::config::sensor::BoardSpec;
 use crate::config::SensorConfig;
 use crate::detect::checkerboard::{
-    detect_stereo, noise_floor, Board, BoardError, DetectError, DetectOptions,
+    detect_stereo, noise_floor as corner_floor, Board, BoardError, DetectError, DetectOptions,
 };
 use crate::geometry::{Side, StereoModel};
 use crate::recording::{Recording, RecordingError};
@@ -147,10 +147,13 @@ fn detection_board(spec: Option<BoardSpec>, key: &'static str) -> Result<Board, 
 }
 
 /// Finds the board in both images of every frame (in parallel); `progress` is called once per
-/// frame, from any thread.
+/// frame, from any thread. With `noise_floor` each view also gets its corners' noise floor
+/// (`BoardView::noise_floor_px`), which weighs the boards in a refractive calibration's bundle
+/// adjustment and costs two more detections per image; an in-air calibration has no use for it.
 pub fn board_views(
     rec: &Recording,
     board: &Board,
+    noise_floor: bool,
     progress: impl Fn() + Sync,
 ) -> Result<BoardViews, ObserveError> {
     if rec.is_empty() {
@@ -177,9 +180,13 @@ pub fn board_views(
                         .collect();
                     // Seeded by the frame, so a calibration is the same every run.
                     let seed = 2 * i as u64;
-                    let floor = noise_floor(&f.left, &l, &opts, seed)
-                        .zip(noise_floor(&f.right, &r, &opts, seed + 1))
-                        .map(|(a, b)| ((a * a + b * b) / 2.0).sqrt());
+                    let floor = if noise_floor {
+                        corner_floor(&f.left, &l, &opts, seed)
+                            .zip(corner_floor(&f.right, &r, &opts, seed + 1))
+                            .map(|(a, b)| ((a * a + b * b) / 2.0).sqrt())
+                    } else {
+                        None
+                    };
                     Ok(BoardView {
                         corners,
                         noise_floor_px: floor,

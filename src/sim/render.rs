@@ -26,6 +26,7 @@
 
 use super::deform::{affected, intersect_deformed_warm, segment_distance, Indentation, Warm};
 use super::sensor::{RestShape, SimSensor};
+use crate::config::sensor::BoardSpec;
 use crate::geometry::math::{Iso3, Ray, Real, Rng, Vec3};
 use crate::geometry::Side;
 use crate::recording::GrayImage;
@@ -119,15 +120,13 @@ impl Lighting {
     }
 }
 
-/// A checkerboard: `squares_x x squares_y` squares of `square` mm with a white border `border` mm
-/// wide.
+/// A checkerboard: the configuration's board (`spec`: squares and their size) with a white
+/// border `border` mm wide.
 /// Board frame: origin at the top-left corner of the squares, x along columns, y along rows, z the
 /// board normal. Inner corner (row, col) is at ((col + 1) square, (row + 1) square, 0).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Board {
-    pub squares_x: u32,
-    pub squares_y: u32,
-    pub square: Real,
+    pub spec: BoardSpec,
     pub border: Real,
 }
 
@@ -136,31 +135,28 @@ impl Board {
         (self.width(), self.height())
     }
     pub fn width(&self) -> Real {
-        self.squares_x as Real * self.square
+        self.spec.squares_x as Real * self.spec.square
     }
     pub fn height(&self) -> Real {
-        self.squares_y as Real * self.square
+        self.spec.squares_y as Real * self.spec.square
     }
-    /// Inner corners along a row and a column: one fewer than the squares.
-    pub fn inner_corners(&self) -> (u32, u32) {
-        (
-            self.squares_x.saturating_sub(1),
-            self.squares_y.saturating_sub(1),
-        )
+    /// The side of a square (mm).
+    pub fn square(&self) -> Real {
+        self.spec.square
     }
 
     /// Inner corners as (row, col, board-frame point).
     pub fn corners(&self) -> Vec<(u32, u32, Vec3)> {
         let mut out = Vec::new();
-        let (nx, ny) = self.inner_corners();
+        let (nx, ny) = self.spec.inner_corners();
         for r in 0..ny {
             for c in 0..nx {
                 out.push((
                     r,
                     c,
                     Vec3::new(
-                        (c + 1) as Real * self.square,
-                        (r + 1) as Real * self.square,
+                        (c + 1) as Real * self.square(),
+                        (r + 1) as Real * self.square(),
                         0.0,
                     ),
                 ));
@@ -186,7 +182,7 @@ impl Board {
         let (bw, bh) = (self.width(), self.height());
         let b = self.border;
         // Near the horizon of a tilted board the footprint explodes; no edge is wider than a square.
-        let w = w.min(self.square);
+        let w = w.min(self.square());
         // Box-filtered indicator of an interval, and the distance to its ends.
         let ramp = |d: Real| {
             if w <= 0.0 {
@@ -208,7 +204,7 @@ impl Board {
         let mut edge = ox.min(oy).abs().min(ix.min(iy).abs());
         // Smoothed square wave along one axis: +-1 by the parity of the square.
         let wave = |x: Real| -> (Real, Real) {
-            let s = x / self.square;
+            let s = x / self.square();
             let k = s.floor();
             let f = s - k;
             let p = if (k as i64).rem_euclid(2) == 0 {
@@ -216,7 +212,7 @@ impl Board {
             } else {
                 -1.0
             };
-            let dist = f.min(1.0 - f) * self.square;
+            let dist = f.min(1.0 - f) * self.square();
             let v = if w <= 0.0 {
                 p
             } else {
@@ -261,9 +257,11 @@ fn board_of(view: &View) -> Board {
     match view {
         View::Board { board, .. } => *board,
         View::Contact { .. } => Board {
-            squares_x: 0,
-            squares_y: 0,
-            square: 1.0,
+            spec: BoardSpec {
+                squares_x: 0,
+                squares_y: 0,
+                square: 1.0,
+            },
             border: 0.0,
         },
     }

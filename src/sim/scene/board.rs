@@ -45,9 +45,7 @@ impl Simulation {
             )
         })?;
         Ok(Board {
-            squares_x: b.squares_x,
-            squares_y: b.squares_y,
-            square: b.square,
+            spec: b,
             border: b.square,
         })
     }
@@ -68,7 +66,7 @@ impl Simulation {
     /// detector's ordering rule; else it rejects the view as ambiguous).
     fn pose_usable(&self, board: &Board, pose: &Iso3, in_air: bool) -> bool {
         // From the pattern's edge, which is one square beyond the outermost corners.
-        let e = (AIR_MARGIN_SQUARES - 1.0) * board.square;
+        let e = (AIR_MARGIN_SQUARES - 1.0) * board.square();
         let (w, h) = (board.width(), board.height());
         let k = 8;
         let outline = (0..=k).flat_map(|i| {
@@ -89,13 +87,13 @@ impl Simulation {
             return false;
         }
         // Symmetric under a half turn when the inner corners' sum is even.
-        let (nc, nr) = board.inner_corners();
+        let (nc, nr) = board.spec.inner_corners();
         if (nc + nr) % 2 == 1 {
             return true;
         }
         // The candidates for corner (0,0): the grid's two ends (all four corners for a square
         // grid, which is symmetric under a quarter turn too).
-        let sq = board.square;
+        let sq = board.square();
         let at = |c: u32, r: u32| Vec3::new(c as Real * sq, r as Real * sq, 0.0);
         let mut candidates = vec![at(1, 1), at(nc, nr)];
         if nc == nr {
