@@ -123,7 +123,8 @@ fn a_bad_row_is_reported_with_its_line_number_and_exit_code_2() {
     std::fs::write(&pixels, "ul,vl,ur,vr\n300,200,250\n").unwrap();
     let out = run(bin().args(["reconstruct", "-c", "tip"]).arg(&pixels));
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("bad.csv:2: expected 4 columns"));
+    assert!(String::from_utf8_lossy(&out.stderr)
+        .contains("bad.csv:2: expected 4 comma-separated columns"));
 }
 
 #[test]
@@ -369,6 +370,23 @@ fn detect_exits_2_for_corrupt_frames_truth_and_a_wrong_configuration() {
     assert!(out.status.success(), "{err}");
     assert!(
         err.contains("frame 2") && err.contains("left out of the truth comparison"),
+        "{err}"
+    );
+    // A recording of a scene without markers is named as the wrong kind of recording, not as
+    // the wrong configuration.
+    let probe = simulated(
+        "detect-probe",
+        &["--config", "tip", "--scene", "probe", "--frames", "2"],
+    );
+    let out = run(bin()
+        .arg("detect")
+        .arg(&probe)
+        .arg("-o")
+        .arg(tmp("probe.csv")));
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("`probe` recording") && !err.contains("right configuration"),
         "{err}"
     );
 }
@@ -747,6 +765,21 @@ fn a_reference_calibration_anchors_the_self_calibration() {
         let e = saved.values.get(n).unwrap() - truth.get(n).unwrap();
         assert!(e.abs() < 3.0 * s, "daemon {n}: {e}");
     }
+    // Run again: the daemon's file is replaced, and the log says so and where the old one went.
+    let out = run(bin()
+        .args(["run", "--no-ros", "--fast", "--reference"])
+        .arg(&path)
+        .arg("--calibration")
+        .arg(&daemon)
+        .args(["--source", "replay"])
+        .arg(&rest));
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("replacing the file there") && err.contains(".prev"),
+        "{err}"
+    );
+    assert!(daemon.with_extension("json.prev").exists());
     // With no last good calibration to fall back to, the reference is used, not the nominal
     // values.
     let missing = tmp("anchor-no-last-good.json");

@@ -96,6 +96,21 @@ fn an_index_below_one_is_reported_with_its_key() {
     );
 }
 
+/// A value of the wrong type is said in words, not in the deserialiser's Rust type names.
+#[test]
+fn a_value_of_the_wrong_type_is_said_in_words() {
+    let e = error_of(&tip_text().replacen("width = 640", "width = -640", 1));
+    assert!(
+        e.contains("line 15: width") && e.contains("expected a whole number of at least 0"),
+        "{e}"
+    );
+    let e = error_of(&tip_text().replacen("fx = 452.0", "fx = \"452\"", 1));
+    assert!(
+        e.contains("fx") && e.contains("expected a number") && !e.contains("f64"),
+        "{e}"
+    );
+}
+
 #[test]
 fn a_non_unit_clip_normal_is_reported() {
     let text = std::fs::read_to_string("config/palm1.toml")

@@ -184,6 +184,16 @@ pub fn detect(args: DetectArgs) -> CliResult {
         }
     }
     if failed == rec.len() && failed > 0 {
+        // A simulated scene that paints no markers (the probe's dot, a board): the recording is
+        // the wrong kind, not the configuration wrong.
+        if let Some(scene) = rec.scene().filter(|s| !matches!(*s, "rest" | "press")) {
+            return Err(Failure::usage(anyhow!(
+                "{}: the markers of no frame could be identified, and this is a `{scene}` \
+                 recording, whose frames show no markers (`detect` finds markers in `rest` and \
+                 `press` recordings)",
+                args.recording.display()
+            )));
+        }
         // Markers found but never matched to the layout: the configuration does not describe
         // this sensor, which the user must fix.
         return Err(Failure::usage(anyhow!(
