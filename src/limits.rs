@@ -71,17 +71,50 @@ pub fn png_file_cap(pixels: u64) -> u64 {
 }
 
 /// Parses JSON (a manifest, a truth file, a calibration file, a harness file) into `T`; an error
-/// names the key path where it arose, `frames[3].stamp_s: invalid type: string "x", expected f64
-/// at line 18 column 17`, where serde_json alone gives only the line and column.
+/// names the key path where it arose, `frames[3].stamp_s: invalid type: string "x", expected a
+/// number at line 18 column 17`, where serde_json alone gives only the line and column.
 pub fn json_from_str<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, String> {
     let de = &mut serde_json::Deserializer::from_str(text);
     serde_path_to_error::deserialize(de).map_err(|e| {
+        // `?` is a segment the deserialiser had not named yet (a file cut off inside it).
         let path = e.path().to_string();
-        match path.as_str() {
-            "" | "." => e.into_inner().to_string(),
-            _ => format!("{path}: {}", e.into_inner()),
+        let path = path.trim_end_matches(".?");
+        let why = plain_types(&e.into_inner().to_string());
+        match path {
+            "" | "." | "?" => why,
+            _ => format!("{path}: {why}"),
         }
     })
+}
+
+/// A deserialiser's Rust type names said as a user reads them (`expected usize`: a whole number
+/// of at least 0).
+pub fn plain_types(message: &str) -> String {
+    const NAMES: [(&str, &str); 8] = [
+        ("expected usize", "expected a whole number of at least 0"),
+        ("expected u64", "expected a whole number of at least 0"),
+        ("expected u32", "expected a whole number of at least 0"),
+        ("expected u16", "expected a whole number from 0 to 65535"),
+        ("expected u8", "expected a whole number from 0 to 255"),
+        ("expected i64", "expected a whole number"),
+        ("expected i32", "expected a whole number"),
+        ("expected f64", "expected a number"),
+    ];
+    let mut out = message.to_string();
+    for (rust, plain) in NAMES {
+        // Whole words only: `expected u8` is not the start of `expected u80`.
+        let mut from = 0;
+        while let Some(k) = out[from..].find(rust).map(|k| k + from) {
+            let end = k + rust.len();
+            if out[end..].starts_with(|c: char| c.is_ascii_alphanumeric()) {
+                from = end;
+                continue;
+            }
+            out.replace_range(k..end, plain);
+            from = k + plain.len();
+        }
+    }
+    out
 }
 
 /// Formats a byte count as a person reads it: `1 MiB`, `64 MiB`, `512 kiB`.
@@ -229,6 +262,38 @@ mod tests {
         let d = std::env::temp_dir().join(format!("gelstereo-limits-{}", std::process::id()));
         std::fs::create_dir_all(&d).unwrap();
         d
+    }
+
+    /// JSON errors name the key path without the deserialiser's placeholders and type names.
+    #[test]
+    fn json_errors_name_the_key_in_words() {
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct File {
+            parameters: Vec<Entry>,
+        }
+        #[derive(Debug, serde::Deserialize)]
+        #[allow(dead_code)]
+        struct Entry {
+            name: String,
+            count: usize,
+        }
+        let e =
+            json_from_str::<File>(r#"{"parameters": [{"name": "mu1", "count": -2}]}"#).unwrap_err();
+        assert!(
+            e.starts_with(
+                "parameters[0].count: invalid value: integer `-2`, expected a whole \
+                 number of at least 0"
+            ),
+            "{e}"
+        );
+        // Cut off where the next key would be named.
+        let e = json_from_str::<File>(r#"{"parameters": [{"name": "mu1", "#).unwrap_err();
+        assert!(e.starts_with("parameters[0]: EOF while parsing"), "{e}");
+        assert_eq!(
+            plain_types("expected u80, expected u8"),
+            "expected u80, expected a whole number from 0 to 255"
+        );
     }
 
     #[test]

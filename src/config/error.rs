@@ -111,7 +111,7 @@ impl ConfigError {
             .filter(|l| !l.is_empty())
             .collect::<Vec<_>>()
             .join(": ");
-        message = plain_types(&message);
+        message = crate::limits::plain_types(&message);
         if let Some(span) = e.span() {
             let start = span.start.min(text.len());
             let mut line_no = text[..start].matches('\n').count() + 1;
@@ -161,34 +161,4 @@ impl ConfigError {
             problems: vec![InvalidValue::new(key, reason)],
         }
     }
-}
-
-/// A deserialiser's Rust type names said as a user reads them (`expected usize`: a whole number
-/// of at least 0).
-fn plain_types(message: &str) -> String {
-    const NAMES: [(&str, &str); 8] = [
-        ("expected usize", "expected a whole number of at least 0"),
-        ("expected u64", "expected a whole number of at least 0"),
-        ("expected u32", "expected a whole number of at least 0"),
-        ("expected u16", "expected a whole number from 0 to 65535"),
-        ("expected u8", "expected a whole number from 0 to 255"),
-        ("expected i64", "expected a whole number"),
-        ("expected i32", "expected a whole number"),
-        ("expected f64", "expected a number"),
-    ];
-    let mut out = message.to_string();
-    for (rust, plain) in NAMES {
-        // Whole words only: `expected u8` is not the start of `expected u80`.
-        let mut from = 0;
-        while let Some(k) = out[from..].find(rust).map(|k| k + from) {
-            let end = k + rust.len();
-            if out[end..].starts_with(|c: char| c.is_ascii_alphanumeric()) {
-                from = end;
-                continue;
-            }
-            out.replace_range(k..end, plain);
-            from = k + plain.len();
-        }
-    }
-    out
 }
