@@ -8,6 +8,9 @@
 //! socket) with a message saying what it is, and refuse a file larger than its cap before reading
 //! it. Streams (the CSV tools' input, `-` for standard input) go through [`open_stream`], which
 //! also takes pipes. README ("Limits of the inputs") lists every cap.
+//!
+//! It also words what the deserialisers say of a bad value, for every reader alike: the key path
+//! of a JSON error ([`json_from_str`]) and Rust's type names in words ([`plain_types`]).
 
 use std::io::{self, Read};
 use std::path::Path;
@@ -93,11 +96,17 @@ pub fn plain_types(message: &str) -> String {
     const NAMES: [(&str, &str); 8] = [
         ("expected usize", "expected a whole number of at least 0"),
         ("expected u64", "expected a whole number of at least 0"),
-        ("expected u32", "expected a whole number of at least 0"),
+        (
+            "expected u32",
+            "expected a whole number from 0 to 4294967295",
+        ),
         ("expected u16", "expected a whole number from 0 to 65535"),
         ("expected u8", "expected a whole number from 0 to 255"),
         ("expected i64", "expected a whole number"),
-        ("expected i32", "expected a whole number"),
+        (
+            "expected i32",
+            "expected a whole number from -2147483648 to 2147483647",
+        ),
         ("expected f64", "expected a number"),
     ];
     let mut out = message.to_string();

@@ -385,8 +385,9 @@ fn detect_exits_2_for_corrupt_frames_truth_and_a_wrong_configuration() {
         .arg(tmp("probe.csv")));
     let err = stderr(&out);
     assert_eq!(out.status.code(), Some(2), "{err}");
+    let error = err.lines().find(|l| l.starts_with("error:")).unwrap_or("");
     assert!(
-        err.contains("`probe` recording") && !err.contains("right configuration"),
+        error.contains("`probe` recording") && !error.contains("right configuration"),
         "{err}"
     );
 }
@@ -745,13 +746,16 @@ fn a_reference_calibration_anchors_the_self_calibration() {
 
     let daemon = tmp("anchor-daemon.json");
     let _ = std::fs::remove_file(&daemon);
-    let out = run(bin()
-        .args(["run", "--no-ros", "--fast", "--reference"])
-        .arg(&path)
-        .arg("--calibration")
-        .arg(&daemon)
-        .args(["--source", "replay"])
-        .arg(&rest));
+    let anchored_run = || {
+        run(bin()
+            .args(["run", "--no-ros", "--fast", "--reference"])
+            .arg(&path)
+            .arg("--calibration")
+            .arg(&daemon)
+            .args(["--source", "replay"])
+            .arg(&rest))
+    };
+    let out = anchored_run();
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
     assert!(
@@ -766,17 +770,11 @@ fn a_reference_calibration_anchors_the_self_calibration() {
         assert!(e.abs() < 3.0 * s, "daemon {n}: {e}");
     }
     // Run again: the daemon's file is replaced, and the log says so and where the old one went.
-    let out = run(bin()
-        .args(["run", "--no-ros", "--fast", "--reference"])
-        .arg(&path)
-        .arg("--calibration")
-        .arg(&daemon)
-        .args(["--source", "replay"])
-        .arg(&rest));
+    let out = anchored_run();
     let err = stderr(&out);
     assert!(out.status.success(), "{err}");
     assert!(
-        err.contains("replacing the file there") && err.contains(".prev"),
+        err.contains("the file it replaces kept as") && err.contains("anchor-daemon.json.prev"),
         "{err}"
     );
     assert!(daemon.with_extension("json.prev").exists());

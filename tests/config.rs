@@ -101,7 +101,7 @@ fn an_index_below_one_is_reported_with_its_key() {
 fn a_value_of_the_wrong_type_is_said_in_words() {
     let e = error_of(&tip_text().replacen("width = 640", "width = -640", 1));
     assert!(
-        e.contains("line 15: width") && e.contains("expected a whole number of at least 0"),
+        e.contains("line 15: width") && e.contains("expected a whole number from 0 to"),
         "{e}"
     );
     let e = error_of(&tip_text().replacen("fx = 452.0", "fx = \"452\"", 1));

@@ -336,6 +336,15 @@ impl CalibrationFile {
     /// Writes atomically, keeping the previous file as `<path>.prev` (itself written atomically:
     /// a crash at any moment leaves the calibration and its predecessor whole).
     pub fn write_atomic(&self, path: &Path) -> Result<(), CalibrationFileError> {
+        self.write_atomic_keeping(path).map(|_| ())
+    }
+
+    /// [`Self::write_atomic`], saying where the file it replaced was kept: `<path>.prev`, or
+    /// `<path>.unreadable` for a file there that was not a calibration; `None` if there was none.
+    pub fn write_atomic_keeping(
+        &self,
+        path: &Path,
+    ) -> Result<Option<PathBuf>, CalibrationFileError> {
         let err = |source| CalibrationFileError::Write {
             path: path.to_path_buf(),
             source,
@@ -350,11 +359,14 @@ impl CalibrationFile {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "calibration.json".into());
+        let mut kept = None;
         if path.exists() {
             // Keep the last good file (a copy, not a link: the new file must not share it).
             let old = crate::limits::read(path, crate::limits::MAX_CONFIG_BYTES).map_err(err)?;
             if Self::read(path).is_ok() {
-                replace_file(&dir, &format!("{name}.prev"), &old).map_err(err)?;
+                let prev = format!("{name}.prev");
+                replace_file(&dir, &prev, &old).map_err(err)?;
+                kept = Some(dir.join(prev));
             } else {
                 // Not a calibration (a wrong path, someone's notes): not the last good one, but
                 // not ours to destroy either.
@@ -363,11 +375,13 @@ impl CalibrationFile {
                 tracing::warn!(
                     "{}: was not a calibration file; kept as {}",
                     path.display(),
-                    dir.join(keep).display()
+                    dir.join(&keep).display()
                 );
+                kept = Some(dir.join(keep));
             }
         }
-        replace_file(&dir, &name, text.as_bytes()).map_err(err)
+        replace_file(&dir, &name, text.as_bytes()).map_err(err)?;
+        Ok(kept)
     }
 }
 

@@ -60,7 +60,7 @@ pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, Str
         }
         return Ok(Row::Empty);
     }
-    // Every field must parse (the first that does not is the error where the count is right).
+    // Every field must parse where the count is right; otherwise the parse only tells a header.
     let mut values = [0.0; N];
     let parsed = if count == N {
         fields
@@ -73,18 +73,13 @@ pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, Str
     };
     match parsed {
         Err(_) if first => return Ok(Row::Skip), // the header line
-        // The count first: a line of another separator is one unparsable field.
-        Err(_) if count != N => {
+        // The count before the numbers: a line of another separator is one unparsable field.
+        _ if count != N => {
             return Err(format!(
                 "expected {N} comma-separated columns, found {count} in `{t}`"
             ))
         }
         Err(e) => return Err(format!("not a number ({e}) in `{t}`")),
-        Ok(()) if count != N => {
-            return Err(format!(
-                "expected {N} comma-separated columns, found {count}"
-            ))
-        }
         Ok(()) => {}
     }
     // NaN fails the comparison, as infinity does.
@@ -363,7 +358,7 @@ mod tests {
             .starts_with("not a number ("));
         assert_eq!(
             parse_line::<2>("1,2,3", false),
-            Err("expected 2 comma-separated columns, found 3".to_string())
+            Err("expected 2 comma-separated columns, found 3 in `1,2,3`".to_string())
         );
         assert_eq!(
             parse_line::<2>("1;2", false),

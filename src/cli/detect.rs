@@ -186,7 +186,8 @@ pub fn detect(args: DetectArgs) -> CliResult {
     if failed == rec.len() && failed > 0 {
         // A simulated scene that paints no markers (the probe's dot, a board): the recording is
         // the wrong kind, not the configuration wrong.
-        if let Some(scene) = rec.scene().filter(|s| !matches!(*s, "rest" | "press")) {
+        let scene = rec.scene().and_then(crate::sim::Scene::from_name);
+        if let Some(scene) = scene.filter(|s| !s.shows_markers()).map(|s| s.name()) {
             return Err(Failure::usage(anyhow!(
                 "{}: the markers of no frame could be identified, and this is a `{scene}` \
                  recording, whose frames show no markers (`detect` finds markers in `rest` and \

@@ -896,20 +896,18 @@ fn fresh(
     // it replaces (which is kept as `.prev`).
     if cfg.persist {
         let path = &cfg.calibration_file;
-        // Said, since a user may have handed over an offline calibration as `--calibration`
-        // expecting it only to be read (`--reference` is the option that is only read).
-        let replaces = path.exists();
         // A good calibration is used even when it cannot be saved; the next start-up redoes it.
         match CalibrationFile::from_outcome(&s.id, o)
             .with_prediction(judged.predicted)
-            .write_atomic(path)
+            .write_atomic_keeping(path)
         {
-            Ok(()) if replaces => tracing::info!(
-                "calibration saved to {p}, replacing the file there (kept as {p}.prev; \
-                 `--reference FILE` refines a calibration without writing it)",
-                p = path.display()
+            // Where the file it replaces went is said: it may be one the user made offline.
+            Ok(Some(kept)) => tracing::info!(
+                "calibration saved to {}, the file it replaces kept as {}",
+                path.display(),
+                kept.display()
             ),
-            Ok(()) => tracing::info!("calibration saved to {}", path.display()),
+            Ok(None) => tracing::info!("calibration saved to {}", path.display()),
             Err(e) => tracing::error!("the calibration is used but not saved: {e}"),
         }
     }

@@ -64,6 +64,15 @@ impl Scene {
         Self::ALL.into_iter().find(|x| x.name() == s)
     }
 
+    /// Whether its frames show the configuration's markers (the gel unpainted under a board,
+    /// no gel in air, the probe's dot instead).
+    pub fn shows_markers(self) -> bool {
+        match self {
+            Scene::Rest | Scene::Press => true,
+            Scene::Checkerboard | Scene::Air | Scene::Probe => false,
+        }
+    }
+
     /// Frames a scene has when not told otherwise (`None`: the probe's whole grid).
     pub fn default_frames(self) -> Option<usize> {
         match self {
