@@ -6,7 +6,7 @@ use super::ummr::{BoardCorner, BoardView};
 use crate::config::sensor::BoardSpec;
 use crate::config::SensorConfig;
 use crate::detect::checkerboard::{
-    detect_stereo, noise_floor as corner_floor, Board, BoardError, DetectError, DetectOptions,
+    detect_stereo, noise_floor, Board, BoardError, DetectError, DetectOptions,
 };
 use crate::geometry::{Side, StereoModel};
 use crate::recording::{Recording, RecordingError};
@@ -146,14 +146,21 @@ fn detection_board(spec: Option<BoardSpec>, key: &'static str) -> Result<Board, 
     Board::of_spec(&spec).map_err(|source| ObserveError::Board { key, source })
 }
 
-/// Finds the board in both images of every frame (in parallel); `progress` is called once per
-/// frame, from any thread. With `noise_floor` each view also gets its corners' noise floor
-/// (`BoardView::noise_floor_px`), which weighs the boards in a refractive calibration's bundle
-/// adjustment and costs two more detections per image; an in-air calibration has no use for it.
+/// Whether [`board_views`] measures each view's corner noise floor (`BoardView::noise_floor_px`):
+/// it weighs the boards in a refractive calibration's bundle adjustment and costs two more
+/// detections per image; an in-air calibration has no use for it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CornerFloor {
+    Measure,
+    Skip,
+}
+
+/// Finds the board in both images of every frame (in parallel), with the corners' noise floor
+/// where `floor` asks for it; `progress` is called once per frame, from any thread.
 pub fn board_views(
     rec: &Recording,
     board: &Board,
-    noise_floor: bool,
+    floor: CornerFloor,
     progress: impl Fn() + Sync,
 ) -> Result<BoardViews, ObserveError> {
     if rec.is_empty() {
@@ -180,16 +187,15 @@ pub fn board_views(
                         .collect();
                     // Seeded by the frame, so a calibration is the same every run.
                     let seed = 2 * i as u64;
-                    let floor = if noise_floor {
-                        corner_floor(&f.left, &l, &opts, seed)
-                            .zip(corner_floor(&f.right, &r, &opts, seed + 1))
-                            .map(|(a, b)| ((a * a + b * b) / 2.0).sqrt())
-                    } else {
-                        None
+                    let noise_floor_px = match floor {
+                        CornerFloor::Measure => noise_floor(&f.left, &l, &opts, seed)
+                            .zip(noise_floor(&f.right, &r, &opts, seed + 1))
+                            .map(|(a, b)| ((a * a + b * b) / 2.0).sqrt()),
+                        CornerFloor::Skip => None,
                     };
                     Ok(BoardView {
                         corners,
-                        noise_floor_px: floor,
+                        noise_floor_px,
                     })
                 }
                 (Ok(_), Ok(_)) => Err(Rejection::Shapes),

@@ -195,7 +195,7 @@ pub fn evaluate(a: EvaluateArgs) -> CliResult {
         Some(dir) => {
             let air = open_for(dir, &cfg)?;
             let board = observe::air_board_of(&cfg).map_err(Failure::usage)?;
-            let found = observe::board_views(&air, &board, false, || {})
+            let found = observe::board_views(&air, &board, observe::CornerFloor::Skip, || {})
                 .map_err(|e| Failure::usage(anyhow!("{}: {e}", dir.display())))?;
             let c = calibrate_stereo(
                 &board,

@@ -120,7 +120,7 @@ pub fn board_views(
     let markers = cfg.markers_at(truth).unwrap();
     let mut rng = Rng::new(seed ^ 0xB0A2D);
     let mut out = Vec::new();
-    let (nc, nr) = (board.squares_x - 1, board.squares_y - 1);
+    let (nc, nr) = board.inner_corners();
     while out.len() < views {
         let m = markers[rng.below(markers.len())].position;
         // Surface normal at the marker, pointing into the gel (towards the cameras).
@@ -191,7 +191,7 @@ pub fn boards_on_contact(
     let mut rng = Rng::new(seed ^ 0xF1A7);
     let a0 = n.cross(&Vec3::y()).normalize();
     let b0 = n.cross(&a0);
-    let (nc, nr) = (board.squares_x - 1, board.squares_y - 1);
+    let (nc, nr) = board.inner_corners();
     let mut out = Vec::new();
     while out.len() < views {
         let m = markers[rng.below(markers.len())].position;

@@ -50,7 +50,7 @@ pub fn board(cfg: &SensorConfig, scene: Scene) -> Board {
         cfg.board
     }
     .expect("configuration with a board");
-    Board::new(b.squares_x as usize - 1, b.squares_y as usize - 1, b.square).expect("board")
+    Board::of_spec(&b).expect("board")
 }
 
 /// The exact projections of the board's corners in one camera, row-major.

@@ -202,7 +202,7 @@ pub(crate) fn checkerboard_views(
 ) -> CliResult<Vec<ummr::BoardView>> {
     let board = observe::board_of(cfg).map_err(Failure::usage)?;
     let b = bar(rec.len() as u64, "board corners", "frames");
-    let found = observe::board_views(rec, &board, true, || b.inc(1))
+    let found = observe::board_views(rec, &board, observe::CornerFloor::Measure, || b.inc(1))
         .map_err(|e| Failure::usage(anyhow!("{}: {e}", rec.dir().display())))?;
     b.finish_and_clear();
     eprintln!(
