@@ -3,7 +3,8 @@
 //! Pixel convention: (0, 0) is the centre of the top-left pixel, u right, v down (OpenCV's and ROS's).
 //! Normalised coordinates are (x, y) = ((u - cx) / fx, (v - cy) / fy) before distortion is removed.
 
-use super::math::{Lanes, Mat3, Real, Vec2, Vec3, F2};
+use super::lanes::{Lanes, PairLanes, F2, MAX_PAIRS};
+use super::math::{Mat3, Real, Vec2, Vec3};
 use serde::{Deserialize, Serialize};
 
 /// Brown-Conrady distortion, OpenCV order (k1, k2, p1, p2, k3).
@@ -124,6 +125,24 @@ pub(crate) struct Coeffs<T> {
 }
 
 impl<T: Lanes> Coeffs<T> {
+    /// The same coefficients carried by other lanes (`F2`'s, broadcast to several pairs).
+    #[inline(always)]
+    fn map<U>(&self, f: impl Fn(T) -> U) -> Coeffs<U> {
+        Coeffs {
+            k1: f(self.k1),
+            k2: f(self.k2),
+            k3: f(self.k3),
+            p1: f(self.p1),
+            p2: f(self.p2),
+            k2x2: f(self.k2x2),
+            k3x3: f(self.k3x3),
+            p1x2: f(self.p1x2),
+            p2x2: f(self.p2x2),
+            p1x6: f(self.p1x6),
+            p2x6: f(self.p2x6),
+        }
+    }
+
     pub(crate) fn new(k1: T, k2: T, p1: T, p2: T, k3: T) -> Self {
         let (two, three, six) = (T::from(2.0), T::from(3.0), T::from(6.0));
         Self {
@@ -427,37 +446,62 @@ impl UndistortPair {
     /// left camera in lane 0 and the right in lane 1; `None` if either pixel has none.
     #[inline]
     pub fn undistort(&self, px: &[Real; 4]) -> Option<(F2, F2)> {
+        self.undistort_lanes(std::slice::from_ref(px))
+    }
+
+    /// [`Self::undistort`] of `V::PAIRS` pairs into lanes (pair k in lanes 2k and 2k + 1),
+    /// each pair's values the ones it gets alone. `None` if any pair has none.
+    #[inline(always)]
+    pub fn undistort_lanes<V: PairLanes>(&self, px: &[[Real; 4]]) -> Option<(V, V)> {
+        debug_assert_eq!(px.len(), V::PAIRS);
         if let Some(xy) = self.lanes_fast(px) {
             return Some(xy);
         }
-        let l = self.sides[0].undistort(px[0], px[1])?;
-        let r = self.sides[1].undistort(px[2], px[3])?;
-        Some((F2::new(l.x, r.x), F2::new(l.y, r.y)))
+        let mut xy = [(F2::default(), F2::default()); MAX_PAIRS];
+        for (xy, px) in xy.iter_mut().zip(px) {
+            *xy = if V::PAIRS == 1 {
+                let l = self.sides[0].undistort(px[0], px[1])?;
+                let r = self.sides[1].undistort(px[2], px[3])?;
+                (F2::new(l.x, r.x), F2::new(l.y, r.y))
+            } else {
+                self.undistort(px)?
+            };
+        }
+        Some((V::from_pairs(|k| xy[k].0), V::from_pairs(|k| xy[k].1)))
     }
 
     #[inline(always)]
-    fn lanes_fast(&self, px: &[Real; 4]) -> Option<(F2, F2)> {
+    fn lanes_fast<V: PairLanes>(&self, px: &[[Real; 4]]) -> Option<(V, V)> {
         if !self.lanes {
             return None;
         }
         let [l, r] = &self.sides;
-        // (u, v) of each camera, then (ul, ur) and (vl, vr).
-        let (pl, pr) = (F2::new(px[0], px[1]), F2::new(px[2], px[3]));
-        let tl = l.table(pl)?;
-        let tr = r.table(pr)?;
-        let (x0, y0) = (F2::lows(tl, tr), F2::highs(tl, tr));
+        // Per pair: the table starts (x0, y0), then (ul, ur) and (vl, vr).
+        let mut at = [[F2::default(); 4]; MAX_PAIRS];
+        for (at, px) in at.iter_mut().zip(px) {
+            let (pl, pr) = (F2::new(px[0], px[1]), F2::new(px[2], px[3]));
+            let (tl, tr) = (l.table(pl)?, r.table(pr)?);
+            *at = [
+                F2::lows(tl, tr),
+                F2::highs(tl, tr),
+                F2::lows(pl, pr),
+                F2::highs(pl, pr),
+            ];
+        }
+        let lanes = |i: usize| V::from_pairs(|k| at[k][i]);
+        let (x0, y0) = (lanes(0), lanes(1));
         // NaN starts fail the comparisons below and take the one-by-one path.
-        let xd = (F2::lows(pl, pr) - self.cx) * self.ifx;
-        let yd = (F2::highs(pl, pr) - self.cy) * self.ify;
-        let k = &self.coeffs;
+        let xd = (lanes(2) - V::from_pair(self.cx)) * V::from_pair(self.ifx);
+        let yd = (lanes(3) - V::from_pair(self.cy)) * V::from_pair(self.ify);
+        let k = self.coeffs.map(V::from_pair);
         let (x1, y1, ji) = k.newton_step(xd, yd, x0, y0)?;
-        if !((x1 - x0).abs().lt(CHORD_START_MAX) & (y1 - y0).abs().lt(CHORD_START_MAX)).all() {
+        let start_max = V::splat(CHORD_START_MAX);
+        if !V::all((x1 - x0).abs().lt(start_max) & (y1 - y0).abs().lt(start_max)) {
             return None;
         }
         let (x2, y2, dx, dy) = k.chord_step(xd, yd, x1, y1, &ji);
-        (dx.abs().lt(CHORD_STEP_TOL) & dy.abs().lt(CHORD_STEP_TOL))
-            .all()
-            .then_some((x2, y2))
+        let tol = V::splat(CHORD_STEP_TOL);
+        V::all(dx.abs().lt(tol) & dy.abs().lt(tol)).then_some((x2, y2))
     }
 }
 

@@ -3,6 +3,7 @@
 
 pub mod camera;
 pub mod deviation;
+pub mod lanes;
 pub mod math;
 pub mod stereo;
 pub mod surface;

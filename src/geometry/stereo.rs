@@ -4,7 +4,10 @@
 //! With an empty layer stack the same code is plain triangulation, which is the TTM baseline.
 
 use super::camera::{Camera, StereoRig, UndistortPair};
-use super::math::{Mat3, Mat3x2, Ray, Real, Vec2, Vec3, F2};
+#[cfg(target_arch = "x86_64")]
+use super::lanes::F4;
+use super::lanes::{PairLanes, F2};
+use super::math::{Mat3, Mat3x2, Ray, Real, Vec2, Vec3};
 use super::trace::{closest_approach_lanes, LayerStack, RayJet, RayPair};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -143,51 +146,75 @@ impl StereoModel {
     }
 
     /// Both cameras' rays in air, in the left frame and in lanes, from undistorted normalised
-    /// coordinates (lane 0 left, lane 1 right): [`air_ray`](Self::air_ray) for both at once.
+    /// coordinates (lane 0 left, lane 1 right; 2k and 2k + 1 for pair k):
+    /// [`air_ray`](Self::air_ray) for all at once.
     #[inline(always)]
-    fn air_rays(&self, x: F2, y: F2) -> RayPair {
-        let inv = 1.0 / (x * x + y * y + 1.0).sqrt();
+    fn air_rays<V: PairLanes>(&self, x: V, y: V) -> RayPair<V> {
+        let inv = V::splat(1.0) / (x * x + y * y + 1.0).sqrt();
         let c = [x * inv, y * inv, inv];
-        let m = &self.air.rot;
-        let row = |i: usize| m[i][0] * c[0] + m[i][1] * c[1] + m[i][2] * c[2];
+        // No `array::map` here or below: its closures would be functions of their own, compiled
+        // without the caller's AVX, and the lanes' intrinsics would not inline into them.
+        let (m, o) = (&self.air.rot, &self.air.origin);
+        let row = |i: usize| {
+            let m = |j: usize| V::from_pair(m[i][j]);
+            m(0) * c[0] + m(1) * c[1] + m(2) * c[2]
+        };
         RayPair {
-            origin: self.air.origin,
+            origin: [V::from_pair(o[0]), V::from_pair(o[1]), V::from_pair(o[2])],
             dir: [row(0), row(1), row(2)],
         }
     }
 
     /// The 3D point (left camera frame, mm) seen at a pixel pair.
-    #[inline]
     pub fn reconstruct(&self, px: &PixelPair) -> Option<StereoPoint> {
-        self.reconstruct_many(std::array::from_ref(px)).map(|[p]| p)
+        let mut out = [None];
+        self.reconstruct_many::<F2, 1>(std::slice::from_ref(px), &mut out)?;
+        out[0]
     }
 
     /// The 3D point from undistorted normalised coordinates of both cameras.
-    #[inline]
     pub fn reconstruct_undistorted(&self, left: Vec2, right: Vec2) -> Option<StereoPoint> {
-        self.points_of_lanes([(F2::new(left.x, right.x), F2::new(left.y, right.y))])
-            .map(|[p]| p)
+        let mut out = [None];
+        let xy = (F2::new(left.x, right.x), F2::new(left.y, right.y));
+        self.points_of_lanes([xy], &mut out)?;
+        out[0]
     }
 
     /// Reconstructs a batch into caller-owned output, on this thread, allocating nothing:
     /// eight pairs at a time, side by side, where all of them reconstruct; one at a time
-    /// otherwise. Every pair's result is the one [`Self::reconstruct`] gives it.
+    /// otherwise. Every pair's result is the one [`Self::reconstruct`] gives it. Two pairs share
+    /// each AVX instruction where the CPU has AVX, one each SSE2 instruction elsewhere.
     pub fn reconstruct_batch(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
         assert_eq!(pixels.len(), out.len(), "one output slot per pixel pair");
-        let mut many = pixels.chunks_exact(BATCH_LANES);
-        let mut slots = out.chunks_exact_mut(BATCH_LANES);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX.
+            return unsafe { self.reconstruct_batch_avx(pixels, out) };
+        }
+        self.reconstruct_groups::<F2, BATCH_LANES>(pixels, out)
+    }
+
+    /// [`Self::reconstruct_batch`] with AVX: the same groups of eight in four [`F4`]s.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    fn reconstruct_batch_avx(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
+        self.reconstruct_groups::<F4, { BATCH_LANES / 2 }>(pixels, out)
+    }
+
+    /// Groups of `N` lanes of `V` (`N * V::PAIRS` pairs) through [`Self::reconstruct_many`];
+    /// a group with a failing pair, and the last pairs, one pair at a time.
+    #[inline(always)]
+    fn reconstruct_groups<V: PairLanes, const N: usize>(
+        &self,
+        pixels: &[PixelPair],
+        out: &mut [Option<StereoPoint>],
+    ) {
+        let mut many = pixels.chunks_exact(N * V::PAIRS);
+        let mut slots = out.chunks_exact_mut(N * V::PAIRS);
         for (p, o) in (&mut many).zip(&mut slots) {
-            let p: &[PixelPair; BATCH_LANES] = p.try_into().expect("chunks of BATCH_LANES");
-            match self.reconstruct_many(p) {
-                Some(points) => {
-                    for (o, q) in o.iter_mut().zip(points) {
-                        *o = Some(q);
-                    }
-                }
-                None => {
-                    for (o, q) in o.iter_mut().zip(p) {
-                        *o = self.reconstruct(q);
-                    }
+            if self.reconstruct_many::<V, N>(p, o).is_none() {
+                for (o, q) in o.iter_mut().zip(p) {
+                    *o = self.reconstruct(q);
                 }
             }
         }
@@ -196,37 +223,59 @@ impl StereoModel {
         }
     }
 
-    /// `N` pairs reconstructed stage by stage side by side, the one path every reconstruction
-    /// takes (one pair is `N` = 1, so a batch's results are bit for bit a pair's alone): one
-    /// pair's chain of divisions and square roots is latency-bound, and independent ones in the
-    /// same stretch of code let the core overlap them. `None` where any fails.
+    /// `N * V::PAIRS` pairs reconstructed stage by stage side by side into `out`, the one path
+    /// every reconstruction takes (one pair is `F2` and `N` = 1, so a batch's results are bit for
+    /// bit a pair's alone): one pair's chain of divisions and square roots is latency-bound, and
+    /// independent ones in the same stretch of code let the core overlap them. `None` where any
+    /// fails, with `out` partly written.
     #[inline(always)]
-    fn reconstruct_many<const N: usize>(&self, p: &[PixelPair; N]) -> Option<[StereoPoint; N]> {
-        let mut xy = [(F2::default(), F2::default()); N];
-        for (xy, p) in xy.iter_mut().zip(p) {
-            *xy = self.undistort.undistort(p)?;
+    fn reconstruct_many<V: PairLanes, const N: usize>(
+        &self,
+        p: &[PixelPair],
+        out: &mut [Option<StereoPoint>],
+    ) -> Option<()> {
+        let mut xy = [(V::default(), V::default()); N];
+        for (xy, p) in xy.iter_mut().zip(p.chunks_exact(V::PAIRS)) {
+            *xy = self.undistort.undistort_lanes(p)?;
         }
-        self.points_of_lanes(xy)
+        self.points_of_lanes(xy, out)
     }
 
-    /// Undistorted coordinates in lanes (lane 0 left, lane 1 right) of `N` pairs to their 3D
-    /// points: each pair's two rays traced in lockstep, then their closest approach.
+    /// Undistorted coordinates in lanes (lane 0 left, lane 1 right, for each pair) of `N` lanes
+    /// of pairs to their 3D points in `out`: each pair's two rays traced in lockstep, then their
+    /// closest approach.
     #[inline(always)]
-    fn points_of_lanes<const N: usize>(&self, xy: [(F2, F2); N]) -> Option<[StereoPoint; N]> {
-        let mut rays = xy.map(|(x, y)| self.air_rays(x, y));
-        self.stack.trace_lanes_many(&mut rays)?;
-        let mut out = [StereoPoint {
-            point: Vec3::zeros(),
-            gap: 0.0,
+    fn points_of_lanes<V: PairLanes, const N: usize>(
+        &self,
+        xy: [(V, V); N],
+        out: &mut [Option<StereoPoint>],
+    ) -> Option<()> {
+        let mut rays = [RayPair {
+            origin: [V::default(); 3],
+            dir: [V::default(); 3],
         }; N];
-        for (o, r) in out.iter_mut().zip(&rays) {
-            let (point, gap) = closest_approach_lanes(r)?;
-            if !point.iter().all(|c| c.is_finite()) {
-                return None;
-            }
-            *o = StereoPoint { point, gap };
+        for (r, (x, y)) in rays.iter_mut().zip(xy) {
+            *r = self.air_rays(x, y);
         }
-        Some(out)
+        self.stack.trace_lanes_many(&mut rays)?;
+        for (o, r) in out.chunks_exact_mut(V::PAIRS).zip(&rays) {
+            let (mid, gap) = closest_approach_lanes(r)?;
+            for (k, o) in o.iter_mut().enumerate() {
+                let point = Vec3::new(
+                    mid[0].pair(k).lo(),
+                    mid[1].pair(k).lo(),
+                    mid[2].pair(k).lo(),
+                );
+                if !point.iter().all(|c| c.is_finite()) {
+                    return None;
+                }
+                *o = Some(StereoPoint {
+                    point,
+                    gap: gap.pair(k).lo(),
+                });
+            }
+        }
+        Some(())
     }
 
     /// Like [`reconstruct_batch`](Self::reconstruct_batch), on all cores for large batches.
@@ -361,5 +410,41 @@ impl StereoModel {
         // Out of iterations: accept only if the last state is already exact.
         let w = x - jet.ray.origin;
         (e.norm() < PROJECT_RESIDUAL_TOL && jet.ray.dir.dot(&w) > 0.0).then_some(n)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SensorConfig;
+
+    /// The lanes a CPU without AVX takes (`tests/model.rs` checks the batch this CPU takes):
+    /// every pair's bits as alone, failures included.
+    #[test]
+    fn sse2_groups_reconstruct_every_pair_as_it_does_alone() {
+        for name in ["tip", "biotip"] {
+            let cfg = SensorConfig::builtin(name).unwrap();
+            let model = cfg.model();
+            let mut pixels: Vec<PixelPair> = cfg
+                .markers_at(&cfg.values)
+                .unwrap()
+                .iter()
+                .filter_map(|m| match model.project_pair(&m.position) {
+                    (Some(l), Some(r)) => Some([l.x, l.y, r.x, r.y]),
+                    _ => None,
+                })
+                .take(99)
+                .collect();
+            pixels[5] = [Real::NAN, 100.0, 100.0, 100.0];
+            pixels[30] = [0.0, 0.0, 639.0, 479.0];
+            let mut out = vec![None; pixels.len()];
+            model.reconstruct_groups::<F2, BATCH_LANES>(&pixels, &mut out);
+            let bits =
+                |s: Option<StereoPoint>| s.map(|s| (s.point.map(f64::to_bits), s.gap.to_bits()));
+            for (p, o) in pixels.iter().zip(&out) {
+                assert_eq!(bits(*o), bits(model.reconstruct(p)), "{name}: {p:?}");
+            }
+            assert_eq!(out.iter().filter(|o| o.is_none()).count(), 2, "{name}");
+        }
     }
 }

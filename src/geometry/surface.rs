@@ -9,7 +9,8 @@
 //! cylinder capped by a sphere) are several clipped patches of one surface.
 
 use super::deviation::{Radial, ShellDeviation, WorldDeviation};
-use super::math::{Iso3, Mat3, Ray, Real, Vec3, F2, T_MIN};
+use super::lanes::{PairLanes, F2, MAX_PAIRS};
+use super::math::{Iso3, Mat3, Ray, Real, Vec3, T_MIN};
 use serde::{Deserialize, Serialize};
 
 /// A quadric `p^T A p + 2 b.p + c = 0` (A symmetric).
@@ -305,11 +306,11 @@ impl WorldPatch {
     }
 }
 
-/// Where the two rays of a stereo pair (lanes, see `trace::RayPair`) meet a surface.
+/// Where the rays of one or more stereo pairs (lanes, see `trace::RayPair`) meet a surface.
 #[derive(Clone, Copy, Debug)]
-pub enum LaneHit {
-    /// Both rays hit: the points, and the unit normals oriented along each ray's travel.
-    Both { point: [F2; 3], normal: [F2; 3] },
+pub enum LaneHit<V = F2> {
+    /// Every ray hits: the points, and the unit normals oriented along each ray's travel.
+    Both { point: [V; 3], normal: [V; 3] },
     /// At least one ray misses.
     Miss,
     /// Not worked out in lanes (several patches, a plane, a degenerate quadratic): intersect
@@ -318,30 +319,32 @@ pub enum LaneHit {
 }
 
 #[inline(always)]
-fn dot3(a: &[F2; 3], b: &[F2; 3]) -> F2 {
+fn dot3<V: PairLanes>(a: &[V; 3], b: &[V; 3]) -> V {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
 #[inline(always)]
-fn dot3v(v: &Vec3, a: &[F2; 3]) -> F2 {
+fn dot3v<V: PairLanes>(v: &Vec3, a: &[V; 3]) -> V {
     a[0] * v.x + a[1] * v.y + a[2] * v.z
 }
 
 #[inline(always)]
-fn mat3v(m: &Mat3, a: &[F2; 3]) -> [F2; 3] {
-    std::array::from_fn(|i| a[0] * m[(i, 0)] + a[1] * m[(i, 1)] + a[2] * m[(i, 2)])
+fn mat3v<V: PairLanes>(m: &Mat3, a: &[V; 3]) -> [V; 3] {
+    // Not `array::from_fn`, whose closure would not inline the lanes' AVX (`stereo::air_rays`).
+    let row = |i: usize| a[0] * m[(i, 0)] + a[1] * m[(i, 1)] + a[2] * m[(i, 2)];
+    [row(0), row(1), row(2)]
 }
 
 #[inline(always)]
-fn at3(o: &[F2; 3], d: &[F2; 3], t: F2) -> [F2; 3] {
+fn at3<V: PairLanes>(o: &[V; 3], d: &[V; 3], t: V) -> [V; 3] {
     [o[0] + d[0] * t, o[1] + d[1] * t, o[2] + d[2] * t]
 }
 
 impl WorldPatch {
-    /// [`keeps`](Self::keeps) for each lane of a pair of points.
+    /// [`keeps`](Self::keeps) for each lane's point: bit i set where lane i's is kept.
     #[inline(always)]
-    fn keeps_lanes(&self, p: &[F2; 3]) -> [bool; 2] {
-        let mut keep = [true; 2];
+    fn keeps_lanes<V: PairLanes>(&self, p: &[V; 3]) -> u32 {
+        let mut keep = u32::MAX;
         for c in &self.clips {
             // Excess over the clip's limit: kept where <= 0.
             let excess = match *c {
@@ -351,9 +354,8 @@ impl WorldPatch {
                     let a = dot3v(&axis, &q);
                     dot3(&q, &q) - a * a - r2
                 }
-            }
-            .to_array();
-            keep = [keep[0] & (excess[0] <= 0.0), keep[1] & (excess[1] <= 0.0)];
+            };
+            keep &= V::bits(excess.le(V::splat(0.0)));
         }
         keep
     }
@@ -529,11 +531,11 @@ impl Surface {
         })
     }
 
-    /// [`intersect`](Self::intersect) for the two rays of a pair at once, in lanes, for a surface
+    /// [`intersect`](Self::intersect) for the rays of one or more pairs at once, in lanes, for a surface
     /// of one sphere or quadric patch (the curved designs); the same roots, branch choice and
     /// normal as [`intersect`](Self::intersect) up to rounding.
-    #[inline]
-    pub fn intersect_lanes(&self, o: &[F2; 3], d: &[F2; 3]) -> LaneHit {
+    #[inline(always)]
+    pub fn intersect_lanes<V: PairLanes>(&self, o: &[V; 3], d: &[V; 3]) -> LaneHit<V> {
         let [patch] = self.world.as_slice() else {
             return LaneHit::Unsupported;
         };
@@ -553,19 +555,19 @@ impl Surface {
                 (
                     dot3(d, &ad),
                     dot3(o, &ad) + dot3v(&q.b, d),
-                    dot3(o, &ao) + 2.0 * dot3v(&q.b, o) + q.c,
+                    dot3(o, &ao) + dot3v(&q.b, o) * 2.0 + q.c,
                 )
             }
         };
         // As `solve_quadratic`; its rare branches go one ray at a time.
         let scale = a.abs().max(b.abs()).max(c.abs());
         if a.abs()
-            .any_lt_each(scale * 1e-13 + F2::splat(Real::MIN_POSITIVE))
+            .any_lt_each(scale * 1e-13 + V::splat(Real::MIN_POSITIVE))
         {
             return LaneHit::Unsupported;
         }
         let disc = b * b - a * c;
-        if disc.any_lt_each(F2::splat(0.0)) {
+        if disc.any_lt_each(V::splat(0.0)) {
             return LaneHit::Miss;
         }
         let q = -(b + disc.sqrt().copysign(b));
@@ -579,18 +581,18 @@ impl Surface {
             patch.keeps_lanes(&at3(o, d, t1)),
             patch.keeps_lanes(&at3(o, d, t2)),
         );
-        let (t1a, t2a) = (t1.to_array(), t2.to_array());
-        let mut t = [0.0; 2];
-        for i in 0..2 {
-            t[i] = if t1a[i] > T_MIN && k1[i] {
-                t1a[i]
-            } else if t2a[i] > T_MIN && k2[i] {
-                t2a[i]
+        let mut t = [0.0; 2 * MAX_PAIRS];
+        for (i, t) in t.iter_mut().enumerate().take(2 * V::PAIRS) {
+            let (a, b) = (t1.lane(i), t2.lane(i));
+            *t = if a > T_MIN && k1 >> i & 1 == 1 {
+                a
+            } else if b > T_MIN && k2 >> i & 1 == 1 {
+                b
             } else {
                 return LaneHit::Miss;
             };
         }
-        let point = at3(o, d, F2::from_array(t));
+        let point = at3(o, d, V::from_lanes(|i| t[i]));
         let n = match patch.prim {
             WorldPrim::Sphere { center, radius } => {
                 let s = 1.0 / radius;
@@ -608,16 +610,16 @@ impl Surface {
                     (ap[2] + q.b.z) * 2.0,
                 ];
                 let gn = dot3(&g, &g).sqrt();
-                if !(F2::splat(0.0).lt(gn) & gn.lt(Real::INFINITY)).all() {
+                if !V::all(V::splat(0.0).lt(gn) & gn.lt(V::splat(Real::INFINITY))) {
                     return LaneHit::Miss;
                 }
-                let s = 1.0 / gn;
+                let s = V::splat(1.0) / gn;
                 [g[0] * s, g[1] * s, g[2] * s]
             }
             WorldPrim::Plane { .. } => unreachable!("planes returned above"),
         };
         // Orient along the travel.
-        let sign = F2::splat(1.0).copysign(dot3(&n, d));
+        let sign = V::splat(1.0).copysign(dot3(&n, d));
         LaneHit::Both {
             point,
             normal: [n[0] * sign, n[1] * sign, n[2] * sign],

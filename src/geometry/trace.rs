@@ -4,7 +4,8 @@
 //! of the medium behind it; the medium in front of the first is air (index 1). Tracing returns the
 //! ray in the last medium (the gel), in which markers and board corners lie.
 
-use super::math::{Lanes, Mat3x2, Ray, Real, Vec3, F2, T_MIN};
+use super::lanes::{Lanes, PairLanes, F2, MAX_PAIRS};
+use super::math::{Mat3x2, Ray, Real, Vec3, T_MIN};
 use super::surface::{Hit, LaneHit, Surface};
 
 /// Snell's law in vector form, the one place it is written; every tracing route calls it, for
@@ -61,32 +62,23 @@ fn refract_at(surface: &Surface, ray: &Ray, ratio: Real) -> Option<Ray> {
 }
 
 /// The two rays of a stereo pair, component by component, the left camera's in lane 0 and the
-/// right camera's in lane 1, so that tracing them in lockstep uses packed arithmetic.
+/// right camera's in lane 1, so that tracing them in lockstep uses packed arithmetic; or of
+/// several pairs side by side, lanes 2k and 2k + 1 holding pair k's (see [`PairLanes`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct RayPair {
-    pub origin: [F2; 3],
-    pub dir: [F2; 3],
+pub struct RayPair<V = F2> {
+    pub origin: [V; 3],
+    pub dir: [V; 3],
 }
 
 impl RayPair {
     pub fn from_rays(a: &Ray, b: &Ray) -> Self {
-        let f = |i: usize| {
-            (
-                F2::new(a.origin[i], b.origin[i]),
-                F2::new(a.dir[i], b.dir[i]),
-            )
-        };
-        let (o0, d0) = f(0);
-        let (o1, d1) = f(1);
-        let (o2, d2) = f(2);
-        Self {
-            origin: [o0, o1, o2],
-            dir: [d0, d1, d2],
-        }
+        Self::from_lane_rays(&[*a, *b])
     }
+}
 
-    /// Lane 0 (left) or 1 (right) as a ray.
-    #[inline]
+impl<V: PairLanes> RayPair<V> {
+    /// One lane's ray: 0 left and 1 right, 2k and 2k + 1 for pair k.
+    #[inline(always)]
     pub fn ray(&self, lane: usize) -> Ray {
         let (o, d) = (&self.origin, &self.dir);
         Ray::new(
@@ -94,29 +86,44 @@ impl RayPair {
             Vec3::new(d[0].lane(lane), d[1].lane(lane), d[2].lane(lane)),
         )
     }
+
+    /// From one ray per lane.
+    #[inline(always)]
+    fn from_lane_rays(r: &[Ray]) -> Self {
+        let o = |i: usize| V::from_lanes(|l| r[l].origin[i]);
+        let d = |i: usize| V::from_lanes(|l| r[l].dir[i]);
+        Self {
+            origin: [o(0), o(1), o(2)],
+            dir: [d(0), d(1), d(2)],
+        }
+    }
 }
 
 /// Dot product of a fixed vector with each lane's vector.
 #[inline(always)]
-fn dot_lanes(n: &Vec3, v: &[F2; 3]) -> F2 {
+fn dot_lanes<V: PairLanes>(n: &Vec3, v: &[V; 3]) -> V {
     v[0] * n.x + v[1] * n.y + v[2] * n.z
 }
 
-/// [`refract_at`] for both rays of a pair at once, in lanes: unclipped planes (the flat designs)
-/// here, one-patch spheres and quadrics through [`Surface::intersect_lanes`], anything else one
-/// ray at a time through [`refract_at`]. `None` if either ray fails.
-#[inline]
-fn refract_pair_at(surface: &Surface, rays: &RayPair, ratio: Real) -> Option<RayPair> {
+/// [`refract_at`] for every ray in the lanes at once: unclipped planes (the flat designs) here,
+/// one-patch spheres and quadrics through [`Surface::intersect_lanes`], anything else one ray at
+/// a time through [`refract_at`]. `None` if any ray fails.
+#[inline(always)]
+fn refract_pair_at<V: PairLanes>(
+    surface: &Surface,
+    rays: &RayPair<V>,
+    ratio: Real,
+) -> Option<RayPair<V>> {
     if let Some((n, offset)) = surface.as_plane() {
         let d = &rays.dir;
         let dn = dot_lanes(&n, d);
-        let t = (offset - dot_lanes(&n, &rays.origin)) / dn;
+        let t = (V::splat(offset) - dot_lanes(&n, &rays.origin)) / dn;
         // Parallel rays give an infinite or NaN t, which fails here.
-        if !(F2::splat(T_MIN).lt(t) & t.abs().lt(Real::INFINITY)).all() {
+        if !V::all(V::splat(T_MIN).lt(t) & t.abs().lt(V::splat(Real::INFINITY))) {
             return None;
         }
         // Orient the normal along the travel: n * sign(dn) (exact), and c = |dn|.
-        let sign = F2::splat(1.0).copysign(dn);
+        let sign = V::splat(1.0).copysign(dn);
         let (dir, _) = snell(*d, [sign * n.x, sign * n.y, sign * n.z], dn.abs(), ratio)?;
         let o = &rays.origin;
         return Some(RayPair {
@@ -133,9 +140,11 @@ fn refract_pair_at(surface: &Surface, rays: &RayPair, ratio: Real) -> Option<Ray
         }
         LaneHit::Miss => None,
         LaneHit::Unsupported => {
-            let a = refract_at(surface, &rays.ray(0), ratio);
-            let b = refract_at(surface, &rays.ray(1), ratio);
-            Some(RayPair::from_rays(&a?, &b?))
+            let mut out = [rays.ray(0); 2 * MAX_PAIRS];
+            for (i, r) in out.iter_mut().enumerate().take(2 * V::PAIRS) {
+                *r = refract_at(surface, &rays.ray(i), ratio)?;
+            }
+            Some(RayPair::from_lane_rays(&out))
         }
     }
 }
@@ -211,7 +220,10 @@ impl LayerStack {
     /// [`Self::trace_lanes`] of several pairs in place, interface by interface side by side
     /// (reconstruction's batches). `None` if any ray fails.
     #[inline(always)]
-    pub fn trace_lanes_many<const N: usize>(&self, rays: &mut [RayPair; N]) -> Option<()> {
+    pub fn trace_lanes_many<V: PairLanes, const N: usize>(
+        &self,
+        rays: &mut [RayPair<V>; N],
+    ) -> Option<()> {
         let mut mu = 1.0;
         for iface in &self.interfaces {
             let ratio = mu / iface.mu;
@@ -300,10 +312,11 @@ pub fn closest_approach(a: &Ray, b: &Ray) -> Option<(Vec3, Real)> {
     Some(((pa + pb) * 0.5, (pa - pb).norm()))
 }
 
-/// [`closest_approach`] of a pair's two rays (lane 0 and lane 1), in lanes: the two rays'
-/// formulas mirror each other, and lane swaps give the cross terms.
-#[inline]
-pub fn closest_approach_lanes(r: &RayPair) -> Option<(Vec3, Real)> {
+/// [`closest_approach`] of each pair's two rays, in lanes: the midpoint and the gap of pair k
+/// in lane 2k (and, unused, 2k + 1). The two rays' formulas mirror each other, and lane swaps
+/// give the cross terms. `None` if any pair has none.
+#[inline(always)]
+pub fn closest_approach_lanes<V: PairLanes>(r: &RayPair<V>) -> Option<([V; 3], V)> {
     let (o, d) = (&r.origin, &r.dir);
     // (w, -w) with w = a.origin - b.origin, per component.
     let w = [o[0] - o[0].swap(), o[1] - o[1].swap(), o[2] - o[2].swap()];
@@ -316,8 +329,8 @@ pub fn closest_approach_lanes(r: &RayPair) -> Option<(Vec3, Real)> {
         return None;
     }
     // ta = (bb e - |b|^2 d) / denom, tb = (|a|^2 e - bb d) / denom.
-    let (dd, e) = (F2::splat(de.lo()), -F2::splat(de.hi()));
-    let t = (F2::lows(bb, nn) * e - F2::highs(nn, bb) * dd) / denom;
+    let (dd, e) = (V::lows(de, de), -V::highs(de, de));
+    let t = (V::lows(bb, nn) * e - V::highs(nn, bb) * dd) / denom;
     if !t.all_gt(0.0) {
         return None;
     }
@@ -329,7 +342,7 @@ pub fn closest_approach_lanes(r: &RayPair) -> Option<(Vec3, Real)> {
     ];
     let g = [p[0] - p[0].swap(), p[1] - p[1].swap(), p[2] - p[2].swap()];
     let gap = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-    Some((Vec3::new(mid[0].lo(), mid[1].lo(), mid[2].lo()), gap.lo()))
+    Some((mid, gap))
 }
 
 #[cfg(test)]
@@ -458,7 +471,9 @@ mod tests {
                             assert!((r.origin - t.origin).amax() < 1e-12);
                             assert!((r.dir - t.dir).amax() < 1e-15);
                         }
-                        match (closest_approach(&ta, &tb), closest_approach_lanes(&p)) {
+                        let lanes = closest_approach_lanes(&p)
+                            .map(|(m, g)| (Vec3::new(m[0].lo(), m[1].lo(), m[2].lo()), g.lo()));
+                        match (closest_approach(&ta, &tb), lanes) {
                             (Some((m, gap)), Some((ml, gl))) => {
                                 let tol = 1e-12 * (1.0 + m.norm());
                                 assert!((ml - m).amax() < tol && (gl - gap).abs() < tol);
