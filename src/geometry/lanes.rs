@@ -144,6 +144,14 @@ impl std::ops::BitAnd for M2 {
     }
 }
 
+impl std::ops::BitOr for M2 {
+    type Output = M2;
+    #[inline(always)]
+    fn bitor(self, o: M2) -> M2 {
+        M2(imp::or(self.0, o.0))
+    }
+}
+
 impl F2 {
     /// Lane-wise `self < o` (false for NaN).
     #[inline(always)]
@@ -302,12 +310,17 @@ mod imp {
         unsafe { _mm_and_pd(a, b) }
     }
     #[inline(always)]
-    pub fn all_set(m: V) -> bool {
-        unsafe { _mm_movemask_pd(m) == 3 }
+    pub fn or(a: V, b: V) -> V {
+        unsafe { _mm_or_pd(a, b) }
+    }
+    /// `a` where the mask `m` is set, `b` elsewhere.
+    #[inline(always)]
+    pub fn select(m: V, a: V, b: V) -> V {
+        unsafe { _mm_or_pd(_mm_and_pd(m, a), _mm_andnot_pd(m, b)) }
     }
     #[inline(always)]
-    pub fn bits(m: V) -> u32 {
-        unsafe { _mm_movemask_pd(m) as u32 }
+    pub fn all_set(m: V) -> bool {
+        unsafe { _mm_movemask_pd(m) == 3 }
     }
     #[inline(always)]
     pub fn max(a: V, b: V) -> V {
@@ -427,12 +440,17 @@ mod imp {
         [a[0] * b[0], a[1] * b[1]]
     }
     #[inline(always)]
-    pub fn all_set(m: V) -> bool {
-        (m[0] != 0.0) & (m[1] != 0.0)
+    pub fn or(a: V, b: V) -> V {
+        [a[0].max(b[0]), a[1].max(b[1])]
     }
     #[inline(always)]
-    pub fn bits(m: V) -> u32 {
-        (m[0] != 0.0) as u32 | ((m[1] != 0.0) as u32) << 1
+    pub fn select(m: V, a: V, b: V) -> V {
+        let pick = |i: usize| if m[i] != 0.0 { a[i] } else { b[i] };
+        [pick(0), pick(1)]
+    }
+    #[inline(always)]
+    pub fn all_set(m: V) -> bool {
+        (m[0] != 0.0) & (m[1] != 0.0)
     }
     #[inline(always)]
     pub fn max(a: V, b: V) -> V {
@@ -535,8 +553,8 @@ pub trait PairLanes:
 {
     /// Pairs carried, at most [`MAX_PAIRS`].
     const PAIRS: usize;
-    /// Per-lane truth values of a comparison, combined with `&` before one branch.
-    type Mask: Copy + std::ops::BitAnd<Output = Self::Mask>;
+    /// Per-lane truth values of a comparison, combined with `&` and `|` before one branch.
+    type Mask: Copy + std::ops::BitAnd<Output = Self::Mask> + std::ops::BitOr<Output = Self::Mask>;
     fn splat(a: f64) -> Self;
     /// `p` in every pair (a camera's constants).
     fn from_pair(p: F2) -> Self;
@@ -567,8 +585,8 @@ pub trait PairLanes:
     fn le(self, o: Self) -> Self::Mask;
     /// True in every lane.
     fn all(m: Self::Mask) -> bool;
-    /// Bit i set where lane i is true.
-    fn bits(m: Self::Mask) -> u32;
+    /// `a` in the lanes where `m` is true, `b` in the others.
+    fn select(m: Self::Mask, a: Self, b: Self) -> Self;
     /// Any lane `<` the same lane of `b`.
     fn any_lt_each(self, b: Self) -> bool;
     /// Every lane `> b` (false for NaN).
@@ -631,8 +649,8 @@ impl PairLanes for F2 {
         m.all()
     }
     #[inline(always)]
-    fn bits(m: M2) -> u32 {
-        imp::bits(m.0)
+    fn select(m: M2, a: Self, b: Self) -> Self {
+        F2(imp::select(m.0, a.0, b.0))
     }
     #[inline(always)]
     fn any_lt_each(self, b: Self) -> bool {
@@ -670,6 +688,14 @@ mod avx {
         #[inline(always)]
         fn bitand(self, o: M4) -> M4 {
             M4(unsafe { _mm256_and_pd(self.0, o.0) })
+        }
+    }
+
+    impl std::ops::BitOr for M4 {
+        type Output = M4;
+        #[inline(always)]
+        fn bitor(self, o: M4) -> M4 {
+            M4(unsafe { _mm256_or_pd(self.0, o.0) })
         }
     }
 
@@ -830,8 +856,9 @@ mod avx {
             unsafe { _mm256_movemask_pd(m.0) == 0b1111 }
         }
         #[inline(always)]
-        fn bits(m: M4) -> u32 {
-            unsafe { _mm256_movemask_pd(m.0) as u32 }
+        fn select(m: M4, a: Self, b: Self) -> Self {
+            // blendv takes its second operand where the mask's sign bit is set.
+            F4(unsafe { _mm256_blendv_pd(b.0, a.0, m.0) })
         }
         #[inline(always)]
         fn any_lt_each(self, b: Self) -> bool {

@@ -9,7 +9,7 @@
 //! cylinder capped by a sphere) are several clipped patches of one surface.
 
 use super::deviation::{Radial, ShellDeviation, WorldDeviation};
-use super::lanes::{PairLanes, F2, MAX_PAIRS};
+use super::lanes::{PairLanes, F2};
 use super::math::{Iso3, Mat3, Ray, Real, Vec3, T_MIN};
 use serde::{Deserialize, Serialize};
 
@@ -341,10 +341,12 @@ fn at3<V: PairLanes>(o: &[V; 3], d: &[V; 3], t: V) -> [V; 3] {
 }
 
 impl WorldPatch {
-    /// [`keeps`](Self::keeps) for each lane's point: bit i set where lane i's is kept.
+    /// [`keeps`](Self::keeps) for each lane's point: true where kept.
     #[inline(always)]
-    fn keeps_lanes<V: PairLanes>(&self, p: &[V; 3]) -> u32 {
-        let mut keep = u32::MAX;
+    fn keeps_lanes<V: PairLanes>(&self, p: &[V; 3]) -> V::Mask {
+        let zero = V::splat(0.0);
+        // True in every lane.
+        let mut keep = zero.le(zero);
         for c in &self.clips {
             // Excess over the clip's limit: kept where <= 0.
             let excess = match *c {
@@ -355,7 +357,7 @@ impl WorldPatch {
                     dot3(&q, &q) - a * a - r2
                 }
             };
-            keep &= V::bits(excess.le(V::splat(0.0)));
+            keep = keep & excess.le(zero);
         }
         keep
     }
@@ -581,18 +583,12 @@ impl Surface {
             patch.keeps_lanes(&at3(o, d, t1)),
             patch.keeps_lanes(&at3(o, d, t2)),
         );
-        let mut t = [0.0; 2 * MAX_PAIRS];
-        for (i, t) in t.iter_mut().enumerate().take(2 * V::PAIRS) {
-            let (a, b) = (t1.lane(i), t2.lane(i));
-            *t = if a > T_MIN && k1 >> i & 1 == 1 {
-                a
-            } else if b > T_MIN && k2 >> i & 1 == 1 {
-                b
-            } else {
-                return LaneHit::Miss;
-            };
+        let t_min = V::splat(T_MIN);
+        let (m1, m2) = (t_min.lt(t1) & k1, t_min.lt(t2) & k2);
+        if !V::all(m1 | m2) {
+            return LaneHit::Miss;
         }
-        let point = at3(o, d, V::from_lanes(|i| t[i]));
+        let point = at3(o, d, V::select(m1, t1, t2));
         let n = match patch.prim {
             WorldPrim::Sphere { center, radius } => {
                 let s = 1.0 / radius;
