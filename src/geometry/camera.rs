@@ -453,6 +453,7 @@ impl UndistortPair {
     /// each pair's values the ones it gets alone. `None` if any pair has none.
     #[inline(always)]
     pub fn undistort_lanes<V: PairLanes>(&self, px: &[[Real; 4]]) -> Option<(V, V)> {
+        const { assert!(V::PAIRS <= MAX_PAIRS) };
         debug_assert_eq!(px.len(), V::PAIRS);
         if let Some(xy) = self.lanes_fast(px) {
             return Some(xy);

@@ -1,5 +1,5 @@
 //! Packed f64 lanes for tracing stereo pairs side by side: [`F2`] holds one pair's two cameras
-//! (SSE2, part of every x86_64), `F4` two pairs (AVX, chosen at run time where the CPU has it),
+//! (SSE2, part of every x86_64), `F2x2` two pairs (AVX, chosen at run time where the CPU has it),
 //! and the traits that let one formula serve a scalar, one pair or several.
 
 /// Two f64 lanes, the left and the right camera of a pixel pair: the two rays of a pair, traced
@@ -124,7 +124,7 @@ impl F2 {
     }
 }
 
-/// Per-lane truth values of a comparison of [`F2`]s, combined with `&` before one branch.
+/// Per-lane truth values of a comparison of [`F2`]s, combined with `&` and `|` before one branch.
 #[derive(Clone, Copy)]
 pub struct M2(imp::V);
 
@@ -468,7 +468,8 @@ mod imp {
 }
 
 /// What the distortion polynomial and Snell's law need of a number, so one formula serves a
-/// single ray or camera (f64) and a stereo pair in lanes ([`F2`]) with the same rounding.
+/// single ray or camera (f64) and stereo pairs in lanes ([`F2`], or more: [`PairLanes`]) with the
+/// same rounding.
 pub trait Lanes:
     Copy
     + From<f64>
@@ -663,14 +664,16 @@ impl PairLanes for F2 {
 }
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use avx::F4;
+pub(crate) use avx::F2x2;
 
-/// Two pairs in AVX's four lanes. AVX is not part of the x86_64 baseline, so [`F4`] is only for
-/// code that checked for it at run time (`is_x86_feature_detected!("avx")`) and is compiled with
-/// it (`#[target_feature(enable = "avx")]`), into which these wrappers inline. SAFETY (every
-/// `unsafe` below): that check; the loads and stores go through references to `[f64; 4]`. AVX's
-/// 256-bit unpacks and permutes work within each 128-bit half, which is each pair's [`F2`], so
-/// every operation is F2's on both pairs.
+/// Two pairs in AVX's four lanes. AVX is not part of the x86_64 baseline: SAFETY (every `unsafe`
+/// below) rests on a convention, that [`F2x2`] is crate-private and used only under
+/// `StereoModel::reconstruct_batch_avx`, which runs after `is_x86_feature_detected!("avx")`; the
+/// loads and stores go through references to `[f64; 4]`. That function is also compiled with AVX
+/// (`#[target_feature(enable = "avx")]`) so that these wrappers' intrinsics inline into it (into
+/// a function compiled without AVX, each would stay a call). The `unsafe` blocks are for Rust
+/// before 1.87, as in `imp`. AVX's 256-bit unpacks and permutes work within each 128-bit half,
+/// which is each pair's [`F2`], so every operation is F2's on both pairs.
 #[cfg(target_arch = "x86_64")]
 #[allow(unused_unsafe)]
 mod avx {
@@ -678,28 +681,28 @@ mod avx {
     use std::arch::x86_64::*;
 
     #[derive(Clone, Copy)]
-    pub(crate) struct F4(__m256d);
+    pub(crate) struct F2x2(__m256d);
 
     #[derive(Clone, Copy)]
-    pub(crate) struct M4(__m256d);
+    pub(crate) struct M2x2(__m256d);
 
-    impl std::ops::BitAnd for M4 {
-        type Output = M4;
+    impl std::ops::BitAnd for M2x2 {
+        type Output = M2x2;
         #[inline(always)]
-        fn bitand(self, o: M4) -> M4 {
-            M4(unsafe { _mm256_and_pd(self.0, o.0) })
+        fn bitand(self, o: M2x2) -> M2x2 {
+            M2x2(unsafe { _mm256_and_pd(self.0, o.0) })
         }
     }
 
-    impl std::ops::BitOr for M4 {
-        type Output = M4;
+    impl std::ops::BitOr for M2x2 {
+        type Output = M2x2;
         #[inline(always)]
-        fn bitor(self, o: M4) -> M4 {
-            M4(unsafe { _mm256_or_pd(self.0, o.0) })
+        fn bitor(self, o: M2x2) -> M2x2 {
+            M2x2(unsafe { _mm256_or_pd(self.0, o.0) })
         }
     }
 
-    impl F4 {
+    impl F2x2 {
         #[inline(always)]
         fn to_array(self) -> [f64; 4] {
             let mut a = [0.0; 4];
@@ -712,46 +715,46 @@ mod avx {
         }
     }
 
-    impl Default for F4 {
+    impl Default for F2x2 {
         #[inline(always)]
         fn default() -> Self {
-            <F4 as PairLanes>::splat(0.0)
+            <F2x2 as PairLanes>::splat(0.0)
         }
     }
 
-    impl PartialEq for F4 {
+    impl PartialEq for F2x2 {
         fn eq(&self, o: &Self) -> bool {
             self.to_array() == o.to_array()
         }
     }
 
-    impl std::fmt::Debug for F4 {
+    impl std::fmt::Debug for F2x2 {
         fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
             self.to_array().fmt(f)
         }
     }
 
-    impl From<f64> for F4 {
+    impl From<f64> for F2x2 {
         #[inline(always)]
         fn from(a: f64) -> Self {
-            <F4 as PairLanes>::splat(a)
+            <F2x2 as PairLanes>::splat(a)
         }
     }
 
     macro_rules! f4_op {
         ($tr:ident, $f:ident, $intr:ident) => {
-            impl std::ops::$tr for F4 {
-                type Output = F4;
+            impl std::ops::$tr for F2x2 {
+                type Output = F2x2;
                 #[inline(always)]
-                fn $f(self, o: F4) -> F4 {
-                    F4(unsafe { $intr(self.0, o.0) })
+                fn $f(self, o: F2x2) -> F2x2 {
+                    F2x2(unsafe { $intr(self.0, o.0) })
                 }
             }
-            impl std::ops::$tr<f64> for F4 {
-                type Output = F4;
+            impl std::ops::$tr<f64> for F2x2 {
+                type Output = F2x2;
                 #[inline(always)]
-                fn $f(self, o: f64) -> F4 {
-                    F4(unsafe { $intr(self.0, _mm256_set1_pd(o)) })
+                fn $f(self, o: f64) -> F2x2 {
+                    F2x2(unsafe { $intr(self.0, _mm256_set1_pd(o)) })
                 }
             }
         };
@@ -761,55 +764,56 @@ mod avx {
     f4_op!(Mul, mul, _mm256_mul_pd);
     f4_op!(Div, div, _mm256_div_pd);
 
-    impl std::ops::Neg for F4 {
-        type Output = F4;
+    impl std::ops::Neg for F2x2 {
+        type Output = F2x2;
         #[inline(always)]
-        fn neg(self) -> F4 {
-            F4(unsafe { _mm256_xor_pd(self.0, F4::sign_mask()) })
+        fn neg(self) -> F2x2 {
+            F2x2(unsafe { _mm256_xor_pd(self.0, F2x2::sign_mask()) })
         }
     }
 
-    impl Lanes for F4 {
+    impl Lanes for F2x2 {
         #[inline(always)]
         fn abs(self) -> Self {
-            F4(unsafe { _mm256_andnot_pd(F4::sign_mask(), self.0) })
+            F2x2(unsafe { _mm256_andnot_pd(F2x2::sign_mask(), self.0) })
         }
         #[inline(always)]
         fn sqrt(self) -> Self {
-            F4(unsafe { _mm256_sqrt_pd(self.0) })
+            F2x2(unsafe { _mm256_sqrt_pd(self.0) })
         }
         #[inline(always)]
         fn all_lt(self, b: f64) -> bool {
-            F4::all(self.lt(F4::splat(b)))
+            F2x2::all(self.lt(F2x2::splat(b)))
         }
         #[inline(always)]
         fn all_ge(self, b: f64) -> bool {
-            F4::all(F4::splat(b).le(self))
+            F2x2::all(F2x2::splat(b).le(self))
         }
         #[inline(always)]
         fn all_in(self, lo: f64, hi: f64) -> bool {
-            F4::all(F4::splat(lo).le(self) & self.lt(F4::splat(hi)))
+            F2x2::all(F2x2::splat(lo).le(self) & self.lt(F2x2::splat(hi)))
         }
     }
 
-    impl PairLanes for F4 {
+    impl PairLanes for F2x2 {
         const PAIRS: usize = 2;
-        type Mask = M4;
+        type Mask = M2x2;
         #[inline(always)]
         fn splat(a: f64) -> Self {
-            F4(unsafe { _mm256_set1_pd(a) })
+            F2x2(unsafe { _mm256_set1_pd(a) })
         }
         #[inline(always)]
         fn from_pair(p: F2) -> Self {
-            F4(unsafe { _mm256_set_m128d(p.0, p.0) })
+            F2x2(unsafe { _mm256_set_m128d(p.0, p.0) })
         }
         #[inline(always)]
         fn from_pairs(mut f: impl FnMut(usize) -> F2) -> Self {
             let (a, b) = (f(0), f(1));
-            F4(unsafe { _mm256_set_m128d(b.0, a.0) })
+            F2x2(unsafe { _mm256_set_m128d(b.0, a.0) })
         }
         #[inline(always)]
         fn pair(self, k: usize) -> F2 {
+            debug_assert!(k < 2, "pair {k} of two");
             F2(unsafe {
                 if k == 0 {
                     _mm256_castpd256_pd128(self.0)
@@ -820,45 +824,45 @@ mod avx {
         }
         #[inline(always)]
         fn lows(a: Self, b: Self) -> Self {
-            F4(unsafe { _mm256_unpacklo_pd(a.0, b.0) })
+            F2x2(unsafe { _mm256_unpacklo_pd(a.0, b.0) })
         }
         #[inline(always)]
         fn highs(a: Self, b: Self) -> Self {
-            F4(unsafe { _mm256_unpackhi_pd(a.0, b.0) })
+            F2x2(unsafe { _mm256_unpackhi_pd(a.0, b.0) })
         }
         #[inline(always)]
         fn swap(self) -> Self {
-            F4(unsafe { _mm256_permute_pd::<0b0101>(self.0) })
+            F2x2(unsafe { _mm256_permute_pd::<0b0101>(self.0) })
         }
         #[inline(always)]
         fn max(self, o: Self) -> Self {
-            F4(unsafe { _mm256_max_pd(self.0, o.0) })
+            F2x2(unsafe { _mm256_max_pd(self.0, o.0) })
         }
         #[inline(always)]
         fn min(self, o: Self) -> Self {
-            F4(unsafe { _mm256_min_pd(self.0, o.0) })
+            F2x2(unsafe { _mm256_min_pd(self.0, o.0) })
         }
         #[inline(always)]
         fn copysign(self, sign: Self) -> Self {
-            let m = F4::sign_mask();
-            F4(unsafe { _mm256_or_pd(self.abs().0, _mm256_and_pd(sign.0, m)) })
+            let m = F2x2::sign_mask();
+            F2x2(unsafe { _mm256_or_pd(self.abs().0, _mm256_and_pd(sign.0, m)) })
         }
         #[inline(always)]
-        fn lt(self, o: Self) -> M4 {
-            M4(unsafe { _mm256_cmp_pd::<_CMP_LT_OS>(self.0, o.0) })
+        fn lt(self, o: Self) -> M2x2 {
+            M2x2(unsafe { _mm256_cmp_pd::<_CMP_LT_OS>(self.0, o.0) })
         }
         #[inline(always)]
-        fn le(self, o: Self) -> M4 {
-            M4(unsafe { _mm256_cmp_pd::<_CMP_LE_OS>(self.0, o.0) })
+        fn le(self, o: Self) -> M2x2 {
+            M2x2(unsafe { _mm256_cmp_pd::<_CMP_LE_OS>(self.0, o.0) })
         }
         #[inline(always)]
-        fn all(m: M4) -> bool {
+        fn all(m: M2x2) -> bool {
             unsafe { _mm256_movemask_pd(m.0) == 0b1111 }
         }
         #[inline(always)]
-        fn select(m: M4, a: Self, b: Self) -> Self {
+        fn select(m: M2x2, a: Self, b: Self) -> Self {
             // blendv takes its second operand where the mask's sign bit is set.
-            F4(unsafe { _mm256_blendv_pd(b.0, a.0, m.0) })
+            F2x2(unsafe { _mm256_blendv_pd(b.0, a.0, m.0) })
         }
         #[inline(always)]
         fn any_lt_each(self, b: Self) -> bool {
@@ -866,7 +870,7 @@ mod avx {
         }
         #[inline(always)]
         fn all_gt(self, b: f64) -> bool {
-            F4::all(F4::splat(b).lt(self))
+            F2x2::all(F2x2::splat(b).lt(self))
         }
     }
 }

@@ -5,7 +5,7 @@
 
 use super::camera::{Camera, StereoRig, UndistortPair};
 #[cfg(target_arch = "x86_64")]
-use super::lanes::F4;
+use super::lanes::F2x2;
 use super::lanes::{PairLanes, F2};
 use super::math::{Mat3, Mat3x2, Ray, Real, Vec2, Vec3};
 use super::trace::{closest_approach_lanes, LayerStack, RayJet, RayPair};
@@ -152,8 +152,9 @@ impl StereoModel {
     fn air_rays<V: PairLanes>(&self, x: V, y: V) -> RayPair<V> {
         let inv = V::splat(1.0) / (x * x + y * y + 1.0).sqrt();
         let c = [x * inv, y * inv, inv];
-        // No `array::map` here or below: its closures would be functions of their own, compiled
-        // without the caller's AVX, and the lanes' intrinsics would not inline into them.
+        // No `array::map` here or below: it calls its closure from a function of its own that
+        // is not inlined, compiled without the caller's AVX, into which the lanes' intrinsics
+        // do not inline (a call per operation, 3-6 times slower than SSE2).
         let (m, o) = (&self.air.rot, &self.air.origin);
         let row = |i: usize| {
             let m = |j: usize| V::from_pair(m[i][j]);
@@ -194,11 +195,14 @@ impl StereoModel {
         self.reconstruct_groups::<F2, BATCH_LANES>(pixels, out)
     }
 
-    /// [`Self::reconstruct_batch`] with AVX: the same groups of eight in four [`F4`]s.
+    /// [`Self::reconstruct_batch`] with AVX: the same groups of eight in four [`F2x2`]s.
+    ///
+    /// # Safety
+    /// The CPU must have AVX (`is_x86_feature_detected!("avx")`).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx")]
-    fn reconstruct_batch_avx(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
-        self.reconstruct_groups::<F4, { BATCH_LANES / 2 }>(pixels, out)
+    unsafe fn reconstruct_batch_avx(&self, pixels: &[PixelPair], out: &mut [Option<StereoPoint>]) {
+        self.reconstruct_groups::<F2x2, { BATCH_LANES / 2 }>(pixels, out)
     }
 
     /// Groups of `N` lanes of `V` (`N * V::PAIRS` pairs) through [`Self::reconstruct_many`];

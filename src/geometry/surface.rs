@@ -313,9 +313,13 @@ pub enum LaneHit<V = F2> {
     Both { point: [V; 3], normal: [V; 3] },
     /// At least one ray misses.
     Miss,
-    /// Not worked out in lanes (several patches, a plane, a degenerate quadratic): intersect
-    /// each ray with [`Surface::intersect`].
+    /// Not worked out in lanes for this surface (several patches, a deviation, a plane):
+    /// intersect each ray with [`Surface::intersect`].
     Unsupported,
+    /// A degenerate quadratic in some lane, which [`Surface::intersect`]'s rarer branches
+    /// handle: each ray there alone, or, where the lanes carry several pairs, each pair as it
+    /// would go alone (its own lanes may not be degenerate).
+    Degenerate,
 }
 
 #[inline(always)]
@@ -330,7 +334,7 @@ fn dot3v<V: PairLanes>(v: &Vec3, a: &[V; 3]) -> V {
 
 #[inline(always)]
 fn mat3v<V: PairLanes>(m: &Mat3, a: &[V; 3]) -> [V; 3] {
-    // Not `array::from_fn`, whose closure would not inline the lanes' AVX (`stereo::air_rays`).
+    // Not `array::from_fn` (see `StereoModel::air_rays`).
     let row = |i: usize| a[0] * m[(i, 0)] + a[1] * m[(i, 1)] + a[2] * m[(i, 2)];
     [row(0), row(1), row(2)]
 }
@@ -566,7 +570,7 @@ impl Surface {
         if a.abs()
             .any_lt_each(scale * 1e-13 + V::splat(Real::MIN_POSITIVE))
         {
-            return LaneHit::Unsupported;
+            return LaneHit::Degenerate;
         }
         let disc = b * b - a * c;
         if disc.any_lt_each(V::splat(0.0)) {
@@ -574,7 +578,7 @@ impl Surface {
         }
         let q = -(b + disc.sqrt().copysign(b));
         if !q.abs().all_gt(0.0) {
-            return LaneHit::Unsupported;
+            return LaneHit::Degenerate;
         }
         let (r1, r2) = (q / a, c / q);
         let (t1, t2) = (r1.min(r2), r1.max(r2));

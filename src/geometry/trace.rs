@@ -9,7 +9,7 @@ use super::math::{Mat3x2, Ray, Real, Vec3, T_MIN};
 use super::surface::{Hit, LaneHit, Surface};
 
 /// Snell's law in vector form, the one place it is written; every tracing route calls it, for
-/// one ray (f64) or a stereo pair in lanes ([`F2`]). `d` is the unit incident direction, `n` the
+/// one ray (f64) or stereo pairs in lanes ([`F2`], or several pairs: [`PairLanes`]). `d` is the unit incident direction, `n` the
 /// unit normal oriented along the travel, `c = d . n > 0` their cosine (the callers have it
 /// already), `ratio` = mu_in / mu_out. The refracted direction `ratio d + (s - ratio c) n` and
 /// the transmitted cosine `s` (which the ray derivatives need); `None` on total internal
@@ -114,6 +114,7 @@ fn refract_pair_at<V: PairLanes>(
     rays: &RayPair<V>,
     ratio: Real,
 ) -> Option<RayPair<V>> {
+    const { assert!(V::PAIRS <= MAX_PAIRS) };
     if let Some((n, offset)) = surface.as_plane() {
         let d = &rays.dir;
         let dn = dot_lanes(&n, d);
@@ -139,7 +140,9 @@ fn refract_pair_at<V: PairLanes>(
             Some(RayPair { origin: point, dir })
         }
         LaneHit::Miss => None,
-        LaneHit::Unsupported => {
+        // Several pairs: the batch redoes them one by one, each as it goes alone.
+        LaneHit::Degenerate if V::PAIRS > 1 => None,
+        LaneHit::Unsupported | LaneHit::Degenerate => {
             let mut out = [rays.ray(0); 2 * MAX_PAIRS];
             for (i, r) in out.iter_mut().enumerate().take(2 * V::PAIRS) {
                 *r = refract_at(surface, &rays.ray(i), ratio)?;
@@ -495,6 +498,98 @@ mod tests {
         }
         // The curved stacks miss or reflect some rays, so the failure paths are compared too.
         assert!(misses > 500, "{misses} pairs failed");
+    }
+
+    /// Two pairs in AVX's lanes trace as each pair does alone, to the bit, or fail together (and
+    /// reconstruction's batch redoes them one by one). A paraboloid along the view axis makes a
+    /// pair whose rays run along z degenerate in the quadratic (`LaneHit::Degenerate`): alone it
+    /// takes the one-ray branch; with a partner the group fails, so that the partner is not
+    /// taken along a branch it would not take alone.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn two_pairs_in_lanes_trace_as_each_pair_alone_or_not_at_all() {
+        use crate::geometry::lanes::F2x2;
+        if !std::arch::is_x86_feature_detected!("avx") {
+            return;
+        }
+        // z = 10 + (x^2 + y^2) / 40, then a plane.
+        let bowl =
+            Quadric::from_coefficients([1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -20.0, 200.0]);
+        let mut stacks = pair_stacks().to_vec();
+        stacks.push(LayerStack::new(vec![
+            Interface {
+                surface: Surface::new(Iso3::identity(), vec![Patch::new(Primitive::Quadric(bowl))]),
+                mu: 1.45,
+            },
+            Interface {
+                surface: Surface::new(
+                    Iso3::translation(0.0, 0.0, 16.0),
+                    vec![Patch::new(Primitive::Plane { offset: 0.0 })],
+                ),
+                mu: 1.4,
+            },
+        ]));
+        let mut rng = Rng::new(5);
+        let b_origin = Vec3::new(8.0, 0.04, -0.06);
+        let bits = |r: &RayPair| r.origin.map(|v| v.to_array().map(f64::to_bits));
+        let dir_bits = |r: &RayPair| r.dir.map(|v| v.to_array().map(f64::to_bits));
+        let (mut together, mut degenerate_alone) = (0, 0);
+        for (s, stack) in stacks.iter().enumerate() {
+            let bowl = s == stacks.len() - 1;
+            for i in 0..2_000 {
+                let mut dir =
+                    || Vec3::new(rng.range(-0.5, 0.5), rng.range(-0.4, 0.4), 1.0).normalize();
+                let p =
+                    RayPair::from_rays(&Ray::new(Vec3::zeros(), dir()), &Ray::new(b_origin, dir()));
+                let q = if i % 10 == 0 {
+                    RayPair::from_rays(
+                        &Ray::new(Vec3::zeros(), Vec3::z()),
+                        &Ray::new(b_origin, Vec3::z()),
+                    )
+                } else {
+                    RayPair::from_rays(&Ray::new(Vec3::zeros(), dir()), &Ray::new(b_origin, dir()))
+                };
+                let two = |f: fn(&RayPair) -> [F2; 3]| -> [F2x2; 3] {
+                    let (a, b) = (f(&p), f(&q));
+                    std::array::from_fn(|c| F2x2::from_pairs(|k| [a[c], b[c]][k]))
+                };
+                let mut lanes = [RayPair {
+                    origin: two(|r| r.origin),
+                    dir: two(|r| r.dir),
+                }];
+                let alone = [stack.trace_lanes(p), stack.trace_lanes(q)];
+                if i % 10 == 0 && alone[1].is_some() {
+                    degenerate_alone += 1;
+                }
+                if stack.trace_lanes_many(&mut lanes).is_none() {
+                    continue;
+                }
+                assert!(
+                    !(bowl && i % 10 == 0),
+                    "a degenerate pair's group traced together"
+                );
+                together += 1;
+                for (k, alone) in alone.iter().enumerate() {
+                    let alone = alone.expect("a pair traced with another traces alone");
+                    let mine = RayPair {
+                        origin: lanes[0].origin.map(|v| v.pair(k)),
+                        dir: lanes[0].dir.map(|v| v.pair(k)),
+                    };
+                    assert_eq!(
+                        (bits(&mine), dir_bits(&mine)),
+                        (bits(&alone), dir_bits(&alone))
+                    );
+                }
+            }
+        }
+        assert!(
+            together > 5_000,
+            "only {together} of 8000 groups traced together"
+        );
+        assert!(
+            degenerate_alone > 150,
+            "{degenerate_alone} degenerate pairs traced alone"
+        );
     }
 
     #[test]
