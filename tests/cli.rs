@@ -778,6 +778,20 @@ fn a_reference_calibration_anchors_the_self_calibration() {
         "{err}"
     );
     assert!(daemon.with_extension("json.prev").exists());
+    // A file there that is not a calibration is kept beside, said once.
+    std::fs::write(&daemon, "my notes\n").unwrap();
+    let out = anchored_run();
+    let err = stderr(&out);
+    assert!(out.status.success(), "{err}");
+    let said: Vec<&str> = err.lines().filter(|l| l.contains("kept as")).collect();
+    assert_eq!(said.len(), 1, "{err}");
+    assert!(
+        said[0].contains("was not a calibration")
+            && said[0].contains("anchor-daemon.json.unreadable"),
+        "{err}"
+    );
+    let notes = daemon.with_extension("json.unreadable");
+    assert_eq!(std::fs::read_to_string(&notes).unwrap(), "my notes\n");
     // With no last good calibration to fall back to, the reference is used, not the nominal
     // values.
     let missing = tmp("anchor-no-last-good.json");

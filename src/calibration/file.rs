@@ -334,17 +334,22 @@ impl CalibrationFile {
     }
 
     /// Writes atomically, keeping the previous file as `<path>.prev` (itself written atomically:
-    /// a crash at any moment leaves the calibration and its predecessor whole).
+    /// a crash at any moment leaves the calibration and its predecessor whole), and warns where
+    /// a file there that was not a calibration went.
     pub fn write_atomic(&self, path: &Path) -> Result<(), CalibrationFileError> {
-        self.write_atomic_keeping(path).map(|_| ())
+        if let Some(Kept::Unreadable(kept)) = self.write_atomic_keeping(path)? {
+            tracing::warn!(
+                "{}: was not a calibration file; kept as {}",
+                path.display(),
+                kept.display()
+            );
+        }
+        Ok(())
     }
 
-    /// [`Self::write_atomic`], saying where the file it replaced was kept: `<path>.prev`, or
-    /// `<path>.unreadable` for a file there that was not a calibration; `None` if there was none.
-    pub fn write_atomic_keeping(
-        &self,
-        path: &Path,
-    ) -> Result<Option<PathBuf>, CalibrationFileError> {
+    /// [`Self::write_atomic`], saying where the file it replaced was kept (`None` if there was
+    /// none) and leaving it to the caller to say so.
+    pub fn write_atomic_keeping(&self, path: &Path) -> Result<Option<Kept>, CalibrationFileError> {
         let err = |source| CalibrationFileError::Write {
             path: path.to_path_buf(),
             source,
@@ -366,23 +371,27 @@ impl CalibrationFile {
             if Self::read(path).is_ok() {
                 let prev = format!("{name}.prev");
                 replace_file(&dir, &prev, &old).map_err(err)?;
-                kept = Some(dir.join(prev));
+                kept = Some(Kept::Prev(dir.join(prev)));
             } else {
                 // Not a calibration (a wrong path, someone's notes): not the last good one, but
                 // not ours to destroy either.
                 let keep = format!("{name}.unreadable");
                 replace_file(&dir, &keep, &old).map_err(err)?;
-                tracing::warn!(
-                    "{}: was not a calibration file; kept as {}",
-                    path.display(),
-                    dir.join(&keep).display()
-                );
-                kept = Some(dir.join(keep));
+                kept = Some(Kept::Unreadable(dir.join(keep)));
             }
         }
         replace_file(&dir, &name, text.as_bytes()).map_err(err)?;
         Ok(kept)
     }
+}
+
+/// Where [`CalibrationFile::write_atomic_keeping`] kept the file it replaced.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Kept {
+    /// The last good calibration, as `<path>.prev`.
+    Prev(PathBuf),
+    /// A file that was not a calibration (a wrong path, someone's notes), as `<path>.unreadable`.
+    Unreadable(PathBuf),
 }
 
 /// Writes `dir/name` atomically: a temporary file in the same directory, fsync, rename over the

@@ -31,7 +31,7 @@ pub mod solve;
 pub mod ummr;
 pub mod zhang;
 
-pub use file::{CalibrationFile, CalibrationFileError};
+pub use file::{CalibrationFile, CalibrationFileError, Kept};
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;

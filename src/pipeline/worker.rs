@@ -13,7 +13,7 @@ use super::queue::{DropQueue, Pop};
 use super::Shared;
 
 use super::config::{DaemonConfig, StartupPolicy};
-use crate::calibration::CalibrationFile;
+use crate::calibration::{CalibrationFile, Kept};
 use crate::detect::markers::{Blob, DetectError, Detector};
 use crate::geometry::{PixelPair, StereoPoint, Vec3};
 use crate::recording::GrayImage;
@@ -902,8 +902,13 @@ fn fresh(
             .write_atomic_keeping(path)
         {
             // Where the file it replaces went is said: it may be one the user made offline.
-            Ok(Some(kept)) => tracing::info!(
+            Ok(Some(Kept::Prev(kept))) => tracing::info!(
                 "calibration saved to {}, the file it replaces kept as {}",
+                path.display(),
+                kept.display()
+            ),
+            Ok(Some(Kept::Unreadable(kept))) => tracing::warn!(
+                "calibration saved to {}; the file there was not a calibration, kept as {}",
                 path.display(),
                 kept.display()
             ),

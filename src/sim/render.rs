@@ -135,10 +135,10 @@ impl Board {
         (self.width(), self.height())
     }
     pub fn width(&self) -> Real {
-        self.spec.squares_x as Real * self.spec.square
+        self.spec.squares_x as Real * self.square()
     }
     pub fn height(&self) -> Real {
-        self.spec.squares_y as Real * self.spec.square
+        self.spec.squares_y as Real * self.square()
     }
     /// The side of a square (mm).
     pub fn square(&self) -> Real {
