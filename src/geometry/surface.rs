@@ -537,9 +537,9 @@ impl Surface {
         })
     }
 
-    /// [`intersect`](Self::intersect) for the rays of one or more pairs at once, in lanes, for a surface
-    /// of one sphere or quadric patch (the curved designs); the same roots, branch choice and
-    /// normal as [`intersect`](Self::intersect) up to rounding.
+    /// [`intersect`](Self::intersect) for the rays of one or more pairs at once, in lanes, for a
+    /// surface of one sphere or quadric patch (the curved designs); the same roots, branch choice
+    /// and normal as [`intersect`](Self::intersect) up to rounding.
     #[inline(always)]
     pub fn intersect_lanes<V: PairLanes>(&self, o: &[V; 3], d: &[V; 3]) -> LaneHit<V> {
         let [patch] = self.world.as_slice() else {

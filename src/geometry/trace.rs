@@ -9,9 +9,9 @@ use super::math::{Mat3x2, Ray, Real, Vec3, T_MIN};
 use super::surface::{Hit, LaneHit, Surface};
 
 /// Snell's law in vector form, the one place it is written; every tracing route calls it, for
-/// one ray (f64) or stereo pairs in lanes ([`F2`], or several pairs: [`PairLanes`]). `d` is the unit incident direction, `n` the
-/// unit normal oriented along the travel, `c = d . n > 0` their cosine (the callers have it
-/// already), `ratio` = mu_in / mu_out. The refracted direction `ratio d + (s - ratio c) n` and
+/// one ray (f64) or stereo pairs in lanes ([`F2`], or several pairs: [`PairLanes`]). `d` is the
+/// unit incident direction, `n` the unit normal oriented along the travel, `c = d . n > 0` their
+/// cosine (the callers have it already), `ratio` = mu_in / mu_out. The refracted direction `ratio d + (s - ratio c) n` and
 /// the transmitted cosine `s` (which the ray derivatives need); `None` on total internal
 /// reflection (in any lane).
 #[inline(always)]
@@ -549,14 +549,12 @@ mod tests {
                 } else {
                     RayPair::from_rays(&Ray::new(Vec3::zeros(), dir()), &Ray::new(b_origin, dir()))
                 };
-                let two = |f: fn(&RayPair) -> [F2; 3]| -> [F2x2; 3] {
-                    let (a, b) = (f(&p), f(&q));
-                    std::array::from_fn(|c| F2x2::from_pairs(|k| [a[c], b[c]][k]))
-                };
-                let mut lanes = [RayPair {
-                    origin: two(|r| r.origin),
-                    dir: two(|r| r.dir),
-                }];
+                let mut lanes = [RayPair::<F2x2>::from_lane_rays(&[
+                    p.ray(0),
+                    p.ray(1),
+                    q.ray(0),
+                    q.ray(1),
+                ])];
                 let alone = [stack.trace_lanes(p), stack.trace_lanes(q)];
                 if i % 10 == 0 && alone[1].is_some() {
                     degenerate_alone += 1;
@@ -571,10 +569,7 @@ mod tests {
                 together += 1;
                 for (k, alone) in alone.iter().enumerate() {
                     let alone = alone.expect("a pair traced with another traces alone");
-                    let mine = RayPair {
-                        origin: lanes[0].origin.map(|v| v.pair(k)),
-                        dir: lanes[0].dir.map(|v| v.pair(k)),
-                    };
+                    let mine = RayPair::from_rays(&lanes[0].ray(2 * k), &lanes[0].ray(2 * k + 1));
                     assert_eq!(
                         (bits(&mine), dir_bits(&mine)),
                         (bits(&alone), dir_bits(&alone))
