@@ -13,7 +13,7 @@
 use super::solve::central_differences;
 use crate::config::SensorConfig;
 use crate::geometry::math::{Ray, Rng, Vec3};
-use crate::geometry::{PixelPair, Side, StereoModel};
+use crate::geometry::{PixelPair, StereoModel};
 use crate::sensor::params::Parameterisation;
 use crate::sensor::Values;
 use nalgebra::{DMatrix, DVector, Matrix3, SMatrix};
@@ -39,6 +39,24 @@ pub struct GelPoint {
 /// and each moved along the inward surface normal to a third and two thirds of the gel's
 /// thickness there (the gel a marker can be pressed through).
 pub fn gel_points(cfg: &SensorConfig, values: &Values) -> Vec<GelPoint> {
+    let Ok(model) = cfg.model_at(values) else {
+        return Vec::new();
+    };
+    gel_samples(cfg, values)
+        .into_iter()
+        .filter_map(|x| match model.project_pair(&x) {
+            (Some(l), Some(r)) => Some(GelPoint {
+                point: x,
+                pixels: [l.x, l.y, r.x, r.y],
+            }),
+            _ => None,
+        })
+        .collect()
+}
+
+/// [`gel_points`]' points, seen or not: every marker of the layout and its two points inside
+/// the gel (left camera frame, mm).
+pub fn gel_samples(cfg: &SensorConfig, values: &Values) -> Vec<Vec3> {
     let (Ok(model), Ok(contact), Ok(markers)) = (
         cfg.model_at(values),
         cfg.contact_at(values),
@@ -66,16 +84,7 @@ pub fn gel_points(cfg: &SensorConfig, values: &Values) -> Vec<GelPoint> {
             if f > 0.0 && thickness <= 0.0 {
                 continue;
             }
-            let x = p + inward * (f * thickness);
-            if let (Some(l), Some(r)) = (
-                model.project(Side::Left, &x),
-                model.project(Side::Right, &x),
-            ) {
-                out.push(GelPoint {
-                    point: x,
-                    pixels: [l.x, l.y, r.x, r.y],
-                });
-            }
+            out.push(p + inward * (f * thickness));
         }
     }
     out

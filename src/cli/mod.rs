@@ -158,8 +158,8 @@ impl SensorArgs {
         }
     }
 
-    /// Configuration and the model at the chosen values.
-    pub fn load_model(&self) -> CliResult<(SensorConfig, StereoModel)> {
+    /// Configuration, the chosen values ([`Self::values`]) and the model at them.
+    pub fn load_model(&self) -> CliResult<(SensorConfig, Values, StereoModel)> {
         let cfg = self.load_config()?;
         let values = self.values(&cfg)?;
         let model = cfg.model_at(&values).map_err(|e| {
@@ -171,7 +171,7 @@ impl SensorArgs {
                     .display()
             ))
         })?;
-        Ok((cfg, model))
+        Ok((cfg, values, model))
     }
 }
 

@@ -2,7 +2,7 @@
 
 use super::csv::{self, Row};
 use super::{CliResult, SensorArgs};
-use crate::geometry::{PixelPair, Side, StereoModel, StereoPoint, Vec2, Vec3};
+use crate::geometry::{PixelPair, ProjectionGuide, Side, StereoModel, StereoPoint, Vec2, Vec3};
 use anyhow::{anyhow, Context};
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
@@ -62,7 +62,7 @@ fn output(path: &Option<PathBuf>) -> CliResult<Box<dyn Write>> {
 /// `reconstruct`: streamed ([`csv::stream`]), rows reconstructed in parallel chunks. Empty input
 /// rows become NaN pixels, which reconstruct to no point: the row stays, empty.
 pub fn reconstruct(a: ReconstructArgs) -> CliResult {
-    let (_cfg, model) = a.sensor.load_model()?;
+    let (_, _, model) = a.sensor.load_model()?;
     let model = match a.method {
         Method::Rsrt => model,
         Method::Ttm => model.without_refraction(),
@@ -108,9 +108,12 @@ pub fn reconstruct(a: ReconstructArgs) -> CliResult {
     Ok(())
 }
 
-/// `project`: streamed like [`reconstruct`].
+/// `project`: streamed like [`reconstruct`], each camera's Gauss-Newton started from a table over
+/// the gel the markers move in ([`ProjectionGuide`]).
 pub fn project(a: ProjectArgs) -> CliResult {
-    let (_cfg, model) = a.sensor.load_model()?;
+    let (cfg, values, model) = a.sensor.load_model()?;
+    let gel = crate::calibration::predict::gel_samples(&cfg, &values);
+    let guide = ProjectionGuide::new(&model, &gel);
     let input = csv::open(&a.points)?;
     let mut w = output(&a.output)?;
     writeln!(w, "ul,vl,ur,vr")?;
@@ -131,7 +134,7 @@ pub fn project(a: ProjectArgs) -> CliResult {
                 text.extend_from_slice(b",,,\n");
                 continue;
             };
-            let (l, rr) = model.project_pair(&Vec3::new(v[0], v[1], v[2]));
+            let (l, rr) = guide.project_pair(&Vec3::new(v[0], v[1], v[2]));
             if l.is_none() || rr.is_none() {
                 unseen += 1;
             }
@@ -180,8 +183,7 @@ pub fn info(a: InfoArgs) -> CliResult {
         print!("{}", super::config_text(&a.sensor.config)?);
         return Ok(());
     }
-    let (cfg, model) = a.sensor.load_model()?;
-    let values = a.sensor.values(&cfg)?;
+    let (cfg, values, model) = a.sensor.load_model()?;
     println!("{} (id {}) from {}", cfg.name, cfg.id, cfg.path.display());
     if let Some(d) = cfg.design_kind {
         println!("design: {}", d.title());

@@ -3,6 +3,7 @@
 
 pub mod camera;
 pub mod deviation;
+pub mod guide;
 pub mod lanes;
 pub mod math;
 pub mod stereo;
@@ -10,6 +11,7 @@ pub mod surface;
 pub mod trace;
 
 pub use camera::{Camera, Distortion, StereoRig, Undistorter};
+pub use guide::ProjectionGuide;
 pub use math::{Iso3, Mat3, Ray, Real, Rng, Vec2, Vec3};
 pub use stereo::{PixelPair, Side, StereoModel, StereoPoint};
 pub use surface::{Clip, Patch, Primitive, Quadric, Surface};

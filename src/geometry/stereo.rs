@@ -301,9 +301,22 @@ impl StereoModel {
     /// point to the traced ray, with the ray's analytic derivatives; started from the pinhole
     /// projection.
     pub fn project(&self, side: Side, x: &Vec3) -> Option<Vec2> {
-        let n = self.project_normalised(side, x)?;
+        self.project_near(side, x, None)
+    }
+
+    /// [`Self::project`] started from `guess` ([`Self::project_normalised_near`]).
+    pub fn project_near(&self, side: Side, x: &Vec3, guess: Option<Vec2>) -> Option<Vec2> {
+        let n = self.project_normalised_near(side, x, guess)?;
         let px = self.camera(side).distort(n);
         self.camera(side).contains(px).then_some(px)
+    }
+
+    /// A camera's centre and rotation in the left camera's frame.
+    pub fn camera_pose(&self, side: Side) -> (Vec3, Mat3) {
+        match side {
+            Side::Left => (Vec3::zeros(), Mat3::identity()),
+            Side::Right => (self.rig.translation, self.rig.rotation),
+        }
     }
 
     /// Both cameras' pixels for a point.
@@ -332,10 +345,7 @@ impl StereoModel {
         x: &Vec3,
         guess: Option<Vec2>,
     ) -> Option<Vec2> {
-        let (origin, rot) = match side {
-            Side::Left => (Vec3::zeros(), Mat3::identity()),
-            Side::Right => (self.rig.translation, self.rig.rotation),
-        };
+        let (origin, rot) = self.camera_pose(side);
         let local = rot.transpose() * (x - origin);
         if local.z <= 0.0 {
             return None;
