@@ -18,6 +18,8 @@ use std::path::Path;
 
 /// The longest line accepted, in bytes.
 pub const MAX_LINE: usize = limits::MAX_CSV_LINE_BYTES;
+/// A UTF-8 byte order mark, which some spreadsheets write at a file's start.
+const BOM: char = '\u{feff}';
 /// Input bytes read per block: about 20,000-40,000 rows.
 const BLOCK: usize = 1 << 20;
 /// Lines per parallel task within a block.
@@ -33,11 +35,21 @@ pub enum Row<const N: usize> {
     Values([f64; N]),
 }
 
-/// Parses one line (`first` for the file's first line, which is a header unless it parses as
-/// numbers). An error is its message without the file and line.
+/// Parses one line (`first` for the file's first line that is neither blank nor a comment,
+/// which is a header if it is `N` names: fields none of which is empty or a number). Any other
+/// line, the first included, must be a row: a first line of numbers with a typo is an error, not
+/// a header. An error is its message without the file and line.
 pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, String> {
     let t = line.trim();
-    if t.is_empty() || t.starts_with('#') {
+    if is_blank_or_comment(t) {
+        return Ok(Row::Skip);
+    }
+    if first
+        && t.split(',').count() == N
+        && t.split(',')
+            .map(str::trim)
+            .all(|f| !f.is_empty() && f.parse::<f64>().is_err())
+    {
         return Ok(Row::Skip);
     }
     let mut fields = [""; N];
@@ -60,27 +72,19 @@ pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, Str
         }
         return Ok(Row::Empty);
     }
-    // Every field must parse where the count is right; otherwise the parse only tells a header.
+    // The count before the numbers: a line of another separator is one unparsable field.
+    if count != N {
+        return Err(format!(
+            "expected {N} comma-separated columns, found {count} in `{t}`"
+        ));
+    }
     let mut values = [0.0; N];
-    let parsed = if count == N {
-        fields
-            .iter()
-            .zip(&mut values)
-            .try_for_each(|(f, v)| f.parse::<f64>().map(|x| *v = x))
-    } else {
-        t.split(',')
-            .try_for_each(|f| f.trim().parse::<f64>().map(|_| ()))
-    };
-    match parsed {
-        Err(_) if first => return Ok(Row::Skip), // the header line
-        // The count before the numbers: a line of another separator is one unparsable field.
-        _ if count != N => {
-            return Err(format!(
-                "expected {N} comma-separated columns, found {count} in `{t}`"
-            ))
-        }
-        Err(e) => return Err(format!("not a number ({e}) in `{t}`")),
-        Ok(()) => {}
+    if let Err(e) = fields
+        .iter()
+        .zip(&mut values)
+        .try_for_each(|(f, v)| f.parse::<f64>().map(|x| *v = x))
+    {
+        return Err(format!("not a number ({e}) in `{t}`"));
     }
     // NaN fails the comparison, as infinity does.
     if !values.iter().all(|x| x.abs() <= MAX_CSV_VALUE) {
@@ -89,6 +93,11 @@ pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, Str
         ));
     }
     Ok(Row::Values(values))
+}
+
+/// A line (trimmed) that is no row: blank, or a `#` comment.
+fn is_blank_or_comment(t: &str) -> bool {
+    t.is_empty() || t.starts_with('#')
 }
 
 /// An opened CSV input and its name for messages.
@@ -109,8 +118,9 @@ pub fn open(path: &Path) -> CliResult<Input> {
 /// Streams a numeric CSV of `N` columns from `input` ([`open`]) through `map`, writing its text
 /// to `w`.
 ///
-/// The file's first line is a header unless it parses as numbers; blank lines and lines starting
-/// with `#` are skipped. `map` turns a chunk of rows into text appended to its buffer and returns
+/// The file's first line that is neither blank nor a `#` comment may be a header
+/// ([`parse_line`]); blank lines and comments are skipped, and a UTF-8 byte order mark at the
+/// start is ignored. `map` turns a chunk of rows into text appended to its buffer and returns
 /// a count for the caller (rows without a result, say); it runs on all cores, chunks in any
 /// order, while the text is written in the input's order. Returns the number of rows and the sum
 /// of the counts. An error names the file and line; the rows before it have been written.
@@ -130,6 +140,9 @@ pub fn stream<const N: usize, W: Write + ?Sized>(
     let (mut rows_total, mut counted) = (0usize, 0usize);
     let mut eof = false;
     let mut outs: Vec<Vec<u8>> = Vec::new();
+    // The number of the line that may be a header, once the lines before it are known to be
+    // blank or comments (found in order, before a block's chunks run in parallel).
+    let mut header_line: Option<usize> = None;
     while !eof || filled > 0 {
         while !eof && filled < BLOCK {
             match input.read(&mut buf[filled..]) {
@@ -152,6 +165,21 @@ pub fn stream<const N: usize, W: Write + ?Sized>(
         };
         let block = &buf[..end];
         let newlines = block.iter().filter(|&&b| b == b'\n').count();
+        if header_line.is_none() {
+            for (k, line) in block.split(|&b| b == b'\n').enumerate() {
+                let n = line_no + k + 1;
+                let t = String::from_utf8_lossy(line);
+                let t = if n == 1 {
+                    t.trim_start_matches(BOM)
+                } else {
+                    &t
+                };
+                if !is_blank_or_comment(t.trim()) {
+                    header_line = Some(n);
+                    break;
+                }
+            }
+        }
         if filled - end > MAX_LINE {
             return Err(Failure::usage(anyhow!(
                 "{name}:{}: line longer than {MAX_LINE} bytes",
@@ -191,7 +219,10 @@ pub fn stream<const N: usize, W: Write + ?Sized>(
                     } else {
                         std::str::from_utf8(line)
                             .map_err(|_| "cannot read: not UTF-8 text".to_string())
-                            .and_then(|l| parse_line::<N>(l, n == 1))
+                            .and_then(|l| {
+                                let l = if n == 1 { l.trim_start_matches(BOM) } else { l };
+                                parse_line::<N>(l, Some(n) == header_line)
+                            })
                     };
                     match parsed {
                         Ok(Row::Skip) => {}
@@ -380,10 +411,10 @@ mod tests {
     fn run(text: &[u8]) -> (CliResult<(usize, usize)>, String) {
         let dir = std::env::temp_dir().join(format!("gelstereo-csv-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(format!(
-            "{:x}.csv",
-            text.len() ^ text.iter().map(|&b| b as usize).sum::<usize>()
-        ));
+        // One file per call: the tests run on several threads at once.
+        static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let k = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let p = dir.join(format!("{k}.csv"));
         std::fs::write(&p, text).unwrap();
         let mut out = Vec::new();
         let r = stream::<2, _>(open(&p).unwrap(), &mut out, |rows, o| {
@@ -452,5 +483,41 @@ mod tests {
         let (r, _) = run(b"1,2\nx,y\n");
         let e = format!("{:#}", r.unwrap_err().error);
         assert!(e.contains(":2: not a number"), "{e}");
+    }
+
+    /// The first line with content is a header only if it is two names: a first row of numbers
+    /// with a typo in it is an error on line 1, never a header dropped without a word; a header
+    /// may follow comments and blank lines, and a byte order mark.
+    #[test]
+    fn a_header_is_names_and_a_bad_first_row_is_an_error() {
+        for (text, line) in [
+            (&b"0,2x8\n1,2\n"[..], ":1: not a number"),
+            (
+                b"0,2,\n1,2\n",
+                ":1: expected 2 comma-separated columns, found 3",
+            ),
+            (b"0;2\n", ":1: expected 2 comma-separated columns, found 1"),
+            (b"0,2 # c\n", ":1: not a number"),
+            (
+                b"x,y,z\n1,2\n",
+                ":1: expected 2 comma-separated columns, found 3",
+            ),
+            (b"\xef\xbb\xbf0,2x\n", ":1: not a number"),
+            (b"# note\n\n1,2\nx,y\n", ":4: not a number"),
+        ] {
+            let (r, _) = run(text);
+            let e = format!("{:#}", r.unwrap_err().error);
+            assert!(e.contains(line), "{:?}: {e}", String::from_utf8_lossy(text));
+        }
+        for text in [
+            &b"# exported\n\nul,vl\n1,2\n"[..],
+            b"\xef\xbb\xbful,vl\n1,2\n",
+            b"\xef\xbb\xbf1,2\n",
+            b"\n\n1,2\n",
+        ] {
+            let (r, out) = run(text);
+            assert_eq!(r.unwrap(), (1, 0), "{:?}", String::from_utf8_lossy(text));
+            assert_eq!(out, "3\n");
+        }
     }
 }
