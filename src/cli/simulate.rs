@@ -88,9 +88,10 @@ pub struct SimulateArgs {
     /// Checkerboard scene on a flat gel (Tip, Palm2.0): largest tilt in degrees of the boards,
     /// pressed in at a random tilt about a random in-plane axis with every square touching the
     /// gel and no point deeper than the design's deepest probe press (a tilt that would go
-    /// deeper is reduced to the largest that fits; default: Tip 10, others 8); 0 lays them flat
-    /// on the contact, as
-    /// `calibrate ummr --on-contact` needs. Tilted boards show the gel's index; flat ones do not.
+    /// deeper is reduced to the largest that fits; default: Tip 10, Palm2.0 and other flat
+    /// sensors 8); 0 lays them flat on the contact, as `calibrate ummr --on-contact` needs.
+    /// Tilted boards show the gel's index; flat ones do not. Curved designs press theirs tangent
+    /// to the surface.
     #[arg(long, value_name = "DEG")]
     pub board_tilt: Option<f64>,
     /// Frame rate (frames per second) for the time stamps.
