@@ -39,6 +39,8 @@ struct Args {
     ros: RosArgs,
 }
 
+const USAGE: &str = "usage: ros_publish <recording> [--rate HZ] [--duration S] [--record FILE.mcap] [--lose N] [--ros-args ...]";
+
 fn parse(argv: &[String]) -> Result<Args, String> {
     let ros = RosArgs::parse(argv).map_err(|e| e.to_string())?;
     let mut recording = None;
@@ -70,7 +72,7 @@ fn parse(argv: &[String]) -> Result<Args, String> {
         }
     }
     Ok(Args {
-        recording: recording.ok_or("usage: ros_publish <recording> [--rate HZ] [--duration S] [--record FILE.mcap] [--ros-args ...]")?,
+        recording: recording.ok_or(USAGE)?,
         rate,
         duration,
         record,
@@ -159,14 +161,20 @@ fn percentile(sorted: &[Duration], q: f64) -> Duration {
 }
 
 fn main() -> ExitCode {
+    // The daemon's default filter and colour rule.
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,rustdds=error,ros2_client=warn".into()),
+                .unwrap_or_else(|_| gelstereo::cli::DEFAULT_LOG_FILTER.into()),
         )
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr)
         .init();
     let argv: Vec<String> = std::env::args().skip(1).collect();
+    if argv.first().is_some_and(|a| a == "--help" || a == "-h") {
+        println!("{USAGE}\n\nPublishes a recording's ground truth as `gelstereo run` publishes clouds (examples/ros_publish.rs says more).");
+        return ExitCode::SUCCESS;
+    }
     let args = match parse(&argv) {
         Ok(a) => a,
         Err(e) => {

@@ -52,6 +52,11 @@ pub fn version() -> &'static str {
     })
 }
 
+/// The log filter when neither `--log` nor `RUST_LOG` gives one (the `Cli::log` documentation
+/// says why the DDS stack's targets are quieter).
+pub const DEFAULT_LOG_FILTER: &str =
+    "info,rustdds=error,rustdds::discovery::discovery_db=off,ros2_client=error";
+
 #[derive(Parser, Debug)]
 #[command(
     name = "gelstereo",
@@ -63,11 +68,7 @@ pub struct Cli {
     /// quiet by default: RustDDS logs routine discovery at info and every large datagram at warn;
     /// its discovery database's errors are off, since ros2-client's own `/clock` reader
     /// (builtin_interfaces/Time) always conflicts with the node's (rosgraph_msgs/Clock).
-    #[arg(
-        long,
-        global = true,
-        default_value = "info,rustdds=error,rustdds::discovery::discovery_db=off,ros2_client=error"
-    )]
+    #[arg(long, global = true, default_value = DEFAULT_LOG_FILTER)]
     pub log: String,
     #[command(subcommand)]
     pub command: Command,
