@@ -855,7 +855,7 @@ fn a_reference_calibration_anchors_the_self_calibration() {
 }
 
 #[test]
-fn calibrate_ummr_refuses_recordings_of_the_wrong_scene() {
+fn calibrations_refuse_recordings_of_the_wrong_scene() {
     let rest = simulated(
         "ummr-scene-rest",
         &["--config", "tip", "--scene", "rest", "--frames", "2"],
@@ -893,6 +893,17 @@ fn calibrate_ummr_refuses_recordings_of_the_wrong_scene() {
     assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(
         stderr(&out).contains("needs a \"rest\" recording"),
+        "{}",
+        stderr(&out)
+    );
+    // Stereo calibration needs boards: a rest recording is refused before any detection.
+    let out = run(bin()
+        .args(["calibrate", "stereo", "--out"])
+        .arg(tmp("stereo-of-rest"))
+        .arg(&rest));
+    assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    assert!(
+        stderr(&out).contains("scene = \"rest\", but stereo calibration needs"),
         "{}",
         stderr(&out)
     );

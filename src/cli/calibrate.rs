@@ -143,6 +143,14 @@ fn stereo(a: StereoArgs) -> CliResult {
         return Err(Failure::usage(anyhow!("--max-blur must be positive")));
     }
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
+    // A recording of markers has no board in it: said now, not as every frame's failed detection.
+    if let Some(scene) = rec.scene().filter(|s| !["air", "checkerboard"].contains(s)) {
+        return Err(Failure::usage(anyhow!(
+            "{}: the recording's manifest says scene = \"{scene}\", but stereo calibration needs \
+             checkerboard views: an \"air\" recording (or, with --cpam, a \"checkerboard\" one)",
+            rec.dir().display()
+        )));
+    }
     let board = board_of(&a, &rec)?;
     let size = rec.image_size();
     let size = (size.width, size.height);
