@@ -171,7 +171,8 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let argv: Vec<String> = std::env::args().skip(1).collect();
-    if argv.first().is_some_and(|a| a == "--help" || a == "-h") {
+    let options = argv.iter().take_while(|a| *a != "--ros-args");
+    if options.into_iter().any(|a| a == "--help" || a == "-h") {
         println!("{USAGE}\n\nPublishes a recording's ground truth as `gelstereo run` publishes clouds (examples/ros_publish.rs says more).");
         return ExitCode::SUCCESS;
     }

@@ -903,7 +903,9 @@ fn calibrations_refuse_recordings_of_the_wrong_scene() {
         .arg(&rest));
     assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
     assert!(
-        stderr(&out).contains("scene = \"rest\", but stereo calibration needs"),
+        stderr(&out).contains("scene = \"rest\", but stereo calibration")
+            && stderr(&out).contains("needs a \"air\" or \"checkerboard\" recording")
+            && !stderr(&out).contains("--force"),
         "{}",
         stderr(&out)
     );

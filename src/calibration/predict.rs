@@ -42,7 +42,7 @@ pub fn gel_points(cfg: &SensorConfig, values: &Values) -> Vec<GelPoint> {
     let Ok(model) = cfg.model_at(values) else {
         return Vec::new();
     };
-    gel_samples(cfg, values)
+    gel_samples(cfg, &model, values)
         .into_iter()
         .filter_map(|x| match model.project_pair(&x) {
             (Some(l), Some(r)) => Some(GelPoint {
@@ -55,13 +55,9 @@ pub fn gel_points(cfg: &SensorConfig, values: &Values) -> Vec<GelPoint> {
 }
 
 /// [`gel_points`]' points, seen or not: every marker of the layout and its two points inside
-/// the gel (left camera frame, mm).
-pub fn gel_samples(cfg: &SensorConfig, values: &Values) -> Vec<Vec3> {
-    let (Ok(model), Ok(contact), Ok(markers)) = (
-        cfg.model_at(values),
-        cfg.contact_at(values),
-        cfg.markers_at(values),
-    ) else {
+/// the gel (left camera frame, mm); `model` is the sensor's at `values`.
+pub fn gel_samples(cfg: &SensorConfig, model: &StereoModel, values: &Values) -> Vec<Vec3> {
+    let (Ok(contact), Ok(markers)) = (cfg.contact_at(values), cfg.markers_at(values)) else {
         return Vec::new();
     };
     let behind = model.stack.interfaces.last().map(|i| &i.surface);

@@ -144,13 +144,12 @@ fn stereo(a: StereoArgs) -> CliResult {
     }
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
     // A recording of markers has no board in it: said now, not as every frame's failed detection.
-    if let Some(scene) = rec.scene().filter(|s| !["air", "checkerboard"].contains(s)) {
-        return Err(Failure::usage(anyhow!(
-            "{}: the recording's manifest says scene = \"{scene}\", but stereo calibration needs \
-             checkerboard views: an \"air\" recording (or, with --cpam, a \"checkerboard\" one)",
-            rec.dir().display()
-        )));
-    }
+    super::common::check_scene(
+        &rec,
+        &["air", "checkerboard"],
+        "stereo calibration, which needs checkerboard views in air or through the gel,",
+        None,
+    )?;
     let board = board_of(&a, &rec)?;
     let size = rec.image_size();
     let size = (size.width, size.height);

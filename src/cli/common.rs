@@ -2,9 +2,10 @@
 //! warning for a recording of another sensor (`other_sensor`, printed by `warn_if_other_sensor`
 //! and logged by the daemon), and the one progress bar (`bar`, `bar_with_eta`).
 
-use crate::cli::{CliResult, SensorArgs};
+use crate::cli::{CliResult, Failure, SensorArgs};
 use crate::config::SensorConfig;
 use crate::recording::Recording;
+use anyhow::anyhow;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -91,4 +92,41 @@ fn styled(len: u64, msg: &str, template: &str) -> ProgressBar {
     }
     b.set_message(msg.to_string());
     b
+}
+
+/// A recording whose manifest names a scene other than those in `want`: refused (it cannot give
+/// what the calibration needs, and would fail later with a puzzling detection error), or with
+/// `--force` (`force`: `None` for a command without one) warned. A recording without a scene (a
+/// real sensor's) passes.
+pub(crate) fn check_scene(
+    rec: &Recording,
+    want: &[&str],
+    role: &str,
+    force: Option<bool>,
+) -> CliResult {
+    let Some(scene) = rec.scene().filter(|s| !want.contains(s)) else {
+        return Ok(());
+    };
+    let wanted = want
+        .iter()
+        .map(|w| format!("\"{w}\""))
+        .collect::<Vec<_>>()
+        .join(" or ");
+    if force != Some(true) {
+        return Err(Failure::usage(anyhow!(
+            "{}: the recording's manifest says scene = \"{scene}\", but {role} needs a {wanted} \
+             recording{}",
+            rec.dir().display(),
+            if force.is_some() {
+                "; --force uses it anyway"
+            } else {
+                ""
+            }
+        )));
+    }
+    eprintln!(
+        "warning: {}: scene \"{scene}\" is not a {wanted} recording (--force)",
+        rec.dir().display()
+    );
+    Ok(())
 }

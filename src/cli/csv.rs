@@ -36,20 +36,19 @@ pub enum Row<const N: usize> {
 }
 
 /// Parses one line (`first` for the file's first line that is neither blank nor a comment,
-/// which is a header if it is `N` names: fields none of which is empty or a number). Any other
-/// line, the first included, must be a row: a first line of numbers with a typo is an error, not
-/// a header. An error is its message without the file and line.
+/// which is a header if it is `N` names: fields that begin with a letter, `_` or a quote and
+/// are no number). Any other line, the first included, must be a row: a first line of numbers
+/// with a typo is an error, not a header. An error is its message without the file and line.
 pub fn parse_line<const N: usize>(line: &str, first: bool) -> Result<Row<N>, String> {
     let t = line.trim();
     if is_blank_or_comment(t) {
         return Ok(Row::Skip);
     }
-    if first
-        && t.split(',').count() == N
-        && t.split(',')
-            .map(str::trim)
-            .all(|f| !f.is_empty() && f.parse::<f64>().is_err())
-    {
+    let is_name = |f: &str| {
+        f.starts_with(|c: char| c.is_alphabetic() || c == '_' || c == '"')
+            && f.parse::<f64>().is_err()
+    };
+    if first && t.split(',').count() == N && t.split(',').map(str::trim).all(is_name) {
         return Ok(Row::Skip);
     }
     let mut fields = [""; N];
@@ -504,16 +503,26 @@ mod tests {
             ),
             (b"\xef\xbb\xbf0,2x\n", ":1: not a number"),
             (b"# note\n\n1,2\nx,y\n", ":4: not a number"),
+            (b"1.2.3,4..5\n", ":1: not a number"),
+            (b"inf,nan\n", ":1: values must be finite"),
         ] {
             let (r, _) = run(text);
             let e = format!("{:#}", r.unwrap_err().error);
             assert!(e.contains(line), "{:?}: {e}", String::from_utf8_lossy(text));
         }
+        // The first line with content in a later block: after more than a block of comments.
+        let mut late = "# a comment to fill the first block\n"
+            .repeat(BLOCK / 30)
+            .into_bytes();
+        late.extend_from_slice(b"\"ul\",\"vl\"\n1,2\n");
+        assert!(late.len() > BLOCK);
         for text in [
             &b"# exported\n\nul,vl\n1,2\n"[..],
             b"\xef\xbb\xbful,vl\n1,2\n",
             b"\xef\xbb\xbf1,2\n",
             b"\n\n1,2\n",
+            b"_u, v (px)\r\n1,2\r\n",
+            &late,
         ] {
             let (r, out) = run(text);
             assert_eq!(r.unwrap(), (1, 0), "{:?}", String::from_utf8_lossy(text));

@@ -112,7 +112,7 @@ pub fn reconstruct(a: ReconstructArgs) -> CliResult {
 /// the gel the markers move in ([`ProjectionGuide`]).
 pub fn project(a: ProjectArgs) -> CliResult {
     let (cfg, values, model) = a.sensor.load_model()?;
-    let gel = crate::calibration::predict::gel_samples(&cfg, &values);
+    let gel = crate::calibration::predict::gel_samples(&cfg, &model, &values);
     let guide = ProjectionGuide::new(&model, &gel);
     let input = csv::open(&a.points)?;
     let mut w = output(&a.output)?;

@@ -7,8 +7,9 @@
 //! A node is projected when a point first needs it, so a few points cost a few nodes, and the
 //! parts of the box outside the gel (most of it behind a dome), whose nodes fail slowly, cost
 //! nothing unless a point lies there. The table only chooses where Gauss-Newton starts: every
-//! pixel is converged to the same tolerance as without it, and a point the table does not
-//! cover, or whose guided start fails, is projected from the pinhole as before.
+//! pixel is converged to the same tolerance as without it (so it may differ in the last
+//! digits), and a point the table does not cover, or whose guided start fails, is projected
+//! from the pinhole as before.
 
 use super::math::{Mat3, Real, Vec2, Vec3};
 use super::stereo::{Side, StereoModel};
@@ -60,15 +61,13 @@ impl<'a> ProjectionGuide<'a> {
         let guess = self.tables[side as usize]
             .as_ref()
             .and_then(|t| t.guess(self.model, x));
-        match guess {
-            // A start that fails (it should not: the node's own projection converged) is retried
-            // from the pinhole, so the table never loses a pixel.
-            Some(g) => self
-                .model
-                .project_near(side, x, Some(g))
-                .or_else(|| self.model.project(side, x)),
-            None => self.model.project(side, x),
-        }
+        // A start that does not trace falls back to the pinhole inside; one that traces but
+        // does not converge (rare: the nodes around it converged) is retried from the pinhole.
+        let n = self
+            .model
+            .project_normalised_near(side, x, guess)
+            .or_else(|| guess.and_then(|_| self.model.project_normalised(side, x)))?;
+        self.model.pixel_in_image(side, n)
     }
 
     /// Both cameras' pixels for a point, as [`StereoModel::project_pair`].
@@ -178,7 +177,8 @@ mod tests {
 
     /// On every design, over the gel `gelstereo project` builds its table for: the table's start
     /// is near the answer at the markers (so it is used), and guided pixels are the unguided ones
-    /// to 1e-9 px, visible or not, for points in the box, outside it, and at the dome's rim.
+    /// to 1e-9 px, visible or not, for points around every marker (a dome's rim markers
+    /// included) and far from them, in the box and outside it.
     #[test]
     fn guided_projection_is_the_projection() {
         for name in ["tip", "palm2", "palm1", "biotip"] {
@@ -190,7 +190,7 @@ mod tests {
                 .iter()
                 .map(|m| m.position)
                 .collect();
-            let gel = crate::calibration::predict::gel_samples(&cfg, &cfg.values);
+            let gel = crate::calibration::predict::gel_samples(&cfg, &model, &cfg.values);
             let guide = ProjectionGuide::new(&model, &gel);
             let mut near = 0;
             for m in &markers {

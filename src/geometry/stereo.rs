@@ -301,12 +301,11 @@ impl StereoModel {
     /// point to the traced ray, with the ray's analytic derivatives; started from the pinhole
     /// projection.
     pub fn project(&self, side: Side, x: &Vec3) -> Option<Vec2> {
-        self.project_near(side, x, None)
+        self.pixel_in_image(side, self.project_normalised(side, x)?)
     }
 
-    /// [`Self::project`] started from `guess` ([`Self::project_normalised_near`]).
-    pub fn project_near(&self, side: Side, x: &Vec3, guess: Option<Vec2>) -> Option<Vec2> {
-        let n = self.project_normalised_near(side, x, guess)?;
+    /// The raw pixel of undistorted normalised coordinates, `None` outside the image.
+    pub fn pixel_in_image(&self, side: Side, n: Vec2) -> Option<Vec2> {
         let px = self.camera(side).distort(n);
         self.camera(side).contains(px).then_some(px)
     }

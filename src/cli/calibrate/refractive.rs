@@ -7,7 +7,7 @@ use crate::calibration::observe;
 use crate::calibration::predict::PredictedError;
 use crate::calibration::ummr::{self, UmmrOptions, Weights};
 use crate::calibration::CalibrationFile;
-use crate::cli::common::{bar, config_for, warn_if_other_sensor};
+use crate::cli::common::{bar, check_scene, config_for, warn_if_other_sensor};
 use crate::cli::{CliResult, Failure};
 use crate::config::SensorConfig;
 use crate::pipeline::calibrate::Verdict;
@@ -423,34 +423,19 @@ pub(crate) fn boards_on_contact(rec: &Recording) -> Option<bool> {
         .as_bool()
 }
 
-/// A recording whose manifest names another scene than `want`: refused (it cannot give what the
-/// calibration needs, and fails later with a puzzling detection error), or with `force` warned.
-fn check_scene(rec: &Recording, want: &str, role: &str, force: bool) -> CliResult {
-    match rec.scene() {
-        Some(scene) if scene != want && !force => Err(Failure::usage(anyhow!(
-            "{}: the recording's manifest says scene = \"{scene}\", but {role} needs a \"{want}\" \
-             recording; --force uses it anyway",
-            rec.dir().display()
-        ))),
-        Some(scene) if scene != want => {
-            eprintln!(
-                "warning: {}: scene \"{scene}\" is not a {want} recording (--force)",
-                rec.dir().display()
-            );
-            Ok(())
-        }
-        _ => Ok(()),
-    }
-}
-
 pub fn ummr(a: UmmrArgs) -> CliResult {
     let rec = Recording::open(&a.recording).map_err(Failure::usage)?;
-    check_scene(&rec, "checkerboard", "UMMR's board recording", a.force)?;
+    check_scene(
+        &rec,
+        &["checkerboard"],
+        "UMMR's board recording",
+        Some(a.force),
+    )?;
     // Checked before the minutes of board detection.
     let rest = match &a.rest {
         Some(dir) => {
             let r = Recording::open(dir).map_err(Failure::usage)?;
-            check_scene(&r, "rest", "--rest", a.force)?;
+            check_scene(&r, &["rest"], "--rest", Some(a.force))?;
             Some(r)
         }
         None => None,
@@ -504,9 +489,9 @@ pub fn mbsc(a: MbscArgs) -> CliResult {
     // Pressed markers are no rest shape, and bias the calibration.
     check_scene(
         &rec,
-        "rest",
+        &["rest"],
         "MBSC, which calibrates on the rest shape (the gel untouched),",
-        a.force,
+        Some(a.force),
     )?;
     let (mut cfg, values) = config_for(&a.config, &a.calibration, &rec)?;
     if a.no_gate && method != Method::Absolute {
