@@ -125,8 +125,9 @@ pub(crate) fn check_scene(
         )));
     }
     eprintln!(
-        "warning: {}: scene \"{scene}\" is not a {wanted} recording (--force)",
-        rec.dir().display()
+        "warning: {}: scene \"{scene}\" is not a {} recording (--force)",
+        rec.dir().display(),
+        want.join(" or ")
     );
     Ok(())
 }
