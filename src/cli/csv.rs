@@ -19,7 +19,7 @@ use std::path::Path;
 /// The longest line accepted, in bytes.
 pub const MAX_LINE: usize = limits::MAX_CSV_LINE_BYTES;
 /// A UTF-8 byte order mark, which some spreadsheets write at a file's start.
-const BOM: char = '\u{feff}';
+const BOM: &[u8] = b"\xef\xbb\xbf";
 /// Input bytes read per block: about 20,000-40,000 rows.
 const BLOCK: usize = 1 << 20;
 /// Lines per parallel task within a block.
@@ -156,6 +156,11 @@ pub fn stream<const N: usize, W: Write + ?Sized>(
                 }
             }
         }
+        // A byte order mark at the file's start is no part of its first line.
+        if line_no == 0 && buf[..filled].starts_with(BOM) {
+            buf.copy_within(BOM.len()..filled, 0);
+            filled -= BOM.len();
+        }
         // The block ends at its last newline; the partial line after it waits for more input.
         let end = match buf[..filled].iter().rposition(|&b| b == b'\n') {
             Some(i) => i + 1,
@@ -166,15 +171,8 @@ pub fn stream<const N: usize, W: Write + ?Sized>(
         let newlines = block.iter().filter(|&&b| b == b'\n').count();
         if header_line.is_none() {
             for (k, line) in block.split(|&b| b == b'\n').enumerate() {
-                let n = line_no + k + 1;
-                let t = String::from_utf8_lossy(line);
-                let t = if n == 1 {
-                    t.trim_start_matches(BOM)
-                } else {
-                    &t
-                };
-                if !is_blank_or_comment(t.trim()) {
-                    header_line = Some(n);
+                if !is_blank_or_comment(String::from_utf8_lossy(line).trim()) {
+                    header_line = Some(line_no + k + 1);
                     break;
                 }
             }
@@ -218,10 +216,7 @@ pub fn stream<const N: usize, W: Write + ?Sized>(
                     } else {
                         std::str::from_utf8(line)
                             .map_err(|_| "cannot read: not UTF-8 text".to_string())
-                            .and_then(|l| {
-                                let l = if n == 1 { l.trim_start_matches(BOM) } else { l };
-                                parse_line::<N>(l, Some(n) == header_line)
-                            })
+                            .and_then(|l| parse_line::<N>(l, Some(n) == header_line))
                     };
                     match parsed {
                         Ok(Row::Skip) => {}
