@@ -96,10 +96,12 @@ impl Table {
         for d in 0..3 {
             let pad = MARGIN * (hi[d] - lo[d]) + PAD;
             lo[d] -= pad;
+            if d == 2 {
+                // Depth must stay in front of the camera.
+                lo[d] = lo[d].max(PAD);
+            }
             step[d] = (hi[d] + pad - lo[d]) / (NODES[d] - 1) as Real;
         }
-        // Depth must stay in front of the camera.
-        lo[2] = lo[2].max(PAD);
         Some(Self {
             origin,
             rot,
